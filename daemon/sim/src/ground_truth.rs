@@ -1,10 +1,8 @@
 //! Ground-truth correspondences: each object's W anchors in the world, the nearest observed point of
-//! the rendered clouds, and whether the anchor is visible (nearest point on the same object, closer
+//! the rendered clouds (searched within r_vis, in the image window the anchor projects to), and whether the anchor is visible (nearest point on the same object, closer
 //! than r_vis).
 
-use std::collections::HashMap;
-
-use glamx::Vec3;
+use glamx::{Pose3, Vec3};
 
 use crate::{
     render::{Camera, OBJECT_ID_OFFSET, RenderedView},
@@ -40,38 +38,57 @@ pub fn unpack_pixel(packed: u32) -> (usize, usize) {
     ((packed >> 24) as usize, (packed & 0x00FF_FFFF) as usize)
 }
 
-struct CloudIndex {
-    cell_m: f32,
-    cells: HashMap<(i32, i32, i32), Vec<(Vec3, u32, u8)>>,
-}
+/// Observed points are searched within this many times r_vis of an anchor.
+const SEARCH_RADIUS_FACTOR: f32 = 1.0;
+/// Largest image window searched around an anchor's projection, pixels (radius).
+const MAX_WINDOW_PX: i32 = 6;
 
-impl CloudIndex {
-    fn key(&self, p: Vec3) -> (i32, i32, i32) {
-        let k = p / self.cell_m;
-        (k.x.floor() as i32, k.y.floor() as i32, k.z.floor() as i32)
-    }
-
-    fn nearest(&self, p: Vec3) -> Option<(f32, Vec3, u32, u8)> {
-        let (x, y, z) = self.key(p);
-        let mut best: Option<(f32, Vec3, u32, u8)> = None;
-        for dx in -1..=1 {
-            for dy in -1..=1 {
-                for dz in -1..=1 {
-                    let Some(points) = self.cells.get(&(x + dx, y + dy, z + dz)) else {
-                        continue;
-                    };
-                    for &(q, pixel, id) in points {
-                        let d = (q - p).length_squared();
-                        // Ties go to the lower packed pixel so the result does not depend on order.
-                        if best.is_none_or(|(bd, _, bp, _)| d < bd || (d == bd && pixel < bp)) {
-                            best = Some((d, q, pixel, id));
-                        }
-                    }
+/// The nearest observed point to `p` among the pixels of every view around `p`'s projection:
+/// any point within the search radius projects into that window. Distances are measured in each
+/// camera's frame (rigid, so equal to world distances). Ties go to the lower packed pixel so the
+/// result does not depend on the order of the search.
+fn nearest_observed(
+    p: Vec3,
+    cameras: &[(Pose3, &Camera)],
+    views: &[RenderedView],
+    search_radius_m: f32,
+) -> Option<(f32, Vec3, u32, u8)> {
+    let mut best: Option<(f32, usize, usize, Vec3)> = None;
+    for (c, (camera_from_world, camera)) in cameras.iter().enumerate() {
+        let k = &camera.intrinsics;
+        let p_in_camera = *camera_from_world * p;
+        let Some((u, v)) = k.project(p_in_camera) else {
+            continue;
+        };
+        let window =
+            ((search_radius_m * k.fx.max(k.fy) / p_in_camera.z).ceil() as i32).min(MAX_WINDOW_PX);
+        let (cu, cv) = (u.floor() as i32, v.floor() as i32);
+        let depth = &views[c].depth_m;
+        for y in (cv - window).max(0)..=(cv + window).min(k.height as i32 - 1) {
+            for x in (cu - window).max(0)..=(cu + window).min(k.width as i32 - 1) {
+                let i = y as usize * k.width as usize + x as usize;
+                if depth[i] <= 0.0 {
+                    continue;
+                }
+                let q = k.deproject_pixel(i, depth[i]);
+                let d = (q - p_in_camera).length_squared();
+                let better = best.is_none_or(|(bd, bc, bi, _)| {
+                    d < bd || (d == bd && pack_pixel(c, i) < pack_pixel(bc, bi))
+                });
+                if better {
+                    best = Some((d, c, i, q));
                 }
             }
         }
-        best.map(|(d, q, pixel, id)| (d.sqrt(), q, pixel, id))
     }
+    best.map(|(d, c, i, q_in_camera)| {
+        (
+            d.sqrt(),
+            cameras[c].1.world_from_camera * q_in_camera,
+            pack_pixel(c, i),
+            views[c].object_id[i],
+        )
+    })
 }
 
 /// The ground truth of every object of `world` given the rendered `views` of `cameras`.
@@ -81,22 +98,11 @@ pub fn ground_truth(
     views: &[RenderedView],
     r_vis_m: f32,
 ) -> Vec<ObjectGroundTruth> {
-    let mut index = CloudIndex {
-        cell_m: (2.0 * r_vis_m).max(0.005),
-        cells: HashMap::new(),
-    };
-    for (c, (camera, view)) in cameras.iter().zip(views).enumerate() {
-        for i in 0..view.depth_m.len() {
-            if let Some(p) = view.point_in_world(camera, i) {
-                let key = index.key(p);
-                index
-                    .cells
-                    .entry(key)
-                    .or_default()
-                    .push((p, pack_pixel(c, i), view.object_id[i]));
-            }
-        }
-    }
+    let cameras: Vec<(Pose3, &Camera)> = cameras
+        .iter()
+        .map(|c| (c.world_from_camera.inverse(), c))
+        .collect();
+    let search_radius_m = SEARCH_RADIUS_FACTOR * r_vis_m;
     world
         .objects
         .iter()
@@ -116,7 +122,9 @@ pub fn ground_truth(
                 anchor_in_world: anchors,
             };
             for (a, p) in gt.anchor_in_world.iter().enumerate() {
-                if let Some((d, q, pixel, id)) = index.nearest(*p) {
+                if let Some((d, q, pixel, id)) =
+                    nearest_observed(*p, &cameras, views, search_radius_m)
+                {
                     gt.observed_in_world[a] = q;
                     gt.observed_pixel[a] = pixel;
                     gt.visible[a] = d < r_vis_m && id == own_id;

@@ -226,6 +226,9 @@ impl Renderer {
     }
 
     /// Renders every camera's view of `world`; `rng` drives the noise.
+    ///
+    /// Each camera first intersects every pixel's ray with the table plane; then each part is ray
+    /// cast only over the pixels its bounding box projects to, keeping the nearest hit.
     pub fn render(&self, world: &World, noise: &DepthNoise, rng: &mut SimRng) -> Vec<RenderedView> {
         let prims = self.primitives(world);
         let light = Vec3::new(0.3, 0.2, 1.0).normalize();
@@ -234,26 +237,20 @@ impl Renderer {
             .zip(&self.rays_in_camera)
             .map(|(camera, rays)| {
                 let n = rays.len();
-                let mut view = RenderedView {
-                    depth_m: vec![0.0; n],
-                    rgb: vec![[0, 0, 0]; n],
-                    object_id: vec![ID_NONE; n],
-                    part_id: vec![0; n],
-                };
                 let origin = camera.world_from_camera.translation;
+                let rotation = camera.world_from_camera.rotation;
+                let mut best = vec![MAX_DEPTH_M; n];
+                let mut hit: Vec<Option<([u8; 3], u8, u8, Vec3)>> = vec![None; n];
                 for (i, ray_in_camera) in rays.iter().enumerate() {
-                    let dir = camera.world_from_camera.rotation * *ray_in_camera;
-                    let inv_dir = dir.recip();
-                    let mut best = MAX_DEPTH_M;
-                    let mut hit: Option<([u8; 3], u8, u8, Vec3)> = None;
+                    let dir = rotation * *ray_in_camera;
                     if dir.z < 0.0 {
                         let t = -origin.z / dir.z;
                         let p = origin + dir * t;
-                        if t < best
+                        if t < best[i]
                             && (TABLE_X.0..TABLE_X.1).contains(&p.x)
                             && (TABLE_Y.0..TABLE_Y.1).contains(&p.y)
                         {
-                            best = t;
+                            best[i] = t;
                             let checker =
                                 ((p.x / 0.05).floor() as i32 + (p.y / 0.05).floor() as i32) & 1;
                             let color = if checker == 0 {
@@ -261,41 +258,99 @@ impl Renderer {
                             } else {
                                 [125, 108, 92]
                             };
-                            hit = Some((color, ID_TABLE, 0, Vec3::Z));
+                            hit[i] = Some((color, ID_TABLE, 0, Vec3::Z));
                         }
                     }
-                    let ray = Ray::new(origin, dir);
-                    for prim in &prims {
-                        if slab(origin, inv_dir, prim.aabb_min, prim.aabb_max) >= best {
-                            continue;
-                        }
-                        if let Some(x) = prim.mesh.cast_ray_and_get_normal(
-                            &prim.world_from_mesh,
-                            &ray,
-                            best,
-                            false,
-                        ) {
-                            best = x.time_of_impact;
-                            hit = Some((prim.color, prim.object_id, prim.part_id, x.normal));
+                }
+                let k = &camera.intrinsics;
+                for prim in &prims {
+                    let Some((x0, y0, x1, y1)) = pixel_rect(camera, prim.aabb_min, prim.aabb_max)
+                    else {
+                        continue;
+                    };
+                    for y in y0..=y1 {
+                        for x in x0..=x1 {
+                            let i = y * k.width as usize + x;
+                            let dir = rotation * rays[i];
+                            if slab(origin, dir.recip(), prim.aabb_min, prim.aabb_max) >= best[i] {
+                                continue;
+                            }
+                            let ray = Ray::new(origin, dir);
+                            if let Some(x) = prim.mesh.cast_ray_and_get_normal(
+                                &prim.world_from_mesh,
+                                &ray,
+                                best[i],
+                                false,
+                            ) {
+                                best[i] = x.time_of_impact;
+                                hit[i] = Some((prim.color, prim.object_id, prim.part_id, x.normal));
+                            }
                         }
                     }
-                    if let Some((color, object_id, part_id, normal)) = hit {
-                        if noise.dropout > 0.0 && rng.chance(noise.dropout) {
-                            continue;
-                        }
-                        let depth = if noise.std_m > 0.0 {
-                            best + noise.std_m * rng.normal()
-                        } else {
-                            best
-                        };
-                        view.depth_m[i] = depth.max(1e-3);
-                        view.rgb[i] = shade(color, normal, light);
-                        view.object_id[i] = object_id;
-                        view.part_id[i] = part_id;
+                }
+                let mut view = RenderedView {
+                    depth_m: vec![0.0; n],
+                    rgb: vec![[0, 0, 0]; n],
+                    object_id: vec![ID_NONE; n],
+                    part_id: vec![0; n],
+                };
+                for i in 0..n {
+                    let Some((color, object_id, part_id, normal)) = hit[i] else {
+                        continue;
+                    };
+                    if noise.dropout > 0.0 && rng.chance(noise.dropout) {
+                        continue;
                     }
+                    let depth = if noise.std_m > 0.0 {
+                        best[i] + noise.std_m * rng.normal()
+                    } else {
+                        best[i]
+                    };
+                    view.depth_m[i] = depth.max(1e-3);
+                    view.rgb[i] = shade(color, normal, light);
+                    view.object_id[i] = object_id;
+                    view.part_id[i] = part_id;
                 }
                 view
             })
             .collect()
     }
+}
+
+/// The pixel rectangle (inclusive) a world box projects to in `camera`, or `None` when it is
+/// outside the image. A box reaching behind the camera covers the whole image.
+fn pixel_rect(camera: &Camera, min: Vec3, max: Vec3) -> Option<(usize, usize, usize, usize)> {
+    let k = &camera.intrinsics;
+    let camera_from_world = camera.world_from_camera.inverse();
+    let (mut u0, mut v0, mut u1, mut v1) = (
+        f32::INFINITY,
+        f32::INFINITY,
+        f32::NEG_INFINITY,
+        f32::NEG_INFINITY,
+    );
+    for c in 0..8 {
+        let corner = Vec3::new(
+            if c & 1 == 0 { min.x } else { max.x },
+            if c & 2 == 0 { min.y } else { max.y },
+            if c & 4 == 0 { min.z } else { max.z },
+        );
+        match k.project(camera_from_world * corner) {
+            Some((u, v)) => {
+                u0 = u0.min(u);
+                v0 = v0.min(v);
+                u1 = u1.max(u);
+                v1 = v1.max(v);
+            }
+            None => {
+                (u0, v0, u1, v1) = (0.0, 0.0, k.width as f32, k.height as f32);
+                break;
+            }
+        }
+    }
+    let (w, h) = (k.width as f32, k.height as f32);
+    if u1 < 0.0 || v1 < 0.0 || u0 >= w || v0 >= h {
+        return None;
+    }
+    let clamp = |x: f32, hi: f32| x.floor().clamp(0.0, hi - 1.0) as usize;
+    Some((clamp(u0, w), clamp(v0, h), clamp(u1, w), clamp(v1, h)))
 }

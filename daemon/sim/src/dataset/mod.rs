@@ -1,1 +1,686 @@
-//! x
+//! MatchingDataset: task sets generated from a seed, each written as one MCAP file with its
+//! task-set record, one trajectory record per realisation and the rendered frames with ground
+//! truth. Deterministic for a seed and shard; shards split the set indices `i mod n`.
+
+pub mod format;
+
+use std::{
+    collections::BTreeMap,
+    fs::File,
+    io::{BufWriter, Write},
+    path::{Path, PathBuf},
+    sync::atomic::{AtomicU64, Ordering},
+};
+
+use matching_geometry::{
+    interpolate::Spacing,
+    keyframes::select_keyframes,
+    pose::{pose_from_array, pose_to_array},
+};
+
+use crate::{
+    SimError, expert,
+    ground_truth::{DEFAULT_R_VIS_M, ground_truth},
+    layout::{LayoutPerturbation, Workspace, perturb_layout, sample_layout},
+    render::{Camera, DepthNoise, Renderer, default_cameras},
+    rng::{SimRng, derive_seed},
+    split::Split,
+    task::TaskSpec,
+    world::{ObjectState, World},
+};
+use format::*;
+
+/// Which shard of the set indices to generate: sets `s` with `s % count == index`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Shard {
+    /// This shard's index, `0..count`.
+    pub index: u64,
+    /// Number of shards.
+    pub count: u64,
+}
+
+impl Shard {
+    /// The whole dataset.
+    pub const ALL: Shard = Shard { index: 0, count: 1 };
+
+    /// Parses `i/n`.
+    pub fn parse(text: &str) -> Result<Self, SimError> {
+        let bad = |reason: &str| SimError::InvalidArgument {
+            name: "--shard",
+            value: text.to_string(),
+            reason: reason.to_string(),
+        };
+        let (i, n) = text
+            .split_once('/')
+            .ok_or_else(|| bad("expected i/n, e.g. 0/4"))?;
+        let index: u64 = i
+            .trim()
+            .parse()
+            .map_err(|_| bad("i is not a non-negative integer"))?;
+        let count: u64 = n
+            .trim()
+            .parse()
+            .map_err(|_| bad("n is not a positive integer"))?;
+        if count == 0 {
+            return Err(bad("n must be at least 1"));
+        }
+        if index >= count {
+            return Err(bad("i must be smaller than n"));
+        }
+        Ok(Self { index, count })
+    }
+}
+
+/// How realisations after the first choose their layout.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum RealisationLayouts {
+    /// Every realisation draws a fresh layout.
+    Random,
+    /// Realisations perturb the first one's layout.
+    Perturb(LayoutPerturbation),
+}
+
+/// What to generate.
+#[derive(Debug, Clone, PartialEq)]
+pub struct DatasetConfig {
+    /// Number of task sets in the whole dataset (all shards).
+    pub sets: u64,
+    /// The dataset seed.
+    pub seed: u64,
+    /// Which shard this run writes.
+    pub shard: Shard,
+    /// The split the sets are drawn from.
+    pub split: Split,
+    /// Realisations (trajectories) per set.
+    pub realisations: u32,
+    /// Rendered frames per trajectory (the L demo frames).
+    pub frames_per_trajectory: u32,
+    /// Image width, pixels.
+    pub width: u32,
+    /// Image height, pixels.
+    pub height: u32,
+    /// Visibility radius r_vis, metres.
+    pub r_vis_m: f32,
+    /// Depth noise.
+    pub depth_noise: DepthNoise,
+    /// Layouts of realisations after the first.
+    pub layouts: RealisationLayouts,
+    /// Where objects are placed.
+    pub workspace: Workspace,
+}
+
+impl Default for DatasetConfig {
+    fn default() -> Self {
+        Self {
+            sets: 10,
+            seed: 0,
+            shard: Shard::ALL,
+            split: Split::Train,
+            realisations: 10,
+            frames_per_trajectory: 10,
+            width: 160,
+            height: 120,
+            r_vis_m: DEFAULT_R_VIS_M,
+            depth_noise: DepthNoise::default(),
+            layouts: RealisationLayouts::Random,
+            workspace: Workspace::default(),
+        }
+    }
+}
+
+impl DatasetConfig {
+    /// Checks the ranges of every field, naming the bad one.
+    pub fn validate(&self) -> Result<(), SimError> {
+        let bad = |name: &'static str, value: String, reason: &str| {
+            Err(SimError::InvalidArgument {
+                name,
+                value,
+                reason: reason.to_string(),
+            })
+        };
+        if self.sets == 0 {
+            return bad("--sets", "0".into(), "generate at least one set");
+        }
+        if self.realisations == 0 {
+            return bad(
+                "--realisations",
+                "0".into(),
+                "at least one realisation per set",
+            );
+        }
+        if self.frames_per_trajectory == 0 {
+            return bad(
+                "--frames",
+                "0".into(),
+                "at least one rendered frame per trajectory",
+            );
+        }
+        if self.width == 0 || self.height == 0 || self.width > 4096 || self.height > 4096 {
+            return bad(
+                "--width/--height",
+                format!("{}x{}", self.width, self.height),
+                "1..=4096 pixels each",
+            );
+        }
+        if !(self.r_vis_m > 0.0 && self.r_vis_m < 0.1) {
+            return bad("r_vis_m", self.r_vis_m.to_string(), "between 0 and 0.1 m");
+        }
+        if self.shard.count == 0 || self.shard.index >= self.shard.count {
+            return bad(
+                "--shard",
+                format!("{}/{}", self.shard.index, self.shard.count),
+                "i/n with i < n",
+            );
+        }
+        Ok(())
+    }
+
+    /// The set indices this shard writes.
+    pub fn set_indices(&self) -> impl Iterator<Item = u64> + '_ {
+        (self.shard.index..self.sets).step_by(self.shard.count as usize)
+    }
+}
+
+/// The file name of set `index`.
+pub fn set_file_name(index: u64) -> String {
+    format!("set-{index:07}.mcap")
+}
+
+/// Attempts to find a layout in which the expert succeeds.
+const MAX_REALISATION_ATTEMPTS: usize = 20;
+
+/// One executed realisation before rendering.
+pub struct Realisation {
+    /// The trajectory record (every step, keyframes, predicates).
+    pub record: TrajectoryRecord,
+}
+
+/// Runs the expert of `spec` in `layout` and records every step.
+pub fn execute_realisation(
+    spec: &TaskSpec,
+    layout: &[ObjectState],
+    realisation: u32,
+    frames: usize,
+) -> Result<Realisation, SimError> {
+    let plan = expert::plan(spec, layout, Spacing::default())?;
+    let mut world = World::new(spec.objects.clone(), layout.to_vec())?;
+    let success_at_start = spec.success(&world);
+    let mut steps = Vec::with_capacity(plan.commands.len());
+    for command in &plan.commands {
+        world.step(command)?;
+        steps.push(StepRecord {
+            world_from_gripper: pose_to_array(&world.gripper.world_from_gripper),
+            closed: world.gripper.closed,
+            grasped: world.gripper.grasp.map(|g| g.object() as u32),
+            objects: world.state.iter().map(object_state_array).collect(),
+        });
+    }
+    let positions: Vec<_> = steps
+        .iter()
+        .map(|s| pose_from_array(&s.world_from_gripper).translation)
+        .collect();
+    let closed: Vec<bool> = steps.iter().map(|s| s.closed).collect();
+    let keyframes = select_keyframes(&positions, &closed, frames)?
+        .into_iter()
+        .map(|k| k as u32)
+        .collect();
+    let waypoints = plan
+        .waypoints
+        .iter()
+        .zip(&plan.world_waypoints)
+        .zip(&plan.waypoint_steps)
+        .map(|((w, world_pose), step)| WaypointRecord {
+            anchor: w.anchor,
+            anchor_from_gripper: pose_to_array(&w.anchor_from_gripper),
+            world_from_gripper: pose_to_array(world_pose),
+            closed: w.closed,
+            step: *step as u32,
+        })
+        .collect();
+    Ok(Realisation {
+        record: TrajectoryRecord {
+            realisation,
+            layout: layout.iter().map(object_state_array).collect(),
+            waypoints,
+            steps,
+            keyframes,
+            success_at_start,
+            success_at_end: spec.success(&world),
+        },
+    })
+}
+
+/// Restores the world of a recorded step.
+pub fn world_at_step(spec: &TaskSpec, step: &StepRecord) -> Result<World, SimError> {
+    let state = step
+        .objects
+        .iter()
+        .map(|o| ObjectState {
+            world_from_object: pose_from_array(&[o[0], o[1], o[2], o[3], o[4], o[5], o[6]]),
+            joint_q: o[7],
+        })
+        .collect();
+    let mut world = World::new(spec.objects.clone(), state)?;
+    world.gripper.world_from_gripper = pose_from_array(&step.world_from_gripper);
+    world.gripper.closed = step.closed;
+    Ok(world)
+}
+
+fn camera_record(c: &Camera) -> CameraRecord {
+    let k = &c.intrinsics;
+    CameraRecord {
+        name: c.name.clone(),
+        width: k.width,
+        height: k.height,
+        k: [k.fx, k.fy, k.cx, k.cy],
+        world_from_camera: pose_to_array(&c.world_from_camera),
+    }
+}
+
+fn set_record(
+    config: &DatasetConfig,
+    set_index: u64,
+    spec: &TaskSpec,
+    cameras: &[Camera],
+) -> TaskSetRecord {
+    TaskSetRecord {
+        format_version: FORMAT_VERSION,
+        set_index,
+        dataset_seed: config.seed,
+        split: config.split,
+        family: spec.family,
+        params: spec.params,
+        objects: spec
+            .objects
+            .iter()
+            .zip(&spec.initial_joint_q)
+            .map(|(o, q)| ObjectRecord {
+                category: o.category,
+                category_id: o.category as u8,
+                instance_id: o.instance_id,
+                parts: o.parts.iter().map(|p| p.name.to_string()).collect(),
+                joint: o.joint.map(|j| JointRecord {
+                    kind: match j.kind {
+                        crate::object::JointKind::Revolute => "revolute".into(),
+                        crate::object::JointKind::Prismatic => "prismatic".into(),
+                    },
+                    origin: j.origin.to_array(),
+                    axis: j.axis.to_array(),
+                    lower: j.lower,
+                    upper: j.upper,
+                }),
+                initial_joint_q: *q,
+                anchors: o
+                    .anchors
+                    .iter()
+                    .map(|a| AnchorRecord {
+                        part: a.part,
+                        u: a.u,
+                        v: a.v,
+                        p_in_part: a.p_in_part.to_array(),
+                    })
+                    .collect(),
+            })
+            .collect(),
+        cameras: cameras.iter().map(camera_record).collect(),
+        r_vis_m: config.r_vis_m,
+        depth_noise: config.depth_noise,
+        realisations: config.realisations,
+        frames_per_trajectory: config.frames_per_trajectory,
+    }
+}
+
+/// Streams one task set into an MCAP file.
+struct SetWriter {
+    path: PathBuf,
+    writer: mcap::Writer<BufWriter<File>>,
+    trajectory_channel: u16,
+    frame_channel: u16,
+    sequence: u32,
+}
+
+impl SetWriter {
+    fn create(path: &Path, record: &TaskSetRecord) -> Result<Self, SimError> {
+        let mcap_err = |source| SimError::Mcap {
+            path: path.to_path_buf(),
+            source,
+        };
+        let file = File::create(path).map_err(|e| SimError::io(path, e))?;
+        let options = mcap::WriteOptions::new()
+            .compression(Some(mcap::Compression::Zstd))
+            .compression_threads(0)
+            .profile("matchingd")
+            .library("matching-sim");
+        let mut writer = options.create(BufWriter::new(file)).map_err(mcap_err)?;
+        let no_meta = BTreeMap::new();
+        let json_schema = |title: &str| {
+            format!(
+                "{{\"title\":\"{title}\",\"type\":\"object\",\"description\":\"see daemon/sim/README.md\"}}"
+            )
+        };
+        let set_schema = writer
+            .add_schema(SET_SCHEMA, "jsonschema", json_schema(SET_SCHEMA).as_bytes())
+            .map_err(mcap_err)?;
+        let trajectory_schema = writer
+            .add_schema(
+                TRAJECTORY_SCHEMA,
+                "jsonschema",
+                json_schema(TRAJECTORY_SCHEMA).as_bytes(),
+            )
+            .map_err(mcap_err)?;
+        let frame_schema = writer
+            .add_schema(
+                FRAME_SCHEMA,
+                FRAME_ENCODING,
+                b"little-endian layout documented in daemon/sim/README.md",
+            )
+            .map_err(mcap_err)?;
+        let set_channel = writer
+            .add_channel(set_schema, SET_TOPIC, "json", &no_meta)
+            .map_err(mcap_err)?;
+        let trajectory_channel = writer
+            .add_channel(trajectory_schema, TRAJECTORY_TOPIC, "json", &no_meta)
+            .map_err(mcap_err)?;
+        let frame_channel = writer
+            .add_channel(frame_schema, FRAME_TOPIC, FRAME_ENCODING, &no_meta)
+            .map_err(mcap_err)?;
+        let mut this = Self {
+            path: path.to_path_buf(),
+            writer,
+            trajectory_channel,
+            frame_channel,
+            sequence: 0,
+        };
+        let json = serde_json::to_vec(record).map_err(|e| this.format_error(e.to_string()))?;
+        this.write(set_channel, 0, &json)?;
+        Ok(this)
+    }
+
+    fn format_error(&self, reason: String) -> SimError {
+        SimError::Format {
+            path: self.path.clone(),
+            reason,
+        }
+    }
+
+    fn write(&mut self, channel_id: u16, log_time: u64, data: &[u8]) -> Result<(), SimError> {
+        let header = mcap::records::MessageHeader {
+            channel_id,
+            sequence: self.sequence,
+            log_time,
+            publish_time: log_time,
+        };
+        self.sequence += 1;
+        self.writer
+            .write_to_known_channel(&header, data)
+            .map_err(|source| SimError::Mcap {
+                path: self.path.clone(),
+                source,
+            })
+    }
+
+    fn trajectory(&mut self, record: &TrajectoryRecord) -> Result<(), SimError> {
+        let json = serde_json::to_vec(record).map_err(|e| self.format_error(e.to_string()))?;
+        self.write(
+            self.trajectory_channel,
+            u64::from(record.realisation) * REALISATION_NANOS,
+            &json,
+        )
+    }
+
+    fn frame(&mut self, record: &FrameRecord) -> Result<(), SimError> {
+        self.write(self.frame_channel, record.stamp_nanos, &record.encode())
+    }
+
+    fn finish(mut self) -> Result<(), SimError> {
+        let path = self.path.clone();
+        self.writer.finish().map_err(|source| SimError::Mcap {
+            path: path.clone(),
+            source,
+        })?;
+        let file = self
+            .writer
+            .into_inner()
+            .into_inner()
+            .map_err(|e| SimError::io(&path, e.into_error()))?;
+        file.sync_all().map_err(|e| SimError::io(&path, e))
+    }
+}
+
+/// Generates set `set_index` of `config` and writes it to `path` (through a temporary file, so a
+/// partial file never carries the final name).
+pub fn generate_set(
+    config: &DatasetConfig,
+    set_index: u64,
+    renderer: &Renderer,
+    path: &Path,
+) -> Result<(), SimError> {
+    let mut rng = SimRng::new(derive_seed(config.seed, set_index));
+    let spec = TaskSpec::sample(&mut rng, config.split)?;
+    let record = set_record(config, set_index, &spec, renderer.cameras());
+    let partial = path.with_extension("mcap.partial");
+    let mut writer = SetWriter::create(&partial, &record)?;
+    let mut reference: Option<Vec<ObjectState>> = None;
+    for realisation in 0..config.realisations {
+        let mut attempt = 0;
+        let executed = loop {
+            attempt += 1;
+            let layout = match (&reference, config.layouts) {
+                (Some(first), RealisationLayouts::Perturb(p)) => {
+                    perturb_layout(&spec, first, &p, &mut rng)?
+                }
+                _ => sample_layout(&spec, &config.workspace, &mut rng)?,
+            };
+            let executed = execute_realisation(
+                &spec,
+                &layout,
+                realisation,
+                config.frames_per_trajectory as usize,
+            )?;
+            if executed.record.success_at_end && !executed.record.success_at_start {
+                reference.get_or_insert(layout);
+                break executed;
+            }
+            if attempt >= MAX_REALISATION_ATTEMPTS {
+                return Err(SimError::InvalidTask {
+                    family: spec.family.to_string(),
+                    reason: format!("the expert failed in {attempt} layouts of set {set_index}"),
+                });
+            }
+        };
+        writer.trajectory(&executed.record)?;
+        for &k in &executed.record.keyframes {
+            let step = &executed.record.steps[k as usize];
+            let world = world_at_step(&spec, step)?;
+            let views = renderer.render(&world, &config.depth_noise, &mut rng);
+            let gt = ground_truth(&world, renderer.cameras(), &views, config.r_vis_m);
+            let frame = FrameRecord {
+                realisation,
+                step: k,
+                stamp_nanos: u64::from(realisation) * REALISATION_NANOS + u64::from(k) * STEP_NANOS,
+                world_from_gripper: step.world_from_gripper,
+                closed: step.closed,
+                objects: step.objects.clone(),
+                views: views
+                    .into_iter()
+                    .map(|view| ViewRecord {
+                        width: config.width,
+                        height: config.height,
+                        view,
+                    })
+                    .collect(),
+                anchors: gt
+                    .into_iter()
+                    .map(|g| AnchorFrameRecord {
+                        anchor_in_world: g.anchor_in_world.iter().map(|p| p.to_array()).collect(),
+                        observed_in_world: g
+                            .observed_in_world
+                            .iter()
+                            .map(|p| p.to_array())
+                            .collect(),
+                        observed_pixel: g.observed_pixel,
+                        visible: g.visible,
+                    })
+                    .collect(),
+            };
+            writer.frame(&frame)?;
+        }
+    }
+    writer.finish()?;
+    std::fs::rename(&partial, path).map_err(|e| SimError::io(path, e))
+}
+
+/// What a generation run wrote.
+#[derive(Debug, Clone, PartialEq)]
+pub struct GenerateSummary {
+    /// The files written, in set order.
+    pub files: Vec<PathBuf>,
+}
+
+/// Generates this shard of the dataset into `out` with `threads` workers, calling `progress(done,
+/// total)` after each set.
+pub fn generate(
+    config: &DatasetConfig,
+    out: &Path,
+    threads: usize,
+    progress: &(dyn Fn(u64, u64) + Sync),
+) -> Result<GenerateSummary, SimError> {
+    config.validate()?;
+    std::fs::create_dir_all(out).map_err(|e| SimError::io(out, e))?;
+    // Fail before any work if the folder is not writable.
+    let probe = out.join(".matchingd-write-test");
+    File::create(&probe)
+        .and_then(|mut f| f.write_all(b"ok"))
+        .map_err(|e| SimError::io(out, e))?;
+    std::fs::remove_file(&probe).map_err(|e| SimError::io(&probe, e))?;
+
+    let renderer = Renderer::new(default_cameras(config.width, config.height)?)?;
+    let indices: Vec<u64> = config.set_indices().collect();
+    let total = indices.len() as u64;
+    let next = AtomicU64::new(0);
+    let done = AtomicU64::new(0);
+    let first_error = std::sync::Mutex::new(None::<SimError>);
+    std::thread::scope(|scope| {
+        for _ in 0..threads.max(1) {
+            scope.spawn(|| {
+                loop {
+                    let i = next.fetch_add(1, Ordering::Relaxed) as usize;
+                    let Some(&set) = indices.get(i) else { break };
+                    if first_error.lock().map(|e| e.is_some()).unwrap_or(true) {
+                        break;
+                    }
+                    if let Err(e) =
+                        generate_set(config, set, &renderer, &out.join(set_file_name(set)))
+                    {
+                        if let Ok(mut slot) = first_error.lock() {
+                            slot.get_or_insert(e);
+                        }
+                        break;
+                    }
+                    progress(done.fetch_add(1, Ordering::Relaxed) + 1, total);
+                }
+            });
+        }
+    });
+    if let Some(e) = first_error.into_inner().ok().flatten() {
+        return Err(e);
+    }
+    Ok(GenerateSummary {
+        files: indices
+            .iter()
+            .map(|&s| out.join(set_file_name(s)))
+            .collect(),
+    })
+}
+
+/// A task-set file read back.
+#[derive(Debug, Clone, PartialEq)]
+pub struct TaskSetFile {
+    /// The task-set record.
+    pub set: TaskSetRecord,
+    /// One trajectory per realisation, in order.
+    pub trajectories: Vec<TrajectoryRecord>,
+    /// The rendered frames, in file order.
+    pub frames: Vec<FrameRecord>,
+}
+
+impl TaskSetFile {
+    /// Reads and checks a task-set file.
+    pub fn read(path: &Path) -> Result<Self, SimError> {
+        let bytes = std::fs::read(path).map_err(|e| SimError::io(path, e))?;
+        let format = |reason: String| SimError::Format {
+            path: path.to_path_buf(),
+            reason,
+        };
+        let mut set = None;
+        let mut trajectories = Vec::new();
+        let mut frames = Vec::new();
+        let stream = mcap::MessageStream::new(&bytes).map_err(|source| SimError::Mcap {
+            path: path.to_path_buf(),
+            source,
+        })?;
+        for message in stream {
+            let message = message.map_err(|source| SimError::Mcap {
+                path: path.to_path_buf(),
+                source,
+            })?;
+            match message.channel.topic.as_str() {
+                SET_TOPIC => {
+                    let record: TaskSetRecord = serde_json::from_slice(&message.data)
+                        .map_err(|e| format(format!("task-set record: {e}")))?;
+                    if record.format_version != FORMAT_VERSION {
+                        return Err(format(format!(
+                            "format version {} (this build reads {FORMAT_VERSION})",
+                            record.format_version
+                        )));
+                    }
+                    set = Some(record);
+                }
+                TRAJECTORY_TOPIC => trajectories.push(
+                    serde_json::from_slice(&message.data)
+                        .map_err(|e| format(format!("trajectory record: {e}")))?,
+                ),
+                FRAME_TOPIC => frames.push(FrameRecord::decode(&message.data).map_err(format)?),
+                other => return Err(format(format!("unexpected topic `{other}`"))),
+            }
+        }
+        let set =
+            set.ok_or_else(|| format("no task-set record: not a MatchingEngine file".into()))?;
+        Ok(Self {
+            set,
+            trajectories,
+            frames,
+        })
+    }
+
+    /// Rebuilds the set's task specification (the objects are procedural, so ids suffice).
+    pub fn task_spec(&self) -> Result<TaskSpec, SimError> {
+        let objects = self
+            .set
+            .objects
+            .iter()
+            .map(|o| crate::object::ObjectInstance::build(o.category, o.instance_id))
+            .collect::<Result<Vec<_>, _>>()?;
+        TaskSpec::new(self.set.family, objects, self.set.params)
+    }
+
+    /// The cameras of the set.
+    pub fn cameras(&self) -> Vec<Camera> {
+        self.set
+            .cameras
+            .iter()
+            .map(|c| Camera {
+                name: c.name.clone(),
+                intrinsics: matching_geometry::camera::PinholeIntrinsics {
+                    width: c.width,
+                    height: c.height,
+                    fx: c.k[0],
+                    fy: c.k[1],
+                    cx: c.k[2],
+                    cy: c.k[3],
+                },
+                world_from_camera: pose_from_array(&c.world_from_camera),
+            })
+            .collect()
+    }
+}
