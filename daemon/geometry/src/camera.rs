@@ -113,7 +113,7 @@ impl PinholeIntrinsics {
 /// possible to `up` (OpenCV axes: z forward, y down).
 pub fn look_at(eye: Vec3, target: Vec3, up: Vec3) -> Result<Pose3, GeometryError> {
     let z = (target - eye).normalize_or_zero();
-    let x = z.cross(-up).normalize_or_zero();
+    let x = (-up).cross(z).normalize_or_zero();
     if z == Vec3::ZERO || x == Vec3::ZERO {
         return Err(GeometryError::InvalidIntrinsics(format!(
             "look_at: eye {eye} and target {target} coincide or the view is parallel to up {up}"

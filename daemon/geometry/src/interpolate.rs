@@ -81,17 +81,36 @@ fn segment_point(points: &[Vec3], i: usize, s: f32, mode: Interpolation) -> Vec3
     }
 }
 
-/// The approximate length of segment `i`, measured on a fine polyline.
-fn segment_length(points: &[Vec3], i: usize, mode: Interpolation) -> f32 {
-    const SAMPLES: usize = 16;
-    let mut length = 0.0;
+/// Samples of segment `i` used to parameterise it by arc length.
+const ARC_SAMPLES: usize = 64;
+
+/// The cumulative arc length of segment `i` at `ARC_SAMPLES + 1` uniform parameter values.
+fn arc_table(points: &[Vec3], i: usize, mode: Interpolation) -> Vec<f32> {
+    let mut table = Vec::with_capacity(ARC_SAMPLES + 1);
+    table.push(0.0);
     let mut prev = points[i];
-    for k in 1..=SAMPLES {
-        let p = segment_point(points, i, k as f32 / SAMPLES as f32, mode);
-        length += (p - prev).length();
+    for k in 1..=ARC_SAMPLES {
+        let p = segment_point(points, i, k as f32 / ARC_SAMPLES as f32, mode);
+        let last = table.last().copied().unwrap_or(0.0);
+        table.push(last + (p - prev).length());
         prev = p;
     }
-    length
+    table
+}
+
+/// The curve parameter at arc-length fraction `f` of a segment.
+fn parameter_at(table: &[f32], f: f32) -> f32 {
+    let total = table.last().copied().unwrap_or(0.0);
+    if total <= 0.0 {
+        return f;
+    }
+    let target = f * total;
+    let k = table
+        .partition_point(|&l| l < target)
+        .clamp(1, table.len() - 1);
+    let (a, b) = (table[k - 1], table[k]);
+    let s = if b > a { (target - a) / (b - a) } else { 0.0 };
+    ((k - 1) as f32 + s) / (table.len() - 1) as f32
 }
 
 /// Interpolates a path through `waypoints`, each segment shaped by `modes[i]` (the segment from
@@ -114,7 +133,8 @@ pub fn interpolate_path(
     for i in 0..waypoints.len() - 1 {
         let mode = modes.get(i).copied().unwrap_or(Interpolation::Linear);
         let (a, b) = (waypoints[i], waypoints[i + 1]);
-        let length = segment_length(&points, i, mode);
+        let table = arc_table(&points, i, mode);
+        let length = table.last().copied().unwrap_or(0.0);
         let angle = rotation_angle_between(a.rotation, b.rotation);
         let steps = ((length / spacing.translation_m).ceil())
             .max((angle / spacing.rotation_rad).ceil())
@@ -125,7 +145,7 @@ pub fn interpolate_path(
                 b
             } else {
                 Pose3::from_parts(
-                    segment_point(&points, i, s, mode),
+                    segment_point(&points, i, parameter_at(&table, s), mode),
                     a.rotation.slerp(b.rotation, s),
                 )
             };

@@ -68,6 +68,9 @@ pub enum DatasetCommand {
         /// Which realisation to draw.
         #[arg(long, default_value_t = 0)]
         realisation: u32,
+        /// Which of its rendered frames to show the cloud of.
+        #[arg(long, default_value_t = 0)]
+        frame: usize,
         /// Resolution of the PNG as a multiple of the first camera's.
         #[arg(long, default_value_t = 4)]
         scale: u32,
@@ -106,7 +109,7 @@ pub fn run(command: DatasetCommand) -> anyhow::Result<()> {
             if !(0.0..=1.0).contains(&dropout) {
                 anyhow::bail!("invalid argument --dropout = {dropout}: a probability in [0, 1]");
             }
-            if !(depth_noise >= 0.0 && depth_noise < 0.1) {
+            if !(0.0..0.1).contains(&depth_noise) {
                 anyhow::bail!("invalid argument --depth-noise = {depth_noise}: metres in [0, 0.1)");
             }
             let config = DatasetConfig {
@@ -158,12 +161,13 @@ pub fn run(command: DatasetCommand) -> anyhow::Result<()> {
             file,
             png,
             realisation,
+            frame,
             scale,
         } => {
             let set = TaskSetFile::read(&file)?;
             print!("{}", inspect::summary(&set));
             if let Some(png) = png {
-                inspect::trajectory_png(&set, realisation, scale, &png)
+                inspect::trajectory_png(&set, realisation, frame, scale, &png)
                     .with_context(|| format!("drawing {}", png.display()))?;
                 println!("wrote {}", png.display());
             }

@@ -357,10 +357,10 @@ pub fn plan(spec: &TaskSpec, layout: &[ObjectState], spacing: Spacing) -> Result
         // `index` points into `poses` (0 = home, k = waypoint k − 1): intermediate poses of a
         // segment carry the index of its start, so the gripper keeps its state until it arrives.
         let close = index.checked_sub(1).is_some_and(|w| waypoints[w].closed);
-        if let Some(w) = index.checked_sub(1) {
-            if waypoint_steps[w] == 0 {
-                waypoint_steps[w] = step;
-            }
+        if let Some(w) = index.checked_sub(1)
+            && waypoint_steps[w] == 0
+        {
+            waypoint_steps[w] = step;
         }
         commands.push(GripperCommand {
             world_from_gripper: *pose,

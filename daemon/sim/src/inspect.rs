@@ -117,11 +117,13 @@ impl Canvas {
 }
 
 /// Writes a PNG of realisation `realisation` seen from the set's first camera at `scale` times its
-/// resolution: the fused cloud of the trajectory's first frame (all cameras), its visible anchors
-/// (green), the gripper's path (red) and its keypoints at every rendered frame (yellow).
+/// resolution: the fused cloud of its rendered frame `frame` (all cameras), that frame's visible
+/// anchors (green), the gripper's path (red, magenta where closed) and its keypoints at every
+/// rendered frame (yellow).
 pub fn trajectory_png(
     file: &TaskSetFile,
     realisation: u32,
+    frame: usize,
     scale: u32,
     path: &Path,
 ) -> Result<(), SimError> {
@@ -168,22 +170,27 @@ pub fn trajectory_png(
         let c = eye.world_from_camera.inverse() * p;
         eye.intrinsics.project(c).map(|(u, v)| (u, v, c.z))
     };
-    if let Some(frame) = frames.first() {
+    let shown = frames.get(frame).ok_or_else(|| SimError::InvalidArgument {
+        name: "--frame",
+        value: frame.to_string(),
+        reason: format!(
+            "realisation {realisation} has {} rendered frames",
+            frames.len()
+        ),
+    })?;
+    {
+        let frame = shown;
         for (camera, view) in cameras.iter().zip(&frame.views) {
             for i in 0..view.view.depth_m.len() {
-                if let Some(p) = view.view.point_in_world(camera, i) {
-                    if let Some((u, v, d)) = project(p) {
-                        canvas.dot(u, v, d, (scale as i32 - 1) / 2 + 1, view.view.rgb[i], true);
-                    }
+                if let Some((u, v, d)) = view.view.point_in_world(camera, i).and_then(project) {
+                    canvas.dot(u, v, d, (scale as i32 - 1) / 2 + 1, view.view.rgb[i], true);
                 }
             }
         }
         for anchors in &frame.anchors {
             for (p, visible) in anchors.anchor_in_world.iter().zip(&anchors.visible) {
-                if *visible {
-                    if let Some((u, v, d)) = project(Vec3::from_array(*p)) {
-                        canvas.dot(u, v, d - 0.002, 0, [40, 230, 60], true);
-                    }
+                if let Some((u, v, d)) = visible.then(|| project(Vec3::from_array(*p))).flatten() {
+                    canvas.dot(u, v, d - 0.002, 0, [40, 230, 60], true);
                 }
             }
         }

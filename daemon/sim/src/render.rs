@@ -86,6 +86,9 @@ impl RenderedView {
     }
 }
 
+/// What a pixel's ray hit: colour, object id, part id and the surface normal (world).
+type Hit = ([u8; 3], u8, u8, Vec3);
+
 struct Primitive<'a> {
     world_from_mesh: Pose3,
     mesh: &'a TriMesh,
@@ -240,7 +243,7 @@ impl Renderer {
                 let origin = camera.world_from_camera.translation;
                 let rotation = camera.world_from_camera.rotation;
                 let mut best = vec![MAX_DEPTH_M; n];
-                let mut hit: Vec<Option<([u8; 3], u8, u8, Vec3)>> = vec![None; n];
+                let mut hit: Vec<Option<Hit>> = vec![None; n];
                 for (i, ray_in_camera) in rays.iter().enumerate() {
                     let dir = rotation * *ray_in_camera;
                     if dir.z < 0.0 {

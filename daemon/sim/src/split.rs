@@ -38,7 +38,7 @@ impl std::str::FromStr for Split {
 
 /// Whether instance `instance_id` of a training category is held out for the Shape level.
 pub fn instance_is_held_out(instance_id: u32) -> bool {
-    crate::rng::derive_seed(u64::from(instance_id), 0x5EED) % HELD_OUT_INSTANCE_PERIOD == 0
+    crate::rng::derive_seed(u64::from(instance_id), 0x5EED).is_multiple_of(HELD_OUT_INSTANCE_PERIOD)
 }
 
 /// Whether `category` is held out for the Category level.

@@ -146,10 +146,11 @@ impl World {
         self.follow_grasp();
         if command.close && !was_closed {
             self.gripper.grasp = self.find_grasp();
-        } else if !command.close && was_closed {
-            if let Some(Grasp::Object { object, .. }) = self.gripper.grasp.take() {
-                self.settle(object)?;
-            }
+        } else if !command.close
+            && was_closed
+            && let Some(Grasp::Object { object, .. }) = self.gripper.grasp.take()
+        {
+            self.settle(object)?;
         }
         if command.close && self.gripper.grasp.is_none() {
             self.apply_contacts();

@@ -1,6 +1,8 @@
 //! The dataset: byte-identical for a seed and shard, readable back, split-safe, and clear about
 //! bad arguments.
 
+#![allow(clippy::unwrap_used, clippy::expect_used)]
+
 use matching_sim::{
     SimError,
     dataset::{DatasetConfig, Shard, TaskSetFile, generate, set_file_name},

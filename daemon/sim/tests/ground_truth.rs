@@ -1,6 +1,8 @@
 //! Anchors move exactly with their objects; occluded anchors are invisible and visible ones are
 //! observed within r_vis; the renderer's depth matches the geometry.
 
+#![allow(clippy::unwrap_used, clippy::expect_used)]
+
 use glamx::{Pose3, Quat, Vec3};
 use matching_geometry::camera::{PinholeIntrinsics, look_at};
 use matching_sim::{

@@ -1,6 +1,8 @@
 //! Every task family: the expert's trajectory succeeds at its end and not at its start, in many
 //! layouts and instances; retargeting keeps each keyframe's object-relative gripper pose.
 
+#![allow(clippy::unwrap_used, clippy::expect_used)]
+
 use matching_geometry::interpolate::Spacing;
 use matching_sim::{
     categories::Category,
