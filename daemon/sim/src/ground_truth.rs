@@ -64,13 +64,16 @@ fn nearest_observed(
             ((search_radius_m * k.fx.max(k.fy) / p_in_camera.z).ceil() as i32).min(MAX_WINDOW_PX);
         let (cu, cv) = (u.floor() as i32, v.floor() as i32);
         let depth = &views[c].depth_m;
+        let (inv_fx, inv_fy) = (1.0 / k.fx, 1.0 / k.fy);
         for y in (cv - window).max(0)..=(cv + window).min(k.height as i32 - 1) {
+            let ray_y = (y as f32 + 0.5 - k.cy) * inv_fy;
             for x in (cu - window).max(0)..=(cu + window).min(k.width as i32 - 1) {
                 let i = y as usize * k.width as usize + x as usize;
-                if depth[i] <= 0.0 {
+                let d = depth[i];
+                if d <= 0.0 {
                     continue;
                 }
-                let q = k.deproject_pixel(i, depth[i]);
+                let q = Vec3::new((x as f32 + 0.5 - k.cx) * inv_fx * d, ray_y * d, d);
                 let d = (q - p_in_camera).length_squared();
                 let better = best.is_none_or(|(bd, bc, bi, _)| {
                     d < bd || (d == bd && pack_pixel(c, i) < pack_pixel(bc, bi))

@@ -102,7 +102,8 @@ struct Primitive<'a> {
 /// A renderer for a fixed set of cameras, with the gripper's meshes and the cameras' rays ready.
 pub struct Renderer {
     cameras: Vec<Camera>,
-    rays_in_camera: Vec<Vec<Vec3>>,
+    /// Per camera and pixel, the ray direction in the world frame (camera z scaled to 1).
+    rays_in_world: Vec<Vec<Vec3>>,
     gripper_open: Vec<(Pose3, TriMesh)>,
     gripper_closed: Vec<(Pose3, TriMesh)>,
 }
@@ -162,20 +163,20 @@ fn shade(color: [u8; 3], normal: Vec3, light: Vec3) -> [u8; 3] {
 impl Renderer {
     /// A renderer for `cameras`.
     pub fn new(cameras: Vec<Camera>) -> Result<Self, SimError> {
-        let rays_in_camera = cameras
+        let rays_in_world = cameras
             .iter()
             .map(|c| {
                 (0..c.intrinsics.pixel_count())
                     .map(|i| {
                         let (u, v) = c.intrinsics.pixel_centre(i);
-                        c.intrinsics.ray_in_camera(u, v)
+                        c.world_from_camera.rotation * c.intrinsics.ray_in_camera(u, v)
                     })
                     .collect()
             })
             .collect();
         Ok(Self {
             cameras,
-            rays_in_camera,
+            rays_in_world,
             gripper_open: gripper_boxes(0.08)?,
             gripper_closed: gripper_boxes(0.01)?,
         })
@@ -237,15 +238,13 @@ impl Renderer {
         let light = Vec3::new(0.3, 0.2, 1.0).normalize();
         self.cameras
             .iter()
-            .zip(&self.rays_in_camera)
+            .zip(&self.rays_in_world)
             .map(|(camera, rays)| {
                 let n = rays.len();
                 let origin = camera.world_from_camera.translation;
-                let rotation = camera.world_from_camera.rotation;
                 let mut best = vec![MAX_DEPTH_M; n];
                 let mut hit: Vec<Option<Hit>> = vec![None; n];
-                for (i, ray_in_camera) in rays.iter().enumerate() {
-                    let dir = rotation * *ray_in_camera;
+                for (i, dir) in rays.iter().enumerate() {
                     if dir.z < 0.0 {
                         let t = -origin.z / dir.z;
                         let p = origin + dir * t;
@@ -274,7 +273,7 @@ impl Renderer {
                     for y in y0..=y1 {
                         for x in x0..=x1 {
                             let i = y * k.width as usize + x;
-                            let dir = rotation * rays[i];
+                            let dir = rays[i];
                             if slab(origin, dir.recip(), prim.aabb_min, prim.aabb_max) >= best[i] {
                                 continue;
                             }
