@@ -4,8 +4,18 @@ use matching_ipc_schema::*;
 
 macro_rules! pin {
     ($t:ty, $size:expr, $align:expr) => {
-        assert_eq!(std::mem::size_of::<$t>(), $size, "size of {}", stringify!($t));
-        assert_eq!(std::mem::align_of::<$t>(), $align, "alignment of {}", stringify!($t));
+        assert_eq!(
+            std::mem::size_of::<$t>(),
+            $size,
+            "size of {}",
+            stringify!($t)
+        );
+        assert_eq!(
+            std::mem::align_of::<$t>(),
+            $align,
+            "alignment of {}",
+            stringify!($t)
+        );
     };
 }
 
@@ -40,5 +50,12 @@ fn type_names_are_versioned() {
         unsafe { <CloudPoint as ZeroCopySend>::type_name() },
         unsafe { <ArmCommand as ZeroCopySend>::type_name() },
     ];
-    assert_eq!(names, ["matchingd/SceneFrameHeaderV1", "matchingd/CloudPointV1", "matchingd/ArmCommandV1"]);
+    assert_eq!(
+        names,
+        [
+            "matchingd/SceneFrameHeaderV1",
+            "matchingd/CloudPointV1",
+            "matchingd/ArmCommandV1"
+        ]
+    );
 }

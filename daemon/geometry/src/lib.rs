@@ -13,6 +13,7 @@
 
 pub mod camera;
 pub mod error;
+pub mod fit;
 pub mod gripper;
 pub mod interpolate;
 pub mod keyframes;

@@ -6,6 +6,12 @@ pub use glamx::{Pose3, Quat, Vec3};
 /// the wire and in recorded files.
 pub type PoseArray = [f32; 7];
 
+/// `pose` with its rotation re-normalised: products of poses drift off unit quaternions, and a
+/// pose's inverse assumes a unit one.
+pub fn normalized(pose: Pose3) -> Pose3 {
+    Pose3::from_parts(pose.translation, pose.rotation.normalize())
+}
+
 /// Converts a pose to the 7-float layout.
 pub fn pose_to_array(pose: &Pose3) -> PoseArray {
     let t = pose.translation;

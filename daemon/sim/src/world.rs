@@ -141,7 +141,8 @@ impl World {
     /// Moves the gripper to the command and applies its effects.
     pub fn step(&mut self, command: &GripperCommand) -> Result<(), SimError> {
         let was_closed = self.gripper.closed;
-        self.gripper.world_from_gripper = command.world_from_gripper;
+        self.gripper.world_from_gripper =
+            matching_geometry::pose::normalized(command.world_from_gripper);
         self.gripper.closed = command.close;
         self.follow_grasp();
         if command.close && !was_closed {
@@ -166,7 +167,8 @@ impl World {
                 object,
                 gripper_from_object,
             }) => {
-                self.state[object].world_from_object = world_from_gripper * gripper_from_object;
+                self.state[object].world_from_object =
+                    matching_geometry::pose::normalized(world_from_gripper * gripper_from_object);
             }
             Some(Grasp::Link {
                 object,

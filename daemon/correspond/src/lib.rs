@@ -1,0 +1,301 @@
+//! The matcher's logic: demo keyframes, keypoint selection by correspondence, local point groups and
+//! keypoint-graph assembly, independent of IPC.
+//!
+//! ```
+//! use matching_correspond::{GraphConfig, Identity, ObservedFrame, ObservedPoint, build_graph};
+//! use matching_geometry::pose::{Pose3, Vec3};
+//! let frame = |shift: f32| ObservedFrame {
+//!     world_from_gripper: Pose3::IDENTITY,
+//!     gripper_closed: false,
+//!     stamp_nanos: 0,
+//!     points: (0..40)
+//!         .map(|i| ObservedPoint {
+//!             p_in_world: Vec3::new(i as f32 * 0.01 + shift, 0.0, 0.0),
+//!             identity: Some(Identity { object: 3, anchor: i }),
+//!         })
+//!         .collect(),
+//! };
+//! let graph = build_graph(&[vec![frame(0.0)]], &frame(0.1), &GraphConfig::default()).unwrap();
+//! assert_eq!(graph.current.nodes.iter().filter(|n| n.is_some()).count(), 16);
+//! ```
+
+use matching_geometry::{
+    fit::farthest_point_sampling,
+    keyframes::select_keyframes,
+    pose::{Pose3, Vec3},
+};
+
+/// Scene nodes per frame.
+pub const SCENE_NODES: usize = 16;
+/// Points kept in a node's local group.
+pub const GROUP_POINTS: usize = 32;
+
+/// What went wrong building a graph.
+#[derive(Debug, thiserror::Error, PartialEq)]
+pub enum CorrespondError {
+    /// No demonstration, or a demonstration without frames.
+    #[error("a graph needs at least one demonstration with frames")]
+    NoDemo,
+    /// No point of the current frame has a match in most demo frames.
+    #[error(
+        "no correspondence between the demonstrations and the current frame ({current_points} identified points now)"
+    )]
+    NoCorrespondence {
+        /// Identified points in the current frame.
+        current_points: usize,
+    },
+    /// Keyframe selection failed.
+    #[error(transparent)]
+    Geometry(#[from] matching_geometry::GeometryError),
+}
+
+/// A correspondence identity: the same physical (or semantic) point in every frame.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord)]
+pub struct Identity {
+    /// The object's id in the source's segmentation.
+    pub object: u8,
+    /// The anchor (or matched point) index on that object.
+    pub anchor: u32,
+}
+
+/// One valid point of an observation.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ObservedPoint {
+    /// Its position, world frame.
+    pub p_in_world: Vec3,
+    /// Its correspondence identity, when known.
+    pub identity: Option<Identity>,
+}
+
+/// One observation: the gripper and the valid object points.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ObservedFrame {
+    /// `world_from_gripper` at capture.
+    pub world_from_gripper: Pose3,
+    /// Gripper closed at capture.
+    pub gripper_closed: bool,
+    /// Capture time, nanoseconds.
+    pub stamp_nanos: u64,
+    /// The object points (table, gripper and background removed).
+    pub points: Vec<ObservedPoint>,
+}
+
+/// Graph assembly settings.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct GraphConfig {
+    /// A point is a candidate when it is matched in at least this share of the demo frames.
+    pub min_demo_share: f32,
+}
+
+impl Default for GraphConfig {
+    fn default() -> Self {
+        Self {
+            min_demo_share: 0.5,
+        }
+    }
+}
+
+/// One frame of the graph, in its gripper frame.
+#[derive(Debug, Clone, PartialEq)]
+pub struct GraphFrame {
+    /// `world_from_gripper`.
+    pub world_from_gripper: Pose3,
+    /// Gripper closed.
+    pub gripper_closed: bool,
+    /// Node positions in the gripper frame (`None` where the node has no match in this frame).
+    pub nodes: [Option<Vec3>; SCENE_NODES],
+    /// The object each node lies on.
+    pub node_object: [u8; SCENE_NODES],
+    /// Each node's local group, relative to the node, gripper-frame axes.
+    pub groups: [Vec<Vec3>; SCENE_NODES],
+}
+
+/// The keypoint graph of one observation: demo frames (per demo) and the current frame.
+#[derive(Debug, Clone, PartialEq)]
+pub struct KeypointGraph {
+    /// `demos[d][t]`.
+    pub demos: Vec<Vec<GraphFrame>>,
+    /// The current frame.
+    pub current: GraphFrame,
+    /// The identity of each node.
+    pub identities: Vec<Identity>,
+}
+
+/// The `count` demo frames of a dense demonstration (indices into `frames`).
+pub fn demo_keyframes(
+    frames: &[ObservedFrame],
+    count: usize,
+) -> Result<Vec<usize>, CorrespondError> {
+    let positions: Vec<Vec3> = frames
+        .iter()
+        .map(|f| f.world_from_gripper.translation)
+        .collect();
+    let closed: Vec<bool> = frames.iter().map(|f| f.gripper_closed).collect();
+    Ok(select_keyframes(&positions, &closed, count)?)
+}
+
+fn lookup(frame: &ObservedFrame) -> std::collections::BTreeMap<Identity, Vec3> {
+    frame
+        .points
+        .iter()
+        .filter_map(|p| p.identity.map(|id| (id, p.p_in_world)))
+        .collect()
+}
+
+fn graph_frame(frame: &ObservedFrame, identities: &[Identity]) -> GraphFrame {
+    let index = lookup(frame);
+    let gripper_from_world = frame.world_from_gripper.inverse();
+    let mut nodes = [None; SCENE_NODES];
+    let mut node_object = [0u8; SCENE_NODES];
+    let mut world_nodes: Vec<(usize, Vec3)> = Vec::new();
+    for (n, id) in identities.iter().enumerate() {
+        node_object[n] = id.object;
+        if let Some(p) = index.get(id) {
+            nodes[n] = Some(gripper_from_world * *p);
+            world_nodes.push((n, *p));
+        }
+    }
+    let mut members: [Vec<Vec3>; SCENE_NODES] = Default::default();
+    for point in &frame.points {
+        if point.identity.is_some_and(|id| identities.contains(&id)) {
+            continue;
+        }
+        let nearest = world_nodes.iter().min_by(|a, b| {
+            (a.1 - point.p_in_world)
+                .length_squared()
+                .total_cmp(&(b.1 - point.p_in_world).length_squared())
+        });
+        if let Some((n, p)) = nearest {
+            members[*n].push(gripper_from_world.rotation * (point.p_in_world - *p));
+        }
+    }
+    let groups = members.map(|m| {
+        let stride = m.len().div_ceil(GROUP_POINTS).max(1);
+        m.into_iter().step_by(stride).take(GROUP_POINTS).collect()
+    });
+    GraphFrame {
+        world_from_gripper: frame.world_from_gripper,
+        gripper_closed: frame.gripper_closed,
+        nodes,
+        node_object,
+        groups,
+    }
+}
+
+/// Builds the keypoint graph of `current` against the demos' frames (each already reduced to its
+/// L demo frames).
+pub fn build_graph(
+    demos: &[Vec<ObservedFrame>],
+    current: &ObservedFrame,
+    config: &GraphConfig,
+) -> Result<KeypointGraph, CorrespondError> {
+    let demo_frames: Vec<&ObservedFrame> = demos.iter().flatten().collect();
+    if demo_frames.is_empty() {
+        return Err(CorrespondError::NoDemo);
+    }
+    let demo_index: Vec<_> = demo_frames.iter().map(|f| lookup(f)).collect();
+    let now = lookup(current);
+    let needed = (config.min_demo_share * demo_frames.len() as f32)
+        .ceil()
+        .max(1.0) as usize;
+    let candidates: Vec<(Identity, Vec3)> = now
+        .iter()
+        .filter(|(id, _)| demo_index.iter().filter(|d| d.contains_key(id)).count() >= needed)
+        .map(|(id, p)| (*id, *p))
+        .collect();
+    if candidates.is_empty() {
+        return Err(CorrespondError::NoCorrespondence {
+            current_points: now.len(),
+        });
+    }
+    let positions: Vec<Vec3> = candidates.iter().map(|c| c.1).collect();
+    let identities: Vec<Identity> = farthest_point_sampling(&positions, SCENE_NODES, 0)
+        .into_iter()
+        .map(|i| candidates[i].0)
+        .collect();
+    Ok(KeypointGraph {
+        demos: demos
+            .iter()
+            .map(|d| d.iter().map(|f| graph_frame(f, &identities)).collect())
+            .collect(),
+        current: graph_frame(current, &identities),
+        identities,
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn frame(points: &[(u32, Vec3)], gripper: Pose3) -> ObservedFrame {
+        ObservedFrame {
+            world_from_gripper: gripper,
+            gripper_closed: false,
+            stamp_nanos: 0,
+            points: points
+                .iter()
+                .map(|(a, p)| ObservedPoint {
+                    p_in_world: *p,
+                    identity: Some(Identity {
+                        object: 3,
+                        anchor: *a,
+                    }),
+                })
+                .collect(),
+        }
+    }
+
+    #[test]
+    fn nodes_share_identity_across_frames_and_live_in_gripper_frames() {
+        let pts: Vec<(u32, Vec3)> = (0..64)
+            .map(|i| {
+                (
+                    i,
+                    Vec3::new((i % 8) as f32 * 0.01, (i / 8) as f32 * 0.01, 0.0),
+                )
+            })
+            .collect();
+        let moved: Vec<(u32, Vec3)> = pts
+            .iter()
+            .map(|(a, p)| (*a, *p + Vec3::new(0.2, 0.0, 0.0)))
+            .collect();
+        let gripper = Pose3::from_translation(Vec3::new(0.0, 0.0, 0.3));
+        let demo = vec![frame(&pts, gripper), frame(&pts, gripper)];
+        let graph = build_graph(&[demo], &frame(&moved, gripper), &GraphConfig::default()).unwrap();
+        for n in 0..SCENE_NODES {
+            let demo_node = graph.demos[0][0].nodes[n].unwrap();
+            let now_node = graph.current.nodes[n].unwrap();
+            assert!((now_node - demo_node - Vec3::new(0.2, 0.0, 0.0)).length() < 1e-5);
+            assert!(
+                (demo_node.z + 0.3).abs() < 1e-5,
+                "gripper frame: {demo_node}"
+            );
+        }
+        let grouped: usize = graph.current.groups.iter().map(|g| g.len()).sum();
+        assert_eq!(grouped, 64 - 16);
+    }
+
+    #[test]
+    fn identities_missing_from_most_demo_frames_are_not_candidates() {
+        let a: Vec<(u32, Vec3)> = (0..4).map(|i| (i, Vec3::new(i as f32, 0.0, 0.0))).collect();
+        let b: Vec<(u32, Vec3)> = (10..14)
+            .map(|i| (i, Vec3::new(i as f32, 0.0, 0.0)))
+            .collect();
+        let demo = vec![
+            frame(&b, Pose3::IDENTITY),
+            frame(&b, Pose3::IDENTITY),
+            frame(&a, Pose3::IDENTITY),
+        ];
+        let err = build_graph(
+            &[demo],
+            &frame(&a, Pose3::IDENTITY),
+            &GraphConfig::default(),
+        )
+        .unwrap_err();
+        assert_eq!(err, CorrespondError::NoCorrespondence { current_points: 4 });
+        assert_eq!(
+            build_graph(&[], &frame(&a, Pose3::IDENTITY), &GraphConfig::default()).unwrap_err(),
+            CorrespondError::NoDemo
+        );
+    }
+}

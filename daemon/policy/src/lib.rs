@@ -1,0 +1,242 @@
+//! Policies: from a keypoint graph to the next K gripper actions.
+//!
+//! ```
+//! use matching_policy::{Policy, RetargetPolicy};
+//! let policy = RetargetPolicy::default();
+//! assert_eq!(policy.name(), "retarget");
+//! ```
+
+use matching_correspond::{GraphFrame, KeypointGraph, SCENE_NODES};
+use matching_geometry::{
+    fit::rigid_fit,
+    pose::{Pose3, Vec3, normalized, rotation_angle_between},
+};
+
+/// Actions per chunk (K).
+pub const CHUNK_ACTIONS: usize = 8;
+
+/// One action.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Action {
+    /// `current_from_action`: the target gripper pose relative to the current gripper pose.
+    pub current_from_action: Pose3,
+    /// Gripper closed at the target.
+    pub gripper_closed: bool,
+}
+
+/// What a policy could not do.
+#[derive(Debug, thiserror::Error, PartialEq)]
+pub enum PolicyError {
+    /// The graph has no demonstration frames.
+    #[error("the keypoint graph has no demonstration frames")]
+    NoDemo,
+}
+
+/// A policy: K actions for a keypoint graph, given the previous chunk's unexecuted actions.
+pub trait Policy: Send {
+    /// Its name, as the configuration spells it.
+    fn name(&self) -> &'static str;
+    /// Predicts the next actions for `graph`; `seed` holds the previous chunk's unexecuted actions
+    /// re-expressed in the graph's current frame (the overlap seed).
+    fn predict(
+        &mut self,
+        graph: &KeypointGraph,
+        seed: &[Action],
+    ) -> Result<Vec<Action>, PolicyError>;
+    /// Forgets episode state (a new episode starts).
+    fn reset(&mut self);
+}
+
+/// Tolerances of the baseline's progress tracking.
+const REACHED_M: f32 = 0.02;
+const REACHED_RAD: f32 = 0.2;
+/// An object has moved between two demo frames when its nodes moved this far on average, metres.
+const MOVED_M: f32 = 0.01;
+
+/// The correspondence-retargeting baseline. The retargeted trajectory is fitted on the first graph
+/// of an episode (every object still where it started) and kept for the episode.
+#[derive(Debug, Clone, Default)]
+pub struct RetargetPolicy {
+    /// The retargeted demo frames of this episode.
+    targets: Option<Vec<(Pose3, bool)>>,
+    /// The next demo frame to reach, once known.
+    next_frame: Option<usize>,
+}
+
+fn node_world(frame: &GraphFrame, n: usize) -> Option<Vec3> {
+    frame.nodes[n].map(|p| frame.world_from_gripper * p)
+}
+
+/// The mean displacement (world) of `object`'s nodes between demo frames `a` and `b`, over the
+/// nodes valid in both.
+fn displacement(demo: &[GraphFrame], object: u8, a: usize, b: usize) -> Option<f32> {
+    let moves: Vec<f32> = (0..SCENE_NODES)
+        .filter(|&n| demo[a].node_object[n] == object)
+        .filter_map(|n| Some((node_world(&demo[a], n)? - node_world(&demo[b], n)?).length()))
+        .collect();
+    (!moves.is_empty()).then(|| moves.iter().sum::<f32>() / moves.len() as f32)
+}
+
+/// Whether `object` moves anywhere in demo frames `a..=b`.
+fn moves_between(demo: &[GraphFrame], object: u8, a: usize, b: usize) -> bool {
+    (a..=b).any(|f| displacement(demo, object, a, f).is_some_and(|d| d > MOVED_M))
+}
+
+/// The objects of the graph's nodes, sorted.
+fn objects_of(frame: &GraphFrame) -> Vec<u8> {
+    let mut objects = frame.node_object.to_vec();
+    objects.sort_unstable();
+    objects.dedup();
+    objects
+}
+
+/// The object demo frame `t` is anchored to. A frame where the gripper changes belongs to the
+/// segment before it. A segment ends at the next gripper change (or the
+/// last frame). While the gripper carries or pushes an object through the segment, the segment is
+/// anchored to the nearest object that never moves (the target), or to the moved object itself
+/// when there is none (a lift). Otherwise it is anchored to the nearest object not relocated
+/// before `t`, or else to the nearest that never moves.
+fn anchor_object(demo: &[GraphFrame], t: usize) -> Option<u8> {
+    // A frame where the gripper changes ends the segment before it (the grasp happens where the
+    // approach led, the release where the carry led).
+    if t > 0 && demo[t].gripper_closed != demo[t - 1].gripper_closed {
+        return anchor_object(demo, t - 1);
+    }
+    let last = demo.len() - 1;
+    let event = (t + 1..demo.len())
+        .find(|&i| demo[i].gripper_closed != demo[i - 1].gripper_closed)
+        .unwrap_or(last);
+    let frame = &demo[event];
+    let nearest = |keep: &dyn Fn(u8) -> bool| {
+        (0..SCENE_NODES)
+            .filter(|&n| keep(frame.node_object[n]))
+            .filter_map(|n| frame.nodes[n].map(|p| (frame.node_object[n], p.length())))
+            .min_by(|a, b| a.1.total_cmp(&b.1))
+            .map(|(o, _)| o)
+    };
+    let never_moves = |o: u8| !moves_between(demo, o, 0, last);
+    let objects = objects_of(frame);
+    let moved_in_segment: Vec<u8> = objects
+        .iter()
+        .copied()
+        .filter(|&o| moves_between(demo, o, t, event))
+        .collect();
+    if demo[t].gripper_closed && !moved_in_segment.is_empty() {
+        return nearest(&never_moves).or_else(|| moved_in_segment.first().copied());
+    }
+    nearest(&|o| !moves_between(demo, o, 0, t))
+        .or_else(|| nearest(&never_moves))
+        .or_else(|| nearest(&|_| true))
+}
+
+/// The rigid motion of `object` from its demo frame-0 nodes to its nodes in `current`, from the
+/// nodes valid in both; all objects' nodes when the object alone has fewer than three.
+fn fit_object(first: &GraphFrame, current: &GraphFrame, object: Option<u8>) -> Pose3 {
+    let pairs = |only: Option<u8>| -> (Vec<Vec3>, Vec<Vec3>) {
+        (0..SCENE_NODES)
+            .filter(|&n| only.is_none_or(|o| first.node_object[n] == o))
+            .filter_map(|n| Some((node_world(first, n)?, node_world(current, n)?)))
+            .unzip()
+    };
+    let (from, to) = pairs(object);
+    rigid_fit(&from, &to)
+        .or_else(|| {
+            let (from, to) = pairs(None);
+            rigid_fit(&from, &to)
+        })
+        .unwrap_or(Pose3::IDENTITY)
+}
+
+impl RetargetPolicy {
+    /// The demo's gripper poses moved into the current scene, with their gripper states: each
+    /// frame moves with the fit of its anchor object from demo frame 0 to `current`.
+    fn retargeted(demo: &[GraphFrame], current: &GraphFrame) -> Vec<(Pose3, bool)> {
+        (0..demo.len())
+            .map(|t| {
+                let fit = fit_object(&demo[0], current, anchor_object(demo, t));
+                (
+                    normalized(fit * demo[t].world_from_gripper),
+                    demo[t].gripper_closed,
+                )
+            })
+            .collect()
+    }
+
+    /// The demo whose first frame fits the current frame best (lowest residual).
+    fn best_demo(graph: &KeypointGraph) -> Option<&[GraphFrame]> {
+        graph
+            .demos
+            .iter()
+            .filter(|d| !d.is_empty())
+            .map(|d| {
+                let fit = fit_object(&d[0], &graph.current, None);
+                let residual: f32 = (0..SCENE_NODES)
+                    .filter_map(|n| {
+                        Some(
+                            (fit * node_world(&d[0], n)? - node_world(&graph.current, n)?).length(),
+                        )
+                    })
+                    .sum();
+                (d, residual)
+            })
+            .min_by(|a, b| a.1.total_cmp(&b.1))
+            .map(|(d, _)| d.as_slice())
+    }
+}
+
+impl Policy for RetargetPolicy {
+    fn name(&self) -> &'static str {
+        "retarget"
+    }
+
+    fn predict(
+        &mut self,
+        graph: &KeypointGraph,
+        _seed: &[Action],
+    ) -> Result<Vec<Action>, PolicyError> {
+        let targets = match &self.targets {
+            Some(t) => t.clone(),
+            None => {
+                let demo = Self::best_demo(graph).ok_or(PolicyError::NoDemo)?;
+                let t = Self::retargeted(demo, &graph.current);
+                self.targets = Some(t.clone());
+                t
+            }
+        };
+        if targets.is_empty() {
+            return Err(PolicyError::NoDemo);
+        }
+        let now = graph.current.world_from_gripper;
+        let reached = |t: usize| {
+            let (pose, closed) = targets[t];
+            (pose.translation - now.translation).length() < REACHED_M
+                && rotation_angle_between(pose.rotation, now.rotation) < REACHED_RAD
+                && closed == graph.current.gripper_closed
+        };
+        let start = self.next_frame.unwrap_or(0).min(targets.len() - 1);
+        // The furthest demo frame at or after the expected one that the gripper is already at.
+        let mut next = start;
+        for t in start..targets.len() {
+            if reached(t) {
+                next = t + 1;
+            }
+        }
+        let next = next.min(targets.len() - 1);
+        self.next_frame = Some(next);
+        let current_from_world = now.inverse();
+        Ok((0..CHUNK_ACTIONS)
+            .map(|k| {
+                let (pose, closed) = targets[(next + k).min(targets.len() - 1)];
+                Action {
+                    current_from_action: normalized(current_from_world * pose),
+                    gripper_closed: closed,
+                }
+            })
+            .collect())
+    }
+
+    fn reset(&mut self) {
+        self.targets = None;
+        self.next_frame = None;
+    }
+}
