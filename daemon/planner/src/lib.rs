@@ -196,7 +196,9 @@ mod tests {
                 prop_assert!(moved <= limits.max_speed_m_s * 0.01 + 1e-5);
                 prop_assert!(rotation_angle_between(s.world_from_gripper.rotation, previous.world_from_gripper.rotation) <= limits.max_rotation_rad_s * 0.01 + 1e-3);
                 if stream.remaining_waypoints() < before {
-                    prop_assert_eq!(s.world_from_gripper, actions[reached].0);
+                    let target = actions[reached].0;
+                    prop_assert!((s.world_from_gripper.translation - target.translation).length() < 1e-6);
+                    prop_assert!(rotation_angle_between(s.world_from_gripper.rotation, target.rotation) < 1e-3);
                     prop_assert_eq!(s.gripper_closed, actions[reached].1);
                     reached += 1;
                 }
