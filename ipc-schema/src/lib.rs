@@ -118,8 +118,9 @@ pub struct SceneFrameHeader {
     pub cameras: [CameraInfo; MAX_CAMERAS],
     /// `world_from_gripper` at capture.
     pub world_from_gripper: [f32; 7],
-    /// Reserved, zero.
-    pub reserved: u32,
+    /// Ground-truth anchor points after the cameras' points (simulator only): each carries its
+    /// anchor id and object id, at its observed position.
+    pub anchor_points: u32,
 }
 
 /// The robot's state.
@@ -153,6 +154,8 @@ pub struct KeypointFrame {
     /// Scene node positions in the gripper frame, metres; node `i` is the same correspondence
     /// identity in every frame of the graph.
     pub scene_nodes: [[f32; 3]; SCENE_NODES],
+    /// The object id each scene node lies on.
+    pub scene_object: [u8; SCENE_NODES],
     /// 1 where node `i` has a match in this frame.
     pub scene_valid: [u8; SCENE_NODES],
     /// Gripper keypoints in the gripper frame.
@@ -401,8 +404,10 @@ pub mod services {
     pub const ARM_COMMAND: &str = "arm_command";
     /// Demo upload.
     pub const DEMO: &str = "demo";
-    /// Episode control.
+    /// Episode control (request-response to the matcher).
     pub const EPISODE: &str = "episode";
+    /// The active episode, broadcast by the matcher after each accepted command.
+    pub const EPISODE_STATE: &str = "episode_state";
     /// Heartbeats.
     pub const HEARTBEAT: &str = "heartbeat";
 }

@@ -26,7 +26,7 @@ fn sizes_and_alignments_are_pinned() {
     pin!(CloudPoint, 24, 4);
     pin!(SceneFrameHeader, 288, 8);
     pin!(RobotState, 96, 8);
-    pin!(KeypointFrame, 6472, 4);
+    pin!(KeypointFrame, 6488, 4);
     pin!(KeypointGraphHeader, 48, 8);
     pin!(Action, 32, 4);
     pin!(ChunkRequest, 320, 8);

@@ -2,6 +2,8 @@
 
 mod dataset_cmd;
 
+use std::path::PathBuf;
+
 use clap::{Parser, Subcommand};
 
 /// The MatchingPolicy runtime: learn a manipulation task from one or two demonstrations and perform
@@ -15,6 +17,33 @@ struct Cli {
 
 #[derive(Debug, Subcommand)]
 enum Command {
+    /// The embedded default end to end: daemon on the simulator, an expert demo, an episode in a
+    /// new layout; prints whether the task succeeded.
+    Demo {
+        /// A config file (default: the embedded default).
+        #[arg(long)]
+        config: Option<PathBuf>,
+        /// Where the demo, its recording and the config go.
+        #[arg(long, default_value = "out/demo")]
+        out: PathBuf,
+        /// Give up on the episode after this many seconds.
+        #[arg(long, default_value_t = 90)]
+        timeout_s: u64,
+    },
+    /// Run the daemon: the supervisor and its roles.
+    Run {
+        /// The config file.
+        #[arg(long)]
+        config: PathBuf,
+    },
+    /// Run one role (the supervisor starts these).
+    Role {
+        /// sim, matcher, policy or planner.
+        name: String,
+        /// The config file.
+        #[arg(long)]
+        config: PathBuf,
+    },
     /// MatchingEngine: generate and inspect synthetic datasets.
     Dataset {
         #[command(subcommand)]
@@ -29,9 +58,28 @@ fn main() -> std::process::ExitCode {
         )
         .with_writer(std::io::stderr)
         .init();
+    // iceoryx2 warns on stderr that it runs on its default config; that is our intent.
+    iceoryx2::prelude::set_log_level(iceoryx2::prelude::LogLevel::Error);
     let cli = Cli::parse();
     let result = match cli.command {
         Command::Dataset { command } => dataset_cmd::run(command),
+        Command::Demo {
+            config,
+            out,
+            timeout_s,
+        } => matchingd::demo_cmd::run(config, out, std::time::Duration::from_secs(timeout_s))
+            .and_then(|ok| {
+                if ok {
+                    Ok(())
+                } else {
+                    Err(anyhow::anyhow!("the task did not succeed"))
+                }
+            }),
+        Command::Run { config } => matchingd::config::Config::load(&config)
+            .and_then(|c| matchingd::supervisor::run(&c, &config)),
+        Command::Role { name, config } => {
+            matchingd::config::Config::load(&config).and_then(|c| matchingd::roles::run(&name, &c))
+        }
     };
     match result {
         Ok(()) => std::process::ExitCode::SUCCESS,

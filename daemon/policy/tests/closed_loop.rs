@@ -103,7 +103,11 @@ fn run(family: TaskFamily, categories: &[Category], seed: u64, schedule: Schedul
         if stream.remaining_waypoints() == 0 {
             let now = observe(&world, &renderer, &mut rng);
             // Without a correspondence (everything occluded) the stream holds its pose.
-            if let Ok(graph) = build_graph(std::slice::from_ref(&demo_frames), &now, &GraphConfig::default()) {
+            if let Ok(graph) = build_graph(
+                std::slice::from_ref(&demo_frames),
+                &now,
+                &GraphConfig::default(),
+            ) {
                 let actions = policy.predict(&graph, &[]).unwrap();
                 let relative: Vec<_> = actions
                     .iter()

@@ -1,0 +1,206 @@
+//! The daemon's iceoryx2 services, opened with one set of quality-of-service settings.
+
+use core::fmt::Debug;
+
+use iceoryx2::{
+    node::Node,
+    port::{listener::Listener, notifier::Notifier},
+    prelude::{AllocationStrategy, NodeBuilder, ZeroCopySend},
+    service::{ipc, port_factory},
+};
+use matching_ipc_schema::services::name;
+
+use crate::ClientError;
+
+/// The iceoryx2 service flavour matchingd uses (inter-process, shared memory).
+pub type Svc = ipc::Service;
+
+/// A publish-subscribe port factory.
+pub type PubSub<T, H = ()> = port_factory::publish_subscribe::PortFactory<Svc, T, H>;
+/// A request-response port factory.
+pub type ReqRes<Req, ReqH, Res> =
+    port_factory::request_response::PortFactory<Svc, Req, ReqH, Res, ()>;
+
+fn ipc_error(what: String) -> impl FnOnce(&dyn Debug) -> ClientError {
+    move |e| ClientError::Ipc {
+        what,
+        detail: format!("{e:?}"),
+    }
+}
+
+/// The quality of service of every publish-subscribe service.
+macro_rules! pubsub_qos {
+    ($builder:expr, $buffer:expr) => {
+        $builder
+            .max_publishers(4)
+            .max_subscribers(16)
+            .max_nodes(32)
+            .history_size(0)
+            .subscriber_max_buffer_size($buffer)
+            .enable_safe_overflow(true)
+    };
+}
+
+/// The quality of service of every request-response service.
+macro_rules! reqres_qos {
+    ($builder:expr) => {
+        $builder
+            .max_clients(8)
+            .max_servers(2)
+            .max_nodes(32)
+            .max_active_requests_per_client(4)
+            .max_response_buffer_size(4)
+            .enable_safe_overflow_for_requests(false)
+    };
+}
+
+/// Opens the services of daemon instance `instance` on one node.
+pub struct Services {
+    node: Node<Svc>,
+    instance: String,
+}
+
+impl Services {
+    /// A node named `node_name` for instance `instance`.
+    pub fn new(instance: &str, node_name: &str) -> Result<Self, ClientError> {
+        let node = NodeBuilder::new()
+            .name(
+                &node_name
+                    .try_into()
+                    .map_err(|e| ipc_error(format!("node name `{node_name}`"))(&e))?,
+            )
+            .signal_handling_mode(iceoryx2::prelude::SignalHandlingMode::HandleTerminationRequests)
+            .create::<Svc>()
+            .map_err(|e| ipc_error("creating the iceoryx2 node".into())(&e))?;
+        Ok(Self {
+            node,
+            instance: instance.to_string(),
+        })
+    }
+
+    /// The node.
+    pub fn node(&self) -> &Node<Svc> {
+        &self.node
+    }
+
+    /// The instance name.
+    pub fn instance(&self) -> &str {
+        &self.instance
+    }
+
+    fn service_name(
+        &self,
+        service: &str,
+    ) -> Result<iceoryx2::service::service_name::ServiceName, ClientError> {
+        let full = name(&self.instance, service);
+        full.as_str()
+            .try_into()
+            .map_err(|e| ipc_error(format!("service name `{full}`"))(&e))
+    }
+
+    /// A publish-subscribe service of payload `T` with user header `H`; `buffer` samples are
+    /// kept per subscriber (the oldest is overwritten when full).
+    pub fn pubsub<T: Debug + ZeroCopySend, H: Debug + ZeroCopySend>(
+        &self,
+        service: &str,
+        buffer: usize,
+    ) -> Result<PubSub<T, H>, ClientError> {
+        pubsub_qos!(
+            self.node
+                .service_builder(&self.service_name(service)?)
+                .publish_subscribe::<T>()
+                .user_header::<H>(),
+            buffer
+        )
+        .open_or_create()
+        .map_err(|e| ipc_error(format!("opening service `{service}`"))(&e))
+    }
+
+    /// A publish-subscribe service of slices of `T` with user header `H`.
+    pub fn pubsub_slice<T: Debug + ZeroCopySend, H: Debug + ZeroCopySend>(
+        &self,
+        service: &str,
+        buffer: usize,
+    ) -> Result<PubSub<[T], H>, ClientError> {
+        pubsub_qos!(
+            self.node
+                .service_builder(&self.service_name(service)?)
+                .publish_subscribe::<[T]>()
+                .user_header::<H>(),
+            buffer
+        )
+        .open_or_create()
+        .map_err(|e| ipc_error(format!("opening service `{service}`"))(&e))
+    }
+
+    /// A request-response service with fixed-size requests.
+    pub fn reqres<Req: Debug + ZeroCopySend, Res: Debug + ZeroCopySend>(
+        &self,
+        service: &str,
+    ) -> Result<ReqRes<Req, (), Res>, ClientError> {
+        reqres_qos!(
+            self.node
+                .service_builder(&self.service_name(service)?)
+                .request_response::<Req, Res>()
+        )
+        .open_or_create()
+        .map_err(|e| ipc_error(format!("opening service `{service}`"))(&e))
+    }
+
+    /// A request-response service whose requests are slices of `Req` with user header `ReqH`.
+    pub fn reqres_slice<
+        Req: Debug + ZeroCopySend,
+        ReqH: Debug + ZeroCopySend,
+        Res: Debug + ZeroCopySend,
+    >(
+        &self,
+        service: &str,
+    ) -> Result<ReqRes<[Req], ReqH, Res>, ClientError> {
+        reqres_qos!(
+            self.node
+                .service_builder(&self.service_name(service)?)
+                .request_response::<[Req], Res>()
+                .request_user_header::<ReqH>()
+        )
+        .open_or_create()
+        .map_err(|e| ipc_error(format!("opening service `{service}`"))(&e))
+    }
+
+    /// The event service paired with `service`: a notifier and a listener.
+    pub fn event(&self, service: &str) -> Result<(Notifier<Svc>, Listener<Svc>), ClientError> {
+        let event = self
+            .node
+            .service_builder(&self.service_name(service)?)
+            .event()
+            .max_notifiers(16)
+            .max_listeners(16)
+            .max_nodes(32)
+            .open_or_create()
+            .map_err(|e| ipc_error(format!("opening event `{service}`"))(&e))?;
+        let notifier = event
+            .notifier_builder()
+            .create()
+            .map_err(|e| ipc_error(format!("notifier of `{service}`"))(&e))?;
+        let listener = event
+            .listener_builder()
+            .create()
+            .map_err(|e| ipc_error(format!("listener of `{service}`"))(&e))?;
+        Ok((notifier, listener))
+    }
+
+    /// The notifier of the event service paired with `service`.
+    pub fn notifier(&self, service: &str) -> Result<Notifier<Svc>, ClientError> {
+        Ok(self.event(service)?.0)
+    }
+}
+
+/// Allocation strategy of slice publishers: start small, grow by powers of two.
+pub const SLICE_ALLOCATION: AllocationStrategy = AllocationStrategy::PowerOfTwo;
+
+/// Maps any iceoryx2 error into a [`ClientError`] naming what was attempted.
+pub fn ipc(what: &str) -> impl FnOnce(&dyn Debug) -> ClientError + '_ {
+    move |e| ClientError::Ipc {
+        what: what.to_string(),
+        detail: format!("{e:?}"),
+    }
+}

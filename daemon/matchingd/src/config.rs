@@ -1,0 +1,347 @@
+//! The daemon's TOML configuration: unknown keys are refused, values are checked at start-up and an
+//! error names the key and the bad value.
+
+use std::path::{Path, PathBuf};
+
+use anyhow::{Context, bail};
+use serde::Deserialize;
+
+/// The whole configuration.
+#[derive(Debug, Clone, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields, default, rename_all = "kebab-case")]
+pub struct Config {
+    /// Prefix of every iceoryx2 service (`matchingd/<instance>/...`): one per daemon on a host.
+    pub instance: String,
+    /// Where demos are persisted.
+    pub data_dir: PathBuf,
+    /// Supervisor settings.
+    pub supervisor: SupervisorConfig,
+    /// The simulator (the embedded default robot and cameras).
+    pub sim: SimConfig,
+    /// The matcher.
+    pub matcher: MatcherConfig,
+    /// The policy.
+    pub policy: PolicyConfig,
+    /// The planner.
+    pub planner: PlannerConfig,
+}
+
+/// Supervisor settings.
+#[derive(Debug, Clone, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields, default, rename_all = "kebab-case")]
+pub struct SupervisorConfig {
+    /// The roles to run, each as its own process.
+    pub roles: Vec<String>,
+    /// A role whose last heartbeat is older than this is restarted, milliseconds.
+    pub heartbeat_timeout_ms: u64,
+    /// First restart delay, milliseconds; doubles per consecutive restart.
+    pub restart_backoff_ms: u64,
+    /// Largest restart delay, milliseconds.
+    pub max_restart_backoff_ms: u64,
+}
+
+/// The simulator.
+#[derive(Debug, Clone, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields, default, rename_all = "kebab-case")]
+pub struct SimConfig {
+    /// Seed of the task set (MatchingEngine, training split).
+    pub task_seed: u64,
+    /// Only accept a task of this family (the first seed from `task-seed` on that draws it).
+    pub family: Option<String>,
+    /// Seed of the reference layout (where the demo is recorded).
+    pub layout_seed: u64,
+    /// The episode's layout: `reference`, `layout-easy` or `layout-hard`.
+    pub layout: String,
+    /// Scene frames per second.
+    pub camera_hz: f64,
+    /// Image width of each of the 3 cameras, pixels.
+    pub width: u32,
+    /// Image height, pixels.
+    pub height: u32,
+}
+
+/// The matcher.
+#[derive(Debug, Clone, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields, default, rename_all = "kebab-case")]
+pub struct MatcherConfig {
+    /// Where correspondences come from: `gt` (the simulator's ground truth).
+    pub matching: String,
+}
+
+/// The policy.
+#[derive(Debug, Clone, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields, default, rename_all = "kebab-case")]
+pub struct PolicyConfig {
+    /// A learned checkpoint; without one the retargeting baseline runs.
+    pub checkpoint: Option<PathBuf>,
+}
+
+/// The planner.
+#[derive(Debug, Clone, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields, default, rename_all = "kebab-case")]
+pub struct PlannerConfig {
+    /// `overlap`, `half` or `whole`.
+    pub schedule: String,
+    /// Arm commands per second.
+    pub controller_hz: f64,
+    /// Largest gripper speed, m/s.
+    pub max_speed_m_s: f32,
+    /// Largest gripper rotation speed, rad/s.
+    pub max_rotation_rad_s: f32,
+    /// Each arm command expires this long after it is sent, milliseconds.
+    pub command_deadline_ms: u64,
+    /// A chunk request unanswered this long is sent again, milliseconds.
+    pub chunk_timeout_ms: u64,
+}
+
+impl Default for Config {
+    fn default() -> Self {
+        Self {
+            instance: "default".into(),
+            data_dir: PathBuf::from("out/matchingd"),
+            supervisor: SupervisorConfig::default(),
+            sim: SimConfig::default(),
+            matcher: MatcherConfig::default(),
+            policy: PolicyConfig::default(),
+            planner: PlannerConfig::default(),
+        }
+    }
+}
+
+impl Default for SupervisorConfig {
+    fn default() -> Self {
+        Self {
+            roles: ["sim", "matcher", "policy", "planner"]
+                .map(String::from)
+                .to_vec(),
+            heartbeat_timeout_ms: 3000,
+            restart_backoff_ms: 200,
+            max_restart_backoff_ms: 5000,
+        }
+    }
+}
+
+impl Default for SimConfig {
+    fn default() -> Self {
+        Self {
+            task_seed: 1,
+            family: Some("pick-place".into()),
+            layout_seed: 1,
+            layout: "layout-easy".into(),
+            camera_hz: 10.0,
+            width: 160,
+            height: 120,
+        }
+    }
+}
+
+impl Default for MatcherConfig {
+    fn default() -> Self {
+        Self {
+            matching: "gt".into(),
+        }
+    }
+}
+
+impl Default for PolicyConfig {
+    fn default() -> Self {
+        Self { checkpoint: None }
+    }
+}
+
+impl Default for PlannerConfig {
+    fn default() -> Self {
+        Self {
+            schedule: "overlap".into(),
+            controller_hz: 100.0,
+            max_speed_m_s: 0.25,
+            max_rotation_rad_s: 1.5,
+            command_deadline_ms: 50,
+            chunk_timeout_ms: 1500,
+        }
+    }
+}
+
+/// The roles a supervisor can run.
+pub const ROLES: [&str; 4] = ["sim", "matcher", "policy", "planner"];
+
+fn check(ok: bool, key: &str, value: impl std::fmt::Display, expected: &str) -> anyhow::Result<()> {
+    if ok {
+        Ok(())
+    } else {
+        bail!("config: {key} = {value}: {expected}")
+    }
+}
+
+impl Config {
+    /// Reads and validates a config file.
+    pub fn load(path: &Path) -> anyhow::Result<Self> {
+        let text = std::fs::read_to_string(path)
+            .with_context(|| format!("reading config {}", path.display()))?;
+        Self::parse(&text).with_context(|| format!("config {}", path.display()))
+    }
+
+    /// Parses and validates config text.
+    pub fn parse(text: &str) -> anyhow::Result<Self> {
+        let config: Config = toml::from_str(text).map_err(|e| anyhow::anyhow!("{e}"))?;
+        config.validate()?;
+        Ok(config)
+    }
+
+    /// Checks every value, naming the first bad key.
+    pub fn validate(&self) -> anyhow::Result<()> {
+        let instance_ok = !self.instance.is_empty()
+            && self
+                .instance
+                .chars()
+                .all(|c| c.is_ascii_alphanumeric() || c == '-' || c == '_');
+        check(
+            instance_ok,
+            "instance",
+            format!("{:?}", self.instance),
+            "letters, digits, - and _ only",
+        )?;
+        for role in &self.supervisor.roles {
+            check(
+                ROLES.contains(&role.as_str()),
+                "supervisor.roles",
+                format!("{role:?}"),
+                "each one of sim, matcher, policy, planner",
+            )?;
+        }
+        check(
+            self.supervisor.heartbeat_timeout_ms >= 200,
+            "supervisor.heartbeat-timeout-ms",
+            self.supervisor.heartbeat_timeout_ms,
+            "at least 200",
+        )?;
+        check(
+            self.supervisor.restart_backoff_ms >= 10,
+            "supervisor.restart-backoff-ms",
+            self.supervisor.restart_backoff_ms,
+            "at least 10",
+        )?;
+        if let Some(f) = &self.sim.family {
+            let known = matching_sim::task::TaskFamily::ALL
+                .iter()
+                .any(|x| x.name() == f);
+            check(
+                known,
+                "sim.family",
+                format!("{f:?}"),
+                "a task family such as pick-place, grasp-lift, open-slider",
+            )?;
+        }
+        check(
+            ["reference", "layout-easy", "layout-hard"].contains(&self.sim.layout.as_str()),
+            "sim.layout",
+            format!("{:?}", self.sim.layout),
+            "reference, layout-easy or layout-hard",
+        )?;
+        check(
+            (1.0..=60.0).contains(&self.sim.camera_hz),
+            "sim.camera-hz",
+            self.sim.camera_hz,
+            "within 1..=60",
+        )?;
+        check(
+            (8..=1280).contains(&self.sim.width),
+            "sim.width",
+            self.sim.width,
+            "within 8..=1280",
+        )?;
+        check(
+            (6..=960).contains(&self.sim.height),
+            "sim.height",
+            self.sim.height,
+            "within 6..=960",
+        )?;
+        check(
+            self.matcher.matching == "gt",
+            "matcher.matching",
+            format!("{:?}", self.matcher.matching),
+            "gt (two-stage and naive come with the real-matching issue)",
+        )?;
+        if let Some(c) = &self.policy.checkpoint {
+            bail!(
+                "config: policy.checkpoint = {:?}: the learned policy is not in this build yet (the policy issue); leave it out to run the retargeting baseline",
+                c.display()
+            );
+        }
+        check(
+            matching_planner::Schedule::parse(&self.planner.schedule).is_some(),
+            "planner.schedule",
+            format!("{:?}", self.planner.schedule),
+            "overlap, half or whole",
+        )?;
+        check(
+            (10.0..=1000.0).contains(&self.planner.controller_hz),
+            "planner.controller-hz",
+            self.planner.controller_hz,
+            "within 10..=1000",
+        )?;
+        check(
+            self.planner.max_speed_m_s > 0.0 && self.planner.max_speed_m_s <= 2.0,
+            "planner.max-speed-m-s",
+            self.planner.max_speed_m_s,
+            "within (0, 2]",
+        )?;
+        check(
+            self.planner.max_rotation_rad_s > 0.0 && self.planner.max_rotation_rad_s <= 10.0,
+            "planner.max-rotation-rad-s",
+            self.planner.max_rotation_rad_s,
+            "within (0, 10]",
+        )?;
+        check(
+            self.planner.command_deadline_ms >= 1,
+            "planner.command-deadline-ms",
+            self.planner.command_deadline_ms,
+            "at least 1",
+        )?;
+        check(
+            self.planner.chunk_timeout_ms >= 50,
+            "planner.chunk-timeout-ms",
+            self.planner.chunk_timeout_ms,
+            "at least 50",
+        )?;
+        Ok(())
+    }
+
+    /// The planner's schedule.
+    pub fn schedule(&self) -> matching_planner::Schedule {
+        matching_planner::Schedule::parse(&self.planner.schedule)
+            .unwrap_or(matching_planner::Schedule::Overlap)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn errors_name_the_key_and_value() {
+        let unknown = Config::parse("instance = \"a\"\nbogus-key = 3\n")
+            .unwrap_err()
+            .to_string();
+        assert!(unknown.contains("bogus-key"), "{unknown}");
+        let nested = Config::parse("[planner]\ncontroller-hz = 5.0\n")
+            .unwrap_err()
+            .to_string();
+        assert!(
+            nested.contains("planner.controller-hz") && nested.contains('5'),
+            "{nested}"
+        );
+        let schedule = Config::parse("[planner]\nschedule = \"sometimes\"\n")
+            .unwrap_err()
+            .to_string();
+        assert!(
+            schedule.contains("planner.schedule") && schedule.contains("sometimes"),
+            "{schedule}"
+        );
+        let typed = Config::parse("[sim]\ncamera-hz = \"fast\"\n")
+            .unwrap_err()
+            .to_string();
+        assert!(typed.contains("camera-hz"), "{typed}");
+        assert_eq!(Config::parse("").unwrap(), Config::default());
+    }
+}

@@ -1,0 +1,201 @@
+//! `matchingd demo`: the embedded default end to end. Starts the daemon on the simulator, records
+//! an expert demo of a bundled task, moves the objects (Layout-Easy), runs the episode closed loop
+//! through the daemon's processes and reports whether the task succeeded.
+
+use std::{
+    path::{Path, PathBuf},
+    process::{Child, Command},
+    time::{Duration, Instant},
+};
+
+use anyhow::{Context, bail};
+use matching_client::Client;
+use matching_ipc_schema::role;
+
+use crate::{
+    config::Config,
+    scene::{record_demo, sim_renderer, sim_scene},
+};
+
+/// A running daemon, stopped (SIGTERM) when dropped.
+pub struct Daemon {
+    child: Child,
+}
+
+impl Daemon {
+    /// Starts `matchingd run --config <path>` from the binary at `exe`.
+    pub fn start(exe: &Path, config_path: &Path) -> anyhow::Result<Self> {
+        let child = Command::new(exe)
+            .args(["run", "--config"])
+            .arg(config_path)
+            .spawn()
+            .context("starting matchingd run")?;
+        Ok(Self { child })
+    }
+
+    /// The supervisor's process id.
+    pub fn pid(&self) -> u32 {
+        self.child.id()
+    }
+}
+
+impl Drop for Daemon {
+    fn drop(&mut self) {
+        if let Some(pid) = rustix::process::Pid::from_raw(self.child.id() as i32) {
+            let _ = rustix::process::kill_process(pid, rustix::process::Signal::TERM);
+        }
+        let until = Instant::now() + Duration::from_secs(8);
+        while Instant::now() < until {
+            if matches!(self.child.try_wait(), Ok(Some(_))) {
+                return;
+            }
+            std::thread::sleep(Duration::from_millis(20));
+        }
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
+
+/// Waits until every role in `roles` has sent a heartbeat.
+pub fn wait_for_roles(client: &Client, roles: &[u32], timeout: Duration) -> anyhow::Result<()> {
+    let started = Instant::now();
+    let mut seen = std::collections::BTreeSet::new();
+    while started.elapsed() < timeout {
+        for beat in client.status()? {
+            seen.insert(beat.role);
+        }
+        if roles.iter().all(|r| seen.contains(r)) {
+            return Ok(());
+        }
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    bail!(
+        "roles {:?} did not all report within {timeout:?} (seen {seen:?})",
+        roles
+    )
+}
+
+/// What an episode came to.
+#[derive(Debug, Clone, PartialEq)]
+pub struct EpisodeOutcome {
+    /// The simulator's success predicate held.
+    pub success: bool,
+    /// Seconds until success (or the timeout).
+    pub seconds: f64,
+}
+
+/// Pushes the expert demo of `config`'s task, runs episode `episode_id` and waits for the
+/// simulator's success predicate (its heartbeat flag) or `timeout`.
+pub fn run_episode(
+    client: &mut Client,
+    config: &Config,
+    episode_id: u64,
+    timeout: Duration,
+) -> anyhow::Result<EpisodeOutcome> {
+    let scene = sim_scene(&config.sim)?;
+    let renderer = sim_renderer(&config.sim)?;
+    let frames = record_demo(&scene, &renderer, 3)?;
+    let demo_id = episode_id;
+    let ack = client.push_demo(demo_id, &frames)?;
+    tracing::info!(
+        demo = demo_id,
+        frames = ack.frames_received,
+        "demo persisted"
+    );
+    client.start_episode(episode_id, &[demo_id])?;
+    let started = Instant::now();
+    let mut success = false;
+    while started.elapsed() < timeout && !success {
+        success = client
+            .status()?
+            .iter()
+            .any(|b| b.role == role::SIM && b.flag == 1 && b.episode_id == episode_id);
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    let seconds = started.elapsed().as_secs_f64();
+    client.stop_episode(episode_id)?;
+    Ok(EpisodeOutcome { success, seconds })
+}
+
+/// The `demo` command.
+pub fn run(config_path: Option<PathBuf>, out: PathBuf, timeout: Duration) -> anyhow::Result<bool> {
+    let mut config = match &config_path {
+        Some(p) => Config::load(p)?,
+        None => Config::default(),
+    };
+    config.instance = format!("demo-{}", std::process::id());
+    config.data_dir = out.clone();
+    std::fs::create_dir_all(&out).with_context(|| format!("creating {}", out.display()))?;
+    let written = out.join("matchingd.toml");
+    std::fs::write(&written, toml_of(&config)?)
+        .with_context(|| format!("writing {}", written.display()))?;
+    let exe = std::env::current_exe()?;
+    let daemon = Daemon::start(&exe, &written)?;
+    let mut client = Client::connect(&config.instance)?;
+    wait_for_roles(
+        &client,
+        &[role::SIM, role::MATCHER, role::POLICY, role::PLANNER],
+        Duration::from_secs(60),
+    )?;
+    let scene = sim_scene(&config.sim)?;
+    println!(
+        "task: {} with {} (demo in the reference layout, episode in {})",
+        scene.spec.family,
+        scene
+            .spec
+            .objects
+            .iter()
+            .map(|o| o.category.name())
+            .collect::<Vec<_>>()
+            .join(" and "),
+        config.sim.layout
+    );
+    let outcome = run_episode(&mut client, &config, 1, timeout)?;
+    drop(daemon);
+    println!(
+        "episode 1: {} after {:.1} s",
+        if outcome.success {
+            "SUCCESS"
+        } else {
+            "FAILED (timeout)"
+        },
+        outcome.seconds
+    );
+    println!(
+        "demo recording: {}",
+        crate::demo_store::demo_path(&out.join("demos"), 1).display()
+    );
+    Ok(outcome.success)
+}
+
+/// The TOML text of a config.
+pub fn toml_of(config: &Config) -> anyhow::Result<String> {
+    let family = config
+        .sim
+        .family
+        .as_ref()
+        .map(|f| format!("family = {f:?}\n"))
+        .unwrap_or_default();
+    Ok(format!(
+        "instance = {:?}\ndata-dir = {:?}\n\n[supervisor]\nroles = {:?}\nheartbeat-timeout-ms = {}\nrestart-backoff-ms = {}\nmax-restart-backoff-ms = {}\n\n[sim]\ntask-seed = {}\n{family}layout-seed = {}\nlayout = {:?}\ncamera-hz = {:?}\nwidth = {}\nheight = {}\n\n[matcher]\nmatching = {:?}\n\n[planner]\nschedule = {:?}\ncontroller-hz = {:?}\nmax-speed-m-s = {:?}\nmax-rotation-rad-s = {:?}\ncommand-deadline-ms = {}\nchunk-timeout-ms = {}\n",
+        config.instance,
+        config.data_dir.display().to_string(),
+        config.supervisor.roles,
+        config.supervisor.heartbeat_timeout_ms,
+        config.supervisor.restart_backoff_ms,
+        config.supervisor.max_restart_backoff_ms,
+        config.sim.task_seed,
+        config.sim.layout_seed,
+        config.sim.layout,
+        config.sim.camera_hz,
+        config.sim.width,
+        config.sim.height,
+        config.matcher.matching,
+        config.planner.schedule,
+        config.planner.controller_hz,
+        config.planner.max_speed_m_s,
+        config.planner.max_rotation_rad_s,
+        config.planner.command_deadline_ms,
+        config.planner.chunk_timeout_ms,
+    ))
+}

@@ -1,0 +1,296 @@
+//! The matcher's demo store: one MCAP file per demo, written frame by frame as frames arrive,
+//! finished and fsynced (file and folder) before the last frame is acknowledged, and read back at
+//! start-up so no acknowledged demo is ever lost.
+//!
+//! Topic `/demo/frame`, schema `matchingd/DemoFrameV1`, encoding `x-matchingd-demo-frame-v1`:
+//! little-endian `stamp_nanos u64, world_from_gripper f32×7, gripper_closed u8, camera_count u32,
+//! per camera (width u32, height u32, k f32×4, world_from_camera f32×7, first_point u32),
+//! anchor_points u32, point_count u32, per point (position f32×3, rgb u8×3, valid u8, object_id u8,
+//! part_id u8, anchor u32)`.
+
+use std::{
+    collections::BTreeMap,
+    fs::File,
+    io::BufWriter,
+    path::{Path, PathBuf},
+};
+
+use anyhow::{Context, bail};
+use matching_client::DemoFrame;
+use matching_ipc_schema::{CameraInfo, CloudPoint};
+
+const TOPIC: &str = "/demo/frame";
+const SCHEMA: &str = "matchingd/DemoFrameV1";
+const ENCODING: &str = "x-matchingd-demo-frame-v1";
+
+/// Encodes one demo frame.
+pub fn encode(frame: &DemoFrame) -> Vec<u8> {
+    let mut out = Vec::with_capacity(64 + frame.points.len() * 24);
+    let f32s = |out: &mut Vec<u8>, v: &[f32]| {
+        v.iter()
+            .for_each(|x| out.extend_from_slice(&x.to_le_bytes()))
+    };
+    out.extend_from_slice(&frame.stamp_nanos.to_le_bytes());
+    f32s(&mut out, &frame.world_from_gripper);
+    out.push(u8::from(frame.gripper_closed));
+    out.extend_from_slice(&(frame.cameras.len() as u32).to_le_bytes());
+    for c in &frame.cameras {
+        out.extend_from_slice(&c.width.to_le_bytes());
+        out.extend_from_slice(&c.height.to_le_bytes());
+        f32s(&mut out, &c.k);
+        f32s(&mut out, &c.world_from_camera);
+        out.extend_from_slice(&c.first_point.to_le_bytes());
+    }
+    out.extend_from_slice(&frame.anchor_points.to_le_bytes());
+    out.extend_from_slice(&(frame.points.len() as u32).to_le_bytes());
+    for p in &frame.points {
+        f32s(&mut out, &p.position_in_world);
+        out.extend_from_slice(&p.rgb);
+        out.extend_from_slice(&[p.valid, p.object_id, p.part_id]);
+        out.extend_from_slice(&p.anchor.to_le_bytes());
+    }
+    out
+}
+
+struct Cursor<'a>(&'a [u8]);
+
+impl Cursor<'_> {
+    fn take<const N: usize>(&mut self) -> anyhow::Result<[u8; N]> {
+        if self.0.len() < N {
+            bail!("demo frame record truncated");
+        }
+        let mut a = [0u8; N];
+        a.copy_from_slice(&self.0[..N]);
+        self.0 = &self.0[N..];
+        Ok(a)
+    }
+    fn u32(&mut self) -> anyhow::Result<u32> {
+        Ok(u32::from_le_bytes(self.take()?))
+    }
+    fn f32s<const N: usize>(&mut self) -> anyhow::Result<[f32; N]> {
+        let mut a = [0.0; N];
+        for x in &mut a {
+            *x = f32::from_le_bytes(self.take()?);
+        }
+        Ok(a)
+    }
+}
+
+/// Decodes one demo frame.
+pub fn decode(bytes: &[u8]) -> anyhow::Result<DemoFrame> {
+    let mut c = Cursor(bytes);
+    let stamp_nanos = u64::from_le_bytes(c.take()?);
+    let world_from_gripper = c.f32s::<7>()?;
+    let gripper_closed = c.take::<1>()?[0] != 0;
+    let cameras = (0..c.u32()?.min(64))
+        .map(|_| {
+            Ok(CameraInfo {
+                width: c.u32()?,
+                height: c.u32()?,
+                k: c.f32s()?,
+                world_from_camera: c.f32s()?,
+                first_point: c.u32()?,
+            })
+        })
+        .collect::<anyhow::Result<Vec<_>>>()?;
+    let anchor_points = c.u32()?;
+    let count = c.u32()? as usize;
+    if count > c.0.len() / 22 + 1 {
+        bail!(
+            "demo frame record claims {count} points in {} bytes",
+            c.0.len()
+        );
+    }
+    let mut points = Vec::with_capacity(count);
+    for _ in 0..count {
+        let position_in_world = c.f32s()?;
+        let rgb = c.take::<3>()?;
+        let [valid, object_id, part_id] = c.take::<3>()?;
+        let anchor = c.u32()?;
+        points.push(CloudPoint {
+            position_in_world,
+            rgb,
+            valid,
+            object_id,
+            part_id,
+            reserved: [0; 2],
+            anchor,
+        });
+    }
+    Ok(DemoFrame {
+        stamp_nanos,
+        world_from_gripper,
+        gripper_closed,
+        cameras,
+        points,
+        anchor_points,
+    })
+}
+
+/// A demo being received.
+pub struct DemoWriter {
+    partial: PathBuf,
+    path: PathBuf,
+    writer: mcap::Writer<BufWriter<File>>,
+    channel: u16,
+    frames: u32,
+}
+
+/// The file of demo `demo_id` under `dir`.
+pub fn demo_path(dir: &Path, demo_id: u64) -> PathBuf {
+    dir.join(format!("demo-{demo_id:010}.mcap"))
+}
+
+impl DemoWriter {
+    /// Starts demo `demo_id` in `dir`.
+    pub fn create(dir: &Path, demo_id: u64) -> anyhow::Result<Self> {
+        std::fs::create_dir_all(dir)
+            .with_context(|| format!("creating the demo folder {}", dir.display()))?;
+        let path = demo_path(dir, demo_id);
+        let partial = path.with_extension("mcap.partial");
+        let file =
+            File::create(&partial).with_context(|| format!("creating {}", partial.display()))?;
+        let mut writer = mcap::WriteOptions::new()
+            .compression(Some(mcap::Compression::Zstd))
+            .profile("matchingd")
+            .create(BufWriter::new(file))
+            .with_context(|| format!("starting {}", partial.display()))?;
+        let schema = writer.add_schema(
+            SCHEMA,
+            ENCODING,
+            b"little-endian, see daemon/matchingd/src/demo_store.rs",
+        )?;
+        let channel = writer.add_channel(schema, TOPIC, ENCODING, &BTreeMap::new())?;
+        Ok(Self {
+            partial,
+            path,
+            writer,
+            channel,
+            frames: 0,
+        })
+    }
+
+    /// Appends a frame.
+    pub fn append(&mut self, frame: &DemoFrame) -> anyhow::Result<()> {
+        let header = mcap::records::MessageHeader {
+            channel_id: self.channel,
+            sequence: self.frames,
+            log_time: frame.stamp_nanos,
+            publish_time: frame.stamp_nanos,
+        };
+        self.writer
+            .write_to_known_channel(&header, &encode(frame))
+            .with_context(|| format!("writing {}", self.partial.display()))?;
+        self.frames += 1;
+        Ok(())
+    }
+
+    /// Finishes the file, fsyncs it, renames it to its final name and fsyncs the folder.
+    pub fn finish(mut self) -> anyhow::Result<PathBuf> {
+        self.writer
+            .finish()
+            .with_context(|| format!("finishing {}", self.partial.display()))?;
+        let file = self
+            .writer
+            .into_inner()
+            .into_inner()
+            .map_err(|e| e.into_error())
+            .with_context(|| format!("flushing {}", self.partial.display()))?;
+        file.sync_all()
+            .with_context(|| format!("fsync {}", self.partial.display()))?;
+        std::fs::rename(&self.partial, &self.path)
+            .with_context(|| format!("renaming to {}", self.path.display()))?;
+        if let Some(dir) = self.path.parent() {
+            File::open(dir)
+                .and_then(|d| d.sync_all())
+                .with_context(|| format!("fsync {}", dir.display()))?;
+        }
+        Ok(self.path)
+    }
+}
+
+/// Reads a persisted demo.
+pub fn read_demo(path: &Path) -> anyhow::Result<Vec<DemoFrame>> {
+    let bytes = std::fs::read(path).with_context(|| format!("reading {}", path.display()))?;
+    let mut frames = Vec::new();
+    for message in mcap::MessageStream::new(&bytes)
+        .with_context(|| format!("{} is not MCAP", path.display()))?
+    {
+        let message = message.with_context(|| format!("reading {}", path.display()))?;
+        if message.channel.topic == TOPIC {
+            frames.push(decode(&message.data).with_context(|| format!("{}", path.display()))?);
+        }
+    }
+    Ok(frames)
+}
+
+/// The persisted demos under `dir`, by id.
+pub fn list_demos(dir: &Path) -> anyhow::Result<Vec<(u64, PathBuf)>> {
+    let Ok(entries) = std::fs::read_dir(dir) else {
+        return Ok(Vec::new());
+    };
+    let mut demos = Vec::new();
+    for entry in entries {
+        let path = entry?.path();
+        let name = path
+            .file_name()
+            .and_then(|n| n.to_str())
+            .unwrap_or_default();
+        if let Some(id) = name
+            .strip_prefix("demo-")
+            .and_then(|n| n.strip_suffix(".mcap"))
+            .and_then(|n| n.parse().ok())
+        {
+            demos.push((id, path));
+        }
+    }
+    demos.sort();
+    Ok(demos)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn frames_round_trip_through_a_persisted_file() {
+        let dir = tempfile::tempdir().unwrap();
+        let frame = DemoFrame {
+            stamp_nanos: 42,
+            world_from_gripper: [0.1, 0.2, 0.3, 0.0, 0.0, 0.0, 1.0],
+            gripper_closed: true,
+            cameras: vec![CameraInfo {
+                width: 2,
+                height: 1,
+                k: [1.0, 2.0, 3.0, 4.0],
+                world_from_camera: [0.0; 7],
+                first_point: 0,
+            }],
+            points: vec![
+                CloudPoint {
+                    position_in_world: [1.0, 2.0, 3.0],
+                    valid: 1,
+                    object_id: 3,
+                    anchor: 9,
+                    ..CloudPoint::default()
+                };
+                3
+            ],
+            anchor_points: 1,
+        };
+        let mut writer = DemoWriter::create(dir.path(), 5).unwrap();
+        writer.append(&frame).unwrap();
+        writer.append(&frame).unwrap();
+        assert!(
+            list_demos(dir.path()).unwrap().is_empty(),
+            "a partial demo is not listed"
+        );
+        let path = writer.finish().unwrap();
+        assert_eq!(list_demos(dir.path()).unwrap(), vec![(5, path.clone())]);
+        let back = read_demo(&path).unwrap();
+        assert_eq!(back.len(), 2);
+        assert_eq!(back[1].points, frame.points);
+        assert_eq!(back[0].world_from_gripper, frame.world_from_gripper);
+        assert!(decode(&encode(&frame)[..10]).is_err());
+    }
+}

@@ -1,0 +1,10 @@
+//! The matchingd daemon: configuration, the supervisor, the roles (sim, matcher, policy, planner)
+//! that wire the libraries to iceoryx2 services, the demo store and the `demo` command.
+
+pub mod config;
+pub mod demo_cmd;
+pub mod demo_store;
+pub mod heartbeat;
+pub mod roles;
+pub mod scene;
+pub mod supervisor;

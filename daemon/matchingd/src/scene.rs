@@ -1,0 +1,359 @@
+//! Scenes on the wire: the simulator's renders as scene-frame points, and scene frames (or demo
+//! frames) back into observations for the matcher, with the checks that drop bad frames.
+
+use anyhow::Context;
+use matching_client::DemoFrame;
+use matching_correspond::{Identity, ObservedFrame, ObservedPoint};
+use matching_geometry::pose::{pose_from_array, pose_to_array};
+use matching_ipc_schema::{CameraInfo, CloudPoint, NO_ANCHOR, SCHEMA_VERSION, SceneFrameHeader};
+use matching_sim::{
+    dataset::{execute_realisation, world_at_step},
+    ground_truth::{DEFAULT_R_VIS_M, ObjectGroundTruth, ground_truth},
+    layout::{LayoutPerturbation, Workspace, perturb_layout, sample_layout},
+    render::{DepthNoise, OBJECT_ID_OFFSET, RenderedView, Renderer, default_cameras},
+    rng::SimRng,
+    split::Split,
+    task::TaskSpec,
+    world::{ObjectState, World},
+};
+
+use crate::config::SimConfig;
+
+/// The simulated task of a config: the task set, where its demo is recorded and where its episode
+/// starts.
+pub struct SimScene {
+    /// The task set.
+    pub spec: TaskSpec,
+    /// The layout the demo is recorded in.
+    pub reference: Vec<ObjectState>,
+    /// The layout the episode starts in.
+    pub live: Vec<ObjectState>,
+}
+
+/// Builds the task set, reference and episode layouts of `config` (deterministic).
+pub fn sim_scene(config: &SimConfig) -> anyhow::Result<SimScene> {
+    let mut seed = config.task_seed;
+    let spec = loop {
+        let spec = TaskSpec::sample(&mut SimRng::new(seed), Split::Train)?;
+        if config
+            .family
+            .as_deref()
+            .is_none_or(|f| spec.family.name() == f)
+        {
+            break spec;
+        }
+        seed += 1;
+        anyhow::ensure!(
+            seed < config.task_seed + 10_000,
+            "no task of family {:?} near seed {}",
+            config.family,
+            config.task_seed
+        );
+    };
+    let mut rng = SimRng::new(config.layout_seed);
+    let reference = sample_layout(&spec, &Workspace::default(), &mut rng)?;
+    let live = match config.layout.as_str() {
+        "layout-easy" => perturb_layout(
+            &spec,
+            &reference,
+            &LayoutPerturbation::LAYOUT_EASY,
+            &mut rng,
+        )?,
+        "layout-hard" => perturb_layout(
+            &spec,
+            &reference,
+            &LayoutPerturbation::LAYOUT_HARD,
+            &mut rng,
+        )?,
+        _ => reference.clone(),
+    };
+    Ok(SimScene {
+        spec,
+        reference,
+        live,
+    })
+}
+
+/// The simulator's cameras: 3 around the table.
+pub fn sim_renderer(config: &SimConfig) -> anyhow::Result<Renderer> {
+    Ok(Renderer::new(default_cameras(
+        config.width,
+        config.height,
+    )?)?)
+}
+
+/// One render of the world with its ground truth, ready to be written point by point.
+pub struct Snapshot<'a> {
+    renderer: &'a Renderer,
+    views: Vec<RenderedView>,
+    /// Visible anchors: (object id, anchor, observed position).
+    anchors: Vec<(u8, u32, [f32; 3])>,
+}
+
+impl<'a> Snapshot<'a> {
+    /// Renders `world`.
+    pub fn render(world: &World, renderer: &'a Renderer, rng: &mut SimRng) -> Self {
+        let views = renderer.render(world, &DepthNoise::default(), rng);
+        let truth: Vec<ObjectGroundTruth> =
+            ground_truth(world, renderer.cameras(), &views, DEFAULT_R_VIS_M);
+        let anchors = truth
+            .iter()
+            .enumerate()
+            .flat_map(|(o, t)| {
+                t.observed_in_world
+                    .iter()
+                    .zip(&t.visible)
+                    .enumerate()
+                    .filter(|(_, (_, v))| **v)
+                    .map(move |(a, (p, _))| (OBJECT_ID_OFFSET + o as u8, a as u32, p.to_array()))
+            })
+            .collect();
+        Self {
+            renderer,
+            views,
+            anchors,
+        }
+    }
+
+    /// The cameras, with each one's first point.
+    pub fn cameras(&self) -> Vec<CameraInfo> {
+        let mut first = 0u32;
+        self.renderer
+            .cameras()
+            .iter()
+            .map(|c| {
+                let k = &c.intrinsics;
+                let info = CameraInfo {
+                    width: k.width,
+                    height: k.height,
+                    k: [k.fx, k.fy, k.cx, k.cy],
+                    world_from_camera: pose_to_array(&c.world_from_camera),
+                    first_point: first,
+                };
+                first += k.width * k.height;
+                info
+            })
+            .collect()
+    }
+
+    /// Number of organized points (all cameras).
+    pub fn cloud_points(&self) -> usize {
+        self.views.iter().map(|v| v.depth_m.len()).sum()
+    }
+
+    /// Number of ground-truth anchor points.
+    pub fn anchor_points(&self) -> usize {
+        self.anchors.len()
+    }
+
+    /// Point `i` of the frame: organized points camera after camera, then anchor points.
+    pub fn point(&self, mut i: usize) -> CloudPoint {
+        for (camera, view) in self.renderer.cameras().iter().zip(&self.views) {
+            if i < view.depth_m.len() {
+                return match view.point_in_world(camera, i) {
+                    Some(p) => CloudPoint {
+                        position_in_world: p.to_array(),
+                        rgb: view.rgb[i],
+                        valid: 1,
+                        object_id: view.object_id[i],
+                        part_id: view.part_id[i],
+                        reserved: [0; 2],
+                        anchor: NO_ANCHOR,
+                    },
+                    None => CloudPoint {
+                        anchor: NO_ANCHOR,
+                        ..CloudPoint::default()
+                    },
+                };
+            }
+            i -= view.depth_m.len();
+        }
+        let (object_id, anchor, p) = self
+            .anchors
+            .get(i)
+            .copied()
+            .unwrap_or((0, NO_ANCHOR, [0.0; 3]));
+        CloudPoint {
+            position_in_world: p,
+            rgb: [0, 255, 0],
+            valid: u8::from(anchor != NO_ANCHOR),
+            object_id,
+            part_id: 0,
+            reserved: [0; 2],
+            anchor,
+        }
+    }
+}
+
+/// Records the expert's demo of `scene` in its reference layout: every `stride`-th step, every
+/// gripper change and the last step.
+pub fn record_demo(
+    scene: &SimScene,
+    renderer: &Renderer,
+    stride: usize,
+) -> anyhow::Result<Vec<DemoFrame>> {
+    let realisation =
+        execute_realisation(&scene.spec, &scene.reference, 0, 10).context("running the expert")?;
+    anyhow::ensure!(
+        realisation.record.success_at_end,
+        "the expert's demo does not succeed"
+    );
+    let steps = &realisation.record.steps;
+    let mut rng = SimRng::new(0);
+    let mut frames = Vec::new();
+    for (k, step) in steps.iter().enumerate() {
+        let change = k > 0 && steps[k - 1].closed != step.closed;
+        if k % stride.max(1) != 0 && !change && k + 1 != steps.len() {
+            continue;
+        }
+        let world = world_at_step(&scene.spec, step)?;
+        let snapshot = Snapshot::render(&world, renderer, &mut rng);
+        frames.push(DemoFrame {
+            stamp_nanos: k as u64 * matching_sim::dataset::format::STEP_NANOS,
+            world_from_gripper: step.world_from_gripper,
+            gripper_closed: step.closed,
+            cameras: snapshot.cameras(),
+            points: (0..snapshot.cloud_points() + snapshot.anchor_points())
+                .map(|i| snapshot.point(i))
+                .collect(),
+            anchor_points: snapshot.anchor_points() as u32,
+        });
+    }
+    Ok(frames)
+}
+
+/// Why a frame was dropped.
+#[derive(Debug, PartialEq, Eq)]
+pub enum FrameProblem {
+    /// Another schema version.
+    Schema(u32),
+    /// A valid point or the gripper pose is not finite.
+    NonFinite,
+    /// Counts that do not fit the points.
+    Malformed(String),
+}
+
+impl std::fmt::Display for FrameProblem {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            FrameProblem::Schema(v) => write!(f, "schema version {v}, expected {SCHEMA_VERSION}"),
+            FrameProblem::NonFinite => write!(f, "a point or the gripper pose is NaN or infinite"),
+            FrameProblem::Malformed(why) => write!(f, "malformed: {why}"),
+        }
+    }
+}
+
+/// The observation of a scene frame: its object points and identified anchor points. Frames of
+/// another schema version, with non-finite values or inconsistent counts are refused.
+pub fn observe(
+    header: &SceneFrameHeader,
+    points: &[CloudPoint],
+) -> Result<ObservedFrame, FrameProblem> {
+    if header.header.schema_version != SCHEMA_VERSION {
+        return Err(FrameProblem::Schema(header.header.schema_version));
+    }
+    if !header.world_from_gripper.iter().all(|v| v.is_finite()) {
+        return Err(FrameProblem::NonFinite);
+    }
+    let anchors = header.anchor_points as usize;
+    if anchors > points.len() || header.camera_count as usize > header.cameras.len() {
+        return Err(FrameProblem::Malformed(format!(
+            "{anchors} anchor points and {} cameras in a frame of {} points",
+            header.camera_count,
+            points.len()
+        )));
+    }
+    let cloud = &points[..points.len() - anchors];
+    let mut observed = Vec::with_capacity(cloud.len() / 8 + anchors);
+    for p in points {
+        if p.valid == 1 && !p.position_in_world.iter().all(|v| v.is_finite()) {
+            return Err(FrameProblem::NonFinite);
+        }
+    }
+    for p in cloud {
+        if p.valid == 1 && p.object_id >= OBJECT_ID_OFFSET {
+            observed.push(ObservedPoint {
+                p_in_world: p.position_in_world.into(),
+                identity: None,
+            });
+        }
+    }
+    for p in &points[points.len() - anchors..] {
+        if p.valid == 1 && p.anchor != NO_ANCHOR {
+            observed.push(ObservedPoint {
+                p_in_world: p.position_in_world.into(),
+                identity: Some(Identity {
+                    object: p.object_id,
+                    anchor: p.anchor,
+                }),
+            });
+        }
+    }
+    Ok(ObservedFrame {
+        world_from_gripper: pose_from_array(&header.world_from_gripper),
+        gripper_closed: header.gripper_closed != 0,
+        stamp_nanos: header.header.capture_stamp_nanos,
+        points: observed,
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use matching_ipc_schema::MessageHeader;
+
+    fn frame() -> (SceneFrameHeader, Vec<CloudPoint>) {
+        let header = SceneFrameHeader {
+            header: MessageHeader::new(1, 5),
+            world_from_gripper: [0.0, 0.0, 0.3, 0.0, 0.0, 0.0, 1.0],
+            anchor_points: 1,
+            ..SceneFrameHeader::default()
+        };
+        let cloud = CloudPoint {
+            position_in_world: [0.5, 0.0, 0.0],
+            valid: 1,
+            object_id: OBJECT_ID_OFFSET,
+            anchor: NO_ANCHOR,
+            ..CloudPoint::default()
+        };
+        let anchor = CloudPoint { anchor: 7, ..cloud };
+        (header, vec![cloud, cloud, anchor])
+    }
+
+    #[test]
+    fn observes_points_and_identities() {
+        let (header, points) = frame();
+        let o = observe(&header, &points).unwrap();
+        assert_eq!(o.points.len(), 3);
+        assert_eq!(
+            o.points[2].identity,
+            Some(Identity {
+                object: OBJECT_ID_OFFSET,
+                anchor: 7
+            })
+        );
+        assert_eq!(o.stamp_nanos, 5);
+    }
+
+    #[test]
+    fn drops_nan_points_wrong_schema_and_bad_counts() {
+        let (header, mut points) = frame();
+        points[0].position_in_world[1] = f32::NAN;
+        assert_eq!(
+            observe(&header, &points).unwrap_err(),
+            FrameProblem::NonFinite
+        );
+        let (mut header, points) = frame();
+        header.header.schema_version = 99;
+        assert_eq!(
+            observe(&header, &points).unwrap_err(),
+            FrameProblem::Schema(99)
+        );
+        let (mut header, points) = frame();
+        header.anchor_points = 9;
+        assert!(matches!(
+            observe(&header, &points).unwrap_err(),
+            FrameProblem::Malformed(_)
+        ));
+    }
+}

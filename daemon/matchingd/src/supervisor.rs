@@ -1,0 +1,202 @@
+//! `matchingd run`: cleans stale iceoryx2 resources, runs every role as its own process, restarts a
+//! role that dies or stops sending heartbeats (with exponential backoff), tells systemd READY and
+//! WATCHDOG, and stops everything on SIGTERM or SIGINT.
+
+use std::{
+    collections::BTreeMap,
+    path::Path,
+    process::{Child, Command},
+    sync::{Arc, atomic::AtomicBool},
+    time::{Duration, Instant},
+};
+
+use anyhow::Context;
+use iceoryx2::{
+    node::{Node, NodeState},
+    prelude::CallbackProgression,
+};
+use matching_client::services::{Services, Svc, ipc};
+use matching_ipc_schema::{Heartbeat, role, services as names};
+
+use crate::config::Config;
+
+/// Removes the iceoryx2 resources of dead nodes (a crashed earlier run); returns how many.
+pub fn clean_stale_nodes() -> usize {
+    let mut removed = 0;
+    let config = iceoryx2::config::Config::global_config();
+    let _ = Node::<Svc>::list(config, |state| {
+        if let NodeState::Dead(view) = state
+            && view.try_remove_stale_resources().is_ok()
+        {
+            removed += 1;
+        }
+        CallbackProgression::Continue
+    });
+    removed
+}
+
+fn role_code(name: &str) -> u32 {
+    match name {
+        "sim" => role::SIM,
+        "matcher" => role::MATCHER,
+        "policy" => role::POLICY,
+        _ => role::PLANNER,
+    }
+}
+
+struct Managed {
+    name: String,
+    child: Option<Child>,
+    started: Instant,
+    last_beat: Option<Instant>,
+    restarts: u32,
+    restart_at: Option<Instant>,
+}
+
+fn spawn(name: &str, config_path: &Path) -> anyhow::Result<Child> {
+    let exe = std::env::current_exe().context("locating the matchingd binary")?;
+    Command::new(exe)
+        .args(["role", name, "--config"])
+        .arg(config_path)
+        .spawn()
+        .with_context(|| format!("starting role {name}"))
+}
+
+fn terminate(child: &mut Child) {
+    if let Some(pid) = rustix::process::Pid::from_raw(child.id() as i32) {
+        let _ = rustix::process::kill_process(pid, rustix::process::Signal::TERM);
+    }
+    let until = Instant::now() + Duration::from_secs(3);
+    while Instant::now() < until {
+        if matches!(child.try_wait(), Ok(Some(_))) {
+            return;
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    let _ = child.kill();
+    let _ = child.wait();
+}
+
+/// Runs the supervisor until SIGTERM or SIGINT.
+pub fn run(config: &Config, config_path: &Path) -> anyhow::Result<()> {
+    let stop = Arc::new(AtomicBool::new(false));
+    signal_hook::flag::register(signal_hook::consts::SIGTERM, Arc::clone(&stop))
+        .context("installing the SIGTERM handler")?;
+    signal_hook::flag::register(signal_hook::consts::SIGINT, Arc::clone(&stop))
+        .context("installing the SIGINT handler")?;
+    let stale = clean_stale_nodes();
+    if stale > 0 {
+        tracing::info!(
+            stale,
+            "supervisor: removed resources of dead iceoryx2 nodes"
+        );
+    }
+    std::fs::create_dir_all(&config.data_dir)
+        .with_context(|| format!("creating data-dir {}", config.data_dir.display()))?;
+    let services = Services::new(&config.instance, "matchingd-supervisor")?;
+    let beats = services
+        .pubsub::<Heartbeat, ()>(names::HEARTBEAT, 64)?
+        .subscriber_builder()
+        .create()
+        .map_err(|e| ipc("heartbeat subscriber")(&e))?;
+    let mut roles: BTreeMap<u32, Managed> = BTreeMap::new();
+    for name in &config.supervisor.roles {
+        roles.insert(
+            role_code(name),
+            Managed {
+                name: name.clone(),
+                child: Some(spawn(name, config_path)?),
+                started: Instant::now(),
+                last_beat: None,
+                restarts: 0,
+                restart_at: None,
+            },
+        );
+    }
+    tracing::info!(instance = %config.instance, roles = ?config.supervisor.roles, "supervisor: roles started");
+    let timeout = Duration::from_millis(config.supervisor.heartbeat_timeout_ms);
+    let startup_grace = Duration::from_secs(30);
+    let mut ready = false;
+    let mut watchdog = sd_notify::watchdog_enabled().map(|d| d / 2);
+    let mut last_watchdog = Instant::now();
+    while !stop.load(std::sync::atomic::Ordering::Relaxed) {
+        while let Some(sample) = beats
+            .receive()
+            .map_err(|e| ipc("receiving heartbeats")(&e))?
+        {
+            let beat = *sample.payload();
+            if let Some(m) = roles.get_mut(&beat.role)
+                && m.child.as_ref().is_some_and(|c| c.id() == beat.pid)
+            {
+                m.last_beat = Some(Instant::now());
+            }
+        }
+        let now = Instant::now();
+        for m in roles.values_mut() {
+            if let Some(child) = &mut m.child {
+                let exited = child.try_wait().ok().flatten();
+                let silent = match m.last_beat {
+                    Some(t) => now - t > timeout,
+                    None => now - m.started > startup_grace,
+                };
+                if exited.is_some() || silent {
+                    tracing::error!(role = %m.name, ?exited, silent, "supervisor: role died, restarting");
+                    if exited.is_none() {
+                        terminate(child);
+                    }
+                    m.child = None;
+                    let backoff = config
+                        .supervisor
+                        .restart_backoff_ms
+                        .saturating_mul(1 << m.restarts.min(10))
+                        .min(config.supervisor.max_restart_backoff_ms);
+                    m.restart_at = Some(now + Duration::from_millis(backoff));
+                    m.restarts += 1;
+                } else if m.last_beat.is_some_and(|t| now - t < timeout / 4)
+                    && now - m.started > Duration::from_secs(10)
+                {
+                    m.restarts = 0;
+                }
+            } else if m.restart_at.is_some_and(|t| now >= t) {
+                match spawn(&m.name, config_path) {
+                    Ok(child) => {
+                        tracing::info!(role = %m.name, restarts = m.restarts, "supervisor: role restarted");
+                        m.child = Some(child);
+                        m.started = now;
+                        m.last_beat = None;
+                        m.restart_at = None;
+                    }
+                    Err(e) => {
+                        tracing::error!("supervisor: {e:#}");
+                        m.restart_at = Some(
+                            now + Duration::from_millis(config.supervisor.max_restart_backoff_ms),
+                        );
+                    }
+                }
+            }
+        }
+        if !ready && roles.values().all(|m| m.last_beat.is_some()) {
+            ready = true;
+            tracing::info!("supervisor: all roles up");
+            let _ = sd_notify::notify(&[sd_notify::NotifyState::Ready]);
+        }
+        if let Some(period) = watchdog
+            && ready
+            && last_watchdog.elapsed() >= period
+        {
+            if sd_notify::notify(&[sd_notify::NotifyState::Watchdog]).is_err() {
+                watchdog = None;
+            }
+            last_watchdog = Instant::now();
+        }
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    tracing::info!("supervisor: stopping roles");
+    let _ = sd_notify::notify(&[sd_notify::NotifyState::Stopping]);
+    for m in roles.values_mut() {
+        if let Some(child) = &mut m.child {
+            terminate(child);
+        }
+    }
+    Ok(())
+}
