@@ -154,6 +154,18 @@ pub fn run(config: &Config) -> anyhow::Result<()> {
                         .map_err(|e| ipc("receiving a request")(&e))?
                     {
                         let r = *s.payload();
+                        // A restarted policy missed the episode broadcast: the planner's requests say it.
+                        if episode_id == 0
+                            && r.episode_id != 0
+                            && r.header.schema_version == SCHEMA_VERSION
+                        {
+                            tracing::info!(
+                                episode = r.episode_id,
+                                "policy: joining the running episode"
+                            );
+                            episode_id = r.episode_id;
+                            policy.reset();
+                        }
                         if r.header.schema_version == SCHEMA_VERSION
                             && r.episode_id == episode_id
                             && episode_id != 0

@@ -1,0 +1,209 @@
+//! End-to-end tests of the real binary: `matchingd run` with all its role processes on the
+//! simulator, driven through the Rust client.
+
+#![allow(clippy::unwrap_used, clippy::expect_used)]
+
+use std::{
+    path::{Path, PathBuf},
+    time::{Duration, Instant},
+};
+
+use matching_client::{
+    Client, monotonic_nanos,
+    services::{Services, ipc},
+};
+use matching_ipc_schema::{
+    CloudPoint, MessageHeader, NO_ANCHOR, SceneFrameHeader, role, services as names,
+};
+use matchingd::{
+    config::Config,
+    demo_cmd::{Daemon, run_episode, toml_of, wait_for_roles},
+    demo_store::{demo_path, read_demo},
+};
+
+const ROLES: [u32; 4] = [role::SIM, role::MATCHER, role::POLICY, role::PLANNER];
+
+struct Setup {
+    _dir: tempfile::TempDir,
+    data_dir: PathBuf,
+    config: Config,
+    daemon: Daemon,
+    client: Client,
+}
+
+fn start(name: &str) -> Setup {
+    let dir = tempfile::tempdir().unwrap();
+    let mut config = Config::default();
+    config.instance = format!("test-{name}-{}", std::process::id());
+    config.data_dir = dir.path().join("data");
+    let path = dir.path().join("matchingd.toml");
+    std::fs::write(&path, toml_of(&config).unwrap()).unwrap();
+    let daemon = Daemon::start(Path::new(env!("CARGO_BIN_EXE_matchingd")), &path).unwrap();
+    let client = Client::connect(&config.instance)
+        .unwrap()
+        .with_timeout(Duration::from_secs(30));
+    wait_for_roles(&client, &ROLES, Duration::from_secs(90)).unwrap();
+    Setup {
+        data_dir: config.data_dir.clone(),
+        _dir: dir,
+        config,
+        daemon,
+        client,
+    }
+}
+
+#[test]
+fn a_demo_is_persisted_before_its_ack_and_the_baseline_succeeds_in_a_new_layout() {
+    let mut s = start("episode");
+    assert!(s.daemon.pid() > 0);
+    // run_episode records the expert demo in the reference layout, pushes it through the client,
+    // starts the episode in the Layout-Easy layout and waits for the simulator's success predicate.
+    let outcome = run_episode(&mut s.client, &s.config, 7, Duration::from_secs(120)).unwrap();
+    // The demo was acknowledged as persisted, so its file is complete on disk.
+    let frames = read_demo(&demo_path(&s.data_dir.join("demos"), 7)).unwrap();
+    assert!(frames.len() > 10);
+    assert!(
+        outcome.success,
+        "the task did not succeed within {:.0} s",
+        outcome.seconds
+    );
+}
+
+fn beats_of(client: &Client, role: u32, wait: Duration) -> Vec<matching_ipc_schema::Heartbeat> {
+    let started = Instant::now();
+    let mut beats = Vec::new();
+    while started.elapsed() < wait {
+        beats.extend(
+            client
+                .status()
+                .unwrap()
+                .into_iter()
+                .filter(|b| b.role == role),
+        );
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    beats
+}
+
+#[test]
+fn a_killed_policy_is_restarted_and_no_command_outlives_its_deadline() {
+    let mut s = start("kill");
+    let scene_demo = matchingd::scene::record_demo(
+        &matchingd::scene::sim_scene(&s.config.sim).unwrap(),
+        &matchingd::scene::sim_renderer(&s.config.sim).unwrap(),
+        3,
+    )
+    .unwrap();
+    s.client.push_demo(1, &scene_demo).unwrap();
+    s.client.start_episode(1, &[1]).unwrap();
+    let commands = s.client.arm_commands().unwrap();
+    std::thread::sleep(Duration::from_millis(1500));
+    let policy_pid = beats_of(&s.client, role::POLICY, Duration::from_millis(300))
+        .last()
+        .unwrap()
+        .pid;
+    rustix::process::kill_process(
+        rustix::process::Pid::from_raw(policy_pid as i32).unwrap(),
+        rustix::process::Signal::KILL,
+    )
+    .unwrap();
+    // Every command the planner sends while the policy is down, and after, carries a deadline in
+    // the future when it is sent; the simulator counts (as dropped) any it receives too late.
+    let started = Instant::now();
+    let mut restarted = None;
+    while started.elapsed() < Duration::from_secs(20) && restarted.is_none() {
+        restarted = client_policy_pid(&s.client).filter(|pid| *pid != policy_pid);
+        while let Some(c) = commands.receive().unwrap() {
+            assert!(c.payload().deadline_nanos > c.payload().header.capture_stamp_nanos);
+        }
+    }
+    assert!(
+        restarted.is_some(),
+        "the supervisor did not restart the policy"
+    );
+    // The restarted policy joins the running episode and answers chunk requests again.
+    let chunks = s.client.action_chunks().unwrap();
+    let started = Instant::now();
+    let mut answered = false;
+    while started.elapsed() < Duration::from_secs(20) && !answered {
+        answered = chunks
+            .receive()
+            .unwrap()
+            .is_some_and(|c| c.payload().episode_id == 1);
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    assert!(answered, "no chunk after the policy's restart");
+    let sim = beats_of(&s.client, role::SIM, Duration::from_secs(2));
+    let last = sim.last().unwrap();
+    assert_eq!(
+        last.dropped, 0,
+        "the simulator received {} commands past their deadline",
+        last.dropped
+    );
+    assert!(last.processed > 0);
+    s.client.stop_episode(1).unwrap();
+}
+
+fn client_policy_pid(client: &Client) -> Option<u32> {
+    client
+        .status()
+        .unwrap()
+        .into_iter()
+        .filter(|b| b.role == role::POLICY)
+        .map(|b| b.pid)
+        .last()
+}
+
+#[test]
+fn bad_scene_frames_are_dropped_and_counted_not_fatal() {
+    let s = start("badframe");
+    let services = Services::new(&s.config.instance, "test-bad-frames").unwrap();
+    let publisher = services
+        .pubsub_slice::<CloudPoint, SceneFrameHeader>(names::SCENE_FRAME, 2)
+        .unwrap()
+        .publisher_builder()
+        .initial_max_slice_len(16)
+        .create()
+        .map_err(|e| ipc("publisher")(&e))
+        .unwrap();
+    let notifier = services.notifier(names::SCENE_FRAME).unwrap();
+    let before = beats_of(&s.client, role::MATCHER, Duration::from_millis(300))
+        .last()
+        .unwrap()
+        .dropped;
+    for (schema, nan) in [(99, false), (matching_ipc_schema::SCHEMA_VERSION, true)] {
+        let mut sample = publisher.loan_slice_uninit(4).unwrap();
+        *sample.user_header_mut() = SceneFrameHeader {
+            header: MessageHeader {
+                schema_version: schema,
+                ..MessageHeader::new(1, monotonic_nanos())
+            },
+            world_from_gripper: [0.0, 0.0, 0.3, 0.0, 0.0, 0.0, 1.0],
+            ..SceneFrameHeader::default()
+        };
+        let sample = sample.write_from_fn(|i| CloudPoint {
+            position_in_world: if nan && i == 2 {
+                [f32::NAN; 3]
+            } else {
+                [0.5, 0.0, 0.0]
+            },
+            valid: 1,
+            object_id: 3,
+            anchor: NO_ANCHOR,
+            ..CloudPoint::default()
+        });
+        sample.send().unwrap();
+        notifier.notify().unwrap();
+        std::thread::sleep(Duration::from_millis(200));
+    }
+    let after = beats_of(&s.client, role::MATCHER, Duration::from_millis(500));
+    let last = after
+        .last()
+        .expect("the matcher stopped sending heartbeats");
+    assert!(
+        last.dropped >= before + 2,
+        "dropped {} -> {}",
+        before,
+        last.dropped
+    );
+}
