@@ -69,7 +69,7 @@ pub struct MatcherConfig {
 }
 
 /// The policy.
-#[derive(Debug, Clone, Deserialize, PartialEq)]
+#[derive(Debug, Clone, Default, Deserialize, PartialEq)]
 #[serde(deny_unknown_fields, default, rename_all = "kebab-case")]
 pub struct PolicyConfig {
     /// A learned checkpoint; without one the retargeting baseline runs.
@@ -140,12 +140,6 @@ impl Default for MatcherConfig {
         Self {
             matching: "gt".into(),
         }
-    }
-}
-
-impl Default for PolicyConfig {
-    fn default() -> Self {
-        Self { checkpoint: None }
     }
 }
 

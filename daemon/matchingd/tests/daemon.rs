@@ -33,9 +33,11 @@ struct Setup {
 
 fn start(name: &str) -> Setup {
     let dir = tempfile::tempdir().unwrap();
-    let mut config = Config::default();
-    config.instance = format!("test-{name}-{}", std::process::id());
-    config.data_dir = dir.path().join("data");
+    let config = Config {
+        instance: format!("test-{name}-{}", std::process::id()),
+        data_dir: dir.path().join("data"),
+        ..Config::default()
+    };
     let path = dir.path().join("matchingd.toml");
     std::fs::write(&path, toml_of(&config).unwrap()).unwrap();
     let daemon = Daemon::start(Path::new(env!("CARGO_BIN_EXE_matchingd")), &path).unwrap();
@@ -145,13 +147,7 @@ fn a_killed_policy_is_restarted_and_no_command_outlives_its_deadline() {
 }
 
 fn client_policy_pid(client: &Client) -> Option<u32> {
-    client
-        .status()
-        .unwrap()
-        .into_iter()
-        .filter(|b| b.role == role::POLICY)
-        .map(|b| b.pid)
-        .last()
+    client.status().unwrap().into_iter().rev().find(|b| b.role == role::POLICY).map(|b| b.pid)
 }
 
 #[test]
