@@ -147,7 +147,13 @@ fn a_killed_policy_is_restarted_and_no_command_outlives_its_deadline() {
 }
 
 fn client_policy_pid(client: &Client) -> Option<u32> {
-    client.status().unwrap().into_iter().rev().find(|b| b.role == role::POLICY).map(|b| b.pid)
+    client
+        .status()
+        .unwrap()
+        .into_iter()
+        .rev()
+        .find(|b| b.role == role::POLICY)
+        .map(|b| b.pid)
 }
 
 #[test]
