@@ -23,13 +23,14 @@ pub struct Daemon {
 }
 
 impl Daemon {
-    /// Starts `matchingd run --config <path>` from the binary at `exe`.
-    pub fn start(exe: &Path, config_path: &Path) -> anyhow::Result<Self> {
-        let child = Command::new(exe)
-            .args(["run", "--config"])
-            .arg(config_path)
-            .spawn()
-            .context("starting matchingd run")?;
+    /// Starts `matchingd run --config <path> [--record <file>]` from the binary at `exe`.
+    pub fn start(exe: &Path, config_path: &Path, record: Option<&Path>) -> anyhow::Result<Self> {
+        let mut command = Command::new(exe);
+        command.args(["run", "--config"]).arg(config_path);
+        if let Some(file) = record {
+            command.arg("--record").arg(file);
+        }
+        let child = command.spawn().context("starting matchingd run")?;
         Ok(Self { child })
     }
 
@@ -130,7 +131,8 @@ pub fn run(config_path: Option<PathBuf>, out: PathBuf, timeout: Duration) -> any
     std::fs::write(&written, toml_of(&config)?)
         .with_context(|| format!("writing {}", written.display()))?;
     let exe = std::env::current_exe()?;
-    let daemon = Daemon::start(&exe, &written)?;
+    let recording = out.join("episode.mcap");
+    let daemon = Daemon::start(&exe, &written, Some(&recording))?;
     let mut client = Client::connect(&config.instance)?;
     wait_for_roles(
         &client,
@@ -162,9 +164,10 @@ pub fn run(config_path: Option<PathBuf>, out: PathBuf, timeout: Duration) -> any
         outcome.seconds
     );
     println!(
-        "demo recording: {}",
+        "demo (as pushed): {}",
         crate::demo_store::demo_path(&out.join("demos"), 1).display()
     );
+    println!("recording (open in Foxglove): {}", recording.display());
     Ok(outcome.success)
 }
 

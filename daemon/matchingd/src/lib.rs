@@ -5,6 +5,7 @@ pub mod config;
 pub mod demo_cmd;
 pub mod demo_store;
 pub mod heartbeat;
+pub mod recorder;
 pub mod roles;
 pub mod scene;
 pub mod supervisor;

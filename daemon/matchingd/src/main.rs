@@ -35,6 +35,10 @@ enum Command {
         /// The config file.
         #[arg(long)]
         config: PathBuf,
+        /// Record point clouds, images, calibrations, transforms and arm commands to this MCAP
+        /// file (Foxglove's schemas).
+        #[arg(long)]
+        record: Option<PathBuf>,
     },
     /// Run one role (the supervisor starts these).
     Role {
@@ -75,8 +79,8 @@ fn main() -> std::process::ExitCode {
                     Err(anyhow::anyhow!("the task did not succeed"))
                 }
             }),
-        Command::Run { config } => matchingd::config::Config::load(&config)
-            .and_then(|c| matchingd::supervisor::run(&c, &config)),
+        Command::Run { config, record } => matchingd::config::Config::load(&config)
+            .and_then(|c| matchingd::supervisor::run(&c, &config, record.as_deref())),
         Command::Role { name, config } => {
             matchingd::config::Config::load(&config).and_then(|c| matchingd::roles::run(&name, &c))
         }

@@ -77,8 +77,8 @@ fn terminate(child: &mut Child) {
     let _ = child.wait();
 }
 
-/// Runs the supervisor until SIGTERM or SIGINT.
-pub fn run(config: &Config, config_path: &Path) -> anyhow::Result<()> {
+/// Runs the supervisor until SIGTERM or SIGINT; with `record`, also records the traffic there.
+pub fn run(config: &Config, config_path: &Path, record: Option<&Path>) -> anyhow::Result<()> {
     let stop = Arc::new(AtomicBool::new(false));
     signal_hook::flag::register(signal_hook::consts::SIGTERM, Arc::clone(&stop))
         .context("installing the SIGTERM handler")?;
@@ -99,6 +99,15 @@ pub fn run(config: &Config, config_path: &Path) -> anyhow::Result<()> {
         .subscriber_builder()
         .create()
         .map_err(|e| ipc("heartbeat subscriber")(&e))?;
+    let recorder = record.map(|path| {
+        let (instance, path, stop) = (
+            config.instance.clone(),
+            path.to_path_buf(),
+            Arc::clone(&stop),
+        );
+        tracing::info!(file = %path.display(), "supervisor: recording");
+        std::thread::spawn(move || crate::recorder::record(&instance, &path, stop))
+    });
     let mut roles: BTreeMap<u32, Managed> = BTreeMap::new();
     for name in &config.supervisor.roles {
         roles.insert(
@@ -196,6 +205,12 @@ pub fn run(config: &Config, config_path: &Path) -> anyhow::Result<()> {
     for m in roles.values_mut() {
         if let Some(child) = &mut m.child {
             terminate(child);
+        }
+    }
+    if let Some(recorder) = recorder {
+        match recorder.join() {
+            Ok(result) => result.context("recording")?,
+            Err(_) => anyhow::bail!("the recorder thread panicked"),
         }
     }
     Ok(())

@@ -40,7 +40,13 @@ fn start(name: &str) -> Setup {
     };
     let path = dir.path().join("matchingd.toml");
     std::fs::write(&path, toml_of(&config).unwrap()).unwrap();
-    let daemon = Daemon::start(Path::new(env!("CARGO_BIN_EXE_matchingd")), &path).unwrap();
+    let record = (name == "episode").then(|| dir.path().join("episode.mcap"));
+    let daemon = Daemon::start(
+        Path::new(env!("CARGO_BIN_EXE_matchingd")),
+        &path,
+        record.as_deref(),
+    )
+    .unwrap();
     let client = Client::connect(&config.instance)
         .unwrap()
         .with_timeout(Duration::from_secs(30));
@@ -69,6 +75,29 @@ fn a_demo_is_persisted_before_its_ack_and_the_baseline_succeeds_in_a_new_layout(
         "the task did not succeed within {:.0} s",
         outcome.seconds
     );
+    // The recording holds Foxglove's well-known schemas once the daemon has stopped.
+    let recording = s.data_dir.parent().unwrap().join("episode.mcap");
+    drop(s.daemon);
+    let bytes = std::fs::read(&recording).unwrap();
+    let mut schemas = std::collections::BTreeSet::new();
+    for message in mcap::MessageStream::new(&bytes).unwrap() {
+        let message = message.unwrap();
+        if let Some(schema) = &message.channel.schema {
+            schemas.insert(schema.name.clone());
+        }
+    }
+    for expected in [
+        "foxglove.PointCloud",
+        "foxglove.RawImage",
+        "foxglove.CameraCalibration",
+        "foxglove.FrameTransforms",
+        "foxglove.PosesInFrame",
+    ] {
+        assert!(
+            schemas.contains(expected),
+            "{expected} missing from {schemas:?}"
+        );
+    }
 }
 
 fn beats_of(client: &Client, role: u32, wait: Duration) -> Vec<matching_ipc_schema::Heartbeat> {
