@@ -18,6 +18,8 @@ pub struct Config {
     pub supervisor: SupervisorConfig,
     /// The simulator (the embedded default robot and cameras).
     pub sim: SimConfig,
+    /// The capture role (a camera source replaying a recording).
+    pub capture: CaptureConfig,
     /// The matcher.
     pub matcher: MatcherConfig,
     /// The policy.
@@ -58,6 +60,28 @@ pub struct SimConfig {
     pub width: u32,
     /// Image height, pixels.
     pub height: u32,
+}
+
+/// The capture role.
+#[derive(Debug, Clone, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields, default, rename_all = "kebab-case")]
+pub struct CaptureConfig {
+    /// A MatchingEngine task-set MCAP file to replay as the camera source.
+    pub file: Option<PathBuf>,
+    /// Which of its realisations to replay.
+    pub realisation: u32,
+    /// Start again at the end of the file.
+    pub r#loop: bool,
+}
+
+impl Default for CaptureConfig {
+    fn default() -> Self {
+        Self {
+            file: None,
+            realisation: 0,
+            r#loop: true,
+        }
+    }
 }
 
 /// The matcher.
@@ -101,6 +125,7 @@ impl Default for Config {
             data_dir: PathBuf::from("out/matchingd"),
             supervisor: SupervisorConfig::default(),
             sim: SimConfig::default(),
+            capture: CaptureConfig::default(),
             matcher: MatcherConfig::default(),
             policy: PolicyConfig::default(),
             planner: PlannerConfig::default(),
@@ -157,7 +182,7 @@ impl Default for PlannerConfig {
 }
 
 /// The roles a supervisor can run.
-pub const ROLES: [&str; 4] = ["sim", "matcher", "policy", "planner"];
+pub const ROLES: [&str; 5] = ["sim", "capture", "matcher", "policy", "planner"];
 
 fn check(ok: bool, key: &str, value: impl std::fmt::Display, expected: &str) -> anyhow::Result<()> {
     if ok {
@@ -200,7 +225,28 @@ impl Config {
                 ROLES.contains(&role.as_str()),
                 "supervisor.roles",
                 format!("{role:?}"),
-                "each one of sim, matcher, policy, planner",
+                "each one of sim, capture, matcher, policy, planner",
+            )?;
+        }
+        let has = |r: &str| self.supervisor.roles.iter().any(|x| x == r);
+        check(
+            !(has("sim") && has("capture")),
+            "supervisor.roles",
+            format!("{:?}", self.supervisor.roles),
+            "sim or capture, not both (both are camera sources)",
+        )?;
+        if has("capture") {
+            let file = self
+                .capture
+                .file
+                .as_ref()
+                .map(|f| f.display().to_string())
+                .unwrap_or_default();
+            check(
+                self.capture.file.as_ref().is_some_and(|f| f.is_file()),
+                "capture.file",
+                format!("{file:?}"),
+                "an existing MatchingEngine MCAP file",
             )?;
         }
         check(
@@ -336,6 +382,19 @@ mod tests {
             .unwrap_err()
             .to_string();
         assert!(typed.contains("camera-hz"), "{typed}");
+        let both = Config::parse("[supervisor]\nroles = [\"sim\", \"capture\"]\n")
+            .unwrap_err()
+            .to_string();
+        assert!(both.contains("supervisor.roles"), "{both}");
+        let file = Config::parse(
+            "[supervisor]\nroles = [\"capture\"]\n[capture]\nfile = \"/nonexistent.mcap\"\n",
+        )
+        .unwrap_err()
+        .to_string();
+        assert!(
+            file.contains("capture.file") && file.contains("/nonexistent.mcap"),
+            "{file}"
+        );
         assert_eq!(Config::parse("").unwrap(), Config::default());
     }
 }

@@ -10,7 +10,7 @@ use matching_sim::{
     dataset::{execute_realisation, world_at_step},
     ground_truth::{DEFAULT_R_VIS_M, ObjectGroundTruth, ground_truth},
     layout::{LayoutPerturbation, Workspace, perturb_layout, sample_layout},
-    render::{DepthNoise, OBJECT_ID_OFFSET, RenderedView, Renderer, default_cameras},
+    render::{Camera, DepthNoise, OBJECT_ID_OFFSET, RenderedView, Renderer, default_cameras},
     rng::SimRng,
     split::Split,
     task::TaskSpec,
@@ -82,15 +82,28 @@ pub fn sim_renderer(config: &SimConfig) -> anyhow::Result<Renderer> {
     )?)?)
 }
 
-/// One render of the world with its ground truth, ready to be written point by point.
+/// One set of camera views with its ground truth, ready to be written point by point.
 pub struct Snapshot<'a> {
-    renderer: &'a Renderer,
+    cameras: &'a [Camera],
     views: Vec<RenderedView>,
     /// Visible anchors: (object id, anchor, observed position).
     anchors: Vec<(u8, u32, [f32; 3])>,
 }
 
 impl<'a> Snapshot<'a> {
+    /// Views of `cameras` with the visible anchors `(object id, anchor, observed position)`.
+    pub fn from_views(
+        cameras: &'a [Camera],
+        views: Vec<RenderedView>,
+        anchors: Vec<(u8, u32, [f32; 3])>,
+    ) -> Self {
+        Self {
+            cameras,
+            views,
+            anchors,
+        }
+    }
+
     /// Renders `world`.
     pub fn render(world: &World, renderer: &'a Renderer, rng: &mut SimRng) -> Self {
         let views = renderer.render(world, &DepthNoise::default(), rng);
@@ -109,7 +122,7 @@ impl<'a> Snapshot<'a> {
             })
             .collect();
         Self {
-            renderer,
+            cameras: renderer.cameras(),
             views,
             anchors,
         }
@@ -118,8 +131,7 @@ impl<'a> Snapshot<'a> {
     /// The cameras, with each one's first point.
     pub fn cameras(&self) -> Vec<CameraInfo> {
         let mut first = 0u32;
-        self.renderer
-            .cameras()
+        self.cameras
             .iter()
             .map(|c| {
                 let k = &c.intrinsics;
@@ -148,7 +160,7 @@ impl<'a> Snapshot<'a> {
 
     /// Point `i` of the frame: organized points camera after camera, then anchor points.
     pub fn point(&self, mut i: usize) -> CloudPoint {
-        for (camera, view) in self.renderer.cameras().iter().zip(&self.views) {
+        for (camera, view) in self.cameras.iter().zip(&self.views) {
             if i < view.depth_m.len() {
                 return match view.point_in_world(camera, i) {
                     Some(p) => CloudPoint {

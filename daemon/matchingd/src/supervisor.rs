@@ -38,6 +38,7 @@ pub fn clean_stale_nodes() -> usize {
 fn role_code(name: &str) -> u32 {
     match name {
         "sim" => role::SIM,
+        "capture" => role::CAPTURE,
         "matcher" => role::MATCHER,
         "policy" => role::POLICY,
         _ => role::PLANNER,

@@ -238,3 +238,63 @@ fn bad_scene_frames_are_dropped_and_counted_not_fatal() {
         last.dropped
     );
 }
+
+#[test]
+fn the_capture_role_replays_a_recorded_task_set_as_scene_frames() {
+    let dir = tempfile::tempdir().unwrap();
+    let dataset = matching_sim::dataset::DatasetConfig {
+        sets: 1,
+        realisations: 1,
+        frames_per_trajectory: 4,
+        width: 32,
+        height: 24,
+        ..Default::default()
+    };
+    matching_sim::dataset::generate(&dataset, dir.path(), 1, &|_, _| {}).unwrap();
+    let file = dir.path().join(matching_sim::dataset::set_file_name(0));
+    let instance = format!("test-capture-{}", std::process::id());
+    let config = format!(
+        "instance = {instance:?}\ndata-dir = {:?}\n[supervisor]\nroles = [\"capture\", \"matcher\"]\n[capture]\nfile = {:?}\n",
+        dir.path().join("data").display().to_string(),
+        file.display().to_string()
+    );
+    let path = dir.path().join("matchingd.toml");
+    std::fs::write(&path, config).unwrap();
+    let _daemon = Daemon::start(Path::new(env!("CARGO_BIN_EXE_matchingd")), &path, None).unwrap();
+    let client = Client::connect(&instance).unwrap();
+    let services = Services::new(&instance, "test-capture-subscriber").unwrap();
+    let frames = services
+        .pubsub_slice::<CloudPoint, SceneFrameHeader>(names::SCENE_FRAME, 2)
+        .unwrap()
+        .subscriber_builder()
+        .create()
+        .map_err(|e| ipc("subscriber")(&e))
+        .unwrap();
+    wait_for_roles(
+        &client,
+        &[role::CAPTURE, role::MATCHER],
+        Duration::from_secs(60),
+    )
+    .unwrap();
+    let started = Instant::now();
+    let mut seen = 0;
+    while started.elapsed() < Duration::from_secs(30) && seen < 3 {
+        if let Some(sample) = frames.receive().unwrap() {
+            let header = sample.user_header();
+            assert_eq!(header.camera_count, 3);
+            assert_eq!(
+                sample.payload().len(),
+                3 * 32 * 24 + header.anchor_points as usize
+            );
+            assert!(
+                header.anchor_points > 0,
+                "the replay carries the file's ground truth"
+            );
+            seen += 1;
+        }
+        std::thread::sleep(Duration::from_millis(5));
+    }
+    assert_eq!(seen, 3, "the capture role published {seen} frames");
+    let matcher = beats_of(&client, role::MATCHER, Duration::from_millis(300));
+    assert_eq!(matcher.last().unwrap().dropped, 0);
+}

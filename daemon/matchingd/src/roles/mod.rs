@@ -1,11 +1,115 @@
 //! The daemon's roles, each a process: a thin adapter from iceoryx2 services to a library.
 
+pub mod capture;
 pub mod matcher;
 pub mod planner;
 pub mod policy;
 pub mod sim;
 
-use iceoryx2::waitset::{WaitSetRunError, WaitSetRunResult};
+use iceoryx2::{
+    port::{notifier::Notifier, publisher::Publisher},
+    waitset::{WaitSetRunError, WaitSetRunResult},
+};
+use matching_client::{
+    ClientError,
+    services::{SLICE_ALLOCATION, Services, Svc, ipc},
+};
+use matching_ipc_schema::{
+    CloudPoint, MessageHeader, RobotState, SceneFrameHeader, services as names,
+};
+
+use crate::scene::Snapshot;
+
+/// Publishes scene frames (written point by point into loaned samples) and robot states: the
+/// camera side of the sim and capture roles.
+pub struct CameraPublisher {
+    frames: Publisher<Svc, [CloudPoint], SceneFrameHeader>,
+    frame_notifier: Notifier<Svc>,
+    states: Publisher<Svc, RobotState, ()>,
+    state_notifier: Notifier<Svc>,
+    sequence: u64,
+}
+
+impl CameraPublisher {
+    /// Opens the scene-frame and robot-state services.
+    pub fn new(services: &Services) -> Result<Self, ClientError> {
+        Ok(Self {
+            frames: services
+                .pubsub_slice::<CloudPoint, SceneFrameHeader>(names::SCENE_FRAME, 2)?
+                .publisher_builder()
+                .initial_max_slice_len(4096)
+                .allocation_strategy(SLICE_ALLOCATION)
+                .create()
+                .map_err(|e| ipc("scene frame publisher")(&e))?,
+            frame_notifier: services.notifier(names::SCENE_FRAME)?,
+            states: services
+                .pubsub::<RobotState, ()>(names::ROBOT_STATE, 4)?
+                .publisher_builder()
+                .create()
+                .map_err(|e| ipc("robot state publisher")(&e))?,
+            state_notifier: services.notifier(names::ROBOT_STATE)?,
+            sequence: 0,
+        })
+    }
+
+    /// Publishes `snapshot` as one scene frame captured at `stamp_nanos`.
+    pub fn frame(
+        &mut self,
+        snapshot: &Snapshot,
+        world_from_gripper: [f32; 7],
+        gripper_closed: bool,
+        stamp_nanos: u64,
+    ) -> Result<(), ClientError> {
+        let cameras = snapshot.cameras();
+        let total = snapshot.cloud_points() + snapshot.anchor_points();
+        let mut sample = self
+            .frames
+            .loan_slice_uninit(total)
+            .map_err(|e| ipc("loaning a scene frame")(&e))?;
+        self.sequence += 1;
+        let header = sample.user_header_mut();
+        header.header = MessageHeader::new(self.sequence, stamp_nanos);
+        header.camera_count = cameras.len() as u32;
+        header.cameras[..cameras.len()].copy_from_slice(&cameras);
+        header.gripper_closed = u32::from(gripper_closed);
+        header.world_from_gripper = world_from_gripper;
+        header.anchor_points = snapshot.anchor_points() as u32;
+        sample
+            .write_from_fn(|i| snapshot.point(i))
+            .send()
+            .map_err(|e| ipc("sending a scene frame")(&e))?;
+        self.frame_notifier
+            .notify()
+            .map_err(|e| ipc("notifying a scene frame")(&e))?;
+        Ok(())
+    }
+
+    /// Publishes the robot's state.
+    pub fn state(
+        &mut self,
+        world_from_gripper: [f32; 7],
+        gripper_closed: bool,
+        stamp_nanos: u64,
+    ) -> Result<(), ClientError> {
+        self.sequence += 1;
+        let state = RobotState {
+            header: MessageHeader::new(self.sequence, stamp_nanos),
+            world_from_gripper,
+            gripper_closed: u32::from(gripper_closed),
+            ..RobotState::default()
+        };
+        self.states
+            .loan_uninit()
+            .map_err(|e| ipc("loaning a robot state")(&e))?
+            .write_payload(state)
+            .send()
+            .map_err(|e| ipc("sending a robot state")(&e))?;
+        self.state_notifier
+            .notify()
+            .map_err(|e| ipc("notifying robot state")(&e))?;
+        Ok(())
+    }
+}
 
 /// Whether a WaitSet run asks the role to stop (SIGINT or SIGTERM).
 pub fn should_stop(result: Result<WaitSetRunResult, WaitSetRunError>) -> anyhow::Result<bool> {
@@ -24,6 +128,7 @@ pub fn should_stop(result: Result<WaitSetRunResult, WaitSetRunError>) -> anyhow:
 pub fn run(name: &str, config: &crate::config::Config) -> anyhow::Result<()> {
     match name {
         "sim" => sim::run(config),
+        "capture" => capture::run(config),
         "matcher" => matcher::run(config),
         "policy" => policy::run(config),
         "planner" => planner::run(config),

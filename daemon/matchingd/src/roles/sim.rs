@@ -8,12 +8,10 @@ use anyhow::Context;
 use iceoryx2::prelude::{CallbackProgression, WaitSetBuilder};
 use matching_client::{
     monotonic_nanos,
-    services::{SLICE_ALLOCATION, Services, ipc},
+    services::{Services, Svc, ipc},
 };
 use matching_geometry::pose::{pose_from_array, pose_to_array};
-use matching_ipc_schema::{
-    ArmCommand, CloudPoint, MessageHeader, RobotState, SceneFrameHeader, role, services as names,
-};
+use matching_ipc_schema::{ArmCommand, SCHEMA_VERSION, role, services as names};
 use matching_sim::{
     rng::SimRng,
     world::{GripperCommand, World},
@@ -22,7 +20,7 @@ use matching_sim::{
 use crate::{
     config::Config,
     heartbeat::{HEARTBEAT_PERIOD, Heart},
-    roles::should_stop,
+    roles::{CameraPublisher, should_stop},
     scene::{Snapshot, sim_renderer, sim_scene},
 };
 
@@ -34,20 +32,7 @@ pub fn run(config: &Config) -> anyhow::Result<()> {
     tracing::info!(family = %scene.spec.family, objects = scene.spec.objects.len(), "sim: task set ready");
 
     let services = Services::new(&config.instance, "matchingd-sim")?;
-    let frames = services
-        .pubsub_slice::<CloudPoint, SceneFrameHeader>(names::SCENE_FRAME, 2)?
-        .publisher_builder()
-        .initial_max_slice_len(4096)
-        .allocation_strategy(SLICE_ALLOCATION)
-        .create()
-        .map_err(|e| ipc("scene frame publisher")(&e))?;
-    let frame_notifier = services.notifier(names::SCENE_FRAME)?;
-    let states = services
-        .pubsub::<RobotState, ()>(names::ROBOT_STATE, 4)?
-        .publisher_builder()
-        .create()
-        .map_err(|e| ipc("robot state publisher")(&e))?;
-    let state_notifier = services.notifier(names::ROBOT_STATE)?;
+    let mut camera = CameraPublisher::new(&services)?;
     let commands = services
         .pubsub::<ArmCommand, ()>(names::ARM_COMMAND, 64)?
         .subscriber_builder()
@@ -57,7 +42,7 @@ pub fn run(config: &Config) -> anyhow::Result<()> {
     let mut heart = Heart::new(&services, role::SIM)?;
 
     let waitset = WaitSetBuilder::new()
-        .create::<matching_client::services::Svc>()
+        .create::<Svc>()
         .map_err(|e| ipc("waitset")(&e))?;
     let command_guard = waitset
         .attach_notification(&command_listener)
@@ -69,7 +54,6 @@ pub fn run(config: &Config) -> anyhow::Result<()> {
         .attach_interval(HEARTBEAT_PERIOD)
         .map_err(|e| ipc("heartbeat timer")(&e))?;
     let mut rng = SimRng::new(config.sim.layout_seed ^ 0x51);
-    let mut sequence = 0u64;
     let mut late = 0u64;
     let mut episode = 0u64;
     let mut failure: Option<anyhow::Error> = None;
@@ -87,7 +71,7 @@ pub fn run(config: &Config) -> anyhow::Result<()> {
                         .map_err(|e| ipc("receiving commands")(&e))?
                     {
                         let command = *sample.payload();
-                        if command.header.schema_version != matching_ipc_schema::SCHEMA_VERSION {
+                        if command.header.schema_version != SCHEMA_VERSION {
                             heart.dropped();
                             continue;
                         }
@@ -106,48 +90,15 @@ pub fn run(config: &Config) -> anyhow::Result<()> {
                     }
                     publish_state = true;
                 }
+                let pose = pose_to_array(&world.gripper.world_from_gripper);
                 if id.has_event_from(&camera_guard) {
-                    publish_state = true;
                     let stamp = monotonic_nanos();
                     let snapshot = Snapshot::render(&world, &renderer, &mut rng);
-                    let cameras = snapshot.cameras();
-                    let total = snapshot.cloud_points() + snapshot.anchor_points();
-                    let mut sample = frames
-                        .loan_slice_uninit(total)
-                        .map_err(|e| ipc("loaning a scene frame")(&e))?;
-                    sequence += 1;
-                    let header = sample.user_header_mut();
-                    header.header = MessageHeader::new(sequence, stamp);
-                    header.camera_count = cameras.len() as u32;
-                    header.cameras[..cameras.len()].copy_from_slice(&cameras);
-                    header.gripper_closed = u32::from(world.gripper.closed);
-                    header.world_from_gripper = pose_to_array(&world.gripper.world_from_gripper);
-                    header.anchor_points = snapshot.anchor_points() as u32;
-                    let sample = sample.write_from_fn(|i| snapshot.point(i));
-                    sample
-                        .send()
-                        .map_err(|e| ipc("sending a scene frame")(&e))?;
-                    frame_notifier
-                        .notify()
-                        .map_err(|e| ipc("notifying a scene frame")(&e))?;
+                    camera.frame(&snapshot, pose, world.gripper.closed, stamp)?;
+                    publish_state = true;
                 }
                 if publish_state {
-                    sequence += 1;
-                    let state = RobotState {
-                        header: MessageHeader::new(sequence, monotonic_nanos()),
-                        world_from_gripper: pose_to_array(&world.gripper.world_from_gripper),
-                        gripper_closed: u32::from(world.gripper.closed),
-                        ..RobotState::default()
-                    };
-                    states
-                        .loan_uninit()
-                        .map_err(|e| ipc("loaning a robot state")(&e))?
-                        .write_payload(state)
-                        .send()
-                        .map_err(|e| ipc("sending a robot state")(&e))?;
-                    state_notifier
-                        .notify()
-                        .map_err(|e| ipc("notifying robot state")(&e))?;
+                    camera.state(pose, world.gripper.closed, monotonic_nanos())?;
                 }
                 if id.has_event_from(&heart_guard) {
                     heart.set(episode, u32::from(scene.spec.success(&world)));
