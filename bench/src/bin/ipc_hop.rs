@@ -1,0 +1,272 @@
+//! One IPC hop: the latency from "payload written, stamped, sent" in one process to "payload
+//! received and touched" in another, for iceoryx2 (shared memory, event-driven wake-up), a Unix
+//! domain socket and TCP over loopback, in one run. Ping-pong (the consumer acknowledges each
+//! message), so the figures are unloaded per-hop latencies. Both processes read CLOCK_MONOTONIC.
+//!
+//! `cargo run --release -p matching-bench --bin ipc-hop [-- --quick]`
+
+use std::{
+    io::{Read, Write},
+    net::{TcpListener, TcpStream},
+    os::unix::net::{UnixListener, UnixStream},
+    process::{Command, Stdio},
+    time::Duration,
+};
+
+use anyhow::{Context, bail};
+use hdrhistogram::Histogram;
+use matching_client::{monotonic_nanos, services::Services};
+use matching_ipc_schema::MessageHeader;
+
+const TRANSPORTS: [&str; 3] = ["iceoryx2", "unix-socket", "tcp-loopback"];
+
+/// (name, bytes, messages).
+fn payloads(quick: bool) -> Vec<(&'static str, usize, usize)> {
+    let scale = if quick { 10 } else { 1 };
+    vec![
+        (
+            "ActionChunk",
+            std::mem::size_of::<matching_ipc_schema::ActionChunk>(),
+            5000 / scale,
+        ),
+        (
+            "KeypointGraph",
+            std::mem::size_of::<matching_ipc_schema::KeypointGraphHeader>()
+                + 21 * std::mem::size_of::<matching_ipc_schema::KeypointFrame>(),
+            3000 / scale,
+        ),
+        ("SceneFrame 0.25 MB", 256 << 10, 2000 / scale),
+        ("SceneFrame 1 MB", 1 << 20, 1000 / scale),
+        ("SceneFrame 4 MB", 4 << 20, 500 / scale),
+        ("SceneFrame 16 MB", 16 << 20, 200 / scale),
+    ]
+}
+
+fn ipc<E: std::fmt::Debug>(what: &'static str) -> impl FnOnce(E) -> anyhow::Error {
+    move |e| anyhow::anyhow!("{what}: {e:?}")
+}
+
+fn record(
+    histogram: &mut Histogram<u64>,
+    index: usize,
+    messages: usize,
+    stamp: u64,
+) -> anyhow::Result<()> {
+    // The first tenth warms caches and page tables up.
+    if index >= messages / 10 {
+        histogram.record(monotonic_nanos().saturating_sub(stamp).max(1))?;
+    }
+    Ok(())
+}
+
+fn report(histogram: &Histogram<u64>) -> String {
+    format!(
+        "{{\"n\":{},\"p50_ns\":{},\"p99_ns\":{},\"p999_ns\":{},\"max_ns\":{}}}",
+        histogram.len(),
+        histogram.value_at_quantile(0.5),
+        histogram.value_at_quantile(0.99),
+        histogram.value_at_quantile(0.999),
+        histogram.max()
+    )
+}
+
+/// The consumer process: receives `messages` payloads of `bytes`, acknowledges each, prints the
+/// latency histogram as JSON.
+fn consumer(transport: &str, bytes: usize, messages: usize, endpoint: &str) -> anyhow::Result<()> {
+    let mut histogram = Histogram::<u64>::new(3)?;
+    match transport {
+        "iceoryx2" => {
+            let services = Services::new(endpoint, "bench-consumer")?;
+            let subscriber = services
+                .pubsub_slice::<u8, MessageHeader>("data", 2)?
+                .subscriber_builder()
+                .create()
+                .map_err(ipc("subscriber"))?;
+            let (_, data_listener) = services.event("data")?;
+            let ack = services.notifier("ack")?;
+            ack.notify().map_err(ipc("ready"))?;
+            let mut received = 0;
+            while received < messages {
+                data_listener
+                    .timed_wait(|_| {}, Duration::from_secs(5))
+                    .map_err(ipc("waiting"))?;
+                while let Some(sample) = subscriber.receive().map_err(ipc("receive"))? {
+                    let payload = sample.payload();
+                    std::hint::black_box((payload[0], payload[payload.len() - 1]));
+                    record(
+                        &mut histogram,
+                        received,
+                        messages,
+                        sample.user_header().capture_stamp_nanos,
+                    )?;
+                    received += 1;
+                    drop(sample);
+                    ack.notify().map_err(ipc("ack"))?;
+                }
+            }
+        }
+        "unix-socket" | "tcp-loopback" => {
+            let mut stream: Box<dyn ReadWrite> = if transport == "unix-socket" {
+                Box::new(UnixStream::connect(endpoint)?)
+            } else {
+                let s = TcpStream::connect(endpoint)?;
+                s.set_nodelay(true)?;
+                Box::new(s)
+            };
+            let mut buffer = vec![0u8; bytes];
+            for i in 0..messages {
+                let mut stamp = [0u8; 8];
+                stream.read_exact(&mut stamp)?;
+                stream.read_exact(&mut buffer)?;
+                std::hint::black_box((buffer[0], buffer[bytes - 1]));
+                record(&mut histogram, i, messages, u64::from_le_bytes(stamp))?;
+                stream.write_all(&[1])?;
+            }
+        }
+        other => bail!("unknown transport {other}"),
+    }
+    println!("{}", report(&histogram));
+    Ok(())
+}
+
+trait ReadWrite: Read + Write {}
+impl<T: Read + Write> ReadWrite for T {}
+
+fn spawn_consumer(
+    transport: &str,
+    bytes: usize,
+    messages: usize,
+    endpoint: &str,
+) -> anyhow::Result<std::process::Child> {
+    Ok(Command::new(std::env::current_exe()?)
+        .args([
+            "--consumer",
+            transport,
+            &bytes.to_string(),
+            &messages.to_string(),
+            endpoint,
+        ])
+        .stdout(Stdio::piped())
+        .spawn()?)
+}
+
+/// The producer side of one measurement; returns the consumer's JSON report.
+fn measure(transport: &str, bytes: usize, messages: usize, run: usize) -> anyhow::Result<String> {
+    let mut fill: u8 = 0;
+    let child = match transport {
+        "iceoryx2" => {
+            let endpoint = format!("bench-{}-{run}", std::process::id());
+            let services = Services::new(&endpoint, "bench-producer")?;
+            let publisher = services
+                .pubsub_slice::<u8, MessageHeader>("data", 2)?
+                .publisher_builder()
+                .initial_max_slice_len(bytes)
+                .create()
+                .map_err(ipc("publisher"))?;
+            let data = services.notifier("data")?;
+            let (_, ack) = services.event("ack")?;
+            let child = spawn_consumer(transport, bytes, messages, &endpoint)?;
+            ack.timed_wait(|_| {}, Duration::from_secs(10))
+                .map_err(ipc("consumer ready"))?;
+            for _ in 0..messages {
+                fill = fill.wrapping_add(1);
+                let sample = publisher.loan_slice_uninit(bytes).map_err(ipc("loan"))?;
+                let mut sample = sample.write_from_fn(|_| fill);
+                sample.user_header_mut().capture_stamp_nanos = monotonic_nanos();
+                sample.send().map_err(ipc("send"))?;
+                data.notify().map_err(ipc("notify"))?;
+                ack.timed_wait(|_| {}, Duration::from_secs(5))
+                    .map_err(ipc("ack"))?;
+            }
+            child
+        }
+        _ => {
+            let mut buffer = vec![0u8; bytes];
+            let (child, mut stream): (_, Box<dyn ReadWrite>) = if transport == "unix-socket" {
+                let path = std::env::temp_dir()
+                    .join(format!("matchingd-bench-{}-{run}.sock", std::process::id()));
+                let _ = std::fs::remove_file(&path);
+                let listener = UnixListener::bind(&path)?;
+                let child =
+                    spawn_consumer(transport, bytes, messages, &path.display().to_string())?;
+                let (s, _) = listener.accept()?;
+                let _ = std::fs::remove_file(&path);
+                (child, Box::new(s))
+            } else {
+                let listener = TcpListener::bind("127.0.0.1:0")?;
+                let child = spawn_consumer(
+                    transport,
+                    bytes,
+                    messages,
+                    &listener.local_addr()?.to_string(),
+                )?;
+                let (s, _) = listener.accept()?;
+                s.set_nodelay(true)?;
+                (child, Box::new(s))
+            };
+            for _ in 0..messages {
+                fill = fill.wrapping_add(1);
+                buffer.iter_mut().for_each(|b| *b = fill);
+                stream.write_all(&monotonic_nanos().to_le_bytes())?;
+                stream.write_all(&buffer)?;
+                let mut ack = [0u8; 1];
+                stream.read_exact(&mut ack)?;
+            }
+            child
+        }
+    };
+    let output = child.wait_with_output()?;
+    if !output.status.success() {
+        bail!("the {transport} consumer failed: {}", output.status);
+    }
+    Ok(String::from_utf8(output.stdout)?.trim().to_string())
+}
+
+fn main() -> anyhow::Result<()> {
+    iceoryx2::prelude::set_log_level(iceoryx2::prelude::LogLevel::Error);
+    let args: Vec<String> = std::env::args().collect();
+    if args.get(1).map(String::as_str) == Some("--consumer") {
+        let (transport, bytes, messages, endpoint) =
+            (&args[2], args[3].parse()?, args[4].parse()?, &args[5]);
+        return consumer(transport, bytes, messages, endpoint);
+    }
+    let quick = args.iter().any(|a| a == "--quick");
+    let mut rows = Vec::new();
+    let mut run = 0;
+    for (name, bytes, messages) in payloads(quick) {
+        let mut line = serde_json::Map::new();
+        line.insert("payload".into(), name.into());
+        line.insert("bytes".into(), bytes.into());
+        for transport in TRANSPORTS {
+            run += 1;
+            let json: serde_json::Value = serde_json::from_str(
+                &measure(transport, bytes, messages, run)
+                    .with_context(|| format!("{transport} {name}"))?,
+            )?;
+            line.insert(transport.into(), json);
+        }
+        let p99 = |t: &str| line[t]["p99_ns"].as_f64().unwrap_or(f64::NAN);
+        let ratio_uds = p99("unix-socket") / p99("iceoryx2");
+        let ratio_tcp = p99("tcp-loopback") / p99("iceoryx2");
+        line.insert(
+            "p99_ratio_unix_socket_over_iceoryx2".into(),
+            ratio_uds.into(),
+        );
+        line.insert("p99_ratio_tcp_over_iceoryx2".into(), ratio_tcp.into());
+        eprintln!(
+            "{name:>20} ({bytes:>8} B): iceoryx2 p50 {:>8} ns p99 {:>8} ns | unix p99 {:>10} ns ({ratio_uds:.1}x) | tcp p99 {:>10} ns ({ratio_tcp:.1}x)",
+            line["iceoryx2"]["p50_ns"],
+            line["iceoryx2"]["p99_ns"],
+            line["unix-socket"]["p99_ns"],
+            line["tcp-loopback"]["p99_ns"]
+        );
+        rows.push(serde_json::Value::Object(line));
+    }
+    println!(
+        "{}",
+        serde_json::to_string_pretty(
+            &serde_json::json!({"benchmark": "ipc-hop", "results": rows})
+        )?
+    );
+    Ok(())
+}
