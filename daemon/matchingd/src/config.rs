@@ -56,6 +56,8 @@ pub struct SimConfig {
     pub layout: String,
     /// Scene frames per second.
     pub camera_hz: f64,
+    /// Cameras used, of the 3 around the table (front, left, right).
+    pub cameras: u32,
     /// Image width of each of the 3 cameras, pixels.
     pub width: u32,
     /// Image height, pixels.
@@ -154,6 +156,7 @@ impl Default for SimConfig {
             layout_seed: 1,
             layout: "layout-easy".into(),
             camera_hz: 10.0,
+            cameras: 3,
             width: 160,
             height: 120,
         }
@@ -283,6 +286,12 @@ impl Config {
             "sim.camera-hz",
             self.sim.camera_hz,
             "within 1..=60",
+        )?;
+        check(
+            (1..=3).contains(&self.sim.cameras),
+            "sim.cameras",
+            self.sim.cameras,
+            "1, 2 or 3",
         )?;
         check(
             (8..=1280).contains(&self.sim.width),

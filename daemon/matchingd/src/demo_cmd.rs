@@ -180,7 +180,7 @@ pub fn toml_of(config: &Config) -> anyhow::Result<String> {
         .map(|f| format!("family = {f:?}\n"))
         .unwrap_or_default();
     Ok(format!(
-        "instance = {:?}\ndata-dir = {:?}\n\n[supervisor]\nroles = {:?}\nheartbeat-timeout-ms = {}\nrestart-backoff-ms = {}\nmax-restart-backoff-ms = {}\n\n[sim]\ntask-seed = {}\n{family}layout-seed = {}\nlayout = {:?}\ncamera-hz = {:?}\nwidth = {}\nheight = {}\n\n[matcher]\nmatching = {:?}\n\n[planner]\nschedule = {:?}\ncontroller-hz = {:?}\nmax-speed-m-s = {:?}\nmax-rotation-rad-s = {:?}\ncommand-deadline-ms = {}\nchunk-timeout-ms = {}\n",
+        "instance = {:?}\ndata-dir = {:?}\n\n[supervisor]\nroles = {:?}\nheartbeat-timeout-ms = {}\nrestart-backoff-ms = {}\nmax-restart-backoff-ms = {}\n\n[sim]\ntask-seed = {}\n{family}layout-seed = {}\nlayout = {:?}\ncamera-hz = {:?}\ncameras = {}\nwidth = {}\nheight = {}\n\n[matcher]\nmatching = {:?}\n\n[planner]\nschedule = {:?}\ncontroller-hz = {:?}\nmax-speed-m-s = {:?}\nmax-rotation-rad-s = {:?}\ncommand-deadline-ms = {}\nchunk-timeout-ms = {}\n",
         config.instance,
         config.data_dir.display().to_string(),
         config.supervisor.roles,
@@ -191,6 +191,7 @@ pub fn toml_of(config: &Config) -> anyhow::Result<String> {
         config.sim.layout_seed,
         config.sim.layout,
         config.sim.camera_hz,
+        config.sim.cameras,
         config.sim.width,
         config.sim.height,
         config.matcher.matching,

@@ -1,6 +1,7 @@
 //! The matchingd daemon: configuration, the supervisor, the roles (sim, matcher, policy, planner)
 //! that wire the libraries to iceoryx2 services, the demo store and the `demo` command.
 
+pub mod bench_cmd;
 pub mod config;
 pub mod demo_cmd;
 pub mod demo_store;

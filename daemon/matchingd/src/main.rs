@@ -40,6 +40,19 @@ enum Command {
         #[arg(long)]
         record: Option<PathBuf>,
     },
+    /// Latency of the running pipeline (per stage, from capture time) over a grid of camera rates,
+    /// camera counts and second-core load; prints a table and writes JSON.
+    BenchPipeline {
+        /// Seconds per grid cell.
+        #[arg(long, default_value_t = 20)]
+        seconds: u64,
+        /// Where the JSON and the runs' data go.
+        #[arg(long, default_value = "out/bench")]
+        out: PathBuf,
+        /// Only 30 Hz (4 cells instead of 12).
+        #[arg(long)]
+        quick: bool,
+    },
     /// Run one role (the supervisor starts these).
     Role {
         /// sim, matcher, policy or planner.
@@ -67,6 +80,11 @@ fn main() -> std::process::ExitCode {
     let cli = Cli::parse();
     let result = match cli.command {
         Command::Dataset { command } => dataset_cmd::run(command),
+        Command::BenchPipeline {
+            seconds,
+            out,
+            quick,
+        } => matchingd::bench_cmd::run(seconds, out, quick),
         Command::Demo {
             config,
             out,

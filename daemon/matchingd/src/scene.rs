@@ -76,10 +76,9 @@ pub fn sim_scene(config: &SimConfig) -> anyhow::Result<SimScene> {
 
 /// The simulator's cameras: 3 around the table.
 pub fn sim_renderer(config: &SimConfig) -> anyhow::Result<Renderer> {
-    Ok(Renderer::new(default_cameras(
-        config.width,
-        config.height,
-    )?)?)
+    let mut cameras = default_cameras(config.width, config.height)?;
+    cameras.truncate(config.cameras as usize);
+    Ok(Renderer::new(cameras)?)
 }
 
 /// One set of camera views with its ground truth, ready to be written point by point.

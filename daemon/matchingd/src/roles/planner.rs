@@ -77,6 +77,8 @@ pub fn run(config: &Config) -> anyhow::Result<()> {
     let mut robot: Option<RobotState> = None;
     let mut stream: Option<ChunkStream> = None;
     let mut pending: Option<ActionChunk> = None;
+    // Capture time of the scene frame behind the chunk being executed (0 before the first).
+    let mut chunk_capture_nanos = 0u64;
     let mut outstanding: Option<(u64, u64)> = None; // (request sequence, sent at)
     let mut sequence = 0u64;
     let mut holding = true;
@@ -97,6 +99,7 @@ pub fn run(config: &Config) -> anyhow::Result<()> {
                         };
                         stream = None;
                         pending = None;
+                        chunk_capture_nanos = 0;
                         outstanding = None;
                         tracing::info!(episode = episode_id, "planner: episode changed");
                     }
@@ -142,6 +145,7 @@ pub fn run(config: &Config) -> anyhow::Result<()> {
                             .iter()
                             .map(|a| (pose_from_array(&a.current_from_action), a.gripper > 0.0))
                             .collect();
+                        chunk_capture_nanos = chunk.header.capture_stamp_nanos;
                         stream.load_chunk(
                             pose_from_array(&chunk.world_from_current),
                             &actions,
@@ -187,8 +191,13 @@ pub fn run(config: &Config) -> anyhow::Result<()> {
                     holding = stream.remaining_waypoints() == 0;
                     let setpoint = stream.step();
                     sequence += 1;
+                    let behind = if chunk_capture_nanos > 0 {
+                        chunk_capture_nanos
+                    } else {
+                        now
+                    };
                     let command = ArmCommand {
-                        header: MessageHeader::new(sequence, now),
+                        header: MessageHeader::new(sequence, behind),
                         episode_id,
                         world_from_gripper: pose_to_array(&setpoint.world_from_gripper),
                         gripper_close: u32::from(setpoint.gripper_closed),
