@@ -19,6 +19,8 @@
 //! assert_eq!(graph.current.nodes.iter().filter(|n| n.is_some()).count(), 16);
 //! ```
 
+use std::collections::{HashMap, HashSet};
+
 use matching_geometry::{
     fit::farthest_point_sampling,
     keyframes::select_keyframes,
@@ -142,9 +144,21 @@ fn lookup(frame: &ObservedFrame) -> std::collections::BTreeMap<Identity, Vec3> {
         .collect()
 }
 
-fn graph_frame(frame: &ObservedFrame, identities: &[Identity]) -> GraphFrame {
-    let index = lookup(frame);
+fn hash_lookup(frame: &ObservedFrame) -> HashMap<Identity, Vec3> {
+    frame
+        .points
+        .iter()
+        .filter_map(|p| p.identity.map(|id| (id, p.p_in_world)))
+        .collect()
+}
+
+fn graph_frame(
+    frame: &ObservedFrame,
+    index: &HashMap<Identity, Vec3>,
+    identities: &[Identity],
+) -> GraphFrame {
     let gripper_from_world = frame.world_from_gripper.inverse();
+    let selected: HashSet<Identity> = identities.iter().copied().collect();
     let mut nodes = [None; SCENE_NODES];
     let mut node_object = [0u8; SCENE_NODES];
     let mut world_nodes: Vec<(usize, Vec3)> = Vec::new();
@@ -157,7 +171,7 @@ fn graph_frame(frame: &ObservedFrame, identities: &[Identity]) -> GraphFrame {
     }
     let mut members: [Vec<Vec3>; SCENE_NODES] = Default::default();
     for point in &frame.points {
-        if point.identity.is_some_and(|id| identities.contains(&id)) {
+        if point.identity.is_some_and(|id| selected.contains(&id)) {
             continue;
         }
         let nearest = world_nodes.iter().min_by(|a, b| {
@@ -182,6 +196,30 @@ fn graph_frame(frame: &ObservedFrame, identities: &[Identity]) -> GraphFrame {
     }
 }
 
+/// Demonstrations prepared once per episode: their frames with an identity index per frame, so
+/// each new observation only indexes itself.
+#[derive(Debug, Clone)]
+pub struct PreparedDemos {
+    demos: Vec<Vec<ObservedFrame>>,
+    index: Vec<Vec<HashMap<Identity, Vec3>>>,
+}
+
+impl PreparedDemos {
+    /// Indexes the demos' frames (each demo already reduced to its L demo frames).
+    pub fn new(demos: Vec<Vec<ObservedFrame>>) -> Self {
+        let index = demos
+            .iter()
+            .map(|d| d.iter().map(hash_lookup).collect())
+            .collect();
+        Self { demos, index }
+    }
+
+    /// Number of demo frames in all demos.
+    pub fn frame_count(&self) -> usize {
+        self.demos.iter().map(Vec::len).sum()
+    }
+}
+
 /// Builds the keypoint graph of `current` against the demos' frames (each already reduced to its
 /// L demo frames).
 pub fn build_graph(
@@ -189,15 +227,22 @@ pub fn build_graph(
     current: &ObservedFrame,
     config: &GraphConfig,
 ) -> Result<KeypointGraph, CorrespondError> {
-    let demo_frames: Vec<&ObservedFrame> = demos.iter().flatten().collect();
-    if demo_frames.is_empty() {
+    build_graph_prepared(&PreparedDemos::new(demos.to_vec()), current, config)
+}
+
+/// [`build_graph`] against demos prepared once.
+pub fn build_graph_prepared(
+    prepared: &PreparedDemos,
+    current: &ObservedFrame,
+    config: &GraphConfig,
+) -> Result<KeypointGraph, CorrespondError> {
+    let demo_frames = prepared.frame_count();
+    if demo_frames == 0 {
         return Err(CorrespondError::NoDemo);
     }
-    let demo_index: Vec<_> = demo_frames.iter().map(|f| lookup(f)).collect();
+    let demo_index: Vec<&HashMap<Identity, Vec3>> = prepared.index.iter().flatten().collect();
     let now = lookup(current);
-    let needed = (config.min_demo_share * demo_frames.len() as f32)
-        .ceil()
-        .max(1.0) as usize;
+    let needed = (config.min_demo_share * demo_frames as f32).ceil().max(1.0) as usize;
     let candidates: Vec<(Identity, Vec3)> = now
         .iter()
         .filter(|(id, _)| demo_index.iter().filter(|d| d.contains_key(id)).count() >= needed)
@@ -213,12 +258,20 @@ pub fn build_graph(
         .into_iter()
         .map(|i| candidates[i].0)
         .collect();
+    let now_index: HashMap<Identity, Vec3> = now.into_iter().collect();
     Ok(KeypointGraph {
-        demos: demos
+        demos: prepared
+            .demos
             .iter()
-            .map(|d| d.iter().map(|f| graph_frame(f, &identities)).collect())
+            .zip(&prepared.index)
+            .map(|(d, index)| {
+                d.iter()
+                    .zip(index)
+                    .map(|(f, i)| graph_frame(f, i, &identities))
+                    .collect()
+            })
             .collect(),
-        current: graph_frame(current, &identities),
+        current: graph_frame(current, &now_index, &identities),
         identities,
     })
 }

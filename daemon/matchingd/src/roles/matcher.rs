@@ -10,7 +10,9 @@ use matching_client::{
     DemoFrame, monotonic_nanos,
     services::{SLICE_ALLOCATION, Services, Svc, ipc},
 };
-use matching_correspond::{GraphConfig, GraphFrame, ObservedFrame, build_graph, demo_keyframes};
+use matching_correspond::{
+    GraphConfig, GraphFrame, ObservedFrame, PreparedDemos, build_graph_prepared, demo_keyframes,
+};
 use matching_geometry::{gripper::GRIPPER_KEYPOINTS_IN_GRIPPER, pose::pose_to_array};
 use matching_ipc_schema::{
     CloudPoint, DEMO_FRAMES, DEMO_LAST_FRAME, DemoAck, DemoFrameHeader, EpisodeAck, EpisodeControl,
@@ -137,6 +139,8 @@ pub fn run(config: &Config) -> anyhow::Result<()> {
     let mut uploads: BTreeMap<u64, DemoWriter> = BTreeMap::new();
     let mut pending: BTreeMap<u64, Vec<DemoFrame>> = BTreeMap::new();
     let mut active: Option<EpisodeControl> = None;
+    // The active episode's demos, indexed once at its start.
+    let mut prepared: Option<PreparedDemos> = None;
     let mut sequence = 0u64;
     let mut failure: Option<anyhow::Error> = None;
 
@@ -230,11 +234,18 @@ pub fn run(config: &Config) -> anyhow::Result<()> {
                             }
                             episode::START if control.demo_count >= 1 && known => {
                                 active = Some(control);
+                                prepared = Some(PreparedDemos::new(
+                                    control.demo_ids[..control.demo_count as usize]
+                                        .iter()
+                                        .filter_map(|d| demos.get(d).cloned())
+                                        .collect(),
+                                ));
                                 status::OK
                             }
                             episode::START => status::UNKNOWN,
                             episode::STOP => {
                                 active = None;
+                                prepared = None;
                                 status::OK
                             }
                             _ => status::BAD_MESSAGE,
@@ -294,14 +305,14 @@ pub fn run(config: &Config) -> anyhow::Result<()> {
                             }
                         };
                         heart.processed();
-                        let Some(control) = active else { continue };
-                        let demo_set: Vec<Vec<ObservedFrame>> = control.demo_ids
-                            [..control.demo_count as usize]
-                            .iter()
-                            .filter_map(|d| demos.get(d).cloned())
-                            .collect();
-                        let graph = match build_graph(&demo_set, &observed, &GraphConfig::default())
-                        {
+                        let (Some(control), Some(prepared)) = (active, &prepared) else {
+                            continue;
+                        };
+                        let graph = match build_graph_prepared(
+                            prepared,
+                            &observed,
+                            &GraphConfig::default(),
+                        ) {
                             Ok(g) => g,
                             Err(e) => {
                                 tracing::debug!("matcher: no graph: {e}");
