@@ -33,11 +33,14 @@ struct Setup {
 
 fn start(name: &str) -> Setup {
     let dir = tempfile::tempdir().unwrap();
-    let config = Config {
+    let mut config = Config {
         instance: format!("test-{name}-{}", std::process::id()),
         data_dir: dir.path().join("data"),
         ..Config::default()
     };
+    // Several daemons share 2 cores while the tests run in parallel: a command's life is long
+    // enough for that load, so a late command would mean a real fault, not a busy machine.
+    config.planner.command_deadline_ms = 500;
     let path = dir.path().join("matchingd.toml");
     std::fs::write(&path, toml_of(&config).unwrap()).unwrap();
     let record = (name == "episode").then(|| dir.path().join("episode.mcap"));

@@ -5,7 +5,7 @@
 use std::collections::BTreeMap;
 
 use anyhow::Context;
-use iceoryx2::prelude::{CallbackProgression, WaitSetBuilder};
+use iceoryx2::prelude::WaitSetBuilder;
 use matching_client::{
     DemoFrame, monotonic_nanos,
     services::{SLICE_ALLOCATION, Services, Svc, ipc},
@@ -24,7 +24,7 @@ use crate::{
     config::Config,
     demo_store::{DemoWriter, list_demos, read_demo},
     heartbeat::{HEARTBEAT_PERIOD, Heart},
-    roles::should_stop,
+    roles::event_loop,
     scene::observe,
 };
 
@@ -142,236 +142,210 @@ pub fn run(config: &Config) -> anyhow::Result<()> {
     // The active episode's demos, indexed once at its start.
     let mut prepared: Option<PreparedDemos> = None;
     let mut sequence = 0u64;
-    let mut failure: Option<anyhow::Error> = None;
 
-    loop {
-        let result = waitset.wait_and_process_once(|id| {
-            let mut step = || -> anyhow::Result<()> {
-                if id.has_event_from(&demo_guard) {
-                    demo_listener
-                        .try_wait(|_| {})
-                        .map_err(|e| ipc("draining demo events")(&e))?;
-                    while let Some(request) = demo_server
-                        .receive()
-                        .map_err(|e| ipc("receiving a demo frame")(&e))?
-                    {
-                        let h = *request.user_header();
-                        let frame = DemoFrame {
-                            stamp_nanos: h.scene.header.capture_stamp_nanos,
-                            world_from_gripper: h.scene.world_from_gripper,
-                            gripper_closed: h.scene.gripper_closed != 0,
-                            cameras: h.scene.cameras
-                                [..(h.scene.camera_count as usize).min(h.scene.cameras.len())]
-                                .to_vec(),
-                            points: request.payload().to_vec(),
-                            anchor_points: h.scene.anchor_points,
-                        };
-                        let mut ack = DemoAck {
-                            header: MessageHeader::new(h.header.sequence, monotonic_nanos()),
-                            demo_id: h.demo_id,
-                            frame_index: h.frame_index,
-                            ..DemoAck::default()
-                        };
-                        ack.status = if h.header.schema_version != SCHEMA_VERSION {
-                            status::BAD_SCHEMA
-                        } else if observe(&h.scene, &frame.points).is_err() {
-                            status::BAD_MESSAGE
-                        } else {
-                            match store_frame(&demo_dir, &mut uploads, &mut pending, h, frame) {
-                                Ok(Some(frames)) => match demo_frames(&frames) {
-                                    Ok(kept) => {
-                                        ack.persisted = 1;
-                                        demos.insert(h.demo_id, kept);
-                                        tracing::info!(
-                                            demo = h.demo_id,
-                                            frames = frames.len(),
-                                            "matcher: demo persisted"
-                                        );
-                                        status::OK
-                                    }
-                                    Err(e) => {
-                                        tracing::error!("matcher: demo {}: {e:#}", h.demo_id);
-                                        status::BAD_MESSAGE
-                                    }
-                                },
-                                Ok(None) => status::OK,
-                                Err(e) => {
-                                    tracing::error!("matcher: storing demo {}: {e:#}", h.demo_id);
-                                    status::STORAGE_FAILED
-                                }
-                            }
-                        };
-                        ack.frames_received = pending
-                            .get(&h.demo_id)
-                            .map(|p| p.len() as u32)
-                            .unwrap_or(h.frame_index + 1);
-                        if ack.status != status::OK {
-                            heart.dropped();
-                        }
-                        request
-                            .loan_uninit()
-                            .map_err(|e| ipc("loaning a demo ack")(&e))?
-                            .write_payload(ack)
-                            .send()
-                            .map_err(|e| ipc("sending a demo ack")(&e))?;
-                    }
-                }
-                if id.has_event_from(&episode_guard) {
-                    episode_listener
-                        .try_wait(|_| {})
-                        .map_err(|e| ipc("draining episode events")(&e))?;
-                    while let Some(request) = episode_server
-                        .receive()
-                        .map_err(|e| ipc("receiving an episode command")(&e))?
-                    {
-                        let control = *request.payload();
-                        let known = control.demo_ids[..(control.demo_count as usize).min(2)]
-                            .iter()
-                            .all(|d| demos.contains_key(d));
-                        let code = match control.command {
-                            _ if control.header.schema_version != SCHEMA_VERSION => {
-                                status::BAD_SCHEMA
-                            }
-                            episode::START if control.demo_count >= 1 && known => {
-                                active = Some(control);
-                                prepared = Some(PreparedDemos::new(
-                                    control.demo_ids[..control.demo_count as usize]
-                                        .iter()
-                                        .filter_map(|d| demos.get(d).cloned())
-                                        .collect(),
-                                ));
-                                status::OK
-                            }
-                            episode::START => status::UNKNOWN,
-                            episode::STOP => {
-                                active = None;
-                                prepared = None;
-                                status::OK
-                            }
-                            _ => status::BAD_MESSAGE,
-                        };
-                        tracing::info!(
-                            episode = control.episode_id,
-                            command = control.command,
-                            code,
-                            "matcher: episode command"
-                        );
-                        let ack = EpisodeAck {
-                            header: MessageHeader::new(control.header.sequence, monotonic_nanos()),
-                            episode_id: control.episode_id,
-                            status: code,
-                            reserved: 0,
-                        };
-                        request
-                            .loan_uninit()
-                            .map_err(|e| ipc("loaning an episode ack")(&e))?
-                            .write_payload(ack)
-                            .send()
-                            .map_err(|e| ipc("sending an episode ack")(&e))?;
-                        if code == status::OK {
-                            let state = active.unwrap_or(EpisodeControl {
-                                command: episode::STOP,
-                                ..control
-                            });
-                            episode_state
-                                .loan_uninit()
-                                .map_err(|e| ipc("loaning the episode state")(&e))?
-                                .write_payload(state)
-                                .send()
-                                .map_err(|e| ipc("sending the episode state")(&e))?;
-                            episode_notifier
-                                .notify()
-                                .map_err(|e| ipc("notifying the episode state")(&e))?;
-                        }
-                    }
-                }
-                if id.has_event_from(&frame_guard) {
-                    frame_listener
-                        .try_wait(|_| {})
-                        .map_err(|e| ipc("draining frame events")(&e))?;
-                    while let Some(sample) = frames
-                        .receive()
-                        .map_err(|e| ipc("receiving a scene frame")(&e))?
-                    {
-                        let observed = match observe(sample.user_header(), sample.payload()) {
-                            Ok(o) => o,
-                            Err(problem) => {
-                                heart.dropped();
-                                tracing::warn!(
-                                    "matcher: scene frame {} dropped: {problem}",
-                                    sample.user_header().header.sequence
+    event_loop(&waitset, |id| {
+        if id.has_event_from(&demo_guard) {
+            demo_listener
+                .try_wait(|_| {})
+                .map_err(|e| ipc("draining demo events")(&e))?;
+            while let Some(request) = demo_server
+                .receive()
+                .map_err(|e| ipc("receiving a demo frame")(&e))?
+            {
+                let h = *request.user_header();
+                let frame = DemoFrame {
+                    stamp_nanos: h.scene.header.capture_stamp_nanos,
+                    world_from_gripper: h.scene.world_from_gripper,
+                    gripper_closed: h.scene.gripper_closed != 0,
+                    cameras: h.scene.cameras
+                        [..(h.scene.camera_count as usize).min(h.scene.cameras.len())]
+                        .to_vec(),
+                    points: request.payload().to_vec(),
+                    anchor_points: h.scene.anchor_points,
+                };
+                let mut ack = DemoAck {
+                    header: MessageHeader::new(h.header.sequence, monotonic_nanos()),
+                    demo_id: h.demo_id,
+                    frame_index: h.frame_index,
+                    ..DemoAck::default()
+                };
+                ack.status = if h.header.schema_version != SCHEMA_VERSION {
+                    status::BAD_SCHEMA
+                } else if observe(&h.scene, &frame.points).is_err() {
+                    status::BAD_MESSAGE
+                } else {
+                    match store_frame(&demo_dir, &mut uploads, &mut pending, h, frame) {
+                        Ok(Some(frames)) => match demo_frames(&frames) {
+                            Ok(kept) => {
+                                ack.persisted = 1;
+                                demos.insert(h.demo_id, kept);
+                                tracing::info!(
+                                    demo = h.demo_id,
+                                    frames = frames.len(),
+                                    "matcher: demo persisted"
                                 );
-                                continue;
+                                status::OK
                             }
-                        };
-                        heart.processed();
-                        let (Some(control), Some(prepared)) = (active, &prepared) else {
-                            continue;
-                        };
-                        let graph = match build_graph_prepared(
-                            prepared,
-                            &observed,
-                            &GraphConfig::default(),
-                        ) {
-                            Ok(g) => g,
                             Err(e) => {
-                                tracing::debug!("matcher: no graph: {e}");
-                                continue;
+                                tracing::error!("matcher: demo {}: {e:#}", h.demo_id);
+                                status::BAD_MESSAGE
                             }
-                        };
-                        let all: Vec<&GraphFrame> = graph
-                            .demos
-                            .iter()
-                            .flatten()
-                            .chain(std::iter::once(&graph.current))
-                            .collect();
-                        let mut out = graphs
-                            .loan_slice_uninit(all.len())
-                            .map_err(|e| ipc("loaning a keypoint graph")(&e))?;
-                        sequence += 1;
-                        *out.user_header_mut() = KeypointGraphHeader {
-                            header: MessageHeader::new(sequence, observed.stamp_nanos),
-                            episode_id: control.episode_id,
-                            scene_sequence: sample.user_header().header.sequence,
-                            demo_count: graph.demos.len() as u32,
-                            frames_per_demo: graph
-                                .demos
-                                .first()
-                                .map(|d| d.len() as u32)
-                                .unwrap_or(0),
-                        };
-                        let out = out.write_from_fn(|i| keypoint_frame(all[i]));
-                        out.send()
-                            .map_err(|e| ipc("sending a keypoint graph")(&e))?;
-                        graph_notifier
-                            .notify()
-                            .map_err(|e| ipc("notifying a keypoint graph")(&e))?;
+                        },
+                        Ok(None) => status::OK,
+                        Err(e) => {
+                            tracing::error!("matcher: storing demo {}: {e:#}", h.demo_id);
+                            status::STORAGE_FAILED
+                        }
                     }
+                };
+                ack.frames_received = pending
+                    .get(&h.demo_id)
+                    .map(|p| p.len() as u32)
+                    .unwrap_or(h.frame_index + 1);
+                if ack.status != status::OK {
+                    heart.dropped();
                 }
-                if id.has_event_from(&heart_guard) {
-                    heart.set(
-                        active.map(|a| a.episode_id).unwrap_or(0),
-                        demos.len() as u32,
-                    );
-                    heart.beat()?;
-                }
-                Ok(())
-            };
-            match step() {
-                Ok(()) => CallbackProgression::Continue,
-                Err(e) => {
-                    failure = Some(e);
-                    CallbackProgression::Stop
+                request
+                    .loan_uninit()
+                    .map_err(|e| ipc("loaning a demo ack")(&e))?
+                    .write_payload(ack)
+                    .send()
+                    .map_err(|e| ipc("sending a demo ack")(&e))?;
+            }
+        }
+        if id.has_event_from(&episode_guard) {
+            episode_listener
+                .try_wait(|_| {})
+                .map_err(|e| ipc("draining episode events")(&e))?;
+            while let Some(request) = episode_server
+                .receive()
+                .map_err(|e| ipc("receiving an episode command")(&e))?
+            {
+                let control = *request.payload();
+                let known = control.demo_ids[..(control.demo_count as usize).min(2)]
+                    .iter()
+                    .all(|d| demos.contains_key(d));
+                let code = match control.command {
+                    _ if control.header.schema_version != SCHEMA_VERSION => status::BAD_SCHEMA,
+                    episode::START if control.demo_count >= 1 && known => {
+                        active = Some(control);
+                        prepared = Some(PreparedDemos::new(
+                            control.demo_ids[..control.demo_count as usize]
+                                .iter()
+                                .filter_map(|d| demos.get(d).cloned())
+                                .collect(),
+                        ));
+                        status::OK
+                    }
+                    episode::START => status::UNKNOWN,
+                    episode::STOP => {
+                        active = None;
+                        prepared = None;
+                        status::OK
+                    }
+                    _ => status::BAD_MESSAGE,
+                };
+                tracing::info!(
+                    episode = control.episode_id,
+                    command = control.command,
+                    code,
+                    "matcher: episode command"
+                );
+                let ack = EpisodeAck {
+                    header: MessageHeader::new(control.header.sequence, monotonic_nanos()),
+                    episode_id: control.episode_id,
+                    status: code,
+                    reserved: 0,
+                };
+                request
+                    .loan_uninit()
+                    .map_err(|e| ipc("loaning an episode ack")(&e))?
+                    .write_payload(ack)
+                    .send()
+                    .map_err(|e| ipc("sending an episode ack")(&e))?;
+                if code == status::OK {
+                    let state = active.unwrap_or(EpisodeControl {
+                        command: episode::STOP,
+                        ..control
+                    });
+                    episode_state
+                        .loan_uninit()
+                        .map_err(|e| ipc("loaning the episode state")(&e))?
+                        .write_payload(state)
+                        .send()
+                        .map_err(|e| ipc("sending the episode state")(&e))?;
+                    episode_notifier
+                        .notify()
+                        .map_err(|e| ipc("notifying the episode state")(&e))?;
                 }
             }
-        });
-        if let Some(e) = failure.take() {
-            return Err(e).context("matcher role");
         }
-        if should_stop(result)? {
-            return Ok(());
+        if id.has_event_from(&frame_guard) {
+            frame_listener
+                .try_wait(|_| {})
+                .map_err(|e| ipc("draining frame events")(&e))?;
+            while let Some(sample) = frames
+                .receive()
+                .map_err(|e| ipc("receiving a scene frame")(&e))?
+            {
+                let observed = match observe(sample.user_header(), sample.payload()) {
+                    Ok(o) => o,
+                    Err(problem) => {
+                        heart.dropped();
+                        tracing::warn!(
+                            "matcher: scene frame {} dropped: {problem}",
+                            sample.user_header().header.sequence
+                        );
+                        continue;
+                    }
+                };
+                heart.processed();
+                let (Some(control), Some(prepared)) = (active, &prepared) else {
+                    continue;
+                };
+                let graph = match build_graph_prepared(prepared, &observed, &GraphConfig::default())
+                {
+                    Ok(g) => g,
+                    Err(e) => {
+                        tracing::debug!("matcher: no graph: {e}");
+                        continue;
+                    }
+                };
+                let all: Vec<&GraphFrame> = graph
+                    .demos
+                    .iter()
+                    .flatten()
+                    .chain(std::iter::once(&graph.current))
+                    .collect();
+                let mut out = graphs
+                    .loan_slice_uninit(all.len())
+                    .map_err(|e| ipc("loaning a keypoint graph")(&e))?;
+                sequence += 1;
+                *out.user_header_mut() = KeypointGraphHeader {
+                    header: MessageHeader::new(sequence, observed.stamp_nanos),
+                    episode_id: control.episode_id,
+                    scene_sequence: sample.user_header().header.sequence,
+                    demo_count: graph.demos.len() as u32,
+                    frames_per_demo: graph.demos.first().map(|d| d.len() as u32).unwrap_or(0),
+                };
+                let out = out.write_from_fn(|i| keypoint_frame(all[i]));
+                out.send()
+                    .map_err(|e| ipc("sending a keypoint graph")(&e))?;
+                graph_notifier
+                    .notify()
+                    .map_err(|e| ipc("notifying a keypoint graph")(&e))?;
+            }
         }
-    }
+        if id.has_event_from(&heart_guard) {
+            heart.set(
+                active.map(|a| a.episode_id).unwrap_or(0),
+                demos.len() as u32,
+            );
+            heart.beat()?;
+        }
+        Ok(())
+    })
+    .context("matcher role")
 }
 
 /// Appends a demo frame to its file; on the last frame, persists the file and returns the demo.

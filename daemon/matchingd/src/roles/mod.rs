@@ -8,6 +8,7 @@ pub mod sim;
 
 use iceoryx2::{
     port::{notifier::Notifier, publisher::Publisher},
+    prelude::{CallbackProgression, WaitSet, WaitSetAttachmentId},
     waitset::{WaitSetRunError, WaitSetRunResult},
 };
 use matching_client::{
@@ -121,6 +122,30 @@ pub fn should_stop(result: Result<WaitSetRunResult, WaitSetRunError>) -> anyhow:
         ) => Ok(true),
         Ok(WaitSetRunResult::AllEventsHandled) => Ok(false),
         Err(e) => Err(anyhow::anyhow!("waitset: {e:?}")),
+    }
+}
+
+/// Runs a role's event loop: waits on `waitset` and hands every ready attachment to `handle`
+/// until SIGTERM or SIGINT (returns `Ok`) or until `handle` fails (returns its error).
+pub fn event_loop(
+    waitset: &WaitSet<Svc>,
+    mut handle: impl FnMut(WaitSetAttachmentId<Svc>) -> anyhow::Result<()>,
+) -> anyhow::Result<()> {
+    loop {
+        let mut failure = None;
+        let result = waitset.wait_and_process_once(|id| match handle(id) {
+            Ok(()) => CallbackProgression::Continue,
+            Err(e) => {
+                failure = Some(e);
+                CallbackProgression::Stop
+            }
+        });
+        if let Some(e) = failure {
+            return Err(e);
+        }
+        if should_stop(result)? {
+            return Ok(());
+        }
     }
 }
 

@@ -4,7 +4,7 @@
 use std::time::Duration;
 
 use anyhow::Context;
-use iceoryx2::prelude::{CallbackProgression, WaitSetBuilder};
+use iceoryx2::prelude::WaitSetBuilder;
 use matching_client::{
     monotonic_nanos,
     services::{Services, Svc, ipc},
@@ -19,7 +19,7 @@ use matching_planner::{ChunkStream, Limits, Setpoint};
 use crate::{
     config::Config,
     heartbeat::{HEARTBEAT_PERIOD, Heart},
-    roles::should_stop,
+    roles::event_loop,
 };
 
 /// Runs the planner role until SIGTERM.
@@ -82,159 +82,139 @@ pub fn run(config: &Config) -> anyhow::Result<()> {
     let mut outstanding: Option<(u64, u64)> = None; // (request sequence, sent at)
     let mut sequence = 0u64;
     let mut holding = true;
-    let mut failure: Option<anyhow::Error> = None;
-    loop {
-        let result = waitset.wait_and_process_once(|id| {
-            let mut step = || -> anyhow::Result<()> {
-                if id.has_event_from(&tick_guard) {
-                    while let Some(s) = episodes
-                        .receive()
-                        .map_err(|e| ipc("receiving the episode state")(&e))?
-                    {
-                        let e = *s.payload();
-                        episode_id = if e.command == episode::START {
-                            e.episode_id
-                        } else {
-                            0
-                        };
-                        stream = None;
-                        pending = None;
-                        chunk_capture_nanos = 0;
-                        outstanding = None;
-                        tracing::info!(episode = episode_id, "planner: episode changed");
-                    }
-                    while let Some(s) = states
-                        .receive()
-                        .map_err(|e| ipc("receiving robot state")(&e))?
-                    {
-                        if s.payload().header.schema_version == SCHEMA_VERSION {
-                            robot = Some(*s.payload());
-                        }
-                    }
-                    while let Some(s) =
-                        chunks.receive().map_err(|e| ipc("receiving a chunk")(&e))?
-                    {
-                        let c = *s.payload();
-                        if c.episode_id == episode_id
-                            && outstanding.is_some_and(|(seq, _)| seq == c.request_sequence)
-                        {
-                            pending = Some(c);
-                            outstanding = None;
-                        }
-                    }
-                    let now = monotonic_nanos();
-                    if episode_id == 0 {
-                        return Ok(());
-                    }
-                    let Some(state) = robot else { return Ok(()) };
-                    let stream = stream.get_or_insert_with(|| {
-                        ChunkStream::new(
-                            Setpoint {
-                                world_from_gripper: pose_from_array(&state.world_from_gripper),
-                                gripper_closed: state.gripper_closed != 0,
-                            },
-                            limits,
-                            config.planner.controller_hz as f32,
-                        )
-                    });
-                    if stream.remaining_waypoints() == 0
-                        && let Some(chunk) = pending.take()
-                    {
-                        let actions: Vec<_> = chunk.actions
-                            [..(chunk.count as usize).min(CHUNK_ACTIONS)]
-                            .iter()
-                            .map(|a| (pose_from_array(&a.current_from_action), a.gripper > 0.0))
-                            .collect();
-                        chunk_capture_nanos = chunk.header.capture_stamp_nanos;
-                        stream.load_chunk(
-                            pose_from_array(&chunk.world_from_current),
-                            &actions,
-                            schedule,
-                        );
-                    }
-                    let stale = outstanding
-                        .is_some_and(|(_, at)| now.saturating_sub(at) > chunk_timeout_nanos);
-                    if stream.remaining_waypoints() <= 1
-                        && pending.is_none()
-                        && (outstanding.is_none() || stale)
-                    {
-                        if stale {
-                            tracing::warn!("planner: chunk request unanswered, asking again");
-                        }
-                        let here = stream.setpoint().world_from_gripper;
-                        let seed = stream.seed_in(here);
-                        sequence += 1;
-                        let mut request = ChunkRequest {
-                            header: MessageHeader::new(sequence, now),
-                            episode_id,
-                            world_from_current: pose_to_array(&here),
-                            seed_count: seed.len().min(CHUNK_ACTIONS) as u32,
-                            ..ChunkRequest::default()
-                        };
-                        for (slot, (p, g)) in request.seed.iter_mut().zip(&seed) {
-                            *slot = WireAction {
-                                current_from_action: pose_to_array(p),
-                                gripper: if *g { 1.0 } else { -1.0 },
-                            };
-                        }
-                        requests
-                            .loan_uninit()
-                            .map_err(|e| ipc("loaning a request")(&e))?
-                            .write_payload(request)
-                            .send()
-                            .map_err(|e| ipc("sending a request")(&e))?;
-                        request_notifier
-                            .notify()
-                            .map_err(|e| ipc("notifying a request")(&e))?;
-                        outstanding = Some((sequence, now));
-                    }
-                    holding = stream.remaining_waypoints() == 0;
-                    let setpoint = stream.step();
-                    sequence += 1;
-                    let behind = if chunk_capture_nanos > 0 {
-                        chunk_capture_nanos
-                    } else {
-                        now
-                    };
-                    let command = ArmCommand {
-                        header: MessageHeader::new(sequence, behind),
-                        episode_id,
-                        world_from_gripper: pose_to_array(&setpoint.world_from_gripper),
-                        gripper_close: u32::from(setpoint.gripper_closed),
-                        hold: u32::from(holding),
-                        deadline_nanos: now + deadline_nanos,
-                        ..ArmCommand::default()
-                    };
-                    commands
-                        .loan_uninit()
-                        .map_err(|e| ipc("loaning a command")(&e))?
-                        .write_payload(command)
-                        .send()
-                        .map_err(|e| ipc("sending a command")(&e))?;
-                    command_notifier
-                        .notify()
-                        .map_err(|e| ipc("notifying a command")(&e))?;
-                    heart.processed();
-                }
-                if id.has_event_from(&heart_guard) {
-                    heart.set(episode_id, u32::from(holding));
-                    heart.beat()?;
-                }
-                Ok(())
-            };
-            match step() {
-                Ok(()) => CallbackProgression::Continue,
-                Err(e) => {
-                    failure = Some(e);
-                    CallbackProgression::Stop
+    event_loop(&waitset, |id| {
+        if id.has_event_from(&tick_guard) {
+            while let Some(s) = episodes
+                .receive()
+                .map_err(|e| ipc("receiving the episode state")(&e))?
+            {
+                let e = *s.payload();
+                episode_id = if e.command == episode::START {
+                    e.episode_id
+                } else {
+                    0
+                };
+                stream = None;
+                pending = None;
+                chunk_capture_nanos = 0;
+                outstanding = None;
+                tracing::info!(episode = episode_id, "planner: episode changed");
+            }
+            while let Some(s) = states
+                .receive()
+                .map_err(|e| ipc("receiving robot state")(&e))?
+            {
+                if s.payload().header.schema_version == SCHEMA_VERSION {
+                    robot = Some(*s.payload());
                 }
             }
-        });
-        if let Some(e) = failure.take() {
-            return Err(e).context("planner role");
+            while let Some(s) = chunks.receive().map_err(|e| ipc("receiving a chunk")(&e))? {
+                let c = *s.payload();
+                if c.episode_id == episode_id
+                    && outstanding.is_some_and(|(seq, _)| seq == c.request_sequence)
+                {
+                    pending = Some(c);
+                    outstanding = None;
+                }
+            }
+            let now = monotonic_nanos();
+            if episode_id == 0 {
+                return Ok(());
+            }
+            let Some(state) = robot else { return Ok(()) };
+            let stream = stream.get_or_insert_with(|| {
+                ChunkStream::new(
+                    Setpoint {
+                        world_from_gripper: pose_from_array(&state.world_from_gripper),
+                        gripper_closed: state.gripper_closed != 0,
+                    },
+                    limits,
+                    config.planner.controller_hz as f32,
+                )
+            });
+            if stream.remaining_waypoints() == 0
+                && let Some(chunk) = pending.take()
+            {
+                let actions: Vec<_> = chunk.actions[..(chunk.count as usize).min(CHUNK_ACTIONS)]
+                    .iter()
+                    .map(|a| (pose_from_array(&a.current_from_action), a.gripper > 0.0))
+                    .collect();
+                chunk_capture_nanos = chunk.header.capture_stamp_nanos;
+                stream.load_chunk(
+                    pose_from_array(&chunk.world_from_current),
+                    &actions,
+                    schedule,
+                );
+            }
+            let stale =
+                outstanding.is_some_and(|(_, at)| now.saturating_sub(at) > chunk_timeout_nanos);
+            if stream.remaining_waypoints() <= 1
+                && pending.is_none()
+                && (outstanding.is_none() || stale)
+            {
+                if stale {
+                    tracing::warn!("planner: chunk request unanswered, asking again");
+                }
+                let here = stream.setpoint().world_from_gripper;
+                let seed = stream.seed_in(here);
+                sequence += 1;
+                let mut request = ChunkRequest {
+                    header: MessageHeader::new(sequence, now),
+                    episode_id,
+                    world_from_current: pose_to_array(&here),
+                    seed_count: seed.len().min(CHUNK_ACTIONS) as u32,
+                    ..ChunkRequest::default()
+                };
+                for (slot, (p, g)) in request.seed.iter_mut().zip(&seed) {
+                    *slot = WireAction {
+                        current_from_action: pose_to_array(p),
+                        gripper: if *g { 1.0 } else { -1.0 },
+                    };
+                }
+                requests
+                    .loan_uninit()
+                    .map_err(|e| ipc("loaning a request")(&e))?
+                    .write_payload(request)
+                    .send()
+                    .map_err(|e| ipc("sending a request")(&e))?;
+                request_notifier
+                    .notify()
+                    .map_err(|e| ipc("notifying a request")(&e))?;
+                outstanding = Some((sequence, now));
+            }
+            holding = stream.remaining_waypoints() == 0;
+            let setpoint = stream.step();
+            sequence += 1;
+            let behind = if chunk_capture_nanos > 0 {
+                chunk_capture_nanos
+            } else {
+                now
+            };
+            let command = ArmCommand {
+                header: MessageHeader::new(sequence, behind),
+                episode_id,
+                world_from_gripper: pose_to_array(&setpoint.world_from_gripper),
+                gripper_close: u32::from(setpoint.gripper_closed),
+                hold: u32::from(holding),
+                deadline_nanos: now + deadline_nanos,
+                ..ArmCommand::default()
+            };
+            commands
+                .loan_uninit()
+                .map_err(|e| ipc("loaning a command")(&e))?
+                .write_payload(command)
+                .send()
+                .map_err(|e| ipc("sending a command")(&e))?;
+            command_notifier
+                .notify()
+                .map_err(|e| ipc("notifying a command")(&e))?;
+            heart.processed();
         }
-        if should_stop(result)? {
-            return Ok(());
+        if id.has_event_from(&heart_guard) {
+            heart.set(episode_id, u32::from(holding));
+            heart.beat()?;
         }
-    }
+        Ok(())
+    })
+    .context("planner role")
 }

@@ -3,7 +3,7 @@
 //! checkpoint is supported).
 
 use anyhow::Context;
-use iceoryx2::prelude::{CallbackProgression, WaitSetBuilder};
+use iceoryx2::prelude::WaitSetBuilder;
 use matching_client::services::{Services, Svc, ipc};
 use matching_correspond::{GraphFrame, Identity, KeypointGraph, SCENE_NODES};
 use matching_geometry::pose::{pose_from_array, pose_to_array};
@@ -16,7 +16,7 @@ use matching_policy::{Action, Policy, RetargetPolicy};
 use crate::{
     config::Config,
     heartbeat::{HEARTBEAT_PERIOD, Heart},
-    roles::should_stop,
+    roles::event_loop,
 };
 
 fn graph_frame(f: &KeypointFrame) -> GraphFrame {
@@ -102,140 +102,119 @@ pub fn run(config: &Config) -> anyhow::Result<()> {
     let mut waiting: Option<ChunkRequest> = None;
     let mut episode_id = 0u64;
     let mut sequence = 0u64;
-    let mut failure: Option<anyhow::Error> = None;
-    loop {
-        let result = waitset.wait_and_process_once(|id| {
-            let mut step = || -> anyhow::Result<()> {
-                if id.has_event_from(&episode_guard) {
-                    episode_listener
-                        .try_wait(|_| {})
-                        .map_err(|e| ipc("draining episode events")(&e))?;
-                    while let Some(s) = episodes
-                        .receive()
-                        .map_err(|e| ipc("receiving the episode state")(&e))?
+    event_loop(&waitset, |id| {
+        if id.has_event_from(&episode_guard) {
+            episode_listener
+                .try_wait(|_| {})
+                .map_err(|e| ipc("draining episode events")(&e))?;
+            while let Some(s) = episodes
+                .receive()
+                .map_err(|e| ipc("receiving the episode state")(&e))?
+            {
+                let e = *s.payload();
+                episode_id = if e.command == episode::START {
+                    e.episode_id
+                } else {
+                    0
+                };
+                policy.reset();
+                latest = None;
+                waiting = None;
+            }
+        }
+        if id.has_event_from(&graph_guard) {
+            graph_listener
+                .try_wait(|_| {})
+                .map_err(|e| ipc("draining graph events")(&e))?;
+            while let Some(s) = graphs.receive().map_err(|e| ipc("receiving a graph")(&e))? {
+                let header = *s.user_header();
+                match graph(&header, s.payload()) {
+                    Some(g)
+                        if header.header.schema_version == SCHEMA_VERSION
+                            && header.episode_id == episode_id =>
                     {
-                        let e = *s.payload();
-                        episode_id = if e.command == episode::START {
-                            e.episode_id
-                        } else {
-                            0
-                        };
-                        policy.reset();
-                        latest = None;
-                        waiting = None;
+                        latest = Some((header, g))
                     }
-                }
-                if id.has_event_from(&graph_guard) {
-                    graph_listener
-                        .try_wait(|_| {})
-                        .map_err(|e| ipc("draining graph events")(&e))?;
-                    while let Some(s) =
-                        graphs.receive().map_err(|e| ipc("receiving a graph")(&e))?
-                    {
-                        let header = *s.user_header();
-                        match graph(&header, s.payload()) {
-                            Some(g)
-                                if header.header.schema_version == SCHEMA_VERSION
-                                    && header.episode_id == episode_id =>
-                            {
-                                latest = Some((header, g))
-                            }
-                            Some(_) => {}
-                            None => heart.dropped(),
-                        }
-                    }
-                }
-                if id.has_event_from(&request_guard) {
-                    request_listener
-                        .try_wait(|_| {})
-                        .map_err(|e| ipc("draining request events")(&e))?;
-                    while let Some(s) = requests
-                        .receive()
-                        .map_err(|e| ipc("receiving a request")(&e))?
-                    {
-                        let r = *s.payload();
-                        // A restarted policy missed the episode broadcast: the planner's requests say it.
-                        if episode_id == 0
-                            && r.episode_id != 0
-                            && r.header.schema_version == SCHEMA_VERSION
-                        {
-                            tracing::info!(
-                                episode = r.episode_id,
-                                "policy: joining the running episode"
-                            );
-                            episode_id = r.episode_id;
-                            policy.reset();
-                        }
-                        if r.header.schema_version == SCHEMA_VERSION
-                            && r.episode_id == episode_id
-                            && episode_id != 0
-                        {
-                            waiting = Some(r);
-                        } else {
-                            heart.dropped();
-                        }
-                    }
-                }
-                if let (Some(request), Some((header, graph))) = (waiting, &latest) {
-                    let world_from_current = graph.current.world_from_gripper;
-                    let request_frame = pose_from_array(&request.world_from_current);
-                    let seed: Vec<Action> = request.seed
-                        [..(request.seed_count as usize).min(CHUNK_ACTIONS)]
-                        .iter()
-                        .map(|a| Action {
-                            current_from_action: world_from_current.inverse()
-                                * request_frame
-                                * pose_from_array(&a.current_from_action),
-                            gripper_closed: a.gripper > 0.0,
-                        })
-                        .collect();
-                    let actions = policy.predict(graph, &seed)?;
-                    let mut chunk = ActionChunk {
-                        header: MessageHeader::new(sequence, header.header.capture_stamp_nanos),
-                        episode_id,
-                        request_sequence: request.header.sequence,
-                        world_from_current: pose_to_array(&world_from_current),
-                        count: actions.len().min(CHUNK_ACTIONS) as u32,
-                        ..ActionChunk::default()
-                    };
-                    for (slot, a) in chunk.actions.iter_mut().zip(&actions) {
-                        *slot = WireAction {
-                            current_from_action: pose_to_array(&a.current_from_action),
-                            gripper: if a.gripper_closed { 1.0 } else { -1.0 },
-                        };
-                    }
-                    sequence += 1;
-                    chunks
-                        .loan_uninit()
-                        .map_err(|e| ipc("loaning a chunk")(&e))?
-                        .write_payload(chunk)
-                        .send()
-                        .map_err(|e| ipc("sending a chunk")(&e))?;
-                    chunk_notifier
-                        .notify()
-                        .map_err(|e| ipc("notifying a chunk")(&e))?;
-                    heart.processed();
-                    waiting = None;
-                }
-                if id.has_event_from(&heart_guard) {
-                    heart.set(episode_id, u32::from(latest.is_some()));
-                    heart.beat()?;
-                }
-                Ok(())
-            };
-            match step() {
-                Ok(()) => CallbackProgression::Continue,
-                Err(e) => {
-                    failure = Some(e);
-                    CallbackProgression::Stop
+                    Some(_) => {}
+                    None => heart.dropped(),
                 }
             }
-        });
-        if let Some(e) = failure.take() {
-            return Err(e).context("policy role");
         }
-        if should_stop(result)? {
-            return Ok(());
+        if id.has_event_from(&request_guard) {
+            request_listener
+                .try_wait(|_| {})
+                .map_err(|e| ipc("draining request events")(&e))?;
+            while let Some(s) = requests
+                .receive()
+                .map_err(|e| ipc("receiving a request")(&e))?
+            {
+                let r = *s.payload();
+                // A restarted policy missed the episode broadcast: the planner's requests say it.
+                if episode_id == 0 && r.episode_id != 0 && r.header.schema_version == SCHEMA_VERSION
+                {
+                    tracing::info!(
+                        episode = r.episode_id,
+                        "policy: joining the running episode"
+                    );
+                    episode_id = r.episode_id;
+                    policy.reset();
+                }
+                if r.header.schema_version == SCHEMA_VERSION
+                    && r.episode_id == episode_id
+                    && episode_id != 0
+                {
+                    waiting = Some(r);
+                } else {
+                    heart.dropped();
+                }
+            }
         }
-    }
+        if let (Some(request), Some((header, graph))) = (waiting, &latest) {
+            let world_from_current = graph.current.world_from_gripper;
+            let request_frame = pose_from_array(&request.world_from_current);
+            let seed: Vec<Action> = request.seed
+                [..(request.seed_count as usize).min(CHUNK_ACTIONS)]
+                .iter()
+                .map(|a| Action {
+                    current_from_action: world_from_current.inverse()
+                        * request_frame
+                        * pose_from_array(&a.current_from_action),
+                    gripper_closed: a.gripper > 0.0,
+                })
+                .collect();
+            let actions = policy.predict(graph, &seed)?;
+            let mut chunk = ActionChunk {
+                header: MessageHeader::new(sequence, header.header.capture_stamp_nanos),
+                episode_id,
+                request_sequence: request.header.sequence,
+                world_from_current: pose_to_array(&world_from_current),
+                count: actions.len().min(CHUNK_ACTIONS) as u32,
+                ..ActionChunk::default()
+            };
+            for (slot, a) in chunk.actions.iter_mut().zip(&actions) {
+                *slot = WireAction {
+                    current_from_action: pose_to_array(&a.current_from_action),
+                    gripper: if a.gripper_closed { 1.0 } else { -1.0 },
+                };
+            }
+            sequence += 1;
+            chunks
+                .loan_uninit()
+                .map_err(|e| ipc("loaning a chunk")(&e))?
+                .write_payload(chunk)
+                .send()
+                .map_err(|e| ipc("sending a chunk")(&e))?;
+            chunk_notifier
+                .notify()
+                .map_err(|e| ipc("notifying a chunk")(&e))?;
+            heart.processed();
+            waiting = None;
+        }
+        if id.has_event_from(&heart_guard) {
+            heart.set(episode_id, u32::from(latest.is_some()));
+            heart.beat()?;
+        }
+        Ok(())
+    })
+    .context("policy role")
 }

@@ -5,7 +5,7 @@
 use std::time::Duration;
 
 use anyhow::Context;
-use iceoryx2::prelude::{CallbackProgression, WaitSetBuilder};
+use iceoryx2::prelude::WaitSetBuilder;
 use matching_client::{
     monotonic_nanos,
     services::{Services, Svc, ipc},
@@ -20,7 +20,7 @@ use matching_sim::{
 use crate::{
     config::Config,
     heartbeat::{HEARTBEAT_PERIOD, Heart},
-    roles::{CameraPublisher, should_stop},
+    roles::{CameraPublisher, event_loop},
     scene::{Snapshot, sim_renderer, sim_scene},
 };
 
@@ -56,70 +56,54 @@ pub fn run(config: &Config) -> anyhow::Result<()> {
     let mut rng = SimRng::new(config.sim.layout_seed ^ 0x51);
     let mut late = 0u64;
     let mut episode = 0u64;
-    let mut failure: Option<anyhow::Error> = None;
 
-    loop {
-        let result = waitset.wait_and_process_once(|id| {
-            let mut step = || -> anyhow::Result<()> {
-                let mut publish_state = false;
-                if id.has_event_from(&command_guard) {
-                    command_listener
-                        .try_wait(|_| {})
-                        .map_err(|e| ipc("draining command events")(&e))?;
-                    while let Some(sample) = commands
-                        .receive()
-                        .map_err(|e| ipc("receiving commands")(&e))?
-                    {
-                        let command = *sample.payload();
-                        if command.header.schema_version != SCHEMA_VERSION {
-                            heart.dropped();
-                            continue;
-                        }
-                        if monotonic_nanos() > command.deadline_nanos {
-                            late += 1;
-                            heart.dropped();
-                            tracing::warn!(late, "sim: arm command past its deadline ignored");
-                            continue;
-                        }
-                        episode = command.episode_id;
-                        world.step(&GripperCommand {
-                            world_from_gripper: pose_from_array(&command.world_from_gripper),
-                            close: command.gripper_close != 0,
-                        })?;
-                        heart.processed();
-                    }
-                    publish_state = true;
+    let result = event_loop(&waitset, |id| {
+        let mut publish_state = false;
+        if id.has_event_from(&command_guard) {
+            command_listener
+                .try_wait(|_| {})
+                .map_err(|e| ipc("draining command events")(&e))?;
+            while let Some(sample) = commands
+                .receive()
+                .map_err(|e| ipc("receiving commands")(&e))?
+            {
+                let command = *sample.payload();
+                if command.header.schema_version != SCHEMA_VERSION {
+                    heart.dropped();
+                    continue;
                 }
-                let pose = pose_to_array(&world.gripper.world_from_gripper);
-                if id.has_event_from(&camera_guard) {
-                    let stamp = monotonic_nanos();
-                    let snapshot = Snapshot::render(&world, &renderer, &mut rng);
-                    camera.frame(&snapshot, pose, world.gripper.closed, stamp)?;
-                    publish_state = true;
+                if monotonic_nanos() > command.deadline_nanos {
+                    late += 1;
+                    heart.dropped();
+                    tracing::warn!(late, "sim: arm command past its deadline ignored");
+                    continue;
                 }
-                if publish_state {
-                    camera.state(pose, world.gripper.closed, monotonic_nanos())?;
-                }
-                if id.has_event_from(&heart_guard) {
-                    heart.set(episode, u32::from(scene.spec.success(&world)));
-                    heart.beat()?;
-                }
-                Ok(())
-            };
-            match step() {
-                Ok(()) => CallbackProgression::Continue,
-                Err(e) => {
-                    failure = Some(e);
-                    CallbackProgression::Stop
-                }
+                episode = command.episode_id;
+                world.step(&GripperCommand {
+                    world_from_gripper: pose_from_array(&command.world_from_gripper),
+                    close: command.gripper_close != 0,
+                })?;
+                heart.processed();
             }
-        });
-        if let Some(e) = failure.take() {
-            return Err(e).context("sim role");
+            publish_state = true;
         }
-        if should_stop(result)? {
-            tracing::info!(late, "sim: stopping");
-            return Ok(());
+        let pose = pose_to_array(&world.gripper.world_from_gripper);
+        if id.has_event_from(&camera_guard) {
+            let stamp = monotonic_nanos();
+            let snapshot = Snapshot::render(&world, &renderer, &mut rng);
+            camera.frame(&snapshot, pose, world.gripper.closed, stamp)?;
+            publish_state = true;
         }
-    }
+        if publish_state {
+            camera.state(pose, world.gripper.closed, monotonic_nanos())?;
+        }
+        if id.has_event_from(&heart_guard) {
+            heart.set(episode, u32::from(scene.spec.success(&world)));
+            heart.beat()?;
+        }
+        Ok(())
+    })
+    .context("sim role");
+    tracing::info!(late, "sim: stopping");
+    result
 }
