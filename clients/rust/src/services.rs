@@ -5,7 +5,7 @@ use core::fmt::Debug;
 use iceoryx2::{
     node::Node,
     port::{listener::Listener, notifier::Notifier},
-    prelude::{AllocationStrategy, NodeBuilder, ZeroCopySend},
+    prelude::{AllocationStrategy, NodeBuilder, SignalHandlingMode, ZeroCopySend},
     service::{ipc, port_factory},
 };
 use matching_ipc_schema::services::name;
@@ -61,15 +61,33 @@ pub struct Services {
 }
 
 impl Services {
-    /// A node named `node_name` for instance `instance`.
+    /// A node named `node_name` for instance `instance`; SIGINT and SIGTERM are turned into
+    /// termination requests that the node's WaitSets report.
     pub fn new(instance: &str, node_name: &str) -> Result<Self, ClientError> {
+        Self::with_signal_handling(
+            instance,
+            node_name,
+            SignalHandlingMode::HandleTerminationRequests,
+        )
+    }
+
+    /// A node that leaves SIGINT and SIGTERM alone, for a process that handles them itself.
+    pub fn without_signal_handling(instance: &str, node_name: &str) -> Result<Self, ClientError> {
+        Self::with_signal_handling(instance, node_name, SignalHandlingMode::Disabled)
+    }
+
+    fn with_signal_handling(
+        instance: &str,
+        node_name: &str,
+        mode: SignalHandlingMode,
+    ) -> Result<Self, ClientError> {
         let node = NodeBuilder::new()
             .name(
                 &node_name
                     .try_into()
                     .map_err(|e| ipc_error(format!("node name `{node_name}`"))(&e))?,
             )
-            .signal_handling_mode(iceoryx2::prelude::SignalHandlingMode::HandleTerminationRequests)
+            .signal_handling_mode(mode)
             .create::<Svc>()
             .map_err(|e| ipc_error("creating the iceoryx2 node".into())(&e))?;
         Ok(Self {

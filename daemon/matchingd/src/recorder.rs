@@ -21,7 +21,7 @@ use foxglove::{
         PosesInFrame, Quaternion, RawImage, Timestamp, Vector3, packed_element_field::NumericType,
     },
 };
-use iceoryx2::prelude::{CallbackProgression, WaitSetBuilder};
+use iceoryx2::prelude::{CallbackProgression, SignalHandlingMode, WaitSetBuilder};
 use matching_client::services::{Services, Svc, ipc};
 use matching_ipc_schema::{
     ArmCommand, CloudPoint, NO_ANCHOR, RobotState, SceneFrameHeader, services as names,
@@ -193,7 +193,8 @@ pub fn record(instance: &str, path: &Path, stop: Arc<AtomicBool>) -> anyhow::Res
         tf: context.channel_builder("/tf").build(),
         targets: context.channel_builder("/arm_command/target").build(),
     };
-    let services = Services::new(instance, "matchingd-recorder")?;
+    // Runs inside the supervisor, which handles SIGTERM/SIGINT itself.
+    let services = Services::without_signal_handling(instance, "matchingd-recorder")?;
     let frames = services
         .pubsub_slice::<CloudPoint, SceneFrameHeader>(names::SCENE_FRAME, 2)?
         .subscriber_builder()
@@ -211,6 +212,7 @@ pub fn record(instance: &str, path: &Path, stop: Arc<AtomicBool>) -> anyhow::Res
         .map_err(|e| ipc("recorder robot states")(&e))?;
     let (_, frame_listener) = services.event(names::SCENE_FRAME)?;
     let waitset = WaitSetBuilder::new()
+        .signal_handling_mode(SignalHandlingMode::Disabled)
         .create::<Svc>()
         .map_err(|e| ipc("recorder waitset")(&e))?;
     let frame_guard = waitset

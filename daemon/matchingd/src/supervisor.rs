@@ -94,7 +94,9 @@ pub fn run(config: &Config, config_path: &Path, record: Option<&Path>) -> anyhow
     }
     std::fs::create_dir_all(&config.data_dir)
         .with_context(|| format!("creating data-dir {}", config.data_dir.display()))?;
-    let services = Services::new(&config.instance, "matchingd-supervisor")?;
+    // The supervisor handles SIGTERM/SIGINT itself (signal-hook above): its node must not
+    // replace those handlers.
+    let services = Services::without_signal_handling(&config.instance, "matchingd-supervisor")?;
     let beats = services
         .pubsub::<Heartbeat, ()>(names::HEARTBEAT, 64)?
         .subscriber_builder()
