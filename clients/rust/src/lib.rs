@@ -15,9 +15,7 @@ pub mod services;
 
 use std::time::{Duration, Instant};
 
-use iceoryx2::port::{
-    client::Client as RequestClient, publisher::Publisher, subscriber::Subscriber,
-};
+use iceoryx2::port::{client::Client as RequestClient, subscriber::Subscriber};
 use matching_ipc_schema::{
     ActionChunk, ArmCommand, CameraInfo, CloudPoint, DEMO_LAST_FRAME, DemoAck, DemoFrameHeader,
     EpisodeAck, EpisodeControl, Heartbeat, MAX_CAMERAS, MessageHeader, RobotState,
@@ -92,8 +90,7 @@ pub struct Client {
     demo_notifier: iceoryx2::port::notifier::Notifier<Svc>,
     episode: RequestClient<Svc, EpisodeControl, (), EpisodeAck, ()>,
     episode_notifier: iceoryx2::port::notifier::Notifier<Svc>,
-    robot_state: Publisher<Svc, RobotState, ()>,
-    robot_state_notifier: iceoryx2::port::notifier::Notifier<Svc>,
+    robot_state: services::Sender<RobotState>,
     heartbeat: Subscriber<Svc, Heartbeat, ()>,
     sequence: u64,
     timeout: Duration,
@@ -115,20 +112,11 @@ impl Client {
             .client_builder()
             .create()
             .map_err(|e| ipc("episode client")(&e))?;
-        let robot_state = services
-            .pubsub::<RobotState, ()>(names::ROBOT_STATE, 4)?
-            .publisher_builder()
-            .create()
-            .map_err(|e| ipc("robot state publisher")(&e))?;
-        let heartbeat = services
-            .pubsub::<Heartbeat, ()>(names::HEARTBEAT, 64)?
-            .subscriber_builder()
-            .create()
-            .map_err(|e| ipc("heartbeat subscriber")(&e))?;
+        let robot_state = services.sender(names::ROBOT_STATE, 4)?;
+        let heartbeat = services.subscriber(names::HEARTBEAT, 64)?;
         Ok(Self {
             demo_notifier: services.notifier(names::DEMO)?,
             episode_notifier: services.notifier(names::EPISODE)?,
-            robot_state_notifier: services.notifier(names::ROBOT_STATE)?,
             services,
             demo,
             episode,
@@ -318,34 +306,17 @@ impl Client {
             ..RobotState::default()
         };
         state.joints[..joints.len()].copy_from_slice(joints);
-        self.robot_state
-            .loan_uninit()
-            .map_err(|e| ipc("loaning a robot state")(&e))?
-            .write_payload(state)
-            .send()
-            .map_err(|e| ipc("sending a robot state")(&e))?;
-        self.robot_state_notifier
-            .notify()
-            .map_err(|e| ipc("notifying robot state")(&e))?;
-        Ok(())
+        self.robot_state.send(state)
     }
 
     /// A subscriber to the planner's arm commands.
     pub fn arm_commands(&self) -> Result<Subscriber<Svc, ArmCommand, ()>, ClientError> {
-        self.services
-            .pubsub::<ArmCommand, ()>(names::ARM_COMMAND, 64)?
-            .subscriber_builder()
-            .create()
-            .map_err(|e| ipc("arm command subscriber")(&e))
+        self.services.subscriber(names::ARM_COMMAND, 64)
     }
 
     /// A subscriber to the policy's action chunks.
     pub fn action_chunks(&self) -> Result<Subscriber<Svc, ActionChunk, ()>, ClientError> {
-        self.services
-            .pubsub::<ActionChunk, ()>(names::ACTION_CHUNK, 16)?
-            .subscriber_builder()
-            .create()
-            .map_err(|e| ipc("action chunk subscriber")(&e))
+        self.services.subscriber(names::ACTION_CHUNK, 16)
     }
 
     /// The heartbeats received since the last call (every role sends one about every 100 ms).

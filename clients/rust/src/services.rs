@@ -4,7 +4,7 @@ use core::fmt::Debug;
 
 use iceoryx2::{
     node::Node,
-    port::{listener::Listener, notifier::Notifier},
+    port::{listener::Listener, notifier::Notifier, publisher::Publisher, subscriber::Subscriber},
     prelude::{AllocationStrategy, NodeBuilder, SignalHandlingMode, ZeroCopySend},
     service::{ipc, port_factory},
 };
@@ -206,9 +206,62 @@ impl Services {
         Ok((notifier, listener))
     }
 
+    /// A subscriber to the fixed-size publish-subscribe service `service`.
+    pub fn subscriber<T: Debug + ZeroCopySend>(
+        &self,
+        service: &str,
+        buffer: usize,
+    ) -> Result<Subscriber<Svc, T, ()>, ClientError> {
+        self.pubsub::<T, ()>(service, buffer)?
+            .subscriber_builder()
+            .create()
+            .map_err(|e| ipc_error(format!("subscriber of `{service}`"))(&e))
+    }
+
+    /// A publisher on the fixed-size service `service` with the notifier of its paired event.
+    pub fn sender<T: Debug + ZeroCopySend + 'static>(
+        &self,
+        service: &str,
+        buffer: usize,
+    ) -> Result<Sender<T>, ClientError> {
+        Ok(Sender {
+            publisher: self
+                .pubsub::<T, ()>(service, buffer)?
+                .publisher_builder()
+                .create()
+                .map_err(|e| ipc_error(format!("publisher of `{service}`"))(&e))?,
+            notifier: self.notifier(service)?,
+            service: service.to_string(),
+        })
+    }
+
     /// The notifier of the event service paired with `service`.
     pub fn notifier(&self, service: &str) -> Result<Notifier<Svc>, ClientError> {
         Ok(self.event(service)?.0)
+    }
+}
+
+/// A publisher with the notifier of its paired event: every send wakes the subscribers' WaitSets.
+pub struct Sender<T: Debug + ZeroCopySend + 'static> {
+    publisher: Publisher<Svc, T, ()>,
+    notifier: Notifier<Svc>,
+    service: String,
+}
+
+impl<T: Debug + ZeroCopySend + 'static> Sender<T> {
+    /// Writes `value` into a loaned sample, sends it and notifies.
+    pub fn send(&self, value: T) -> Result<(), ClientError> {
+        let what = |step: &str| format!("{step} on `{}`", self.service);
+        self.publisher
+            .loan_uninit()
+            .map_err(|e| ipc_error(what("loaning a sample"))(&e))?
+            .write_payload(value)
+            .send()
+            .map_err(|e| ipc_error(what("sending"))(&e))?;
+        self.notifier
+            .notify()
+            .map_err(|e| ipc_error(what("notifying"))(&e))?;
+        Ok(())
     }
 }
 

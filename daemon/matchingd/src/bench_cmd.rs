@@ -15,17 +15,17 @@ use std::{
 use anyhow::Context;
 use hdrhistogram::Histogram;
 use matching_client::{
-    Client, monotonic_nanos,
+    monotonic_nanos,
     services::{Services, ipc},
 };
 use matching_ipc_schema::{
     ActionChunk, ArmCommand, CloudPoint, KeypointFrame, KeypointGraphHeader, SceneFrameHeader,
-    role, services as names,
+    services as names,
 };
 
 use crate::{
     config::Config,
-    demo_cmd::{Daemon, toml_of, wait_for_roles},
+    demo_cmd::start_on_sim,
     scene::{record_demo, sim_renderer, sim_scene},
 };
 
@@ -71,16 +71,7 @@ pub fn measure(
     };
     config.sim.camera_hz = case.camera_hz;
     config.sim.cameras = case.cameras;
-    std::fs::create_dir_all(&config.data_dir)?;
-    let path = config.data_dir.join("matchingd.toml");
-    std::fs::write(&path, toml_of(&config)?)?;
-    let _daemon = Daemon::start(&std::env::current_exe()?, &path, None)?;
-    let mut client = Client::connect(&config.instance)?;
-    wait_for_roles(
-        &client,
-        &[role::SIM, role::MATCHER, role::POLICY, role::PLANNER],
-        Duration::from_secs(60),
-    )?;
+    let (_daemon, mut client) = start_on_sim(&config, None)?;
     let services = Services::new(&config.instance, "bench-pipeline")?;
     let frames = services
         .pubsub_slice::<CloudPoint, SceneFrameHeader>(names::SCENE_FRAME, 2)?

@@ -118,6 +118,24 @@ pub fn run_episode(
     Ok(EpisodeOutcome { success, seconds })
 }
 
+/// Writes `config` to `<data-dir>/matchingd.toml`, starts this binary's `run` on it and waits
+/// until the four simulator roles report.
+pub fn start_on_sim(config: &Config, record: Option<&Path>) -> anyhow::Result<(Daemon, Client)> {
+    let dir = &config.data_dir;
+    std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+    let written = dir.join("matchingd.toml");
+    std::fs::write(&written, toml_of(config)?)
+        .with_context(|| format!("writing {}", written.display()))?;
+    let daemon = Daemon::start(&std::env::current_exe()?, &written, record)?;
+    let client = Client::connect(&config.instance)?;
+    wait_for_roles(
+        &client,
+        &[role::SIM, role::MATCHER, role::POLICY, role::PLANNER],
+        Duration::from_secs(60),
+    )?;
+    Ok((daemon, client))
+}
+
 /// The `demo` command.
 pub fn run(config_path: Option<PathBuf>, out: PathBuf, timeout: Duration) -> anyhow::Result<bool> {
     let mut config = match &config_path {
@@ -126,19 +144,8 @@ pub fn run(config_path: Option<PathBuf>, out: PathBuf, timeout: Duration) -> any
     };
     config.instance = format!("demo-{}", std::process::id());
     config.data_dir = out.clone();
-    std::fs::create_dir_all(&out).with_context(|| format!("creating {}", out.display()))?;
-    let written = out.join("matchingd.toml");
-    std::fs::write(&written, toml_of(&config)?)
-        .with_context(|| format!("writing {}", written.display()))?;
-    let exe = std::env::current_exe()?;
     let recording = out.join("episode.mcap");
-    let daemon = Daemon::start(&exe, &written, Some(&recording))?;
-    let mut client = Client::connect(&config.instance)?;
-    wait_for_roles(
-        &client,
-        &[role::SIM, role::MATCHER, role::POLICY, role::PLANNER],
-        Duration::from_secs(60),
-    )?;
+    let (daemon, mut client) = start_on_sim(&config, Some(&recording))?;
     let scene = sim_scene(&config.sim)?;
     println!(
         "task: {} with {} (demo in the reference layout, episode in {})",

@@ -1,9 +1,8 @@
 //! Every role's heartbeat: a periodic `Heartbeat` with its counters.
 
-use iceoryx2::port::{notifier::Notifier, publisher::Publisher};
 use matching_client::{
     ClientError, monotonic_nanos,
-    services::{Services, Svc, ipc},
+    services::{Sender, Services},
 };
 use matching_ipc_schema::{Heartbeat, MessageHeader, services as names};
 
@@ -12,22 +11,15 @@ pub const HEARTBEAT_PERIOD: std::time::Duration = std::time::Duration::from_mill
 
 /// A role's heartbeat sender and counters.
 pub struct Heart {
-    publisher: Publisher<Svc, Heartbeat, ()>,
-    notifier: Notifier<Svc>,
+    sender: Sender<Heartbeat>,
     beat: Heartbeat,
 }
 
 impl Heart {
     /// A heart for `role` (a `matching_ipc_schema::role` code).
     pub fn new(services: &Services, role: u32) -> Result<Self, ClientError> {
-        let publisher = services
-            .pubsub::<Heartbeat, ()>(names::HEARTBEAT, 64)?
-            .publisher_builder()
-            .create()
-            .map_err(|e| ipc("heartbeat publisher")(&e))?;
         Ok(Self {
-            publisher,
-            notifier: services.notifier(names::HEARTBEAT)?,
+            sender: services.sender(names::HEARTBEAT, 64)?,
             beat: Heartbeat {
                 role,
                 pid: std::process::id(),
@@ -55,15 +47,6 @@ impl Heart {
     /// Sends a heartbeat now.
     pub fn beat(&mut self) -> Result<(), ClientError> {
         self.beat.header = MessageHeader::new(self.beat.header.sequence + 1, monotonic_nanos());
-        self.publisher
-            .loan_uninit()
-            .map_err(|e| ipc("loaning a heartbeat")(&e))?
-            .write_payload(self.beat)
-            .send()
-            .map_err(|e| ipc("sending a heartbeat")(&e))?;
-        self.notifier
-            .notify()
-            .map_err(|e| ipc("notifying a heartbeat")(&e))?;
-        Ok(())
+        self.sender.send(self.beat)
     }
 }

@@ -200,16 +200,8 @@ pub fn record(instance: &str, path: &Path, stop: Arc<AtomicBool>) -> anyhow::Res
         .subscriber_builder()
         .create()
         .map_err(|e| ipc("recorder scene frames")(&e))?;
-    let commands = services
-        .pubsub::<ArmCommand, ()>(names::ARM_COMMAND, 64)?
-        .subscriber_builder()
-        .create()
-        .map_err(|e| ipc("recorder arm commands")(&e))?;
-    let states = services
-        .pubsub::<RobotState, ()>(names::ROBOT_STATE, 4)?
-        .subscriber_builder()
-        .create()
-        .map_err(|e| ipc("recorder robot states")(&e))?;
+    let commands = services.subscriber::<ArmCommand>(names::ARM_COMMAND, 64)?;
+    let states = services.subscriber::<RobotState>(names::ROBOT_STATE, 4)?;
     let (_, frame_listener) = services.event(names::SCENE_FRAME)?;
     let waitset = WaitSetBuilder::new()
         .signal_handling_mode(SignalHandlingMode::Disabled)

@@ -97,11 +97,7 @@ pub fn run(config: &Config, config_path: &Path, record: Option<&Path>) -> anyhow
     // The supervisor handles SIGTERM/SIGINT itself (signal-hook above): its node must not
     // replace those handlers.
     let services = Services::without_signal_handling(&config.instance, "matchingd-supervisor")?;
-    let beats = services
-        .pubsub::<Heartbeat, ()>(names::HEARTBEAT, 64)?
-        .subscriber_builder()
-        .create()
-        .map_err(|e| ipc("heartbeat subscriber")(&e))?;
+    let beats = services.subscriber::<Heartbeat>(names::HEARTBEAT, 64)?;
     let recorder = record.map(|path| {
         let (instance, path, stop) = (
             config.instance.clone(),

@@ -98,12 +98,7 @@ pub fn run(config: &Config) -> anyhow::Result<()> {
         .create()
         .map_err(|e| ipc("episode server")(&e))?;
     let (_, episode_listener) = services.event(names::EPISODE)?;
-    let episode_state = services
-        .pubsub::<EpisodeControl, ()>(names::EPISODE_STATE, 4)?
-        .publisher_builder()
-        .create()
-        .map_err(|e| ipc("episode state publisher")(&e))?;
-    let episode_notifier = services.notifier(names::EPISODE_STATE)?;
+    let episode_state = services.sender::<EpisodeControl>(names::EPISODE_STATE, 4)?;
     let frames = services
         .pubsub_slice::<CloudPoint, SceneFrameHeader>(names::SCENE_FRAME, 2)?
         .subscriber_builder()
@@ -268,15 +263,7 @@ pub fn run(config: &Config) -> anyhow::Result<()> {
                         command: episode::STOP,
                         ..control
                     });
-                    episode_state
-                        .loan_uninit()
-                        .map_err(|e| ipc("loaning the episode state")(&e))?
-                        .write_payload(state)
-                        .send()
-                        .map_err(|e| ipc("sending the episode state")(&e))?;
-                    episode_notifier
-                        .notify()
-                        .map_err(|e| ipc("notifying the episode state")(&e))?;
+                    episode_state.send(state)?;
                 }
             }
         }

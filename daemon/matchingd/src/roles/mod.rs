@@ -13,7 +13,7 @@ use iceoryx2::{
 };
 use matching_client::{
     ClientError,
-    services::{SLICE_ALLOCATION, Services, Svc, ipc},
+    services::{SLICE_ALLOCATION, Sender, Services, Svc, ipc},
 };
 use matching_ipc_schema::{
     CloudPoint, MessageHeader, RobotState, SceneFrameHeader, services as names,
@@ -26,8 +26,7 @@ use crate::scene::Snapshot;
 pub struct CameraPublisher {
     frames: Publisher<Svc, [CloudPoint], SceneFrameHeader>,
     frame_notifier: Notifier<Svc>,
-    states: Publisher<Svc, RobotState, ()>,
-    state_notifier: Notifier<Svc>,
+    states: Sender<RobotState>,
     sequence: u64,
 }
 
@@ -43,12 +42,7 @@ impl CameraPublisher {
                 .create()
                 .map_err(|e| ipc("scene frame publisher")(&e))?,
             frame_notifier: services.notifier(names::SCENE_FRAME)?,
-            states: services
-                .pubsub::<RobotState, ()>(names::ROBOT_STATE, 4)?
-                .publisher_builder()
-                .create()
-                .map_err(|e| ipc("robot state publisher")(&e))?,
-            state_notifier: services.notifier(names::ROBOT_STATE)?,
+            states: services.sender(names::ROBOT_STATE, 4)?,
             sequence: 0,
         })
     }
@@ -99,16 +93,7 @@ impl CameraPublisher {
             gripper_closed: u32::from(gripper_closed),
             ..RobotState::default()
         };
-        self.states
-            .loan_uninit()
-            .map_err(|e| ipc("loaning a robot state")(&e))?
-            .write_payload(state)
-            .send()
-            .map_err(|e| ipc("sending a robot state")(&e))?;
-        self.state_notifier
-            .notify()
-            .map_err(|e| ipc("notifying robot state")(&e))?;
-        Ok(())
+        self.states.send(state)
     }
 }
 

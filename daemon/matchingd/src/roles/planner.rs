@@ -34,33 +34,11 @@ pub fn run(config: &Config) -> anyhow::Result<()> {
     let chunk_timeout_nanos = config.planner.chunk_timeout_ms * 1_000_000;
 
     let services = Services::new(&config.instance, "matchingd-planner")?;
-    let episodes = services
-        .pubsub::<EpisodeControl, ()>(names::EPISODE_STATE, 4)?
-        .subscriber_builder()
-        .create()
-        .map_err(|e| ipc("episode state subscriber")(&e))?;
-    let chunks = services
-        .pubsub::<ActionChunk, ()>(names::ACTION_CHUNK, 16)?
-        .subscriber_builder()
-        .create()
-        .map_err(|e| ipc("chunk subscriber")(&e))?;
-    let states = services
-        .pubsub::<RobotState, ()>(names::ROBOT_STATE, 4)?
-        .subscriber_builder()
-        .create()
-        .map_err(|e| ipc("robot state subscriber")(&e))?;
-    let requests = services
-        .pubsub::<ChunkRequest, ()>(names::CHUNK_REQUEST, 8)?
-        .publisher_builder()
-        .create()
-        .map_err(|e| ipc("chunk request publisher")(&e))?;
-    let request_notifier = services.notifier(names::CHUNK_REQUEST)?;
-    let commands = services
-        .pubsub::<ArmCommand, ()>(names::ARM_COMMAND, 64)?
-        .publisher_builder()
-        .create()
-        .map_err(|e| ipc("arm command publisher")(&e))?;
-    let command_notifier = services.notifier(names::ARM_COMMAND)?;
+    let episodes = services.subscriber::<EpisodeControl>(names::EPISODE_STATE, 4)?;
+    let chunks = services.subscriber::<ActionChunk>(names::ACTION_CHUNK, 16)?;
+    let states = services.subscriber::<RobotState>(names::ROBOT_STATE, 4)?;
+    let requests = services.sender::<ChunkRequest>(names::CHUNK_REQUEST, 8)?;
+    let commands = services.sender::<ArmCommand>(names::ARM_COMMAND, 64)?;
     let mut heart = Heart::new(&services, role::PLANNER)?;
 
     let waitset = WaitSetBuilder::new()
@@ -171,15 +149,7 @@ pub fn run(config: &Config) -> anyhow::Result<()> {
                         gripper: if *g { 1.0 } else { -1.0 },
                     };
                 }
-                requests
-                    .loan_uninit()
-                    .map_err(|e| ipc("loaning a request")(&e))?
-                    .write_payload(request)
-                    .send()
-                    .map_err(|e| ipc("sending a request")(&e))?;
-                request_notifier
-                    .notify()
-                    .map_err(|e| ipc("notifying a request")(&e))?;
+                requests.send(request)?;
                 outstanding = Some((sequence, now));
             }
             holding = stream.remaining_waypoints() == 0;
@@ -199,15 +169,7 @@ pub fn run(config: &Config) -> anyhow::Result<()> {
                 deadline_nanos: now + deadline_nanos,
                 ..ArmCommand::default()
             };
-            commands
-                .loan_uninit()
-                .map_err(|e| ipc("loaning a command")(&e))?
-                .write_payload(command)
-                .send()
-                .map_err(|e| ipc("sending a command")(&e))?;
-            command_notifier
-                .notify()
-                .map_err(|e| ipc("notifying a command")(&e))?;
+            commands.send(command)?;
             heart.processed();
         }
         if id.has_event_from(&heart_guard) {

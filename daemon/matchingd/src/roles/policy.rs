@@ -62,24 +62,11 @@ pub fn run(config: &Config) -> anyhow::Result<()> {
         .create()
         .map_err(|e| ipc("keypoint graph subscriber")(&e))?;
     let (_, graph_listener) = services.event(names::KEYPOINT_GRAPH)?;
-    let requests = services
-        .pubsub::<ChunkRequest, ()>(names::CHUNK_REQUEST, 8)?
-        .subscriber_builder()
-        .create()
-        .map_err(|e| ipc("chunk request subscriber")(&e))?;
+    let requests = services.subscriber::<ChunkRequest>(names::CHUNK_REQUEST, 8)?;
     let (_, request_listener) = services.event(names::CHUNK_REQUEST)?;
-    let episodes = services
-        .pubsub::<EpisodeControl, ()>(names::EPISODE_STATE, 4)?
-        .subscriber_builder()
-        .create()
-        .map_err(|e| ipc("episode state subscriber")(&e))?;
+    let episodes = services.subscriber::<EpisodeControl>(names::EPISODE_STATE, 4)?;
     let (_, episode_listener) = services.event(names::EPISODE_STATE)?;
-    let chunks = services
-        .pubsub::<ActionChunk, ()>(names::ACTION_CHUNK, 16)?
-        .publisher_builder()
-        .create()
-        .map_err(|e| ipc("action chunk publisher")(&e))?;
-    let chunk_notifier = services.notifier(names::ACTION_CHUNK)?;
+    let chunks = services.sender::<ActionChunk>(names::ACTION_CHUNK, 16)?;
     let mut heart = Heart::new(&services, role::POLICY)?;
 
     let waitset = WaitSetBuilder::new()
@@ -198,15 +185,7 @@ pub fn run(config: &Config) -> anyhow::Result<()> {
                 };
             }
             sequence += 1;
-            chunks
-                .loan_uninit()
-                .map_err(|e| ipc("loaning a chunk")(&e))?
-                .write_payload(chunk)
-                .send()
-                .map_err(|e| ipc("sending a chunk")(&e))?;
-            chunk_notifier
-                .notify()
-                .map_err(|e| ipc("notifying a chunk")(&e))?;
+            chunks.send(chunk)?;
             heart.processed();
             waiting = None;
         }

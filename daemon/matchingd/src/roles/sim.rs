@@ -33,11 +33,7 @@ pub fn run(config: &Config) -> anyhow::Result<()> {
 
     let services = Services::new(&config.instance, "matchingd-sim")?;
     let mut camera = CameraPublisher::new(&services)?;
-    let commands = services
-        .pubsub::<ArmCommand, ()>(names::ARM_COMMAND, 64)?
-        .subscriber_builder()
-        .create()
-        .map_err(|e| ipc("arm command subscriber")(&e))?;
+    let commands = services.subscriber::<ArmCommand>(names::ARM_COMMAND, 64)?;
     let (_, command_listener) = services.event(names::ARM_COMMAND)?;
     let mut heart = Heart::new(&services, role::SIM)?;
 
