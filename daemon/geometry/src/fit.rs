@@ -21,15 +21,21 @@ pub fn rigid_fit(from: &[Vec3], to: &[Vec3]) -> Option<Pose3> {
         h += Mat3::from_cols(a * b.x, a * b.y, a * b.z);
     }
     let svd = Svd3::from_matrix(h);
-    let (u, v) = (svd.u, svd.vt.transpose());
-    let mut r = v * u.transpose();
-    if r.determinant() < 0.0 {
-        let fix = Mat3::from_diagonal(Vec3::new(1.0, 1.0, -1.0));
-        r = v * fix * u.transpose();
+    // Collinear points (or one point) leave the rotation about their line undefined.
+    if svd.s.y.is_nan() || svd.s.y <= 1e-6 * svd.s.x {
+        return None;
     }
+    // R = V Uᵀ from the two leading singular pairs, completing each basis by a cross product:
+    // that is the determinant-corrected Arun solution, and it stays exact for planar point sets,
+    // whose third singular vectors are numerically arbitrary.
+    let (u0, u1) = (svd.u.col(0), svd.u.col(1));
+    let v = svd.vt.transpose();
+    let (v0, v1) = (v.col(0), v.col(1));
+    let u = Mat3::from_cols(u0, u1, u0.cross(u1));
+    let v = Mat3::from_cols(v0, v1, v0.cross(v1));
+    let r = v * u.transpose();
     let rotation = Quat::from_mat3(&r).normalize();
     let fit = Pose3::from_parts(cb - rotation * ca, rotation);
-    // A degenerate configuration (all points on a line or one point) leaves the SVD undefined.
     (fit.is_finite() && (r.determinant() - 1.0).abs() < 1e-3).then_some(fit)
 }
 
@@ -67,6 +73,24 @@ pub fn farthest_point_sampling(points: &[Vec3], count: usize, first: usize) -> V
 mod tests {
     use super::*;
     use proptest::prelude::*;
+
+    #[test]
+    fn rigid_fit_is_exact_on_planar_points() {
+        // The six gripper keypoints lie in one plane: the SVD's third pair is arbitrary there.
+        let from = crate::gripper::GRIPPER_KEYPOINTS_IN_GRIPPER;
+        for i in 0..200 {
+            let a = i as f32 * 0.37;
+            let truth = Pose3::from_parts(
+                Vec3::new(a.sin() * 0.1, a.cos() * 0.05, 0.02),
+                Quat::from_axis_angle(Vec3::new(a.cos(), 0.3, a.sin()).normalize(), a.sin() * 2.5),
+            );
+            let to: Vec<Vec3> = from.iter().map(|p| truth * *p).collect();
+            let fit = rigid_fit(&from, &to).expect("planar fit");
+            for (p, q) in from.iter().zip(&to) {
+                assert!((fit * *p - *q).length() < 1e-5, "case {i}");
+            }
+        }
+    }
 
     proptest! {
         #[test]

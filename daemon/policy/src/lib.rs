@@ -6,6 +6,11 @@
 //! assert_eq!(policy.name(), "retarget");
 //! ```
 
+pub mod diffusion;
+pub mod engine;
+pub mod input;
+pub mod network;
+
 use matching_correspond::{GraphFrame, KeypointGraph, SCENE_NODES};
 use matching_geometry::{
     fit::rigid_fit,

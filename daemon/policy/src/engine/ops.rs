@@ -1,0 +1,573 @@
+//! The network's ops, each a forward and a backward over caller-owned buffers (row-major `[rows,
+//! width]` matrices of `f32`): matmul on faer, layer norm, GELU, sparse (edge-list) attention with
+//! an additive edge bias, positional encoding, grouped max-pool and a masked MSE.
+
+use faer::{Accum, MatMut, MatRef, Par};
+use rayon::prelude::*;
+
+use super::math;
+
+/// Work below this many multiply-adds runs on the calling thread.
+const PARALLEL_MACS: usize = 1 << 18;
+/// Attention over fewer queries than this runs on the calling thread.
+const PARALLEL_ROWS: usize = 256;
+
+fn par_for(macs: usize) -> Par {
+    if macs >= PARALLEL_MACS && rayon::current_num_threads() > 1 {
+        Par::rayon(0)
+    } else {
+        Par::Seq
+    }
+}
+
+/// A row-major operand of a matmul, optionally transposed.
+#[derive(Clone, Copy)]
+pub struct Operand<'a> {
+    /// The values, `rows × cols` row-major.
+    pub data: &'a [f32],
+    /// Rows as stored.
+    pub rows: usize,
+    /// Columns as stored.
+    pub cols: usize,
+    /// Use the transpose.
+    pub transposed: bool,
+}
+
+impl<'a> Operand<'a> {
+    /// `data` as a `rows × cols` matrix.
+    pub fn new(data: &'a [f32], rows: usize, cols: usize) -> Self {
+        debug_assert_eq!(data.len(), rows * cols);
+        Self {
+            data,
+            rows,
+            cols,
+            transposed: false,
+        }
+    }
+
+    /// Its transpose.
+    pub fn t(self) -> Self {
+        Self {
+            transposed: !self.transposed,
+            ..self
+        }
+    }
+
+    fn view(&self) -> MatRef<'a, f32> {
+        let m = MatRef::from_row_major_slice(self.data, self.rows, self.cols);
+        if self.transposed { m.transpose() } else { m }
+    }
+
+    fn shape(&self) -> (usize, usize) {
+        if self.transposed {
+            (self.cols, self.rows)
+        } else {
+            (self.rows, self.cols)
+        }
+    }
+}
+
+/// `out (+)= a · b` with `out` row-major `[a.rows, b.cols]`; adds to `out` when `accumulate`.
+pub fn matmul(out: &mut [f32], a: Operand<'_>, b: Operand<'_>, accumulate: bool) {
+    let (m, k) = a.shape();
+    let (k2, n) = b.shape();
+    assert_eq!(k, k2, "matmul inner dimensions");
+    assert_eq!(out.len(), m * n, "matmul output size");
+    if m == 0 || n == 0 {
+        return;
+    }
+    if k == 0 {
+        if !accumulate {
+            out.fill(0.0);
+        }
+        return;
+    }
+    let dst = MatMut::from_row_major_slice_mut(out, m, n);
+    let accum = if accumulate {
+        Accum::Add
+    } else {
+        Accum::Replace
+    };
+    faer::linalg::matmul::matmul(dst, accum, a.view(), b.view(), 1.0, par_for(m * n * k));
+}
+
+/// `y = x · w + b` for `x` `[rows, w_in]`, `w` `[w_in, w_out]`; `y += x · w + b` when
+/// `accumulate`.
+pub fn linear_forward(
+    y: &mut [f32],
+    x: &[f32],
+    w: &[f32],
+    b: &[f32],
+    w_in: usize,
+    accumulate: bool,
+) {
+    let w_out = b.len();
+    let rows = x.len() / w_in;
+    for row in y.chunks_exact_mut(w_out) {
+        if accumulate {
+            row.iter_mut().zip(b).for_each(|(o, v)| *o += v);
+        } else {
+            row.copy_from_slice(b);
+        }
+    }
+    matmul(
+        y,
+        Operand::new(x, rows, w_in),
+        Operand::new(w, w_in, w_out),
+        true,
+    );
+}
+
+/// The backward of [`linear_forward`]: adds `xᵀ dy` to `dw` and the column sums of `dy` to `db`;
+/// writes `dy wᵀ` to `dx` when given (adds when `accumulate_dx`).
+pub fn linear_backward(
+    dy: &[f32],
+    x: &[f32],
+    w: &[f32],
+    w_in: usize,
+    dw: &mut [f32],
+    db: &mut [f32],
+    dx: Option<(&mut [f32], bool)>,
+) {
+    let w_out = db.len();
+    let rows = x.len() / w_in;
+    matmul(
+        dw,
+        Operand::new(x, rows, w_in).t(),
+        Operand::new(dy, rows, w_out),
+        true,
+    );
+    for row in dy.chunks_exact(w_out) {
+        for (d, g) in db.iter_mut().zip(row) {
+            *d += g;
+        }
+    }
+    if let Some((dx, accumulate)) = dx {
+        matmul(
+            dx,
+            Operand::new(dy, rows, w_out),
+            Operand::new(w, w_in, w_out).t(),
+            accumulate,
+        );
+    }
+}
+
+const LN_EPS: f32 = 1e-5;
+
+/// Layer norm over each row of `x` (`[rows, gamma.len()]`); keeps the mean and 1/σ per row.
+pub fn layer_norm_forward(
+    y: &mut [f32],
+    stats: &mut [[f32; 2]],
+    x: &[f32],
+    gamma: &[f32],
+    beta: &[f32],
+) {
+    let width = gamma.len();
+    for ((yr, xr), st) in y
+        .chunks_exact_mut(width)
+        .zip(x.chunks_exact(width))
+        .zip(stats.iter_mut())
+    {
+        let mean = xr.iter().sum::<f32>() / width as f32;
+        let var = xr.iter().map(|v| (v - mean) * (v - mean)).sum::<f32>() / width as f32;
+        let rstd = 1.0 / (var + LN_EPS).sqrt();
+        for (((o, v), g), b) in yr.iter_mut().zip(xr).zip(gamma).zip(beta) {
+            *o = (v - mean) * rstd * g + b;
+        }
+        *st = [mean, rstd];
+    }
+}
+
+/// The backward of [`layer_norm_forward`]: adds to `dgamma`, `dbeta` and to `dx`.
+pub fn layer_norm_backward(
+    dx: &mut [f32],
+    dgamma: &mut [f32],
+    dbeta: &mut [f32],
+    dy: &[f32],
+    x: &[f32],
+    stats: &[[f32; 2]],
+    gamma: &[f32],
+) {
+    let width = gamma.len();
+    let n = width as f32;
+    for (((dxr, dyr), xr), st) in dx
+        .chunks_exact_mut(width)
+        .zip(dy.chunks_exact(width))
+        .zip(x.chunks_exact(width))
+        .zip(stats)
+    {
+        let [mean, rstd] = *st;
+        let mut sum_g = 0.0;
+        let mut sum_gx = 0.0;
+        for c in 0..width {
+            let xhat = (xr[c] - mean) * rstd;
+            let g = dyr[c] * gamma[c];
+            dgamma[c] += dyr[c] * xhat;
+            dbeta[c] += dyr[c];
+            sum_g += g;
+            sum_gx += g * xhat;
+        }
+        for c in 0..width {
+            let xhat = (xr[c] - mean) * rstd;
+            let g = dyr[c] * gamma[c];
+            dxr[c] += rstd * (g - sum_g / n - xhat * sum_gx / n);
+        }
+    }
+}
+
+/// `y = GELU(x)`.
+pub fn gelu_forward(y: &mut [f32], x: &[f32]) {
+    for (o, v) in y.iter_mut().zip(x) {
+        *o = math::gelu(*v);
+    }
+}
+
+/// The backward of [`gelu_forward`] in place: `d ← d · GELU'(x)`.
+pub fn gelu_backward(d: &mut [f32], x: &[f32]) {
+    for (g, v) in d.iter_mut().zip(x) {
+        *g *= math::gelu_derivative(*v);
+    }
+}
+
+/// Marks an unused key slot.
+pub const NO_KEY: u32 = u32::MAX;
+
+/// The keys each query of one segment attends to: `slots` per query, `NO_KEY` where unused, and
+/// the key-major index its backward scatters through.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct Edges {
+    /// Key slots per query.
+    pub slots: usize,
+    /// `keys[query · slots + s]`: the key's global row, or `NO_KEY`.
+    pub keys: Vec<u32>,
+    /// Per global key row `r`, its edges are `by_key[by_key_offsets[r]..by_key_offsets[r + 1]]`.
+    pub by_key_offsets: Vec<u32>,
+    /// Edge ids (`query · slots + s`) grouped by key row.
+    pub by_key: Vec<u32>,
+}
+
+impl Edges {
+    /// Builds the key-major index over `total_rows` key rows.
+    pub fn new(slots: usize, keys: Vec<u32>, total_rows: usize) -> Self {
+        let mut counts = vec![0u32; total_rows + 1];
+        for &k in &keys {
+            if k != NO_KEY {
+                counts[k as usize + 1] += 1;
+            }
+        }
+        for r in 0..total_rows {
+            counts[r + 1] += counts[r];
+        }
+        let mut fill = counts.clone();
+        let mut by_key = vec![0u32; counts[total_rows] as usize];
+        for (e, &k) in keys.iter().enumerate() {
+            if k != NO_KEY {
+                by_key[fill[k as usize] as usize] = e as u32;
+                fill[k as usize] += 1;
+            }
+        }
+        Self {
+            slots,
+            keys,
+            by_key_offsets: counts,
+            by_key,
+        }
+    }
+
+    /// Queries.
+    pub fn queries(&self) -> usize {
+        self.keys.len().checked_div(self.slots).unwrap_or(0)
+    }
+}
+
+/// Shapes of one attention call.
+#[derive(Debug, Clone, Copy)]
+pub struct AttentionShape {
+    /// Model width (all heads).
+    pub width: usize,
+    /// Heads.
+    pub heads: usize,
+    /// Columns of a bias row (all layers' heads).
+    pub bias_stride: usize,
+    /// This call's first bias column.
+    pub bias_col: usize,
+}
+
+/// Attention of each query over its edge list: `p = softmax_e(q·k/√d + bias_e)` per head and
+/// `out = Σ p v`. `k` and `v` hold every key row (global); `probs` gets `[queries · slots, heads]`.
+#[allow(clippy::too_many_arguments)]
+pub fn attention_forward(
+    out: &mut [f32],
+    probs: &mut [f32],
+    q: &[f32],
+    k: &[f32],
+    v: &[f32],
+    edges: &Edges,
+    bias: &[f32],
+    shape: AttentionShape,
+) {
+    let AttentionShape {
+        width,
+        heads,
+        bias_stride,
+        bias_col,
+    } = shape;
+    let slots = edges.slots;
+    let dh = width / heads;
+    let scale = 1.0 / (dh as f32).sqrt();
+    let one = |i: usize, out_row: &mut [f32], p_row: &mut [f32]| {
+        let qi = &q[i * width..(i + 1) * width];
+        out_row.fill(0.0);
+        for h in 0..heads {
+            let cols = h * dh..(h + 1) * dh;
+            let mut max = f32::NEG_INFINITY;
+            for s in 0..slots {
+                let key = edges.keys[i * slots + s];
+                let score = if key == NO_KEY {
+                    f32::NEG_INFINITY
+                } else {
+                    let kr = &k[key as usize * width..][cols.clone()];
+                    let dot: f32 = qi[cols.clone()].iter().zip(kr).map(|(a, b)| a * b).sum();
+                    dot * scale + bias[(i * slots + s) * bias_stride + bias_col + h]
+                };
+                p_row[s * heads + h] = score;
+                max = max.max(score);
+            }
+            let mut sum = 0.0;
+            for s in 0..slots {
+                let e = if max == f32::NEG_INFINITY || p_row[s * heads + h] == f32::NEG_INFINITY {
+                    0.0
+                } else {
+                    math::exp(p_row[s * heads + h] - max)
+                };
+                p_row[s * heads + h] = e;
+                sum += e;
+            }
+            let inv = if sum > 0.0 { 1.0 / sum } else { 0.0 };
+            for s in 0..slots {
+                let p = p_row[s * heads + h] * inv;
+                p_row[s * heads + h] = p;
+                let key = edges.keys[i * slots + s];
+                if key != NO_KEY && p != 0.0 {
+                    let vr = &v[key as usize * width..][cols.clone()];
+                    for (o, x) in out_row[cols.clone()].iter_mut().zip(vr) {
+                        *o += p * x;
+                    }
+                }
+            }
+        }
+    };
+    let rows = edges.queries();
+    if rows >= PARALLEL_ROWS {
+        out.par_chunks_mut(width)
+            .zip(probs.par_chunks_mut(slots * heads))
+            .enumerate()
+            .for_each(|(i, (o, p))| one(i, o, p));
+    } else {
+        for (i, (o, p)) in out
+            .chunks_mut(width)
+            .zip(probs.chunks_mut(slots * heads))
+            .enumerate()
+        {
+            one(i, o, p);
+        }
+    }
+}
+
+/// The backward of [`attention_forward`]: writes `dq` and the bias gradient per edge
+/// (`dscore`, `[queries · slots, heads]`), adds to `dk` and `dv` (global rows).
+#[allow(clippy::too_many_arguments)]
+pub fn attention_backward(
+    dq: &mut [f32],
+    dscore: &mut [f32],
+    dk: &mut [f32],
+    dv: &mut [f32],
+    dout: &[f32],
+    probs: &[f32],
+    q: &[f32],
+    k: &[f32],
+    v: &[f32],
+    edges: &Edges,
+    width: usize,
+    heads: usize,
+) {
+    let slots = edges.slots;
+    let dh = width / heads;
+    let scale = 1.0 / (dh as f32).sqrt();
+    let per_query = |i: usize, dq_row: &mut [f32], ds_row: &mut [f32]| {
+        let go = &dout[i * width..(i + 1) * width];
+        dq_row.fill(0.0);
+        for h in 0..heads {
+            let cols = h * dh..(h + 1) * dh;
+            let mut weighted = 0.0;
+            for s in 0..slots {
+                let key = edges.keys[i * slots + s];
+                let dp = if key == NO_KEY {
+                    0.0
+                } else {
+                    let vr = &v[key as usize * width..][cols.clone()];
+                    go[cols.clone()].iter().zip(vr).map(|(a, b)| a * b).sum()
+                };
+                ds_row[s * heads + h] = dp;
+                weighted += dp * probs[(i * slots + s) * heads + h];
+            }
+            for s in 0..slots {
+                let p = probs[(i * slots + s) * heads + h];
+                let ds = p * (ds_row[s * heads + h] - weighted);
+                ds_row[s * heads + h] = ds;
+                let key = edges.keys[i * slots + s];
+                if key != NO_KEY && ds != 0.0 {
+                    let kr = &k[key as usize * width..][cols.clone()];
+                    for (d, x) in dq_row[cols.clone()].iter_mut().zip(kr) {
+                        *d += ds * scale * x;
+                    }
+                }
+            }
+        }
+    };
+    let rows = edges.queries();
+    if rows >= PARALLEL_ROWS {
+        dq.par_chunks_mut(width)
+            .zip(dscore.par_chunks_mut(slots * heads))
+            .enumerate()
+            .for_each(|(i, (d, s))| per_query(i, d, s));
+    } else {
+        for (i, (d, s)) in dq
+            .chunks_mut(width)
+            .zip(dscore.chunks_mut(slots * heads))
+            .enumerate()
+        {
+            per_query(i, d, s);
+        }
+    }
+    let dscore: &[f32] = dscore;
+    let per_key = |r: usize, dk_row: &mut [f32], dv_row: &mut [f32]| {
+        let range = edges.by_key_offsets[r] as usize..edges.by_key_offsets[r + 1] as usize;
+        for &e in &edges.by_key[range] {
+            let e = e as usize;
+            let i = e / slots;
+            let qi = &q[i * width..(i + 1) * width];
+            let go = &dout[i * width..(i + 1) * width];
+            for h in 0..heads {
+                let ds = dscore[e * heads + h] * scale;
+                let p = probs[e * heads + h];
+                for c in h * dh..(h + 1) * dh {
+                    dk_row[c] += ds * qi[c];
+                    dv_row[c] += p * go[c];
+                }
+            }
+        }
+    };
+    if rows >= PARALLEL_ROWS {
+        dk.par_chunks_mut(width)
+            .zip(dv.par_chunks_mut(width))
+            .enumerate()
+            .for_each(|(r, (a, b))| per_key(r, a, b));
+    } else {
+        for (r, (a, b)) in dk.chunks_mut(width).zip(dv.chunks_mut(width)).enumerate() {
+            if edges.by_key_offsets[r] != edges.by_key_offsets[r + 1] {
+                per_key(r, a, b);
+            }
+        }
+    }
+}
+
+/// Width of the positional encoding of a 3-vector with `frequencies` octaves.
+pub const fn encoding_width(frequencies: usize) -> usize {
+    3 + 6 * frequencies
+}
+
+/// Positional encoding (METHOD.md): `[x, sin(2^f π x_d), cos(2^f π x_d)]` for f in
+/// `0..frequencies`, per axis d, written to `out` (`encoding_width(frequencies)` values).
+pub fn positional_encoding(out: &mut [f32], x: [f32; 3], frequencies: usize) {
+    out[..3].copy_from_slice(&x);
+    let mut o = 3;
+    for xd in x {
+        let mut a = std::f32::consts::PI;
+        for _ in 0..frequencies {
+            let (s, c) = math::sin_cos(a * xd);
+            out[o] = s;
+            out[o + 1] = c;
+            o += 2;
+            a *= 2.0;
+        }
+    }
+}
+
+/// The backward of [`positional_encoding`]: the gradient with respect to `x`.
+pub fn positional_encoding_backward(dout: &[f32], x: [f32; 3], frequencies: usize) -> [f32; 3] {
+    let mut dx = [dout[0], dout[1], dout[2]];
+    let mut o = 3;
+    for (d, xd) in x.iter().enumerate() {
+        let mut a = std::f32::consts::PI;
+        for _ in 0..frequencies {
+            let (s, c) = math::sin_cos(a * xd);
+            dx[d] += dout[o] * a * c - dout[o + 1] * a * s;
+            o += 2;
+            a *= 2.0;
+        }
+    }
+    dx
+}
+
+/// Max over each group of rows: group `g` is rows `offsets[g]..offsets[g + 1]` of `x`
+/// (`[rows, width]`); an empty group gives zeros. Keeps the arg-max row per output value.
+pub fn max_pool_forward(
+    out: &mut [f32],
+    argmax: &mut [u32],
+    x: &[f32],
+    offsets: &[u32],
+    width: usize,
+) {
+    for (g, (o, a)) in out
+        .chunks_exact_mut(width)
+        .zip(argmax.chunks_exact_mut(width))
+        .enumerate()
+    {
+        let (start, end) = (offsets[g] as usize, offsets[g + 1] as usize);
+        if start == end {
+            o.fill(0.0);
+            a.fill(NO_KEY);
+            continue;
+        }
+        o.copy_from_slice(&x[start * width..(start + 1) * width]);
+        a.fill(start as u32);
+        for r in start + 1..end {
+            for c in 0..width {
+                let value = x[r * width + c];
+                if value > o[c] {
+                    o[c] = value;
+                    a[c] = r as u32;
+                }
+            }
+        }
+    }
+}
+
+/// The backward of [`max_pool_forward`]: adds each output gradient to its arg-max row of `dx`.
+pub fn max_pool_backward(dx: &mut [f32], dout: &[f32], argmax: &[u32], width: usize) {
+    for (i, (&d, &a)) in dout.iter().zip(argmax).enumerate() {
+        if a != NO_KEY {
+            dx[a as usize * width + i % width] += d;
+        }
+    }
+}
+
+/// Mean squared error over the rows with a non-zero weight: `Σ w (y − t)² / (Σ w · width)`,
+/// and its gradient in `dy`.
+pub fn mse(dy: &mut [f32], y: &[f32], target: &[f32], row_weight: &[f32], width: usize) -> f32 {
+    let total: f32 = row_weight.iter().sum::<f32>() * width as f32;
+    if total <= 0.0 {
+        dy.fill(0.0);
+        return 0.0;
+    }
+    let mut loss = 0.0f64;
+    for (r, w) in row_weight.iter().enumerate() {
+        for c in r * width..(r + 1) * width {
+            let e = y[c] - target[c];
+            loss += (w * e * e) as f64;
+            dy[c] = 2.0 * w * e / total;
+        }
+    }
+    (loss / total as f64) as f32
+}
