@@ -1,0 +1,169 @@
+//! The network as a whole: its gradient against finite differences on a tiny config, and the
+//! context cache against a full recompute.
+
+use matching_correspond::{GraphFrame, SCENE_NODES};
+use matching_geometry::pose::{Pose3, Vec3};
+use matching_policy::{
+    engine::params::Rng,
+    input::{ActionNodes, Batch, Context, Segment},
+    network::{EncoderConfig, NetConfig, Network, Workspace},
+};
+
+fn random_vec(rng: &mut Rng, scale: f32) -> Vec3 {
+    Vec3::new(rng.normal(), rng.normal(), rng.normal()) * scale
+}
+
+fn random_frame(rng: &mut Rng) -> GraphFrame {
+    let nodes = std::array::from_fn(|_| (rng.uniform() > 0.2).then(|| random_vec(rng, 0.15)));
+    GraphFrame {
+        world_from_gripper: Pose3::IDENTITY,
+        gripper_closed: rng.uniform() > 0.5,
+        nodes,
+        node_object: [1; SCENE_NODES],
+        groups: std::array::from_fn(|_| {
+            (0..1 + rng.below(4)).map(|_| random_vec(rng, 0.02)).collect()
+        }),
+    }
+}
+
+fn random_actions(rng: &mut Rng, count: usize) -> Vec<ActionNodes> {
+    (0..count)
+        .map(|_| ActionNodes {
+            keypoints: std::array::from_fn(|_| random_vec(rng, 0.1)),
+            gripper: rng.normal(),
+            level: rng.uniform(),
+        })
+        .collect()
+}
+
+fn tiny() -> NetConfig {
+    NetConfig {
+        width: 8,
+        heads: 2,
+        blocks: 2,
+        mlp_hidden: 12,
+        node_frequencies: 2,
+        edge_frequencies: 1,
+        encoder: EncoderConfig {
+            frequencies: 1,
+            hidden: 6,
+            width: 4,
+        },
+    }
+}
+
+struct Fixture {
+    demos: Vec<Vec<Vec<GraphFrame>>>,
+    currents: Vec<GraphFrame>,
+}
+
+impl Fixture {
+    fn new(rng: &mut Rng) -> Self {
+        // Two samples: one with two demos of 3 frames, one with one demo of 2.
+        let demos = vec![
+            vec![
+                (0..3).map(|_| random_frame(rng)).collect(),
+                (0..3).map(|_| random_frame(rng)).collect(),
+            ],
+            vec![(0..2).map(|_| random_frame(rng)).collect()],
+        ];
+        let currents = (0..2).map(|_| random_frame(rng)).collect();
+        Self { demos, currents }
+    }
+
+    fn batch(&self, config: &NetConfig, actions: usize) -> Batch {
+        let contexts: Vec<Context<'_>> = self
+            .demos
+            .iter()
+            .zip(&self.currents)
+            .map(|(d, c)| Context { demos: d, current: c })
+            .collect();
+        Batch::new(config, &contexts, actions)
+    }
+}
+
+fn loss(net: &Network, batch: &Batch, weights: &[f32]) -> f64 {
+    let mut ws = Workspace::default();
+    let out = net.forward(&mut ws, batch);
+    out.iter().zip(weights).map(|(o, w)| (*o as f64) * (*w as f64)).sum()
+}
+
+#[test]
+fn network_gradient_matches_finite_differences() {
+    let mut rng = Rng::new(11);
+    let config = tiny();
+    let mut net = Network::new(config, 3).expect("config");
+    // Non-trivial norms and biases, so every parameter matters.
+    for v in net.params.values.iter_mut() {
+        *v += 0.1 * rng.normal();
+    }
+    let fixture = Fixture::new(&mut rng);
+    let k = 3;
+    let mut batch = fixture.batch(&config, k);
+    batch.set_actions(&random_actions(&mut rng, 2 * k));
+    let mut ws = Workspace::default();
+    let out_len = net.forward(&mut ws, &batch).len();
+    let weights: Vec<f32> = (0..out_len).map(|_| rng.normal()).collect();
+    let mut grads = vec![0.0; net.params.len()];
+    net.forward(&mut ws, &batch);
+    net.backward(&mut ws, &batch, &weights, &mut grads, true);
+
+    // Every tensor: a few of its entries.
+    let mut picked = Vec::new();
+    for e in &net.params.entries {
+        for _ in 0..3 {
+            picked.push(e.range.start + rng.below(e.range.len()));
+        }
+    }
+    let h = 2e-3f32;
+    let (mut diff, mut norm) = (0.0f64, 0.0f64);
+    let mut worst = (0.0f64, String::new());
+    for &i in &picked {
+        let keep = net.params.values[i];
+        net.params.values[i] = keep + h;
+        let up = loss(&net, &batch, &weights);
+        net.params.values[i] = keep - h;
+        let down = loss(&net, &batch, &weights);
+        net.params.values[i] = keep;
+        let numeric = (up - down) / (2.0 * h as f64);
+        let analytic = grads[i] as f64;
+        diff += (analytic - numeric).powi(2);
+        norm += numeric.powi(2);
+        let name = net.params.entries.iter().find(|e| e.range.contains(&i)).map(|e| e.name.clone());
+        let err = (analytic - numeric).abs() / numeric.abs().max(1e-2);
+        if err > worst.0 {
+            worst = (err, format!("{name:?}[{i}]: analytic {analytic:.5} numeric {numeric:.5}"));
+        }
+    }
+    let rel = (diff / norm).sqrt();
+    assert!(rel < 1e-2, "gradient relative error {rel:.2e}; worst {}", worst.1);
+    assert!(norm > 1e-4, "the checked gradients are all but zero");
+}
+
+#[test]
+fn the_context_cache_gives_the_full_recompute() {
+    let mut rng = Rng::new(12);
+    let config = NetConfig::default();
+    let net = Network::new(config, 5).expect("config");
+    let fixture = Fixture::new(&mut rng);
+    let k = 8;
+    let mut batch = fixture.batch(&config, k);
+    let first = random_actions(&mut rng, 2 * k);
+    let second = random_actions(&mut rng, 2 * k);
+
+    // Context once, then two denoising steps on it.
+    let mut cached = Workspace::default();
+    batch.set_actions(&first);
+    net.forward(&mut cached, &batch);
+    batch.set_actions(&second);
+    let stepped = net.forward_segment(&mut cached, &batch, Segment::Action).to_vec();
+
+    let mut fresh = Workspace::default();
+    let full = net.forward(&mut fresh, &batch).to_vec();
+    assert_eq!(stepped.len(), 2 * k * 6 * 7);
+    assert_eq!(stepped, full);
+    // And the actions do matter.
+    batch.set_actions(&first);
+    let other = net.forward_segment(&mut cached, &batch, Segment::Action).to_vec();
+    assert_ne!(other, full);
+}
