@@ -96,15 +96,23 @@ pub struct Context<'a> {
     pub current: &'a GraphFrame,
 }
 
-/// Per sample: where its current frame lies and its nodes, for its action edges.
+/// Per sample: where its frames lie and their nodes, for the edges of later segments.
 #[derive(Debug, Clone, PartialEq)]
-struct CurrentNodes {
-    row: usize,
-    positions: [Vec3; FRAME_NODES],
-    valid: [bool; FRAME_NODES],
+struct SampleNodes {
+    /// First row of its demo frames within the demo segment.
+    demo_row: usize,
+    /// Its demo frames' nodes.
+    demo_nodes: Vec<([Vec3; FRAME_NODES], [bool; FRAME_NODES])>,
+    /// First row of its current frame within the current segment.
+    current_row: usize,
+    /// Its current frame's nodes (set by [`Batch::set_current`]).
+    current_positions: [Vec3; FRAME_NODES],
+    current_valid: [bool; FRAME_NODES],
 }
 
-/// A batch of samples ready for the network.
+/// A batch of samples ready for the network. Its segments are set in order, each once per
+/// change: the demos (once per episode at inference), the current frames (once per chunk), the
+/// actions (once per denoising step).
 #[derive(Debug, Clone, PartialEq)]
 pub struct Batch {
     /// Demo, current, action.
@@ -113,7 +121,7 @@ pub struct Batch {
     pub total_rows: usize,
     /// Action frames per sample.
     pub actions_per_sample: usize,
-    current: Vec<CurrentNodes>,
+    samples: Vec<SampleNodes>,
     config: NetConfig,
 }
 
@@ -171,7 +179,10 @@ fn push_token(out: &mut Vec<f32>, frequencies: usize, t: &Token) {
     row[pe + 15 + 2 * LEVEL_FREQUENCIES] = t.time;
 }
 
-/// Edge lists under construction: slots per query, global-row keys tagged by segment.
+/// One edge under construction: (key segment, key row within it, displacement key − query, type).
+type Edge = (Segment, usize, Vec3, usize);
+
+/// Edge lists under construction: slots per query, keys as (segment, row within it).
 struct EdgeBuilder {
     slots: usize,
     keys: Vec<(Segment, usize)>,
@@ -189,30 +200,42 @@ impl EdgeBuilder {
         }
     }
 
-    /// Adds one query's edges: (key segment, key row within it, displacement key − query, type).
-    fn push_query(&mut self, edges: &[(Segment, usize, Vec3, usize)]) {
+    /// Adds one query's edges, packed into its first slots: (key segment, key row within it,
+    /// displacement key − query, type).
+    fn push_query(&mut self, edges: &[Edge]) {
+        let placed: Vec<Option<Edge>> = edges.iter().copied().map(Some).collect();
+        self.push_query_placed(&placed);
+    }
+
+    /// Adds one query's edges, slot by slot (`None`: the slot is unused).
+    fn push_query_placed(&mut self, edges: &[Option<Edge>]) {
         debug_assert!(edges.len() <= self.slots);
         let width = encoding_width(self.frequencies) + EDGE_TYPES;
+        let pe = encoding_width(self.frequencies);
+        let start = self.features.len();
+        self.features.resize(start + self.slots * width, 0.0);
         for s in 0..self.slots {
-            let start = self.features.len();
-            self.features.resize(start + width, 0.0);
-            match edges.get(s) {
-                Some(&(segment, row, delta, kind)) => {
+            match edges.get(s).copied().flatten() {
+                Some((segment, row, delta, kind)) => {
                     self.keys.push((segment, row));
-                    let pe = encoding_width(self.frequencies);
-                    positional_encoding(
-                        &mut self.features[start..start + pe],
-                        delta.to_array(),
-                        self.frequencies,
-                    );
-                    self.features[start + pe + kind] = 1.0;
+                    let f = &mut self.features[start + s * width..start + (s + 1) * width];
+                    positional_encoding(&mut f[..pe], delta.to_array(), self.frequencies);
+                    f[pe + kind] = 1.0;
                 }
                 None => self.keys.push((Segment::Action, usize::MAX)),
             }
         }
     }
 
-    fn finish(self, offsets: [usize; 3], total_rows: usize) -> (Edges, Vec<f32>) {
+    /// Writes the edges into `edges` and `features` (global rows from the segments' offsets).
+    fn finish_into(
+        self,
+        segment: Segment,
+        offsets: [usize; 3],
+        total_rows: usize,
+        edges: &mut Edges,
+        features: &mut Vec<f32>,
+    ) {
         let keys = self
             .keys
             .into_iter()
@@ -224,63 +247,77 @@ impl EdgeBuilder {
                 }
             })
             .collect();
-        (Edges::new(self.slots, keys, total_rows), self.features)
+        *edges = Edges::new(self.slots, keys, total_rows, offsets[segment as usize]);
+        *features = self.features;
     }
 }
 
+/// Appends the encoded points of `frame`'s groups to `seg`, one group per token.
+fn push_groups(seg: &mut SegmentInput, frame: &GraphFrame, frequencies: usize) {
+    let pw = encoding_width(frequencies);
+    for node in 0..FRAME_NODES {
+        if node >= GRIPPER_KEYPOINT_COUNT {
+            let n = node - GRIPPER_KEYPOINT_COUNT;
+            if frame.nodes[n].is_some() {
+                for p in &frame.groups[n] {
+                    let start = seg.point_features.len();
+                    seg.point_features.resize(start + pw, 0.0);
+                    positional_encoding(
+                        &mut seg.point_features[start..],
+                        p.to_array(),
+                        frequencies,
+                    );
+                }
+            }
+        }
+        seg.group_offsets
+            .push((seg.point_features.len() / pw) as u32);
+    }
+}
+
+/// The spatial edges of query `q` of a frame whose tokens start at `base` of `segment`: slot `k`
+/// is node `k` (a dense frame), unused where the node is missing (but never for `q` itself).
+fn spatial_edges(
+    segment: Segment,
+    base: usize,
+    positions: &[Vec3; FRAME_NODES],
+    valid: &[bool; FRAME_NODES],
+    q: usize,
+) -> Vec<Option<Edge>> {
+    (0..FRAME_NODES)
+        .map(|k| {
+            (valid[k] || k == q)
+                .then(|| (segment, base + k, positions[k] - positions[q], EDGE_SPATIAL))
+        })
+        .collect()
+}
+
 impl Batch {
-    /// The demo and current segments of `samples`, with room for `actions_per_sample` action
-    /// frames each (set them with [`Batch::set_actions`]).
+    /// The segments of `samples`, with room for `actions_per_sample` action frames each (set them
+    /// with [`Batch::set_actions`]).
     pub fn new(config: &NetConfig, samples: &[Context<'_>], actions_per_sample: usize) -> Self {
+        let demos: Vec<&[Vec<GraphFrame>]> = samples.iter().map(|s| s.demos).collect();
+        let mut batch = Self::with_demos(config, &demos, actions_per_sample);
+        let currents: Vec<&GraphFrame> = samples.iter().map(|s| s.current).collect();
+        batch.set_current(&currents);
+        batch
+    }
+
+    /// The demo segment of samples with `demos[sample]`; set the current frames next.
+    pub fn with_demos(
+        config: &NetConfig,
+        demos: &[&[Vec<GraphFrame>]],
+        actions_per_sample: usize,
+    ) -> Self {
         let nf = config.node_frequencies;
         let ef = config.edge_frequencies;
-        let pf = config.encoder.frequencies;
-        let pw = encoding_width(pf);
-        let max_demo_frames = samples
-            .iter()
-            .map(|s| s.demos.iter().map(Vec::len).sum::<usize>())
-            .max()
-            .unwrap_or(0);
         let mut demo = SegmentInput::default();
-        let mut current = SegmentInput::default();
-        let mut demo_spatial = EdgeBuilder::new(FRAME_NODES, ef);
-        let mut demo_identity = EdgeBuilder::new(3, ef);
-        let mut current_spatial = EdgeBuilder::new(FRAME_NODES, ef);
-        let mut current_identity = EdgeBuilder::new(1 + max_demo_frames, ef);
+        let mut spatial = EdgeBuilder::new(FRAME_NODES, ef);
+        let mut identity = EdgeBuilder::new(3, ef);
         demo.group_offsets.push(0);
-        current.group_offsets.push(0);
-        let mut current_nodes = Vec::with_capacity(samples.len());
-
-        let push_groups = |seg: &mut SegmentInput, frame: &GraphFrame| {
-            for node in 0..FRAME_NODES {
-                if node >= GRIPPER_KEYPOINT_COUNT {
-                    let n = node - GRIPPER_KEYPOINT_COUNT;
-                    if frame.nodes[n].is_some() {
-                        for p in &frame.groups[n] {
-                            let start = seg.point_features.len();
-                            seg.point_features.resize(start + pw, 0.0);
-                            positional_encoding(&mut seg.point_features[start..], p.to_array(), pf);
-                        }
-                    }
-                }
-                let points = seg.point_features.len() / pw;
-                seg.group_offsets.push(points as u32);
-            }
-        };
-        let spatial_edges = |segment: Segment,
-                             base: usize,
-                             positions: &[Vec3; FRAME_NODES],
-                             valid: &[bool; FRAME_NODES],
-                             q: usize| {
-            (0..FRAME_NODES)
-                .filter(|&k| valid[k] || k == q)
-                .map(|k| (segment, base + k, positions[k] - positions[q], EDGE_SPATIAL))
-                .collect::<Vec<_>>()
-        };
-
-        for sample in samples {
-            let frames: Vec<(usize, usize, &GraphFrame)> = sample
-                .demos
+        let mut samples = Vec::with_capacity(demos.len());
+        for (i, sample_demos) in demos.iter().enumerate() {
+            let frames: Vec<(usize, usize, &GraphFrame)> = sample_demos
                 .iter()
                 .enumerate()
                 .flat_map(|(d, frames)| frames.iter().enumerate().map(move |(t, f)| (d, t, f)))
@@ -290,8 +327,8 @@ impl Batch {
             for (fi, &(d, t, frame)) in frames.iter().enumerate() {
                 let (positions, valid) = &nodes[fi];
                 let base = demo_base + fi * FRAME_NODES;
-                let len = sample.demos[d].len();
-                push_groups(&mut demo, frame);
+                let len = sample_demos[d].len();
+                push_groups(&mut demo, frame, config.encoder.frequencies);
                 for q in 0..FRAME_NODES {
                     push_token(
                         &mut demo.features,
@@ -311,7 +348,7 @@ impl Batch {
                             },
                         },
                     );
-                    demo_spatial.push_query(&spatial_edges(
+                    spatial.push_query_placed(&spatial_edges(
                         Segment::Demo,
                         base,
                         positions,
@@ -323,8 +360,8 @@ impl Batch {
                         (t.wrapping_sub(1), EDGE_DEMO_PREVIOUS),
                         (t + 1, EDGE_DEMO_NEXT),
                     ] {
-                        if other < len && nodes[fi + other - t].1[q] {
-                            let of = fi + other - t;
+                        let of = fi.wrapping_add(other).wrapping_sub(t);
+                        if other < len && nodes[of].1[q] {
                             id.push((
                                 Segment::Demo,
                                 demo_base + of * FRAME_NODES + q,
@@ -333,65 +370,41 @@ impl Batch {
                             ));
                         }
                     }
-                    demo_identity.push_query(&id);
+                    identity.push_query(&id);
                 }
             }
             demo.rows += frames.len() * FRAME_NODES;
-
-            let (positions, valid) = frame_nodes(sample.current);
-            let base = current.rows;
-            push_groups(&mut current, sample.current);
-            for q in 0..FRAME_NODES {
-                push_token(
-                    &mut current.features,
-                    nf,
-                    &Token {
-                        position: positions[q],
-                        gripper: sign(sample.current.gripper_closed),
-                        node: q,
-                        segment: Segment::Current,
-                        valid: valid[q],
-                        displacement: Vec3::ZERO,
-                        level: 0.0,
-                        time: 0.0,
-                    },
-                );
-                current_spatial.push_query(&spatial_edges(
-                    Segment::Current,
-                    base,
-                    &positions,
-                    &valid,
-                    q,
-                ));
-                let mut id = vec![(Segment::Current, base + q, Vec3::ZERO, EDGE_SELF)];
-                for (fi, (p, v)) in nodes.iter().enumerate() {
-                    if v[q] {
-                        id.push((
-                            Segment::Demo,
-                            demo_base + fi * FRAME_NODES + q,
-                            p[q] - positions[q],
-                            EDGE_CURRENT_FROM_DEMO,
-                        ));
-                    }
-                }
-                current_identity.push_query(&id);
-            }
-            current_nodes.push(CurrentNodes {
-                row: base,
-                positions,
-                valid,
+            samples.push(SampleNodes {
+                demo_row: demo_base,
+                demo_nodes: nodes,
+                current_row: i * FRAME_NODES,
+                current_positions: [Vec3::ZERO; FRAME_NODES],
+                current_valid: [false; FRAME_NODES],
             });
-            current.rows += FRAME_NODES;
         }
+        let current_rows = samples.len() * FRAME_NODES;
         let action_rows = samples.len() * actions_per_sample * GRIPPER_KEYPOINT_COUNT;
-        let offsets = [0, demo.rows, demo.rows + current.rows];
-        let total_rows = demo.rows + current.rows + action_rows;
-        current.row_offset = offsets[1];
-        (demo.spatial, demo.spatial_features) = demo_spatial.finish(offsets, total_rows);
-        (demo.identity, demo.identity_features) = demo_identity.finish(offsets, total_rows);
-        (current.spatial, current.spatial_features) = current_spatial.finish(offsets, total_rows);
-        (current.identity, current.identity_features) =
-            current_identity.finish(offsets, total_rows);
+        let offsets = [0, demo.rows, demo.rows + current_rows];
+        let total_rows = demo.rows + current_rows + action_rows;
+        spatial.finish_into(
+            Segment::Demo,
+            offsets,
+            total_rows,
+            &mut demo.spatial,
+            &mut demo.spatial_features,
+        );
+        identity.finish_into(
+            Segment::Demo,
+            offsets,
+            total_rows,
+            &mut demo.identity,
+            &mut demo.identity_features,
+        );
+        let current = SegmentInput {
+            row_offset: offsets[1],
+            rows: current_rows,
+            ..SegmentInput::default()
+        };
         let action = SegmentInput {
             row_offset: offsets[2],
             rows: action_rows,
@@ -401,14 +414,96 @@ impl Batch {
             segments: [demo, current, action],
             total_rows,
             actions_per_sample,
-            current: current_nodes,
+            samples,
             config: *config,
         }
     }
 
+    fn offsets(&self) -> [usize; 3] {
+        [0, self.segments[1].row_offset, self.segments[2].row_offset]
+    }
+
+    /// Sets the current segment: `currents[sample]`.
+    pub fn set_current(&mut self, currents: &[&GraphFrame]) {
+        assert_eq!(currents.len(), self.samples(), "current frames per batch");
+        let (nf, ef) = (self.config.node_frequencies, self.config.edge_frequencies);
+        let max_demo_frames = self
+            .samples
+            .iter()
+            .map(|s| s.demo_nodes.len())
+            .max()
+            .unwrap_or(0);
+        let mut spatial = EdgeBuilder::new(FRAME_NODES, ef);
+        let mut identity = EdgeBuilder::new(1 + max_demo_frames, ef);
+        let mut current = SegmentInput {
+            row_offset: self.segments[1].row_offset,
+            rows: self.segments[1].rows,
+            ..SegmentInput::default()
+        };
+        current.group_offsets.push(0);
+        for (sample, frame) in self.samples.iter_mut().zip(currents) {
+            let (positions, valid) = frame_nodes(frame);
+            let base = sample.current_row;
+            push_groups(&mut current, frame, self.config.encoder.frequencies);
+            for q in 0..FRAME_NODES {
+                push_token(
+                    &mut current.features,
+                    nf,
+                    &Token {
+                        position: positions[q],
+                        gripper: sign(frame.gripper_closed),
+                        node: q,
+                        segment: Segment::Current,
+                        valid: valid[q],
+                        displacement: Vec3::ZERO,
+                        level: 0.0,
+                        time: 0.0,
+                    },
+                );
+                spatial.push_query_placed(&spatial_edges(
+                    Segment::Current,
+                    base,
+                    &positions,
+                    &valid,
+                    q,
+                ));
+                let mut id = vec![(Segment::Current, base + q, Vec3::ZERO, EDGE_SELF)];
+                for (fi, (p, v)) in sample.demo_nodes.iter().enumerate() {
+                    if v[q] {
+                        id.push((
+                            Segment::Demo,
+                            sample.demo_row + fi * FRAME_NODES + q,
+                            p[q] - positions[q],
+                            EDGE_CURRENT_FROM_DEMO,
+                        ));
+                    }
+                }
+                identity.push_query(&id);
+            }
+            sample.current_positions = positions;
+            sample.current_valid = valid;
+        }
+        let (offsets, total) = (self.offsets(), self.total_rows);
+        spatial.finish_into(
+            Segment::Current,
+            offsets,
+            total,
+            &mut current.spatial,
+            &mut current.spatial_features,
+        );
+        identity.finish_into(
+            Segment::Current,
+            offsets,
+            total,
+            &mut current.identity,
+            &mut current.identity_features,
+        );
+        self.segments[1] = current;
+    }
+
     /// Samples in the batch.
     pub fn samples(&self) -> usize {
-        self.current.len()
+        self.samples.len()
     }
 
     /// Sets the action segment: `actions[sample · actions_per_sample + k]`.
@@ -424,7 +519,7 @@ impl Batch {
         seg.point_features.clear();
         seg.group_offsets.clear();
         seg.group_offsets.resize(seg.rows + 1, 0);
-        for (s, cur) in self.current.iter().enumerate() {
+        for (s, cur) in self.samples.iter().enumerate() {
             let frames = &actions[s * k_count..(s + 1) * k_count];
             let sample_base = s * k_count * GRIPPER_KEYPOINT_COUNT;
             for (k, a) in frames.iter().enumerate() {
@@ -440,7 +535,7 @@ impl Batch {
                             node: q,
                             segment: Segment::Action,
                             valid: true,
-                            displacement: p - cur.positions[q],
+                            displacement: p - cur.current_positions[q],
                             level: a.level,
                             time: (k + 1) as f32 / k_count as f32,
                         },
@@ -450,12 +545,12 @@ impl Batch {
                         .collect();
                     sp.extend(
                         (GRIPPER_KEYPOINT_COUNT..FRAME_NODES)
-                            .filter(|&n| cur.valid[n])
+                            .filter(|&n| cur.current_valid[n])
                             .map(|n| {
                                 (
                                     Segment::Current,
-                                    cur.row + n,
-                                    cur.positions[n] - p,
+                                    cur.current_row + n,
+                                    cur.current_positions[n] - p,
                                     EDGE_ACTION_FROM_SCENE,
                                 )
                             }),
@@ -465,8 +560,8 @@ impl Batch {
                         (Segment::Action, base + q, Vec3::ZERO, EDGE_SELF),
                         (
                             Segment::Current,
-                            cur.row + q,
-                            cur.positions[q] - p,
+                            cur.current_row + q,
+                            cur.current_positions[q] - p,
                             EDGE_ACTION_FROM_CURRENT,
                         ),
                     ];
@@ -482,10 +577,21 @@ impl Batch {
                 }
             }
         }
-        let offsets = [0, self.segments[1].row_offset, self.segments[2].row_offset];
-        let total = self.total_rows;
+        let (offsets, total) = (self.offsets(), self.total_rows);
         let seg = &mut self.segments[Segment::Action as usize];
-        (seg.spatial, seg.spatial_features) = spatial.finish(offsets, total);
-        (seg.identity, seg.identity_features) = identity.finish(offsets, total);
+        spatial.finish_into(
+            Segment::Action,
+            offsets,
+            total,
+            &mut seg.spatial,
+            &mut seg.spatial_features,
+        );
+        identity.finish_into(
+            Segment::Action,
+            offsets,
+            total,
+            &mut seg.identity,
+            &mut seg.identity_features,
+        );
     }
 }

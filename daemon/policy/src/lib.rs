@@ -1,15 +1,24 @@
 //! Policies: from a keypoint graph to the next K gripper actions.
 //!
+//! [`DiffusionPolicy`] is the paper's correspondence-aware graph diffusion policy: the network in
+//! [`network`] over the tokens of [`input`], on the engine in [`engine`], sampled by DDIM
+//! ([`diffusion`]) and loaded from a [`checkpoint`]. [`RetargetPolicy`] is the
+//! correspondence-retargeting baseline that needs no training.
+//!
 //! ```
 //! use matching_policy::{Policy, RetargetPolicy};
 //! let policy = RetargetPolicy::default();
 //! assert_eq!(policy.name(), "retarget");
 //! ```
 
+pub mod checkpoint;
 pub mod diffusion;
+mod diffusion_policy;
 pub mod engine;
 pub mod input;
 pub mod network;
+
+pub use diffusion_policy::DiffusionPolicy;
 
 use matching_correspond::{GraphFrame, KeypointGraph, SCENE_NODES};
 use matching_geometry::{
@@ -35,6 +44,9 @@ pub enum PolicyError {
     /// The graph has no demonstration frames.
     #[error("the keypoint graph has no demonstration frames")]
     NoDemo,
+    /// The network's output for an action gave no rigid fit (degenerate keypoints).
+    #[error("the network's output for action {0} gives no rigid fit of the gripper keypoints")]
+    NoFit(usize),
 }
 
 /// A policy: K actions for a keypoint graph, given the previous chunk's unexecuted actions.

@@ -10,7 +10,7 @@
 use std::ops::Range;
 
 use crate::engine::{
-    ops::{self, AttentionShape, Edges, Operand, encoding_width},
+    ops::{self, AttentionShape, AttentionTape, Edges, Operand, encoding_width},
     params::{Init, ParamSet, Rng},
 };
 use crate::input::{Batch, EDGE_TYPES, Segment, SegmentInput, token_feature_width};
@@ -334,9 +334,18 @@ struct GradScratch {
     denc: Vec<f32>,
 }
 
+/// Sizes `v` to `len` zeros (an accumulator).
 fn fit(v: &mut Vec<f32>, len: usize) {
     v.clear();
     v.resize(len, 0.0);
+}
+
+/// Sizes `v` to `len`, keeping stale values: for buffers that the next op overwrites entirely
+/// (saves a memory pass).
+fn fit_overwritten(v: &mut Vec<f32>, len: usize) {
+    if v.len() != len {
+        v.resize(len, 0.0);
+    }
 }
 
 fn fit_stats(v: &mut Vec<[f32; 2]>, len: usize) {
@@ -435,7 +444,7 @@ impl Network {
         let w = self.config.width;
         let rows = x.len() / w;
         let p = call.params;
-        fit(&mut a.normed, rows * w);
+        fit_overwritten(&mut a.normed, rows * w);
         fit_stats(&mut a.stats, rows);
         ops::layer_norm_forward(
             &mut a.normed,
@@ -459,7 +468,7 @@ impl Network {
         if !call.queries {
             return;
         }
-        fit(&mut a.q, rows * w);
+        fit_overwritten(&mut a.q, rows * w);
         ops::linear_forward(
             &mut a.q,
             &a.normed,
@@ -468,8 +477,8 @@ impl Network {
             w,
             false,
         );
-        fit(&mut a.probs, call.edges.keys.len() * call.shape.heads);
-        fit(&mut a.mixed, rows * w);
+        fit_overwritten(&mut a.probs, call.edges.keys.len() * call.shape.heads);
+        fit_overwritten(&mut a.mixed, rows * w);
         ops::attention_forward(
             &mut a.mixed,
             &mut a.probs,
@@ -480,7 +489,7 @@ impl Network {
             call.bias,
             call.shape,
         );
-        fit(out, rows * w);
+        fit_overwritten(out, rows * w);
         out.copy_from_slice(x);
         ops::linear_forward(out, &a.mixed, self.p(&p.o.w), self.p(&p.o.b), w, true);
     }
@@ -520,10 +529,10 @@ impl Network {
 
         // Local geometry: a PointNet over each node's group, max-pooled.
         let points = seg.group_offsets.last().copied().unwrap_or(0) as usize;
-        fit(&mut acts.enc_hidden, points * c.encoder.hidden);
-        fit(&mut acts.enc_activated, points * c.encoder.hidden);
-        fit(&mut acts.enc_points, points * c.encoder.width);
-        fit(&mut acts.geometry, rows * c.encoder.width);
+        fit_overwritten(&mut acts.enc_hidden, points * c.encoder.hidden);
+        fit_overwritten(&mut acts.enc_activated, points * c.encoder.hidden);
+        fit_overwritten(&mut acts.enc_points, points * c.encoder.width);
+        fit_overwritten(&mut acts.geometry, rows * c.encoder.width);
         acts.argmax.clear();
         acts.argmax.resize(rows * c.encoder.width, 0);
         let enc = (&lay.enc_in, &lay.enc_out);
@@ -568,7 +577,7 @@ impl Network {
             ),
         ] {
             let edges = feats.len() / ew;
-            fit(bias, edges * bias_cols);
+            fit_overwritten(bias, edges * bias_cols);
             ops::matmul(
                 bias,
                 Operand::new(feats, edges, ew),
@@ -583,7 +592,7 @@ impl Network {
         }
         {
             let x = &mut acts.blocks[0].input;
-            fit(x, rows * w);
+            fit_overwritten(x, rows * w);
             ops::linear_forward(
                 x,
                 &seg.features,
@@ -647,7 +656,7 @@ impl Network {
                 break;
             }
             let f = c.mlp_hidden;
-            fit(&mut b.mlp_normed, rows * w);
+            fit_overwritten(&mut b.mlp_normed, rows * w);
             fit_stats(&mut b.mlp_stats, rows);
             ops::layer_norm_forward(
                 &mut b.mlp_normed,
@@ -656,8 +665,8 @@ impl Network {
                 self.p(&bp.mlp_norm.gamma),
                 self.p(&bp.mlp_norm.beta),
             );
-            fit(&mut b.hidden, rows * f);
-            fit(&mut b.activated, rows * f);
+            fit_overwritten(&mut b.hidden, rows * f);
+            fit_overwritten(&mut b.activated, rows * f);
             ops::linear_forward(
                 &mut b.hidden,
                 &b.mlp_normed,
@@ -672,7 +681,7 @@ impl Network {
             } else {
                 &mut tail[0].input
             };
-            fit(out, rows * w);
+            fit_overwritten(out, rows * w);
             out.copy_from_slice(&b.after_identity);
             ops::linear_forward(
                 out,
@@ -688,7 +697,7 @@ impl Network {
             acts.output.clear();
             return &acts.output;
         }
-        fit(&mut acts.head_normed, rows * w);
+        fit_overwritten(&mut acts.head_normed, rows * w);
         fit_stats(&mut acts.head_stats, rows);
         ops::layer_norm_forward(
             &mut acts.head_normed,
@@ -697,7 +706,7 @@ impl Network {
             self.p(&lay.head_norm.gamma),
             self.p(&lay.head_norm.beta),
         );
-        fit(&mut acts.output, rows * OUTPUT_WIDTH);
+        fit_overwritten(&mut acts.output, rows * OUTPUT_WIDTH);
         ops::linear_forward(
             &mut acts.output,
             &acts.head_normed,
@@ -731,7 +740,7 @@ impl Network {
         let (dk_all, dv_all) = dkv;
         fit(&mut scratch.dnormed, rows * w);
         if call.queries {
-            fit(&mut scratch.dmix, rows * w);
+            fit_overwritten(&mut scratch.dmix, rows * w);
             let (dw, db) = linear_grads(grads, &p.o);
             ops::linear_backward(
                 dx,
@@ -742,21 +751,23 @@ impl Network {
                 db,
                 Some((&mut scratch.dmix, false)),
             );
-            fit(&mut scratch.dq, rows * w);
-            fit(&mut scratch.dscore, call.edges.keys.len() * heads);
+            fit_overwritten(&mut scratch.dq, rows * w);
+            fit_overwritten(&mut scratch.dscore, call.edges.keys.len() * heads);
             ops::attention_backward(
                 &mut scratch.dq,
                 &mut scratch.dscore,
                 dk_all,
                 dv_all,
-                &scratch.dmix,
-                &a.probs,
-                &a.q,
-                kv.0,
-                kv.1,
-                call.edges,
-                w,
-                heads,
+                &AttentionTape {
+                    dout: &scratch.dmix,
+                    probs: &a.probs,
+                    q: &a.q,
+                    k: kv.0,
+                    v: kv.1,
+                    edges: call.edges,
+                    width: w,
+                    heads,
+                },
             );
             let (dw, db) = linear_grads(grads, &p.q);
             ops::linear_backward(
@@ -877,7 +888,7 @@ impl Network {
                 let queries = !last || is_action;
                 if queries {
                     // MLP: out = after_identity + GELU(LN(after_identity) W_up) W_down.
-                    fit(&mut scratch.dhidden, rows * f);
+                    fit_overwritten(&mut scratch.dhidden, rows * f);
                     let (dw, db) = linear_grads(grads, &bp.down);
                     ops::linear_backward(
                         &dx,
@@ -1009,7 +1020,7 @@ impl Network {
         let lay = &self.layout;
         let rows = seg.rows;
         let points = seg.group_offsets.last().copied().unwrap_or(0) as usize;
-        fit(&mut scratch.dgeometry, rows * c.encoder.width);
+        fit_overwritten(&mut scratch.dgeometry, rows * c.encoder.width);
         ops::matmul(
             &mut scratch.dgeometry,
             Operand::new(dx, rows, c.width),
@@ -1023,7 +1034,7 @@ impl Network {
             &acts.argmax,
             c.encoder.width,
         );
-        fit(&mut scratch.denc, points * c.encoder.hidden);
+        fit_overwritten(&mut scratch.denc, points * c.encoder.hidden);
         let (dw, db) = linear_grads(grads, &lay.enc_out);
         ops::linear_backward(
             &scratch.dpoints,

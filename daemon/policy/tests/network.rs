@@ -21,7 +21,9 @@ fn random_frame(rng: &mut Rng) -> GraphFrame {
         nodes,
         node_object: [1; SCENE_NODES],
         groups: std::array::from_fn(|_| {
-            (0..1 + rng.below(4)).map(|_| random_vec(rng, 0.02)).collect()
+            (0..1 + rng.below(4))
+                .map(|_| random_vec(rng, 0.02))
+                .collect()
         }),
     }
 }
@@ -76,7 +78,10 @@ impl Fixture {
             .demos
             .iter()
             .zip(&self.currents)
-            .map(|(d, c)| Context { demos: d, current: c })
+            .map(|(d, c)| Context {
+                demos: d,
+                current: c,
+            })
             .collect();
         Batch::new(config, &contexts, actions)
     }
@@ -85,7 +90,10 @@ impl Fixture {
 fn loss(net: &Network, batch: &Batch, weights: &[f32]) -> f64 {
     let mut ws = Workspace::default();
     let out = net.forward(&mut ws, batch);
-    out.iter().zip(weights).map(|(o, w)| (*o as f64) * (*w as f64)).sum()
+    out.iter()
+        .zip(weights)
+        .map(|(o, w)| (*o as f64) * (*w as f64))
+        .sum()
 }
 
 #[test]
@@ -101,6 +109,7 @@ fn network_gradient_matches_finite_differences() {
     let k = 3;
     let mut batch = fixture.batch(&config, k);
     batch.set_actions(&random_actions(&mut rng, 2 * k));
+    assert!(batch.segments[0].spatial.frames && !batch.segments[2].spatial.frames);
     let mut ws = Workspace::default();
     let out_len = net.forward(&mut ws, &batch).len();
     let weights: Vec<f32> = (0..out_len).map(|_| rng.normal()).collect();
@@ -129,14 +138,26 @@ fn network_gradient_matches_finite_differences() {
         let analytic = grads[i] as f64;
         diff += (analytic - numeric).powi(2);
         norm += numeric.powi(2);
-        let name = net.params.entries.iter().find(|e| e.range.contains(&i)).map(|e| e.name.clone());
+        let name = net
+            .params
+            .entries
+            .iter()
+            .find(|e| e.range.contains(&i))
+            .map(|e| e.name.clone());
         let err = (analytic - numeric).abs() / numeric.abs().max(1e-2);
         if err > worst.0 {
-            worst = (err, format!("{name:?}[{i}]: analytic {analytic:.5} numeric {numeric:.5}"));
+            worst = (
+                err,
+                format!("{name:?}[{i}]: analytic {analytic:.5} numeric {numeric:.5}"),
+            );
         }
     }
     let rel = (diff / norm).sqrt();
-    assert!(rel < 1e-2, "gradient relative error {rel:.2e}; worst {}", worst.1);
+    assert!(
+        rel < 1e-2,
+        "gradient relative error {rel:.2e}; worst {}",
+        worst.1
+    );
     assert!(norm > 1e-4, "the checked gradients are all but zero");
 }
 
@@ -148,6 +169,9 @@ fn the_context_cache_gives_the_full_recompute() {
     let fixture = Fixture::new(&mut rng);
     let k = 8;
     let mut batch = fixture.batch(&config, k);
+    // Demo and current frames run the dense-frame kernel, actions the edge-list one.
+    assert!(batch.segments[0].spatial.frames && batch.segments[1].spatial.frames);
+    assert!(!batch.segments[0].identity.frames);
     let first = random_actions(&mut rng, 2 * k);
     let second = random_actions(&mut rng, 2 * k);
 
@@ -156,7 +180,9 @@ fn the_context_cache_gives_the_full_recompute() {
     batch.set_actions(&first);
     net.forward(&mut cached, &batch);
     batch.set_actions(&second);
-    let stepped = net.forward_segment(&mut cached, &batch, Segment::Action).to_vec();
+    let stepped = net
+        .forward_segment(&mut cached, &batch, Segment::Action)
+        .to_vec();
 
     let mut fresh = Workspace::default();
     let full = net.forward(&mut fresh, &batch).to_vec();
@@ -164,6 +190,8 @@ fn the_context_cache_gives_the_full_recompute() {
     assert_eq!(stepped, full);
     // And the actions do matter.
     batch.set_actions(&first);
-    let other = net.forward_segment(&mut cached, &batch, Segment::Action).to_vec();
+    let other = net
+        .forward_segment(&mut cached, &batch, Segment::Action)
+        .to_vec();
     assert_ne!(other, full);
 }

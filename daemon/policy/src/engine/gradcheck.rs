@@ -222,14 +222,11 @@ fn attention_ref(
     out
 }
 
-#[test]
-fn attention_backward_matches_finite_differences() {
-    let mut rng = Rng::new(4);
-    let (width, heads, slots, total) = (8, 2, 4, 7);
-    let queries = 3;
-    // Queries are rows 4..7 of 7 key rows; some slots unused.
-    let keys: Vec<u32> = vec![0, 1, 4, NO_KEY, 2, 5, NO_KEY, NO_KEY, 3, 6, 0, 5];
-    let edges = Edges::new(slots, keys, total);
+/// Checks both attention passes on `edges` (queries are the last rows of `total` key rows).
+fn check_attention(edges: &Edges, total: usize, seed: u64) {
+    let mut rng = Rng::new(seed);
+    let (width, heads, slots) = (8, 2, edges.slots);
+    let queries = edges.queries();
     let (stride, col) = (5, 2);
     let q = random(&mut rng, queries * width);
     let k = random(&mut rng, total * width);
@@ -244,36 +241,27 @@ fn attention_backward_matches_finite_differences() {
     };
     let mut out = vec![0.0; queries * width];
     let mut probs = vec![0.0; queries * slots * heads];
-    attention_forward(&mut out, &mut probs, &q, &k, &v, &edges, &bias, shape);
+    attention_forward(&mut out, &mut probs, &q, &k, &v, edges, &bias, shape);
     let (qd, kd, vd, bd) = (f64s(&q), f64s(&k), f64s(&v), f64s(&bias));
-    let run = |q: &[f64], k: &[f64], v: &[f64], b: &[f64]| {
-        dot(
-            &attention_ref(q, k, v, b, &edges, width, heads, stride, col),
-            &r,
-        )
+    let reference = |q: &[f64], k: &[f64], v: &[f64], b: &[f64]| {
+        attention_ref(q, k, v, b, edges, width, heads, stride, col)
     };
-    assert_close(
-        "forward",
-        &out,
-        &attention_ref(&qd, &kd, &vd, &bd, &edges, width, heads, stride, col),
-    );
+    let run = |q: &[f64], k: &[f64], v: &[f64], b: &[f64]| dot(&reference(q, k, v, b), &r);
+    assert_close("forward", &out, &reference(&qd, &kd, &vd, &bd));
     let mut dq = vec![0.0; q.len()];
     let mut dscore = vec![0.0; probs.len()];
     let (mut dk, mut dv) = (vec![0.0; k.len()], vec![0.0; v.len()]);
-    attention_backward(
-        &mut dq,
-        &mut dscore,
-        &mut dk,
-        &mut dv,
-        &r,
-        &probs,
-        &q,
-        &k,
-        &v,
-        &edges,
+    let tape = AttentionTape {
+        dout: &r,
+        probs: &probs,
+        q: &q,
+        k: &k,
+        v: &v,
+        edges,
         width,
         heads,
-    );
+    };
+    attention_backward(&mut dq, &mut dscore, &mut dk, &mut dv, &tape);
     assert_close("dq", &dq, &numeric_grad(&|x| run(x, &kd, &vd, &bd), &qd));
     assert_close("dk", &dk, &numeric_grad(&|x| run(&qd, x, &vd, &bd), &kd));
     assert_close("dv", &dv, &numeric_grad(&|x| run(&qd, &kd, x, &bd), &vd));
@@ -284,6 +272,38 @@ fn attention_backward_matches_finite_differences() {
         .map(|(e, h)| numeric_bias[e * stride + col + h])
         .collect();
     assert_close("dbias", &dscore, &picked);
+}
+
+#[test]
+fn attention_backward_matches_finite_differences() {
+    // Edge lists: 3 queries (rows 4..7 of 7) over arbitrary keys, some slots unused.
+    let keys: Vec<u32> = vec![0, 1, 4, NO_KEY, 2, 5, NO_KEY, NO_KEY, 3, 6, 0, 5];
+    let edges = Edges::new(4, keys, 7, 4);
+    assert!(!edges.frames);
+    check_attention(&edges, 7, 4);
+}
+
+#[test]
+fn dense_frame_attention_backward_matches_finite_differences() {
+    // Two frames of 3 rows (rows 2..8 of 8), each attending to its own rows; node 1 of the
+    // second frame is missing (only it attends to itself).
+    let f = |base: u32, missing: Option<u32>| -> Vec<u32> {
+        (0..3)
+            .flat_map(|q| {
+                (0..3).map(move |s| {
+                    if Some(s) == missing && s != q {
+                        NO_KEY
+                    } else {
+                        base + s
+                    }
+                })
+            })
+            .collect()
+    };
+    let keys = [f(2, None), f(5, Some(1))].concat();
+    let edges = Edges::new(3, keys, 8, 2);
+    assert!(edges.frames);
+    check_attention(&edges, 8, 5);
 }
 
 #[test]

@@ -7,8 +7,9 @@ use rayon::prelude::*;
 
 use super::math;
 
-/// Work below this many multiply-adds runs on the calling thread.
-const PARALLEL_MACS: usize = 1 << 18;
+/// Work below this many multiply-adds runs on the calling thread (waking a second thread costs
+/// tens of microseconds).
+const PARALLEL_MACS: usize = 1 << 22;
 /// Attention over fewer queries than this runs on the calling thread.
 const PARALLEL_ROWS: usize = 256;
 
@@ -67,10 +68,50 @@ impl<'a> Operand<'a> {
     }
 }
 
+/// The shape of one matmul call, as [`log_matmuls`] records it.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct MatmulShape {
+    /// Rows of the output.
+    pub m: usize,
+    /// Inner dimension.
+    pub k: usize,
+    /// Columns of the output.
+    pub n: usize,
+    /// The left operand is used transposed.
+    pub a_transposed: bool,
+    /// The right operand is used transposed.
+    pub b_transposed: bool,
+}
+
+thread_local! {
+    static MATMUL_LOG: std::cell::RefCell<Option<Vec<MatmulShape>>> =
+        const { std::cell::RefCell::new(None) };
+}
+
+/// Runs `f` and returns the shapes of the matmuls it ran on this thread (for benchmarks: the
+/// matmul-only bound of a pass is these shapes replayed).
+pub fn log_matmuls<R>(f: impl FnOnce() -> R) -> (R, Vec<MatmulShape>) {
+    MATMUL_LOG.with_borrow_mut(|log| *log = Some(Vec::new()));
+    let result = f();
+    let shapes = MATMUL_LOG.with_borrow_mut(Option::take).unwrap_or_default();
+    (result, shapes)
+}
+
 /// `out (+)= a · b` with `out` row-major `[a.rows, b.cols]`; adds to `out` when `accumulate`.
 pub fn matmul(out: &mut [f32], a: Operand<'_>, b: Operand<'_>, accumulate: bool) {
     let (m, k) = a.shape();
     let (k2, n) = b.shape();
+    MATMUL_LOG.with_borrow_mut(|log| {
+        if let Some(log) = log {
+            log.push(MatmulShape {
+                m,
+                k,
+                n,
+                a_transposed: a.transposed,
+                b_transposed: b.transposed,
+            });
+        }
+    });
     assert_eq!(k, k2, "matmul inner dimensions");
     assert_eq!(out.len(), m * n, "matmul output size");
     if m == 0 || n == 0 {
@@ -229,6 +270,39 @@ pub fn gelu_backward(d: &mut [f32], x: &[f32]) {
     }
 }
 
+/// `a · b` with eight partial sums, so the compiler vectorises it.
+#[inline(always)]
+fn dot(a: &[f32], b: &[f32]) -> f32 {
+    let mut acc = [0.0f32; 8];
+    let (ca, cb) = (a.chunks_exact(8), b.chunks_exact(8));
+    let tail: f32 = ca
+        .remainder()
+        .iter()
+        .zip(cb.remainder())
+        .map(|(x, y)| x * y)
+        .sum();
+    for (x, y) in ca.zip(cb) {
+        for i in 0..8 {
+            acc[i] += x[i] * y[i];
+        }
+    }
+    let a4 = [
+        acc[0] + acc[4],
+        acc[1] + acc[5],
+        acc[2] + acc[6],
+        acc[3] + acc[7],
+    ];
+    (a4[0] + a4[2]) + (a4[1] + a4[3]) + tail
+}
+
+/// `y += s · x`.
+#[inline(always)]
+fn axpy(y: &mut [f32], s: f32, x: &[f32]) {
+    for (o, v) in y.iter_mut().zip(x) {
+        *o += s * v;
+    }
+}
+
 /// Marks an unused key slot.
 pub const NO_KEY: u32 = u32::MAX;
 
@@ -244,11 +318,18 @@ pub struct Edges {
     pub by_key_offsets: Vec<u32>,
     /// Edge ids (`query · slots + s`) grouped by key row.
     pub by_key: Vec<u32>,
+    /// Dense frames: queries come in frames of `slots` rows that attend to their own frame's
+    /// rows, slot `s` to the frame's row `s` (or nothing). Such edges run a kernel that shares
+    /// each frame's transposed keys among its queries.
+    pub frames: bool,
+    /// The global row of the first query (meaningful with `frames`).
+    pub query_row0: usize,
 }
 
 impl Edges {
-    /// Builds the key-major index over `total_rows` key rows.
-    pub fn new(slots: usize, keys: Vec<u32>, total_rows: usize) -> Self {
+    /// Builds the key-major index over `total_rows` key rows, for queries whose first global row
+    /// is `query_row0`, and detects dense frames.
+    pub fn new(slots: usize, keys: Vec<u32>, total_rows: usize, query_row0: usize) -> Self {
         let mut counts = vec![0u32; total_rows + 1];
         for &k in &keys {
             if k != NO_KEY {
@@ -266,17 +347,62 @@ impl Edges {
                 fill[k as usize] += 1;
             }
         }
+        let frames = (1..=MAX_FRAME_SLOTS).contains(&slots)
+            && !keys.is_empty()
+            && keys.iter().enumerate().all(|(e, &k)| {
+                let (i, s) = (e / slots, e % slots);
+                k == NO_KEY || k as usize == query_row0 + (i / slots) * slots + s
+            })
+            && keys.len().is_multiple_of(slots * slots);
         Self {
             slots,
             keys,
             by_key_offsets: counts,
             by_key,
+            frames,
+            query_row0,
         }
     }
 
     /// Queries.
     pub fn queries(&self) -> usize {
         self.keys.len().checked_div(self.slots).unwrap_or(0)
+    }
+}
+
+/// The most slots a dense-frame kernel handles.
+pub const MAX_FRAME_SLOTS: usize = 32;
+
+thread_local! {
+    static FRAME_SCRATCH: std::cell::RefCell<Vec<f32>> = const { std::cell::RefCell::new(Vec::new()) };
+}
+
+/// `rows` (`slots` rows of `width` from `src`) transposed into `dst` (`[width][slots]`).
+fn transpose_into(dst: &mut Vec<f32>, src: &[f32], slots: usize, width: usize) {
+    dst.clear();
+    dst.resize(slots * width, 0.0);
+    for j in 0..slots {
+        for (c, v) in src[j * width..(j + 1) * width].iter().enumerate() {
+            dst[c * slots + j] = *v;
+        }
+    }
+}
+
+/// `scores[j] = Σ_d a[d] · t[d][j]` over a head's columns of a transposed frame.
+#[inline(always)]
+fn frame_scores(
+    scores: &mut [f32; MAX_FRAME_SLOTS],
+    a: &[f32],
+    t: &[f32],
+    cols: std::ops::Range<usize>,
+    slots: usize,
+) {
+    scores.fill(0.0);
+    for (c, ad) in cols.zip(a) {
+        let row = &t[c * slots..(c + 1) * slots];
+        for (sc, kv) in scores.iter_mut().zip(row) {
+            *sc += ad * kv;
+        }
     }
 }
 
@@ -327,8 +453,8 @@ pub fn attention_forward(
                     f32::NEG_INFINITY
                 } else {
                     let kr = &k[key as usize * width..][cols.clone()];
-                    let dot: f32 = qi[cols.clone()].iter().zip(kr).map(|(a, b)| a * b).sum();
-                    dot * scale + bias[(i * slots + s) * bias_stride + bias_col + h]
+                    dot(&qi[cols.clone()], kr) * scale
+                        + bias[(i * slots + s) * bias_stride + bias_col + h]
                 };
                 p_row[s * heads + h] = score;
                 max = max.max(score);
@@ -349,16 +475,88 @@ pub fn attention_forward(
                 p_row[s * heads + h] = p;
                 let key = edges.keys[i * slots + s];
                 if key != NO_KEY && p != 0.0 {
-                    let vr = &v[key as usize * width..][cols.clone()];
-                    for (o, x) in out_row[cols.clone()].iter_mut().zip(vr) {
-                        *o += p * x;
-                    }
+                    axpy(
+                        &mut out_row[cols.clone()],
+                        p,
+                        &v[key as usize * width..][cols.clone()],
+                    );
                 }
             }
         }
     };
     let rows = edges.queries();
-    if rows >= PARALLEL_ROWS {
+    if edges.frames {
+        let frame = |f: usize, out_rows: &mut [f32], p_rows: &mut [f32]| {
+            let base = edges.query_row0 + f * slots;
+            FRAME_SCRATCH.with_borrow_mut(|kt| {
+                transpose_into(kt, &k[base * width..(base + slots) * width], slots, width);
+                let mut scores = [0.0f32; MAX_FRAME_SLOTS];
+                for qi in 0..slots {
+                    let i = f * slots + qi;
+                    let out_row = &mut out_rows[qi * width..(qi + 1) * width];
+                    let p_row = &mut p_rows[qi * slots * heads..(qi + 1) * slots * heads];
+                    out_row.fill(0.0);
+                    for h in 0..heads {
+                        let cols = h * dh..(h + 1) * dh;
+                        frame_scores(
+                            &mut scores,
+                            &q[i * width..][cols.clone()],
+                            kt,
+                            cols.clone(),
+                            slots,
+                        );
+                        let mut max = f32::NEG_INFINITY;
+                        for (s, sc) in scores[..slots].iter_mut().enumerate() {
+                            let e = i * slots + s;
+                            *sc = if edges.keys[e] == NO_KEY {
+                                f32::NEG_INFINITY
+                            } else {
+                                *sc * scale + bias[e * bias_stride + bias_col + h]
+                            };
+                            max = max.max(*sc);
+                        }
+                        let mut sum = 0.0;
+                        for sc in scores[..slots].iter_mut() {
+                            *sc = if *sc == f32::NEG_INFINITY {
+                                0.0
+                            } else {
+                                math::exp(*sc - max)
+                            };
+                            sum += *sc;
+                        }
+                        let inv = if sum > 0.0 { 1.0 / sum } else { 0.0 };
+                        for s in 0..slots {
+                            let p = scores[s] * inv;
+                            p_row[s * heads + h] = p;
+                            if p != 0.0 {
+                                axpy(
+                                    &mut out_row[cols.clone()],
+                                    p,
+                                    &v[(base + s) * width..][cols.clone()],
+                                );
+                            }
+                        }
+                    }
+                }
+            });
+        };
+        let chunk = slots * width;
+        let pchunk = slots * slots * heads;
+        if rows >= PARALLEL_ROWS {
+            out.par_chunks_mut(chunk)
+                .zip(probs.par_chunks_mut(pchunk))
+                .enumerate()
+                .for_each(|(f, (o, p))| frame(f, o, p));
+        } else {
+            for (f, (o, p)) in out
+                .chunks_mut(chunk)
+                .zip(probs.chunks_mut(pchunk))
+                .enumerate()
+            {
+                frame(f, o, p);
+            }
+        }
+    } else if rows >= PARALLEL_ROWS {
         out.par_chunks_mut(width)
             .zip(probs.par_chunks_mut(slots * heads))
             .enumerate()
@@ -374,23 +572,51 @@ pub fn attention_forward(
     }
 }
 
+/// What an attention call's backward reads: its forward's inputs and probabilities, and the
+/// gradient at its output.
+#[derive(Debug, Clone, Copy)]
+pub struct AttentionTape<'a> {
+    /// Gradient at the output, `[queries, width]`.
+    pub dout: &'a [f32],
+    /// The forward's probabilities.
+    pub probs: &'a [f32],
+    /// Queries, `[queries, width]`.
+    pub q: &'a [f32],
+    /// Keys, every global row.
+    pub k: &'a [f32],
+    /// Values, every global row.
+    pub v: &'a [f32],
+    /// The edges.
+    pub edges: &'a Edges,
+    /// Model width.
+    pub width: usize,
+    /// Heads.
+    pub heads: usize,
+}
+
 /// The backward of [`attention_forward`]: writes `dq` and the bias gradient per edge
 /// (`dscore`, `[queries · slots, heads]`), adds to `dk` and `dv` (global rows).
-#[allow(clippy::too_many_arguments)]
 pub fn attention_backward(
     dq: &mut [f32],
     dscore: &mut [f32],
     dk: &mut [f32],
     dv: &mut [f32],
-    dout: &[f32],
-    probs: &[f32],
-    q: &[f32],
-    k: &[f32],
-    v: &[f32],
-    edges: &Edges,
-    width: usize,
-    heads: usize,
+    tape: &AttentionTape<'_>,
 ) {
+    if tape.edges.frames {
+        attention_backward_frames(dq, dscore, dk, dv, tape);
+        return;
+    }
+    let AttentionTape {
+        dout,
+        probs,
+        q,
+        k,
+        v,
+        edges,
+        width,
+        heads,
+    } = *tape;
     let slots = edges.slots;
     let dh = width / heads;
     let scale = 1.0 / (dh as f32).sqrt();
@@ -405,8 +631,7 @@ pub fn attention_backward(
                 let dp = if key == NO_KEY {
                     0.0
                 } else {
-                    let vr = &v[key as usize * width..][cols.clone()];
-                    go[cols.clone()].iter().zip(vr).map(|(a, b)| a * b).sum()
+                    dot(&go[cols.clone()], &v[key as usize * width..][cols.clone()])
                 };
                 ds_row[s * heads + h] = dp;
                 weighted += dp * probs[(i * slots + s) * heads + h];
@@ -417,10 +642,11 @@ pub fn attention_backward(
                 ds_row[s * heads + h] = ds;
                 let key = edges.keys[i * slots + s];
                 if key != NO_KEY && ds != 0.0 {
-                    let kr = &k[key as usize * width..][cols.clone()];
-                    for (d, x) in dq_row[cols.clone()].iter_mut().zip(kr) {
-                        *d += ds * scale * x;
-                    }
+                    axpy(
+                        &mut dq_row[cols.clone()],
+                        ds * scale,
+                        &k[key as usize * width..][cols.clone()],
+                    );
                 }
             }
         }
@@ -449,12 +675,13 @@ pub fn attention_backward(
             let qi = &q[i * width..(i + 1) * width];
             let go = &dout[i * width..(i + 1) * width];
             for h in 0..heads {
-                let ds = dscore[e * heads + h] * scale;
-                let p = probs[e * heads + h];
-                for c in h * dh..(h + 1) * dh {
-                    dk_row[c] += ds * qi[c];
-                    dv_row[c] += p * go[c];
-                }
+                let cols = h * dh..(h + 1) * dh;
+                axpy(
+                    &mut dk_row[cols.clone()],
+                    dscore[e * heads + h] * scale,
+                    &qi[cols.clone()],
+                );
+                axpy(&mut dv_row[cols.clone()], probs[e * heads + h], &go[cols]);
             }
         }
     };
@@ -472,20 +699,105 @@ pub fn attention_backward(
     }
 }
 
+/// [`attention_backward`] for dense frames: each frame's queries, keys and values are its own
+/// rows, so a frame is one independent task.
+fn attention_backward_frames(
+    dq: &mut [f32],
+    dscore: &mut [f32],
+    dk: &mut [f32],
+    dv: &mut [f32],
+    tape: &AttentionTape<'_>,
+) {
+    let (dout, probs, q, k, v) = (tape.dout, tape.probs, tape.q, tape.k, tape.v);
+    let (edges, width, heads) = (tape.edges, tape.width, tape.heads);
+    let slots = edges.slots;
+    let dh = width / heads;
+    let scale = 1.0 / (dh as f32).sqrt();
+    let rows = edges.queries();
+    let row0 = edges.query_row0;
+    let seg = row0 * width..(row0 + rows) * width;
+    let frame =
+        |f: usize, dq_f: &mut [f32], ds_f: &mut [f32], dk_f: &mut [f32], dv_f: &mut [f32]| {
+            let base = row0 + f * slots;
+            FRAME_SCRATCH.with_borrow_mut(|vt| {
+                transpose_into(vt, &v[base * width..(base + slots) * width], slots, width);
+                let mut dp = [0.0f32; MAX_FRAME_SLOTS];
+                dq_f.fill(0.0);
+                for qi in 0..slots {
+                    let i = f * slots + qi;
+                    let go = &dout[i * width..(i + 1) * width];
+                    let qr = &q[i * width..(i + 1) * width];
+                    for h in 0..heads {
+                        let cols = h * dh..(h + 1) * dh;
+                        frame_scores(&mut dp, &go[cols.clone()], vt, cols.clone(), slots);
+                        let p_at = |s: usize| probs[(i * slots + s) * heads + h];
+                        let weighted: f32 = (0..slots).map(|s| p_at(s) * dp[s]).sum();
+                        for s in 0..slots {
+                            let p = p_at(s);
+                            let ds = p * (dp[s] - weighted);
+                            ds_f[(qi * slots + s) * heads + h] = ds;
+                            if p == 0.0 {
+                                continue;
+                            }
+                            let key = &k[(base + s) * width..(base + s + 1) * width];
+                            axpy(
+                                &mut dq_f[qi * width..][cols.clone()],
+                                ds * scale,
+                                &key[cols.clone()],
+                            );
+                            axpy(
+                                &mut dk_f[s * width..][cols.clone()],
+                                ds * scale,
+                                &qr[cols.clone()],
+                            );
+                            axpy(&mut dv_f[s * width..][cols.clone()], p, &go[cols.clone()]);
+                        }
+                    }
+                }
+            });
+        };
+    let (dk, dv) = (&mut dk[seg.clone()], &mut dv[seg]);
+    let chunk = slots * width;
+    let schunk = slots * slots * heads;
+    if rows >= PARALLEL_ROWS {
+        dq.par_chunks_mut(chunk)
+            .zip(dscore.par_chunks_mut(schunk))
+            .zip(dk.par_chunks_mut(chunk).zip(dv.par_chunks_mut(chunk)))
+            .enumerate()
+            .for_each(|(f, ((a, b), (c, d)))| frame(f, a, b, c, d));
+    } else {
+        for (f, ((a, b), (c, d))) in dq
+            .chunks_mut(chunk)
+            .zip(dscore.chunks_mut(schunk))
+            .zip(dk.chunks_mut(chunk).zip(dv.chunks_mut(chunk)))
+            .enumerate()
+        {
+            frame(f, a, b, c, d);
+        }
+    }
+}
+
 /// Width of the positional encoding of a 3-vector with `frequencies` octaves.
 pub const fn encoding_width(frequencies: usize) -> usize {
     3 + 6 * frequencies
 }
 
 /// Positional encoding (METHOD.md): `[x, sin(2^f π x_d), cos(2^f π x_d)]` for f in
-/// `0..frequencies`, per axis d, written to `out` (`encoding_width(frequencies)` values).
+/// `0..frequencies`, per axis d, written to `out` (`encoding_width(frequencies)` values). Each
+/// octave comes from the one below by the double-angle formulas, re-anchored on an exact
+/// sin/cos every fourth octave (absolute error below 1e-5).
 pub fn positional_encoding(out: &mut [f32], x: [f32; 3], frequencies: usize) {
     out[..3].copy_from_slice(&x);
     let mut o = 3;
     for xd in x {
+        let (mut s, mut c) = (0.0, 1.0);
         let mut a = std::f32::consts::PI;
-        for _ in 0..frequencies {
-            let (s, c) = math::sin_cos(a * xd);
+        for f in 0..frequencies {
+            if f % 4 == 0 {
+                (s, c) = math::sin_cos(a * xd);
+            } else {
+                (s, c) = (2.0 * s * c, (c - s) * (c + s));
+            }
             out[o] = s;
             out[o + 1] = c;
             o += 2;
@@ -496,13 +808,15 @@ pub fn positional_encoding(out: &mut [f32], x: [f32; 3], frequencies: usize) {
 
 /// The backward of [`positional_encoding`]: the gradient with respect to `x`.
 pub fn positional_encoding_backward(dout: &[f32], x: [f32; 3], frequencies: usize) -> [f32; 3] {
+    let mut encoded = vec![0.0; encoding_width(frequencies)];
+    positional_encoding(&mut encoded, x, frequencies);
     let mut dx = [dout[0], dout[1], dout[2]];
     let mut o = 3;
-    for (d, xd) in x.iter().enumerate() {
+    for d in dx.iter_mut() {
         let mut a = std::f32::consts::PI;
         for _ in 0..frequencies {
-            let (s, c) = math::sin_cos(a * xd);
-            dx[d] += dout[o] * a * c - dout[o + 1] * a * s;
+            let (s, c) = (encoded[o], encoded[o + 1]);
+            *d += dout[o] * a * c - dout[o + 1] * a * s;
             o += 2;
             a *= 2.0;
         }

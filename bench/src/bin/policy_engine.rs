@@ -1,0 +1,240 @@
+//! The policy engine on this machine's CPU: one chunk of the diffusion policy (K = 8, N = 2 demos
+//! × L = 10 frames, 4 DDIM steps, default network) with the demo segment recomputed (cold: a new
+//! episode or node selection) and cached (warm: the next chunk of an episode), p50 / p99, its
+//! FLOP count and the ratio to the machine's matmul peak measured in the same run; and training
+//! throughput (forward + backward + clipping + AdamW, batch 32) beside the same network's
+//! matmul-only bound (its matmul shapes replayed alone).
+//!
+//! `cargo run --release -p matching-bench --bin policy-engine [-- --quick]`
+
+use std::time::Instant;
+
+use hdrhistogram::Histogram;
+use matching_correspond::{GROUP_POINTS, GraphFrame, Identity, KeypointGraph, SCENE_NODES};
+use matching_geometry::pose::{Pose3, Vec3};
+use matching_policy::{
+    DiffusionPolicy, Policy,
+    diffusion::{self, SamplerConfig, Schedule, TRAIN_STEPS},
+    engine::{
+        ops::{self, MatmulShape, Operand},
+        optim::{AdamW, AdamWConfig, clip_global_norm},
+        params::Rng,
+    },
+    input::{Batch, Context, Segment},
+    network::{NetConfig, Network, Workspace},
+};
+
+fn random_vec(rng: &mut Rng, scale: f32) -> Vec3 {
+    Vec3::new(rng.normal(), rng.normal(), rng.normal()) * scale
+}
+
+/// A frame of the full size: 16 valid nodes, full point groups.
+fn frame(rng: &mut Rng) -> GraphFrame {
+    GraphFrame {
+        world_from_gripper: Pose3::IDENTITY,
+        gripper_closed: rng.uniform() > 0.5,
+        nodes: std::array::from_fn(|_| Some(random_vec(rng, 0.15))),
+        node_object: [1; SCENE_NODES],
+        groups: std::array::from_fn(|_| (0..GROUP_POINTS).map(|_| random_vec(rng, 0.02)).collect()),
+    }
+}
+
+fn graph(rng: &mut Rng, demos: usize) -> KeypointGraph {
+    KeypointGraph {
+        demos: (0..demos)
+            .map(|_| (0..10).map(|_| frame(rng)).collect())
+            .collect(),
+        current: frame(rng),
+        identities: (0..SCENE_NODES as u32)
+            .map(|anchor| Identity { object: 0, anchor })
+            .collect(),
+    }
+}
+
+/// GFLOP/s of faer on a large square matmul (the machine's matmul peak).
+fn matmul_peak() -> f64 {
+    let n = 768;
+    let a = vec![1.0f32; n * n];
+    let b = vec![0.5f32; n * n];
+    let mut c = vec![0.0f32; n * n];
+    ops::matmul(
+        &mut c,
+        Operand::new(&a, n, n),
+        Operand::new(&b, n, n),
+        false,
+    );
+    let reps = 10;
+    let t = Instant::now();
+    for _ in 0..reps {
+        ops::matmul(
+            &mut c,
+            Operand::new(&a, n, n),
+            Operand::new(&b, n, n),
+            false,
+        );
+    }
+    2.0 * (n * n * n * reps) as f64 / t.elapsed().as_secs_f64() / 1e9
+}
+
+/// Seconds to run `shapes` alone, on buffers of their sizes (one set, reused).
+fn replay(shapes: &[MatmulShape]) -> f64 {
+    let max = |f: fn(&MatmulShape) -> usize| shapes.iter().map(f).max().unwrap_or(0);
+    let mut a = vec![0.1f32; max(|s| s.m * s.k)];
+    let mut b = vec![0.2f32; max(|s| s.k * s.n)];
+    let mut c = vec![0.0f32; max(|s| s.m * s.n)];
+    let mut run = || {
+        for s in shapes {
+            let (a, b) = (&mut a[..s.m * s.k], &mut b[..s.k * s.n]);
+            let a = if s.a_transposed {
+                Operand::new(a, s.k, s.m).t()
+            } else {
+                Operand::new(a, s.m, s.k)
+            };
+            let b = if s.b_transposed {
+                Operand::new(b, s.n, s.k).t()
+            } else {
+                Operand::new(b, s.k, s.n)
+            };
+            ops::matmul(&mut c[..s.m * s.n], a, b, true);
+        }
+    };
+    run();
+    let reps = 5;
+    let t = Instant::now();
+    for _ in 0..reps {
+        run();
+    }
+    t.elapsed().as_secs_f64() / reps as f64
+}
+
+fn percentile_ms(h: &Histogram<u64>, q: f64) -> f64 {
+    h.value_at_quantile(q) as f64 / 1e6
+}
+
+fn main() -> anyhow::Result<()> {
+    let quick = std::env::args().any(|a| a == "--quick");
+    let config = NetConfig::default();
+    let threads = rayon::current_num_threads();
+    let peak = matmul_peak();
+    let mut rng = Rng::new(1);
+    let net = Network::new(config, 1)?;
+    let params = net.params.len();
+
+    // One chunk, cold and warm.
+    let g = graph(&mut rng, 2);
+    let mut policy = DiffusionPolicy::new(net.clone(), SamplerConfig::default());
+    let chunks = if quick { 30 } else { 300 };
+    let mut cold = Histogram::<u64>::new(3)?;
+    let mut warm = Histogram::<u64>::new(3)?;
+    for i in 0..chunks + 5 {
+        policy.reset();
+        let t = Instant::now();
+        policy.predict(&g, &[])?;
+        let cold_ns = t.elapsed().as_nanos() as u64;
+        let t = Instant::now();
+        policy.predict(&g, &[])?;
+        let warm_ns = t.elapsed().as_nanos() as u64;
+        if i >= 5 {
+            cold.record(cold_ns)?;
+            warm.record(warm_ns)?;
+        }
+    }
+    // FLOPs of a chunk: demo (cold only) + current + 4 × action segment.
+    let mut batch = Batch::new(
+        &config,
+        &[Context {
+            demos: &g.demos,
+            current: &g.current,
+        }],
+        8,
+    );
+    let actions: Vec<_> = (0..8)
+        .map(|k| diffusion::action_nodes(&[0.0; 7], k, 99))
+        .collect();
+    batch.set_actions(&actions);
+    let steps = SamplerConfig::default().steps;
+    let demo_flop = 2 * net.forward_macs(&batch, &[Segment::Demo]);
+    let current_flop = 2 * net.forward_macs(&batch, &[Segment::Current]);
+    let action_flop = 2 * net.forward_macs(&batch, &[Segment::Action]);
+    let warm_flop = current_flop + steps * action_flop;
+    let cold_flop = demo_flop + warm_flop;
+    let gflops = |flop: usize, ms: f64| flop as f64 / (ms / 1e3) / 1e9;
+
+    // Training: batch 32 (demos 1 or 2), forward + backward + clip + AdamW.
+    let batch_size = 32;
+    let graphs: Vec<KeypointGraph> = (0..batch_size)
+        .map(|i| graph(&mut rng, 1 + i % 2))
+        .collect();
+    let contexts: Vec<Context<'_>> = graphs
+        .iter()
+        .map(|g| Context {
+            demos: &g.demos,
+            current: &g.current,
+        })
+        .collect();
+    let mut train_batch = Batch::new(&config, &contexts, 8);
+    let schedule = Schedule::default();
+    let nodes: Vec<_> = (0..batch_size * 8)
+        .map(|i| {
+            let x: [f32; 7] = std::array::from_fn(|_| rng.normal());
+            diffusion::action_nodes(&x, i % 8, rng.below(TRAIN_STEPS))
+        })
+        .collect();
+    let _ = schedule;
+    train_batch.set_actions(&nodes);
+    let mut train_net = net.clone();
+    let mut ws = Workspace::default();
+    let mut grads = vec![0.0f32; params];
+    let mut opt = AdamW::new(AdamWConfig::default(), train_net.params.decay_mask());
+    let d_out = vec![1e-3f32; batch_size * 8 * 6 * 7];
+    let mut step = |net: &mut Network, ws: &mut Workspace, grads: &mut Vec<f32>| {
+        grads.fill(0.0);
+        net.forward(ws, &train_batch);
+        net.backward(ws, &train_batch, &d_out, grads, false);
+        clip_global_norm(grads, 1.0);
+        opt.update(&mut net.params.values, grads, 1e-5);
+    };
+    step(&mut train_net, &mut ws, &mut grads);
+    let ((), shapes) = ops::log_matmuls(|| step(&mut train_net, &mut ws, &mut grads));
+    let reps = if quick { 3 } else { 10 };
+    let t = Instant::now();
+    for _ in 0..reps {
+        step(&mut train_net, &mut ws, &mut grads);
+    }
+    let step_s = t.elapsed().as_secs_f64() / reps as f64;
+    let matmul_s = replay(&shapes);
+    let matmul_flop: usize = shapes.iter().map(|s| 2 * s.m * s.k * s.n).sum();
+
+    let report = serde_json::json!({
+        "machine": { "threads": threads, "matmul_peak_gflops": peak },
+        "network": { "config": config, "parameters": params },
+        "chunk": {
+            "shape": "K=8, N=2 demos x L=10 frames, 16 scene + 6 gripper nodes, 32-point groups, 4 DDIM steps",
+            "chunks": chunks,
+            "cold_demo_recomputed": {
+                "p50_ms": percentile_ms(&cold, 0.5), "p99_ms": percentile_ms(&cold, 0.99),
+                "mflop": cold_flop as f64 / 1e6,
+                "gflops_at_p50": gflops(cold_flop, percentile_ms(&cold, 0.5)),
+                "share_of_peak_at_p50": gflops(cold_flop, percentile_ms(&cold, 0.5)) / peak,
+            },
+            "warm_demo_cached": {
+                "p50_ms": percentile_ms(&warm, 0.5), "p99_ms": percentile_ms(&warm, 0.99),
+                "mflop": warm_flop as f64 / 1e6,
+                "gflops_at_p50": gflops(warm_flop, percentile_ms(&warm, 0.5)),
+                "share_of_peak_at_p50": gflops(warm_flop, percentile_ms(&warm, 0.5)) / peak,
+            },
+        },
+        "training": {
+            "batch": batch_size,
+            "step_ms": step_s * 1e3,
+            "samples_per_s": batch_size as f64 / step_s,
+            "matmul_only_ms": matmul_s * 1e3,
+            "matmul_bound_samples_per_s": batch_size as f64 / matmul_s,
+            "share_of_matmul_bound": matmul_s / step_s,
+            "matmul_gflop_per_step": matmul_flop as f64 / 1e9,
+            "matmul_calls_per_step": shapes.len(),
+        },
+    });
+    println!("{}", serde_json::to_string_pretty(&report)?);
+    Ok(())
+}

@@ -1,0 +1,134 @@
+//! The learned policy: the graph network and the DDIM sampler behind the [`Policy`] trait, with
+//! the demo segment cached across the chunks of an episode and the current segment across the
+//! denoising steps of a chunk.
+
+use std::path::Path;
+
+use matching_correspond::{GraphFrame, KeypointGraph};
+
+use crate::{
+    Action, CHUNK_ACTIONS, Policy, PolicyError,
+    checkpoint::{self, CheckpointError},
+    diffusion::{self, ActionVector, SamplerConfig, Schedule},
+    input::{Batch, Segment},
+    network::{Network, OUTPUT_WIDTH, Workspace},
+};
+
+/// The correspondence-aware diffusion policy.
+#[derive(Debug, Clone)]
+pub struct DiffusionPolicy {
+    network: Network,
+    workspace: Workspace,
+    schedule: Schedule,
+    sampler: SamplerConfig,
+    /// The demos whose segment the batch and the workspace hold, and that batch.
+    cached: Option<(Vec<Vec<GraphFrame>>, Batch)>,
+    /// Chunks predicted this episode (varies the sampler's noise from chunk to chunk).
+    chunks: u64,
+}
+
+impl DiffusionPolicy {
+    /// A policy on `network`.
+    pub fn new(network: Network, sampler: SamplerConfig) -> Self {
+        Self {
+            network,
+            workspace: Workspace::default(),
+            schedule: Schedule::default(),
+            sampler,
+            cached: None,
+            chunks: 0,
+        }
+    }
+
+    /// A policy on the checkpoint at `path`.
+    pub fn from_checkpoint(path: &Path, sampler: SamplerConfig) -> Result<Self, CheckpointError> {
+        Ok(Self::new(checkpoint::load(path)?.network, sampler))
+    }
+
+    /// The network.
+    pub fn network(&self) -> &Network {
+        &self.network
+    }
+
+    /// Whether the next chunk for `graph` reuses the cached demo segment.
+    pub fn demo_cached(&self, graph: &KeypointGraph) -> bool {
+        self.cached
+            .as_ref()
+            .is_some_and(|(demos, _)| *demos == graph.demos)
+    }
+}
+
+impl Policy for DiffusionPolicy {
+    fn name(&self) -> &'static str {
+        "diffusion"
+    }
+
+    fn predict(
+        &mut self,
+        graph: &KeypointGraph,
+        seed: &[Action],
+    ) -> Result<Vec<Action>, PolicyError> {
+        if graph.demos.iter().all(Vec::is_empty) {
+            return Err(PolicyError::NoDemo);
+        }
+        if !self.demo_cached(graph) {
+            let batch = Batch::with_demos(&self.network.config, &[&graph.demos], CHUNK_ACTIONS);
+            self.network
+                .forward_segment(&mut self.workspace, &batch, Segment::Demo);
+            self.cached = Some((graph.demos.clone(), batch));
+        }
+        let Some((_, batch)) = self.cached.as_mut() else {
+            return Err(PolicyError::NoDemo);
+        };
+        batch.set_current(&[&graph.current]);
+        self.network
+            .forward_segment(&mut self.workspace, batch, Segment::Current);
+        let seed: Vec<ActionVector> = seed
+            .iter()
+            .take(CHUNK_ACTIONS)
+            .enumerate()
+            .map(|(k, a)| diffusion::normalize(a, k))
+            .collect();
+        let sampler = SamplerConfig {
+            seed: self.sampler.seed.wrapping_add(self.chunks),
+            ..self.sampler
+        };
+        self.chunks += 1;
+        let (network, workspace) = (&self.network, &mut self.workspace);
+        let mut failed = None;
+        let x0 = diffusion::sample(&self.schedule, sampler, CHUNK_ACTIONS, &seed, |x, t| {
+            let nodes: Vec<_> = x
+                .iter()
+                .enumerate()
+                .map(|(k, a)| diffusion::action_nodes(a, k, t))
+                .collect();
+            batch.set_actions(&nodes);
+            let out = network.forward_segment(workspace, batch, Segment::Action);
+            let per_action = out.len() / CHUNK_ACTIONS;
+            x.iter()
+                .enumerate()
+                .map(|(k, a)| {
+                    let flow = &out[k * per_action..(k + 1) * per_action];
+                    diffusion::denoised(a, flow, k).unwrap_or_else(|| {
+                        failed = Some(k);
+                        *a
+                    })
+                })
+                .collect()
+        });
+        debug_assert_eq!(OUTPUT_WIDTH, 7);
+        if let Some(k) = failed {
+            return Err(PolicyError::NoFit(k));
+        }
+        Ok(x0
+            .iter()
+            .enumerate()
+            .map(|(k, x)| diffusion::denormalize(x, k))
+            .collect())
+    }
+
+    fn reset(&mut self) {
+        self.cached = None;
+        self.chunks = 0;
+    }
+}
