@@ -95,11 +95,26 @@ pub struct MatcherConfig {
 }
 
 /// The policy.
-#[derive(Debug, Clone, Default, Deserialize, PartialEq)]
+#[derive(Debug, Clone, Deserialize, PartialEq)]
 #[serde(deny_unknown_fields, default, rename_all = "kebab-case")]
 pub struct PolicyConfig {
-    /// A learned checkpoint; without one the retargeting baseline runs.
+    /// A learned checkpoint (safetensors, see `matching_policy::checkpoint`): the diffusion
+    /// policy runs on it. Without one the retargeting baseline runs.
     pub checkpoint: Option<PathBuf>,
+    /// DDIM steps per chunk (METHOD.md: 4).
+    pub denoising_steps: usize,
+    /// Seed of the sampler's noise (each chunk of an episode adds its index).
+    pub seed: u64,
+}
+
+impl Default for PolicyConfig {
+    fn default() -> Self {
+        Self {
+            checkpoint: None,
+            denoising_steps: 4,
+            seed: 0,
+        }
+    }
 }
 
 /// The planner.
@@ -311,11 +326,16 @@ impl Config {
             format!("{:?}", self.matcher.matching),
             "gt (two-stage and naive come with the real-matching issue)",
         )?;
+        check(
+            (1..=matching_policy::diffusion::TRAIN_STEPS).contains(&self.policy.denoising_steps),
+            "policy.denoising-steps",
+            self.policy.denoising_steps,
+            "within 1..=100",
+        )?;
         if let Some(c) = &self.policy.checkpoint {
-            bail!(
-                "config: policy.checkpoint = {:?}: the learned policy is not in this build yet (the policy issue); leave it out to run the retargeting baseline",
-                c.display()
-            );
+            if let Err(e) = matching_policy::checkpoint::load(c) {
+                bail!("config: policy.checkpoint = {:?}: {e}", c.display());
+            }
         }
         check(
             matching_planner::Schedule::parse(&self.planner.schedule).is_some(),
@@ -405,5 +425,28 @@ mod tests {
             "{file}"
         );
         assert_eq!(Config::parse("").unwrap(), Config::default());
+        let steps = Config::parse("[policy]\ndenoising-steps = 0\n")
+            .unwrap_err()
+            .to_string();
+        assert!(steps.contains("policy.denoising-steps"), "{steps}");
+    }
+
+    #[test]
+    fn a_bad_checkpoint_is_refused_at_load_naming_the_file() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("policy.safetensors");
+        std::fs::write(&path, b"half a file").unwrap();
+        let text = format!("[policy]\ncheckpoint = {:?}\n", path.display().to_string());
+        let err = Config::parse(&text).unwrap_err().to_string();
+        assert!(
+            err.contains("policy.checkpoint")
+                && err.contains("policy.safetensors")
+                && err.contains("truncated or corrupt"),
+            "{err}"
+        );
+        let missing = Config::parse("[policy]\ncheckpoint = \"/nonexistent.safetensors\"\n")
+            .unwrap_err()
+            .to_string();
+        assert!(missing.contains("/nonexistent.safetensors"), "{missing}");
     }
 }

@@ -186,8 +186,14 @@ pub fn toml_of(config: &Config) -> anyhow::Result<String> {
         .as_ref()
         .map(|f| format!("family = {f:?}\n"))
         .unwrap_or_default();
+    let checkpoint = config
+        .policy
+        .checkpoint
+        .as_ref()
+        .map(|c| format!("checkpoint = {:?}\n", c.display().to_string()))
+        .unwrap_or_default();
     Ok(format!(
-        "instance = {:?}\ndata-dir = {:?}\n\n[supervisor]\nroles = {:?}\nheartbeat-timeout-ms = {}\nrestart-backoff-ms = {}\nmax-restart-backoff-ms = {}\n\n[sim]\ntask-seed = {}\n{family}layout-seed = {}\nlayout = {:?}\ncamera-hz = {:?}\ncameras = {}\nwidth = {}\nheight = {}\n\n[matcher]\nmatching = {:?}\n\n[planner]\nschedule = {:?}\ncontroller-hz = {:?}\nmax-speed-m-s = {:?}\nmax-rotation-rad-s = {:?}\ncommand-deadline-ms = {}\nchunk-timeout-ms = {}\n",
+        "instance = {:?}\ndata-dir = {:?}\n\n[supervisor]\nroles = {:?}\nheartbeat-timeout-ms = {}\nrestart-backoff-ms = {}\nmax-restart-backoff-ms = {}\n\n[sim]\ntask-seed = {}\n{family}layout-seed = {}\nlayout = {:?}\ncamera-hz = {:?}\ncameras = {}\nwidth = {}\nheight = {}\n\n[matcher]\nmatching = {:?}\n\n[planner]\nschedule = {:?}\ncontroller-hz = {:?}\nmax-speed-m-s = {:?}\nmax-rotation-rad-s = {:?}\ncommand-deadline-ms = {}\nchunk-timeout-ms = {}\n\n[policy]\n{checkpoint}denoising-steps = {}\nseed = {}\n",
         config.instance,
         config.data_dir.display().to_string(),
         config.supervisor.roles,
@@ -208,5 +214,7 @@ pub fn toml_of(config: &Config) -> anyhow::Result<String> {
         config.planner.max_rotation_rad_s,
         config.planner.command_deadline_ms,
         config.planner.chunk_timeout_ms,
+        config.policy.denoising_steps,
+        config.policy.seed,
     ))
 }

@@ -32,12 +32,18 @@ struct Setup {
 }
 
 fn start(name: &str) -> Setup {
+    start_with(name, |_, _| {})
+}
+
+/// Starts a daemon on the default config as `adjust` (given the test's directory) leaves it.
+fn start_with(name: &str, adjust: impl FnOnce(&mut Config, &Path)) -> Setup {
     let dir = tempfile::tempdir().unwrap();
     let mut config = Config {
         instance: format!("test-{name}-{}", std::process::id()),
         data_dir: dir.path().join("data"),
         ..Config::default()
     };
+    adjust(&mut config, dir.path());
     // Several daemons share 2 cores while the tests run in parallel: a command's life is long
     // enough for that load, so a late command would mean a real fault, not a busy machine.
     config.planner.command_deadline_ms = 500;
@@ -300,4 +306,35 @@ fn the_capture_role_replays_a_recorded_task_set_as_scene_frames() {
     assert_eq!(seen, 3, "the capture role published {seen} frames");
     let matcher = beats_of(&client, role::MATCHER, Duration::from_millis(300));
     assert_eq!(matcher.last().unwrap().dropped, 0);
+}
+
+#[test]
+fn a_configured_checkpoint_runs_the_diffusion_policy() {
+    use matching_policy::{
+        checkpoint,
+        network::{NetConfig, Network},
+    };
+    // An untrained network: the test is about the wiring (load, cache, sample, answer chunks on
+    // time), not the task.
+    let mut s = start_with("diffusion", |config, dir| {
+        let path = dir.join("policy.safetensors");
+        let net = Network::new(NetConfig::default(), 9).unwrap();
+        checkpoint::save(&path, &net, &Default::default()).unwrap();
+        config.policy.checkpoint = Some(path);
+    });
+    let chunks = s.client.action_chunks().unwrap();
+    // Eight seconds of the episode (an untrained policy does not finish the task).
+    run_episode(&mut s.client, &s.config, 3, Duration::from_secs(8)).unwrap();
+    let mut answered = 0;
+    while let Some(c) = chunks.receive().unwrap() {
+        if c.payload().episode_id == 3 {
+            answered += 1;
+            let a = c.payload().actions[0];
+            assert!(a.current_from_action.iter().all(|v| v.is_finite()));
+        }
+    }
+    assert!(
+        answered >= 3,
+        "only {answered} chunks from the diffusion policy"
+    );
 }

@@ -132,3 +132,69 @@ impl Policy for DiffusionPolicy {
         self.chunks = 0;
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use matching_correspond::{Identity, SCENE_NODES};
+    use matching_geometry::pose::{Pose3, Vec3};
+
+    use super::*;
+    use crate::network::{EncoderConfig, NetConfig};
+
+    fn graph() -> KeypointGraph {
+        let frame = |shift: f32, closed: bool| GraphFrame {
+            world_from_gripper: Pose3::IDENTITY,
+            gripper_closed: closed,
+            nodes: std::array::from_fn(|n| Some(Vec3::new(n as f32 * 0.01 + shift, 0.05, 0.1))),
+            node_object: [1; SCENE_NODES],
+            groups: std::array::from_fn(|_| vec![Vec3::new(0.01, 0.0, 0.0)]),
+        };
+        KeypointGraph {
+            demos: vec![(0..4).map(|t| frame(t as f32 * 0.01, t > 1)).collect()],
+            current: frame(0.02, false),
+            identities: (0..SCENE_NODES as u32)
+                .map(|anchor| Identity { object: 1, anchor })
+                .collect(),
+        }
+    }
+
+    fn policy(seed: u64) -> DiffusionPolicy {
+        let config = NetConfig {
+            width: 16,
+            heads: 2,
+            blocks: 2,
+            mlp_hidden: 16,
+            encoder: EncoderConfig {
+                frequencies: 4,
+                hidden: 8,
+                width: 8,
+            },
+            ..NetConfig::default()
+        };
+        let network = Network::new(config, 4).expect("net");
+        DiffusionPolicy::new(network, SamplerConfig { steps: 4, seed })
+    }
+
+    #[test]
+    fn chunks_are_deterministic_per_seed_and_episode() {
+        let g = graph();
+        let mut a = policy(1);
+        let first = a.predict(&g, &[]).expect("chunk");
+        assert_eq!(first.len(), CHUNK_ACTIONS);
+        assert!(a.demo_cached(&g));
+        let second = a.predict(&g, &[]).expect("chunk");
+        assert_ne!(first, second, "each chunk draws fresh noise");
+        a.reset();
+        assert!(!a.demo_cached(&g));
+        assert_eq!(a.predict(&g, &[]).expect("chunk"), first);
+        let mut b = policy(2);
+        assert_ne!(b.predict(&g, &[]).expect("chunk"), first);
+    }
+
+    #[test]
+    fn an_empty_demo_is_an_error() {
+        let mut g = graph();
+        g.demos = vec![Vec::new()];
+        assert_eq!(policy(0).predict(&g, &[]), Err(PolicyError::NoDemo));
+    }
+}

@@ -1,6 +1,6 @@
 //! The policy role: keeps the latest keypoint graph of the active episode and answers each chunk
-//! request with K actions from the configured policy (the retargeting baseline until a learned
-//! checkpoint is supported).
+//! request with K actions from the configured policy: the diffusion policy on the configured
+//! checkpoint, or the retargeting baseline without one.
 
 use anyhow::Context;
 use iceoryx2::prelude::WaitSetBuilder;
@@ -11,7 +11,7 @@ use matching_ipc_schema::{
     Action as WireAction, ActionChunk, CHUNK_ACTIONS, ChunkRequest, EpisodeControl, KeypointFrame,
     KeypointGraphHeader, MessageHeader, SCHEMA_VERSION, episode, role, services as names,
 };
-use matching_policy::{Action, Policy, RetargetPolicy};
+use matching_policy::{Action, DiffusionPolicy, Policy, RetargetPolicy, diffusion::SamplerConfig};
 
 use crate::{
     config::Config,
@@ -53,7 +53,19 @@ fn graph(header: &KeypointGraphHeader, frames: &[KeypointFrame]) -> Option<Keypo
 
 /// Runs the policy role until SIGTERM.
 pub fn run(config: &Config) -> anyhow::Result<()> {
-    let mut policy: Box<dyn Policy> = Box::new(RetargetPolicy::default());
+    let mut policy: Box<dyn Policy> = match &config.policy.checkpoint {
+        Some(path) => Box::new(
+            DiffusionPolicy::from_checkpoint(
+                path,
+                SamplerConfig {
+                    steps: config.policy.denoising_steps,
+                    seed: config.policy.seed,
+                },
+            )
+            .with_context(|| format!("loading the policy checkpoint {}", path.display()))?,
+        ),
+        None => Box::new(RetargetPolicy::default()),
+    };
     tracing::info!(policy = policy.name(), "policy: ready");
     let services = Services::new(&config.instance, "matchingd-policy")?;
     let graphs = services
