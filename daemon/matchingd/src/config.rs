@@ -332,10 +332,10 @@ impl Config {
             self.policy.denoising_steps,
             "within 1..=100",
         )?;
-        if let Some(c) = &self.policy.checkpoint {
-            if let Err(e) = matching_policy::checkpoint::load(c) {
-                bail!("config: policy.checkpoint = {:?}: {e}", c.display());
-            }
+        if let Some(c) = &self.policy.checkpoint
+            && let Err(e) = matching_policy::checkpoint::load(c)
+        {
+            bail!("config: policy.checkpoint = {:?}: {e}", c.display());
         }
         check(
             matching_planner::Schedule::parse(&self.planner.schedule).is_some(),
