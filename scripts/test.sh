@@ -11,6 +11,15 @@ if ! cargo nextest --version >/dev/null 2>&1; then
   echo "installing cargo-nextest (cargo install --locked cargo-nextest)"
   cargo install --locked cargo-nextest
 fi
+# The wgpu forward test runs on Mesa's software Vulkan when there is no GPU; it skips (with a
+# message) when no Vulkan driver exists at all.
+if ! ls /usr/share/vulkan/icd.d/lvp_icd.*.json >/dev/null 2>&1 && command -v apt-get >/dev/null 2>&1; then
+  sudo=""
+  [ "$(id -u)" -ne 0 ] && command -v sudo >/dev/null 2>&1 && sudo="sudo -n"
+  echo "installing Mesa's software Vulkan for the wgpu test (apt-get install mesa-vulkan-drivers)"
+  $sudo apt-get install -y -q mesa-vulkan-drivers >/dev/null 2>&1 \
+    || echo "could not install mesa-vulkan-drivers: the wgpu test will skip (sudo apt-get install mesa-vulkan-drivers)"
+fi
 echo "== cargo fmt --check"
 cargo fmt --all -- --check
 echo "== cargo clippy -D warnings"

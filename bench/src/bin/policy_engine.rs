@@ -10,8 +10,7 @@
 use std::time::Instant;
 
 use hdrhistogram::Histogram;
-use matching_correspond::{GROUP_POINTS, GraphFrame, Identity, KeypointGraph, SCENE_NODES};
-use matching_geometry::pose::{Pose3, Vec3};
+use matching_correspond::{GROUP_POINTS, KeypointGraph};
 use matching_policy::{
     DiffusionPolicy, Policy,
     diffusion::{self, SamplerConfig, Schedule, TRAIN_STEPS},
@@ -22,33 +21,20 @@ use matching_policy::{
     },
     input::{Batch, Context, Segment},
     network::{NetConfig, Network, Workspace},
+    synthetic::{self, GraphShape},
 };
 
-fn random_vec(rng: &mut Rng, scale: f32) -> Vec3 {
-    Vec3::new(rng.normal(), rng.normal(), rng.normal()) * scale
-}
-
-/// A frame of the full size: 16 valid nodes, full point groups.
-fn frame(rng: &mut Rng) -> GraphFrame {
-    GraphFrame {
-        world_from_gripper: Pose3::IDENTITY,
-        gripper_closed: rng.uniform() > 0.5,
-        nodes: std::array::from_fn(|_| Some(random_vec(rng, 0.15))),
-        node_object: [1; SCENE_NODES],
-        groups: std::array::from_fn(|_| (0..GROUP_POINTS).map(|_| random_vec(rng, 0.02)).collect()),
-    }
-}
-
+/// A graph of the full size: N demos × 10 frames, 16 valid nodes, full point groups.
 fn graph(rng: &mut Rng, demos: usize) -> KeypointGraph {
-    KeypointGraph {
-        demos: (0..demos)
-            .map(|_| (0..10).map(|_| frame(rng)).collect())
-            .collect(),
-        current: frame(rng),
-        identities: (0..SCENE_NODES as u32)
-            .map(|anchor| Identity { object: 0, anchor })
-            .collect(),
-    }
+    synthetic::graph(
+        rng,
+        &GraphShape {
+            demos,
+            frames: 10,
+            group_points: GROUP_POINTS,
+            missing: 0.0,
+        },
+    )
 }
 
 /// GFLOP/s of faer on a large square matmul (the machine's matmul peak).
@@ -165,13 +151,7 @@ fn main() -> anyhow::Result<()> {
     let graphs: Vec<KeypointGraph> = (0..batch_size)
         .map(|i| graph(&mut rng, 1 + i % 2))
         .collect();
-    let contexts: Vec<Context<'_>> = graphs
-        .iter()
-        .map(|g| Context {
-            demos: &g.demos,
-            current: &g.current,
-        })
-        .collect();
+    let contexts: Vec<Context<'_>> = graphs.iter().map(Context::from).collect();
     let mut train_batch = Batch::new(&config, &contexts, 8);
     let schedule = Schedule::default();
     let nodes: Vec<_> = (0..batch_size * 8)

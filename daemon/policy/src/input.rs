@@ -96,6 +96,15 @@ pub struct Context<'a> {
     pub current: &'a GraphFrame,
 }
 
+impl<'a> From<&'a matching_correspond::KeypointGraph> for Context<'a> {
+    fn from(graph: &'a matching_correspond::KeypointGraph) -> Self {
+        Self {
+            demos: &graph.demos,
+            current: &graph.current,
+        }
+    }
+}
+
 /// Per sample: where its frames lie and their nodes, for the edges of later segments.
 #[derive(Debug, Clone, PartialEq)]
 struct SampleNodes {

@@ -17,6 +17,7 @@ mod diffusion_policy;
 pub mod engine;
 pub mod input;
 pub mod network;
+pub mod synthetic;
 
 pub use diffusion_policy::DiffusionPolicy;
 

@@ -1,42 +1,13 @@
 //! The network as a whole: its gradient against finite differences on a tiny config, and the
 //! context cache against a full recompute.
 
-use matching_correspond::{GraphFrame, SCENE_NODES};
-use matching_geometry::pose::{Pose3, Vec3};
+use matching_correspond::GraphFrame;
 use matching_policy::{
     engine::params::Rng,
-    input::{ActionNodes, Batch, Context, Segment},
+    input::{Batch, Context, Segment},
     network::{EncoderConfig, NetConfig, Network, Workspace},
+    synthetic::{self, GraphShape},
 };
-
-fn random_vec(rng: &mut Rng, scale: f32) -> Vec3 {
-    Vec3::new(rng.normal(), rng.normal(), rng.normal()) * scale
-}
-
-fn random_frame(rng: &mut Rng) -> GraphFrame {
-    let nodes = std::array::from_fn(|_| (rng.uniform() > 0.2).then(|| random_vec(rng, 0.15)));
-    GraphFrame {
-        world_from_gripper: Pose3::IDENTITY,
-        gripper_closed: rng.uniform() > 0.5,
-        nodes,
-        node_object: [1; SCENE_NODES],
-        groups: std::array::from_fn(|_| {
-            (0..1 + rng.below(4))
-                .map(|_| random_vec(rng, 0.02))
-                .collect()
-        }),
-    }
-}
-
-fn random_actions(rng: &mut Rng, count: usize) -> Vec<ActionNodes> {
-    (0..count)
-        .map(|_| ActionNodes {
-            keypoints: std::array::from_fn(|_| random_vec(rng, 0.1)),
-            gripper: rng.normal(),
-            level: rng.uniform(),
-        })
-        .collect()
-}
 
 fn tiny() -> NetConfig {
     NetConfig {
@@ -62,15 +33,20 @@ struct Fixture {
 impl Fixture {
     fn new(rng: &mut Rng) -> Self {
         // Two samples: one with two demos of 3 frames, one with one demo of 2.
-        let demos = vec![
-            vec![
-                (0..3).map(|_| random_frame(rng)).collect(),
-                (0..3).map(|_| random_frame(rng)).collect(),
-            ],
-            vec![(0..2).map(|_| random_frame(rng)).collect()],
+        let shape = |demos, frames| GraphShape {
+            demos,
+            frames,
+            group_points: 4,
+            missing: 0.2,
+        };
+        let graphs = [
+            synthetic::graph(rng, &shape(2, 3)),
+            synthetic::graph(rng, &shape(1, 2)),
         ];
-        let currents = (0..2).map(|_| random_frame(rng)).collect();
-        Self { demos, currents }
+        Self {
+            demos: graphs.iter().map(|g| g.demos.clone()).collect(),
+            currents: graphs.iter().map(|g| g.current.clone()).collect(),
+        }
     }
 
     fn batch(&self, config: &NetConfig, actions: usize) -> Batch {
@@ -108,7 +84,7 @@ fn network_gradient_matches_finite_differences() {
     let fixture = Fixture::new(&mut rng);
     let k = 3;
     let mut batch = fixture.batch(&config, k);
-    batch.set_actions(&random_actions(&mut rng, 2 * k));
+    batch.set_actions(&synthetic::actions(&mut rng, 2 * k));
     assert!(batch.segments[0].spatial.frames && !batch.segments[2].spatial.frames);
     let mut ws = Workspace::default();
     let out_len = net.forward(&mut ws, &batch).len();
@@ -172,8 +148,8 @@ fn the_context_cache_gives_the_full_recompute() {
     // Demo and current frames run the dense-frame kernel, actions the edge-list one.
     assert!(batch.segments[0].spatial.frames && batch.segments[1].spatial.frames);
     assert!(!batch.segments[0].identity.frames);
-    let first = random_actions(&mut rng, 2 * k);
-    let second = random_actions(&mut rng, 2 * k);
+    let first = synthetic::actions(&mut rng, 2 * k);
+    let second = synthetic::actions(&mut rng, 2 * k);
 
     // Context once, then two denoising steps on it.
     let mut cached = Workspace::default();
