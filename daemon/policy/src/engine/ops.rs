@@ -406,6 +406,20 @@ fn frame_scores(
     }
 }
 
+/// The sum of a slot array, pairwise.
+#[inline(always)]
+fn sum_slots(x: &[f32; MAX_FRAME_SLOTS]) -> f32 {
+    let mut half = [0.0f32; MAX_FRAME_SLOTS / 2];
+    for (i, h) in half.iter_mut().enumerate() {
+        *h = x[i] + x[i + MAX_FRAME_SLOTS / 2];
+    }
+    let mut quarter = [0.0f32; MAX_FRAME_SLOTS / 4];
+    for (i, q) in quarter.iter_mut().enumerate() {
+        *q = half[i] + half[i + MAX_FRAME_SLOTS / 4];
+    }
+    quarter.iter().sum()
+}
+
 /// Shapes of one attention call.
 #[derive(Debug, Clone, Copy)]
 pub struct AttentionShape {
@@ -496,6 +510,11 @@ pub fn attention_forward(
                     let out_row = &mut out_rows[qi * width..(qi + 1) * width];
                     let p_row = &mut p_rows[qi * slots * heads..(qi + 1) * slots * heads];
                     out_row.fill(0.0);
+                    // 1 for a used slot, 0 for an unused one or past the frame.
+                    let mut mask = [0.0f32; MAX_FRAME_SLOTS];
+                    for (m, key) in mask.iter_mut().zip(&edges.keys[i * slots..(i + 1) * slots]) {
+                        *m = if *key == NO_KEY { 0.0 } else { 1.0 };
+                    }
                     for h in 0..heads {
                         let cols = h * dh..(h + 1) * dh;
                         frame_scores(
@@ -506,24 +525,21 @@ pub fn attention_forward(
                             slots,
                         );
                         let mut max = f32::NEG_INFINITY;
-                        for (s, sc) in scores[..slots].iter_mut().enumerate() {
-                            let e = i * slots + s;
-                            *sc = if edges.keys[e] == NO_KEY {
+                        for s in 0..slots {
+                            let logit = scores[s] * scale
+                                + bias[(i * slots + s) * bias_stride + bias_col + h];
+                            scores[s] = logit;
+                            max = max.max(if mask[s] > 0.0 {
+                                logit
+                            } else {
                                 f32::NEG_INFINITY
-                            } else {
-                                *sc * scale + bias[e * bias_stride + bias_col + h]
-                            };
-                            max = max.max(*sc);
+                            });
                         }
-                        let mut sum = 0.0;
-                        for sc in scores[..slots].iter_mut() {
-                            *sc = if *sc == f32::NEG_INFINITY {
-                                0.0
-                            } else {
-                                math::exp(*sc - max)
-                            };
-                            sum += *sc;
+                        // Branch-free over the whole slot array, so it vectorises.
+                        for (sc, m) in scores.iter_mut().zip(&mask) {
+                            *sc = math::exp(*sc - max) * m;
                         }
+                        let sum = sum_slots(&scores);
                         let inv = if sum > 0.0 { 1.0 / sum } else { 0.0 };
                         for s in 0..slots {
                             let p = scores[s] * inv;
