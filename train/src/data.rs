@@ -1,0 +1,275 @@
+//! Training samples from MatchingEngine task sets: demos reduced to their rendered frames, a
+//! current state from another realisation, its next K actions, keypoint graphs built by the same
+//! `matching_correspond::build_graph` the matcher runs, and the augmentations of METHOD.md.
+
+use std::path::{Path, PathBuf};
+
+use matching_correspond::{
+    GraphConfig, Identity, KeypointGraph, ObservedFrame, ObservedPoint, build_graph,
+};
+use matching_geometry::pose::{Pose3, Quat, Vec3, normalized, pose_from_array};
+use matching_policy::{Action, CHUNK_ACTIONS, engine::params::Rng};
+use matching_sim::{
+    dataset::{TaskSetFile, format::FrameRecord},
+    render::{Camera, OBJECT_ID_OFFSET},
+};
+
+/// What went wrong reading training data.
+#[derive(Debug, thiserror::Error)]
+pub enum DataError {
+    /// The folder does not exist or cannot be listed.
+    #[error("training data {path}: {source}")]
+    Io {
+        /// The folder.
+        path: PathBuf,
+        /// The cause.
+        source: std::io::Error,
+    },
+    /// No task-set file in the folder.
+    #[error(
+        "training data {0}: no MatchingEngine task-set files (*.mcap); make some with `matchingd dataset generate --out {0}`"
+    )]
+    Empty(PathBuf),
+    /// A file that does not read.
+    #[error(transparent)]
+    Sim(#[from] matching_sim::SimError),
+    /// A set with fewer than two usable realisations (a demo and a current state).
+    #[error("task set {0}: fewer than two realisations with rendered frames")]
+    TooFewRealisations(PathBuf),
+}
+
+/// Unidentified points kept per frame (for the local groups); identified points are all kept.
+const MAX_PLAIN_POINTS: usize = 1024;
+
+/// One realisation: its rendered frames as observations and every step's gripper state.
+#[derive(Debug, Clone)]
+pub struct Realisation {
+    /// The rendered frames (the L demo frames), with the step each was rendered at.
+    pub frames: Vec<(u32, ObservedFrame)>,
+    /// `world_from_gripper` and gripper state after each step.
+    pub steps: Vec<(Pose3, bool)>,
+}
+
+/// A task set ready for sampling.
+#[derive(Debug, Clone)]
+pub struct TaskSet {
+    /// The file it came from.
+    pub path: PathBuf,
+    /// Its realisations.
+    pub realisations: Vec<Realisation>,
+}
+
+/// The observation of a rendered frame, as the daemon's matcher sees it: every object pixel
+/// without identity, and every visible anchor with its identity (object id, anchor index).
+pub fn observe_record(record: &FrameRecord, cameras: &[Camera]) -> ObservedFrame {
+    let mut plain = Vec::new();
+    for (camera, view) in cameras.iter().zip(&record.views) {
+        for (i, id) in view.view.object_id.iter().enumerate() {
+            if *id >= OBJECT_ID_OFFSET
+                && let Some(p) = view.view.point_in_world(camera, i)
+            {
+                plain.push(ObservedPoint {
+                    p_in_world: p,
+                    identity: None,
+                });
+            }
+        }
+    }
+    let stride = plain.len().div_ceil(MAX_PLAIN_POINTS).max(1);
+    let mut points: Vec<ObservedPoint> = plain.into_iter().step_by(stride).collect();
+    for (o, anchors) in record.anchors.iter().enumerate() {
+        for (a, (p, visible)) in anchors
+            .observed_in_world
+            .iter()
+            .zip(&anchors.visible)
+            .enumerate()
+        {
+            if *visible {
+                points.push(ObservedPoint {
+                    p_in_world: Vec3::from_array(*p),
+                    identity: Some(Identity {
+                        object: OBJECT_ID_OFFSET + o as u8,
+                        anchor: a as u32,
+                    }),
+                });
+            }
+        }
+    }
+    ObservedFrame {
+        world_from_gripper: pose_from_array(&record.world_from_gripper),
+        gripper_closed: record.closed,
+        stamp_nanos: record.stamp_nanos,
+        points,
+    }
+}
+
+impl TaskSet {
+    /// Reads a task-set file.
+    pub fn read(path: &Path) -> Result<Self, DataError> {
+        let file = TaskSetFile::read(path)?;
+        let cameras = file.cameras();
+        let mut realisations: Vec<Realisation> = file
+            .trajectories
+            .iter()
+            .map(|t| Realisation {
+                frames: Vec::new(),
+                steps: t
+                    .steps
+                    .iter()
+                    .map(|s| (pose_from_array(&s.world_from_gripper), s.closed))
+                    .collect(),
+            })
+            .collect();
+        for record in &file.frames {
+            if let Some(r) = realisations.get_mut(record.realisation as usize) {
+                r.frames
+                    .push((record.step, observe_record(record, &cameras)));
+            }
+        }
+        realisations.retain(|r| r.frames.len() >= 2 && !r.steps.is_empty());
+        if realisations.len() < 2 {
+            return Err(DataError::TooFewRealisations(path.to_path_buf()));
+        }
+        Ok(Self {
+            path: path.to_path_buf(),
+            realisations,
+        })
+    }
+}
+
+/// Every task-set file of a folder, sorted.
+pub fn task_set_files(dir: &Path) -> Result<Vec<PathBuf>, DataError> {
+    let io = |source| DataError::Io {
+        path: dir.to_path_buf(),
+        source,
+    };
+    let mut files: Vec<PathBuf> = std::fs::read_dir(dir)
+        .map_err(io)?
+        .filter_map(|e| e.ok().map(|e| e.path()))
+        .filter(|p| p.extension().is_some_and(|e| e == "mcap"))
+        .collect();
+    files.sort();
+    if files.is_empty() {
+        return Err(DataError::Empty(dir.to_path_buf()));
+    }
+    Ok(files)
+}
+
+/// Reads every task set of a folder.
+pub fn read_dir(dir: &Path) -> Result<Vec<TaskSet>, DataError> {
+    task_set_files(dir)?
+        .iter()
+        .map(|p| TaskSet::read(p))
+        .collect()
+}
+
+/// Sampling and augmentation settings (METHOD.md).
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SampleConfig {
+    /// Most demos per sample (drawn from 1 to this).
+    pub max_demos: usize,
+    /// Share of samples whose current gripper state is flipped.
+    pub gripper_flip: f32,
+    /// Share of samples whose current pose is perturbed (the actions then recover).
+    pub perturbation: f32,
+    /// Largest perturbation, metres and radians.
+    pub perturbation_m: f32,
+    /// Largest perturbation rotation, radians.
+    pub perturbation_rad: f32,
+    /// Share of the current frame's correspondences dropped.
+    pub correspondence_dropout: f32,
+    /// Standard deviation of the noise on observed positions, metres.
+    pub position_noise_m: f32,
+}
+
+impl Default for SampleConfig {
+    fn default() -> Self {
+        Self {
+            max_demos: 2,
+            gripper_flip: 0.1,
+            perturbation: 0.3,
+            perturbation_m: 0.03,
+            perturbation_rad: 0.2,
+            correspondence_dropout: 0.1,
+            position_noise_m: 0.002,
+        }
+    }
+}
+
+/// One training sample: the graph the policy sees and the K actions it should output.
+#[derive(Debug, Clone)]
+pub struct Sample {
+    /// Demo and current frames.
+    pub graph: KeypointGraph,
+    /// The next K actions relative to the current gripper pose.
+    pub actions: Vec<Action>,
+}
+
+fn random_unit(rng: &mut Rng) -> Vec3 {
+    loop {
+        let v = Vec3::new(rng.normal(), rng.normal(), rng.normal());
+        if v.length() > 1e-3 {
+            return v.normalize();
+        }
+    }
+}
+
+/// A sample from `set`, drawn with `rng`; `None` when the draw yields no correspondence.
+pub fn sample(set: &TaskSet, config: &SampleConfig, rng: &mut Rng) -> Option<Sample> {
+    let count = set.realisations.len();
+    let current_r = rng.below(count);
+    let demos = 1 + rng.below(config.max_demos.clamp(1, count - 1));
+    let mut others: Vec<usize> = (0..count).filter(|&r| r != current_r).collect();
+    let mut demo_frames = Vec::with_capacity(demos);
+    for _ in 0..demos {
+        let r = others.swap_remove(rng.below(others.len()));
+        demo_frames.push(
+            set.realisations[r]
+                .frames
+                .iter()
+                .map(|(_, f)| f.clone())
+                .collect::<Vec<_>>(),
+        );
+    }
+    let realisation = &set.realisations[current_r];
+    // A rendered frame before the last, as the current state.
+    let (step, frame) = &realisation.frames[rng.below(realisation.frames.len() - 1)];
+    let mut current = frame.clone();
+    // Correspondence dropout and position noise on the current observation.
+    current.points.retain_mut(|p| {
+        if p.identity.is_some() && rng.uniform() < config.correspondence_dropout {
+            return false;
+        }
+        p.p_in_world +=
+            Vec3::new(rng.normal(), rng.normal(), rng.normal()) * config.position_noise_m;
+        true
+    });
+    let steps = &realisation.steps;
+    let target = |k: usize| steps[(*step as usize + 1 + k).min(steps.len() - 1)];
+    let mut world_from_current = current.world_from_gripper;
+    if rng.uniform() < config.perturbation {
+        let offset = random_unit(rng) * config.perturbation_m * rng.uniform();
+        let turn = Quat::from_axis_angle(random_unit(rng), config.perturbation_rad * rng.uniform());
+        world_from_current = normalized(Pose3::from_parts(
+            world_from_current.translation + offset,
+            turn * world_from_current.rotation,
+        ));
+        current.world_from_gripper = world_from_current;
+    }
+    if rng.uniform() < config.gripper_flip {
+        current.gripper_closed = !current.gripper_closed;
+    }
+    let graph = build_graph(&demo_frames, &current, &GraphConfig::default()).ok()?;
+    let current_from_world = world_from_current.inverse();
+    let actions = (0..CHUNK_ACTIONS)
+        .map(|k| {
+            let (pose, closed) = target(k);
+            Action {
+                current_from_action: normalized(current_from_world * pose),
+                gripper_closed: closed,
+            }
+        })
+        .collect();
+    Some(Sample { graph, actions })
+}

@@ -1,0 +1,7 @@
+//! The trainer of the diffusion policy: samples from MatchingEngine task sets (`data`), the
+//! diffusion objective and optimiser loop on the policy engine (`trainer`), and the run folder
+//! with its log and loss curve (`run`).
+
+pub mod data;
+pub mod run;
+pub mod trainer;

@@ -1,0 +1,277 @@
+//! A training run in a folder: `config.json`, `log.csv` (step, loss, validation loss, learning
+//! rate, samples/s), `state.safetensors` (to resume), `policy.safetensors` (the EMA weights the
+//! daemon loads) and `loss.png` (the curves).
+
+use std::{
+    collections::HashMap,
+    io::Write,
+    path::{Path, PathBuf},
+    sync::{Arc, mpsc},
+    time::Instant,
+};
+
+use crate::{
+    data::{Sample, TaskSet},
+    trainer::{TrainConfig, TrainError, Trainer, batch_samples},
+};
+
+/// Where and how often a run writes.
+#[derive(Debug, Clone)]
+pub struct RunOptions {
+    /// The run folder.
+    pub dir: PathBuf,
+    /// Steps between validation losses and log lines.
+    pub log_every: u64,
+    /// Steps between checkpoints.
+    pub checkpoint_every: u64,
+    /// Continue from `state.safetensors` in `dir`.
+    pub resume: bool,
+    /// Show a progress bar.
+    pub progress: bool,
+}
+
+/// A log line.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct LogLine {
+    /// Steps done.
+    pub step: u64,
+    /// Mean training loss since the previous line.
+    pub loss: f32,
+    /// Validation loss (EMA weights), when there is validation data.
+    pub validation: Option<f32>,
+    /// Learning rate.
+    pub lr: f32,
+    /// Training samples per second since the previous line.
+    pub samples_per_s: f32,
+}
+
+fn io_err(path: &Path) -> impl Fn(std::io::Error) -> TrainError + '_ {
+    move |source| TrainError::Io {
+        path: path.display().to_string(),
+        source,
+    }
+}
+
+/// Runs (or resumes) training to `config.steps`; returns the log.
+pub fn run(
+    config: TrainConfig,
+    train: Arc<Vec<TaskSet>>,
+    validation: &[TaskSet],
+    options: &RunOptions,
+) -> Result<Vec<LogLine>, TrainError> {
+    let dir = &options.dir;
+    std::fs::create_dir_all(dir).map_err(io_err(dir))?;
+    let state_path = dir.join("state.safetensors");
+    let config_path = dir.join("config.json");
+    let log_path = dir.join("log.csv");
+    let mut trainer = if options.resume && state_path.exists() {
+        Trainer::resume(&state_path, config)?
+    } else {
+        Trainer::new(config).map_err(|e| TrainError::State {
+            path: config_path.display().to_string(),
+            reason: e.to_string(),
+        })?
+    };
+    let json = serde_json::to_string_pretty(&config)
+        .map_err(|e| io_err(&config_path)(std::io::Error::other(e)))?;
+    std::fs::write(&config_path, json).map_err(io_err(&config_path))?;
+    let mut log = read_log(&log_path, trainer.step);
+    let mut log_file = std::fs::File::create(&log_path).map_err(io_err(&log_path))?;
+    writeln!(log_file, "step,loss,validation_loss,lr,samples_per_s").map_err(io_err(&log_path))?;
+    for l in &log {
+        write_line(&mut log_file, l).map_err(io_err(&log_path))?;
+    }
+    let validation_samples: Vec<Sample> = if validation.is_empty() {
+        Vec::new()
+    } else {
+        batch_samples(validation, &config, 0, 0x5A11_DA7E)?
+    };
+
+    // Batches are drawn on a second thread, in step order.
+    let (tx, rx) = mpsc::sync_channel::<Result<Vec<Sample>, TrainError>>(2);
+    let first = trainer.step;
+    let producer = {
+        let train = Arc::clone(&train);
+        std::thread::spawn(move || {
+            for step in first..config.steps {
+                if tx.send(batch_samples(&train, &config, step, 0)).is_err() {
+                    return;
+                }
+            }
+        })
+    };
+    let bar = options.progress.then(|| {
+        let bar = indicatif::ProgressBar::new(config.steps);
+        bar.set_style(
+            indicatif::ProgressStyle::with_template(
+                "{elapsed_precise} [{bar:30}] {pos}/{len} steps, {msg} (eta {eta})",
+            )
+            .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
+        );
+        bar.set_position(first);
+        bar
+    });
+    let (mut loss_sum, mut loss_n) = (0.0f64, 0u64);
+    let mut since = Instant::now();
+    while trainer.step < config.steps {
+        let samples = rx
+            .recv()
+            .map_err(|_| TrainError::NoSamples(train.len()))??;
+        let report = trainer.train_step(&samples);
+        loss_sum += report.loss as f64;
+        loss_n += 1;
+        let step = trainer.step;
+        if step % options.log_every == 0 || step == config.steps {
+            let elapsed = since.elapsed().as_secs_f32().max(1e-6);
+            let line = LogLine {
+                step,
+                loss: (loss_sum / loss_n as f64) as f32,
+                validation: (!validation_samples.is_empty())
+                    .then(|| trainer.validation_loss(&validation_samples)),
+                lr: report.lr,
+                samples_per_s: (loss_n as usize * config.batch) as f32 / elapsed,
+            };
+            write_line(&mut log_file, &line).map_err(io_err(&log_path))?;
+            if let Some(bar) = &bar {
+                bar.set_message(format!(
+                    "loss {:.4}{}, {:.0} samples/s",
+                    line.loss,
+                    line.validation
+                        .map(|v| format!(", val {v:.4}"))
+                        .unwrap_or_default(),
+                    line.samples_per_s
+                ));
+            }
+            log.push(line);
+            (loss_sum, loss_n) = (0.0, 0);
+            since = Instant::now();
+        }
+        if step % options.checkpoint_every == 0 || step == config.steps {
+            checkpoint(&trainer, dir, &log)?;
+        }
+        if let Some(bar) = &bar {
+            bar.set_position(step);
+        }
+    }
+    drop(rx);
+    let _ = producer.join();
+    if let Some(bar) = bar {
+        bar.finish();
+    }
+    Ok(log)
+}
+
+fn checkpoint(trainer: &Trainer, dir: &Path, log: &[LogLine]) -> Result<(), TrainError> {
+    trainer.save_state(&dir.join("state.safetensors"))?;
+    let last = log.last();
+    let info = HashMap::from([
+        (
+            "train-loss".to_owned(),
+            last.map_or(String::new(), |l| l.loss.to_string()),
+        ),
+        (
+            "validation-loss".to_owned(),
+            last.and_then(|l| l.validation)
+                .map_or(String::new(), |v| v.to_string()),
+        ),
+    ]);
+    trainer.save_policy(&dir.join("policy.safetensors"), &info)?;
+    loss_png(log, &dir.join("loss.png"))
+}
+
+fn write_line(f: &mut std::fs::File, l: &LogLine) -> std::io::Result<()> {
+    writeln!(
+        f,
+        "{},{},{},{},{}",
+        l.step,
+        l.loss,
+        l.validation.map(|v| v.to_string()).unwrap_or_default(),
+        l.lr,
+        l.samples_per_s
+    )
+}
+
+/// The log lines of an earlier run up to `step` (a resumed run continues its log).
+fn read_log(path: &Path, step: u64) -> Vec<LogLine> {
+    let Ok(text) = std::fs::read_to_string(path) else {
+        return Vec::new();
+    };
+    text.lines()
+        .skip(1)
+        .filter_map(|line| {
+            let f: Vec<&str> = line.split(',').collect();
+            Some(LogLine {
+                step: f.first()?.parse().ok()?,
+                loss: f.get(1)?.parse().ok()?,
+                validation: f.get(2).and_then(|v| v.parse().ok()),
+                lr: f.get(3)?.parse().ok()?,
+                samples_per_s: f.get(4)?.parse().ok()?,
+            })
+        })
+        .filter(|l| l.step <= step)
+        .collect()
+}
+
+/// Draws the training (blue) and validation (red) loss on a log scale against the step.
+pub fn loss_png(log: &[LogLine], path: &Path) -> Result<(), TrainError> {
+    let (w, h) = (640u32, 360u32);
+    let mut rgb = vec![255u8; (w * h * 3) as usize];
+    let values: Vec<f32> = log
+        .iter()
+        .flat_map(|l| std::iter::once(l.loss).chain(l.validation))
+        .filter(|v| *v > 0.0 && v.is_finite())
+        .collect();
+    if let (Some(last), false) = (log.last(), values.is_empty()) {
+        let lo = values.iter().copied().fold(f32::INFINITY, f32::min).ln();
+        let hi = values
+            .iter()
+            .copied()
+            .fold(f32::NEG_INFINITY, f32::max)
+            .ln();
+        let span = (hi - lo).max(1e-3);
+        let (x0, y0, x1, y1) = (40.0, 20.0, w as f32 - 20.0, h as f32 - 30.0);
+        let mut plot = |series: &dyn Fn(&LogLine) -> Option<f32>, color: [u8; 3]| {
+            let mut previous: Option<(f32, f32)> = None;
+            for l in log {
+                let Some(v) = series(l).filter(|v| *v > 0.0) else {
+                    continue;
+                };
+                let x = x0 + (x1 - x0) * l.step as f32 / last.step.max(1) as f32;
+                let y = y1 - (y1 - y0) * (v.ln() - lo) / span;
+                let (px, py) = previous.unwrap_or((x, y));
+                let n = ((x - px).abs().max((y - py).abs()) as usize).max(1);
+                for i in 0..=n {
+                    let t = i as f32 / n as f32;
+                    let (cx, cy) = (px + (x - px) * t, py + (y - py) * t);
+                    for (dx, dy) in [(0, 0), (1, 0), (0, 1), (1, 1)] {
+                        let (ix, iy) = (cx as u32 + dx, cy as u32 + dy);
+                        if ix < w && iy < h {
+                            let at = ((iy * w + ix) * 3) as usize;
+                            rgb[at..at + 3].copy_from_slice(&color);
+                        }
+                    }
+                }
+                previous = Some((x, y));
+            }
+        };
+        plot(&|l| Some(l.loss), [30, 90, 200]);
+        plot(&|l| l.validation, [210, 40, 40]);
+        // Axes.
+        for x in x0 as u32..x1 as u32 {
+            let at = ((y1 as u32 * w + x) * 3) as usize;
+            rgb[at..at + 3].copy_from_slice(&[0, 0, 0]);
+        }
+        for y in y0 as u32..y1 as u32 {
+            let at = ((y * w + x0 as u32) * 3) as usize;
+            rgb[at..at + 3].copy_from_slice(&[0, 0, 0]);
+        }
+    }
+    let file = std::fs::File::create(path).map_err(io_err(path))?;
+    let mut encoder = png::Encoder::new(std::io::BufWriter::new(file), w, h);
+    encoder.set_color(png::ColorType::Rgb);
+    encoder.set_depth(png::BitDepth::Eight);
+    let png_err = |e: png::EncodingError| io_err(path)(std::io::Error::other(e));
+    let mut writer = encoder.write_header().map_err(png_err)?;
+    writer.write_image_data(&rgb).map_err(png_err)?;
+    writer.finish().map_err(png_err)
+}

@@ -1,0 +1,387 @@
+//! The training loop: the diffusion objective on the policy engine, AdamW with warm-up and cosine
+//! decay, gradient clipping, an EMA of the weights, validation, and checkpoints that resume
+//! bit-identically.
+
+use std::{collections::HashMap, path::Path};
+
+use matching_policy::{
+    CHUNK_ACTIONS, checkpoint,
+    diffusion::{self, Schedule, TRAIN_STEPS},
+    engine::{
+        ops,
+        optim::{AdamW, AdamWConfig, clip_global_norm, ema_update},
+        params::Rng,
+    },
+    input::{Batch, Context},
+    network::{NetConfig, Network, OUTPUT_WIDTH, Workspace},
+};
+use safetensors::{Dtype, SafeTensors, tensor::TensorView};
+
+use crate::data::{Sample, SampleConfig, TaskSet, sample};
+
+/// The trainer's settings.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TrainConfig {
+    /// The network.
+    pub network: NetConfig,
+    /// Samples per step.
+    pub batch: usize,
+    /// Optimiser steps in the run.
+    pub steps: u64,
+    /// Peak learning rate.
+    pub lr: f32,
+    /// Linear warm-up steps.
+    pub warmup: u64,
+    /// AdamW settings.
+    pub adamw: AdamWConfig,
+    /// Global gradient-norm bound.
+    pub clip: f32,
+    /// EMA decay of the weights.
+    pub ema: f32,
+    /// Whether the local geometry encoder trains (it is frozen after pre-training).
+    pub train_encoder: bool,
+    /// Sampling and augmentation.
+    pub samples: SampleConfig,
+    /// Seed of initialisation and sampling.
+    pub seed: u64,
+}
+
+impl Default for TrainConfig {
+    fn default() -> Self {
+        Self {
+            network: NetConfig::default(),
+            batch: 32,
+            steps: 20_000,
+            lr: 3e-4,
+            warmup: 500,
+            adamw: AdamWConfig::default(),
+            clip: 1.0,
+            ema: 0.999,
+            train_encoder: false,
+            samples: SampleConfig::default(),
+            seed: 0,
+        }
+    }
+}
+
+impl TrainConfig {
+    /// The learning rate at `step`: linear warm-up, then cosine decay to a tenth.
+    pub fn lr_at(&self, step: u64) -> f32 {
+        if step < self.warmup {
+            return self.lr * (step + 1) as f32 / self.warmup as f32;
+        }
+        let span = self.steps.saturating_sub(self.warmup).max(1) as f32;
+        let t = ((step - self.warmup) as f32 / span).min(1.0);
+        self.lr * (0.1 + 0.9 * 0.5 * (1.0 + (std::f32::consts::PI * t).cos()))
+    }
+}
+
+/// What went wrong in training.
+#[derive(Debug, thiserror::Error)]
+pub enum TrainError {
+    /// No samples could be drawn.
+    #[error("no training sample could be drawn from {0} task sets (no correspondences?)")]
+    NoSamples(usize),
+    /// A run state that does not fit this run.
+    #[error("resume state {path}: {reason}")]
+    State {
+        /// The file.
+        path: String,
+        /// What is wrong.
+        reason: String,
+    },
+    /// Writing a checkpoint or state.
+    #[error(transparent)]
+    Checkpoint(#[from] checkpoint::CheckpointError),
+    /// Reading or writing a file.
+    #[error("{path}: {source}")]
+    Io {
+        /// The file.
+        path: String,
+        /// The cause.
+        source: std::io::Error,
+    },
+}
+
+/// The samples of step `step` (a pure function of the seed and the step, so a resumed run sees
+/// the same data).
+pub fn batch_samples(
+    sets: &[TaskSet],
+    config: &TrainConfig,
+    step: u64,
+    salt: u64,
+) -> Result<Vec<Sample>, TrainError> {
+    let mut rng = Rng::new(config.seed ^ salt ^ step.wrapping_mul(0x9E37_79B9_7F4A_7C15));
+    let mut out = Vec::with_capacity(config.batch);
+    let mut failures = 0;
+    while out.len() < config.batch {
+        let set = &sets[rng.below(sets.len())];
+        match sample(set, &config.samples, &mut rng) {
+            Some(s) => out.push(s),
+            None => {
+                failures += 1;
+                if failures > 20 * config.batch {
+                    return Err(TrainError::NoSamples(sets.len()));
+                }
+            }
+        }
+    }
+    Ok(out)
+}
+
+/// The trainer's state: weights, EMA, optimiser and step.
+#[derive(Debug, Clone)]
+pub struct Trainer {
+    /// The run's settings.
+    pub config: TrainConfig,
+    /// The network being trained.
+    pub network: Network,
+    /// The EMA of its weights (what the daemon runs).
+    pub ema: Vec<f32>,
+    /// AdamW state.
+    pub optimizer: AdamW,
+    /// Steps taken.
+    pub step: u64,
+    workspace: Workspace,
+    grads: Vec<f32>,
+    schedule: Schedule,
+}
+
+/// A step's loss and gradient norm.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct StepReport {
+    /// The diffusion MSE.
+    pub loss: f32,
+    /// The gradient norm before clipping.
+    pub grad_norm: f32,
+    /// The learning rate used.
+    pub lr: f32,
+}
+
+impl Trainer {
+    /// A fresh run.
+    pub fn new(config: TrainConfig) -> Result<Self, matching_policy::network::ConfigError> {
+        let network = Network::new(config.network, config.seed)?;
+        Ok(Self::from_network(config, network))
+    }
+
+    /// A run starting from `network`'s weights (e.g. a pre-trained encoder).
+    pub fn from_network(config: TrainConfig, network: Network) -> Self {
+        let optimizer = AdamW::new(config.adamw, network.params.decay_mask());
+        Self {
+            ema: network.params.values.clone(),
+            grads: vec![0.0; network.params.len()],
+            optimizer,
+            network,
+            step: 0,
+            workspace: Workspace::default(),
+            schedule: Schedule::default(),
+            config,
+        }
+    }
+
+    /// The diffusion loss of `samples` (noise drawn from `rng`); fills the gradient when
+    /// `backward`.
+    fn loss(&mut self, samples: &[Sample], rng: &mut Rng, backward: bool) -> f32 {
+        let contexts: Vec<Context<'_>> = samples.iter().map(|s| Context::from(&s.graph)).collect();
+        let mut batch = Batch::new(&self.network.config, &contexts, CHUNK_ACTIONS);
+        let mut nodes = Vec::with_capacity(samples.len() * CHUNK_ACTIONS);
+        let mut targets = Vec::with_capacity(samples.len() * CHUNK_ACTIONS * 6 * OUTPUT_WIDTH);
+        for s in samples {
+            let t = rng.below(TRAIN_STEPS);
+            for (k, a) in s.actions.iter().enumerate() {
+                let x0 = diffusion::normalize(a, k);
+                let eps: [f32; 7] = std::array::from_fn(|_| rng.normal());
+                let xt = self.schedule.noised(&x0, &eps, t);
+                nodes.push(diffusion::action_nodes(&xt, k, t));
+                targets.extend(diffusion::flow_target(&xt, &x0, k).iter().flatten());
+            }
+        }
+        batch.set_actions(&nodes);
+        let out = self.network.forward(&mut self.workspace, &batch).to_vec();
+        let rows = out.len() / OUTPUT_WIDTH;
+        let mut d_out = vec![0.0; out.len()];
+        let loss = ops::mse(&mut d_out, &out, &targets, &vec![1.0; rows], OUTPUT_WIDTH);
+        if backward {
+            self.grads.fill(0.0);
+            self.network.backward(
+                &mut self.workspace,
+                &batch,
+                &d_out,
+                &mut self.grads,
+                self.config.train_encoder,
+            );
+        }
+        loss
+    }
+
+    fn noise_rng(&self, step: u64, salt: u64) -> Rng {
+        Rng::new(self.config.seed ^ 0xD1FF_0000 ^ salt ^ step.wrapping_mul(0xA24B_AED4_963E_E407))
+    }
+
+    /// One optimiser step on `samples`.
+    pub fn train_step(&mut self, samples: &[Sample]) -> StepReport {
+        let mut rng = self.noise_rng(self.step, 0);
+        let loss = self.loss(samples, &mut rng, true);
+        if !self.config.train_encoder {
+            let frozen = self.network.encoder_params();
+            self.grads[frozen].fill(0.0);
+        }
+        let grad_norm = clip_global_norm(&mut self.grads, self.config.clip);
+        let lr = self.config.lr_at(self.step);
+        self.optimizer
+            .update(&mut self.network.params.values, &self.grads, lr);
+        if !self.config.train_encoder {
+            // Decoupled decay must not move frozen weights either.
+            let frozen = self.network.encoder_params();
+            let ema = self.ema[frozen.clone()].to_vec();
+            self.network.params.values[frozen].copy_from_slice(&ema);
+        }
+        ema_update(&mut self.ema, &self.network.params.values, self.config.ema);
+        self.step += 1;
+        StepReport {
+            loss,
+            grad_norm,
+            lr,
+        }
+    }
+
+    /// The loss of `samples` under the EMA weights, without training (fixed noise per call
+    /// index, so validation curves are comparable).
+    pub fn validation_loss(&mut self, samples: &[Sample]) -> f32 {
+        let live = std::mem::replace(&mut self.network.params.values, self.ema.clone());
+        let mut rng = self.noise_rng(0, 0x7A11);
+        let loss = self.loss(samples, &mut rng, false);
+        self.network.params.values = live;
+        loss
+    }
+
+    /// The EMA network, as the daemon loads it.
+    pub fn ema_network(&self) -> Network {
+        let mut n = self.network.clone();
+        n.params.values.clone_from(&self.ema);
+        n
+    }
+
+    /// Writes the EMA weights as a policy checkpoint with `info`.
+    pub fn save_policy(
+        &self,
+        path: &Path,
+        info: &HashMap<String, String>,
+    ) -> Result<(), TrainError> {
+        let mut info = info.clone();
+        info.insert("train-step".into(), self.step.to_string());
+        Ok(checkpoint::save(path, &self.ema_network(), &info)?)
+    }
+
+    /// Writes the whole state (weights, EMA, moments, step, config) for resuming.
+    pub fn save_state(&self, path: &Path) -> Result<(), TrainError> {
+        let io = |source| TrainError::Io {
+            path: path.display().to_string(),
+            source,
+        };
+        let bytes = |v: &[f32]| v.iter().flat_map(|x| x.to_le_bytes()).collect::<Vec<u8>>();
+        let buffers = [
+            ("params", bytes(&self.network.params.values)),
+            ("ema", bytes(&self.ema)),
+            ("adam.m", bytes(&self.optimizer.m)),
+            ("adam.v", bytes(&self.optimizer.v)),
+        ];
+        let len = self.network.params.len();
+        let views = buffers
+            .iter()
+            .map(|(name, data)| {
+                TensorView::new(Dtype::F32, vec![len], data)
+                    .map(|v| (*name, v))
+                    .map_err(|e| io(std::io::Error::other(e)))
+            })
+            .collect::<Result<Vec<_>, _>>()?;
+        let config =
+            serde_json::to_string(&self.config).map_err(|e| io(std::io::Error::other(e)))?;
+        let meta = HashMap::from([
+            ("format".to_owned(), "matchingd-train-state".to_owned()),
+            ("step".to_owned(), self.step.to_string()),
+            ("adam-step".to_owned(), self.optimizer.step.to_string()),
+            ("config".to_owned(), config),
+        ]);
+        let data =
+            safetensors::serialize(views, Some(meta)).map_err(|e| io(std::io::Error::other(e)))?;
+        let tmp = path.with_extension("partial");
+        std::fs::write(&tmp, data).map_err(io)?;
+        std::fs::rename(&tmp, path).map_err(io)
+    }
+
+    /// Resumes from a state written by [`Trainer::save_state`]; refuses a state of another config.
+    pub fn resume(path: &Path, config: TrainConfig) -> Result<Self, TrainError> {
+        let p = path.display().to_string();
+        let bad = |reason: String| TrainError::State {
+            path: p.clone(),
+            reason,
+        };
+        let data = std::fs::read(path).map_err(|source| TrainError::Io {
+            path: p.clone(),
+            source,
+        })?;
+        let (_, header) = SafeTensors::read_metadata(&data).map_err(|e| bad(e.to_string()))?;
+        let tensors = SafeTensors::deserialize(&data).map_err(|e| bad(e.to_string()))?;
+        let meta = header.metadata().clone().unwrap_or_default();
+        if meta.get("format").map(String::as_str) != Some("matchingd-train-state") {
+            return Err(bad("not a matchingd training state".into()));
+        }
+        let saved: TrainConfig =
+            serde_json::from_str(meta.get("config").map_or("", String::as_str))
+                .map_err(|e| bad(format!("its config: {e}")))?;
+        if saved != config {
+            return Err(bad(format!(
+                "it was written by a run with another config; this run's differs in: {}",
+                differences(&saved, &config)
+            )));
+        }
+        let mut trainer = Self::new(config).map_err(|e| bad(e.to_string()))?;
+        let read = |name: &str, into: &mut Vec<f32>| -> Result<(), TrainError> {
+            let t = tensors
+                .tensor(name)
+                .map_err(|_| bad(format!("no tensor {name}")))?;
+            if t.shape() != [into.len()] {
+                return Err(bad(format!("tensor {name} has shape {:?}", t.shape())));
+            }
+            for (v, b) in into.iter_mut().zip(t.data().chunks_exact(4)) {
+                *v = f32::from_le_bytes([b[0], b[1], b[2], b[3]]);
+            }
+            Ok(())
+        };
+        read("params", &mut trainer.network.params.values)?;
+        read("ema", &mut trainer.ema)?;
+        read("adam.m", &mut trainer.optimizer.m)?;
+        read("adam.v", &mut trainer.optimizer.v)?;
+        let number = |key: &str| -> Result<u64, TrainError> {
+            meta.get(key)
+                .and_then(|v| v.parse().ok())
+                .ok_or_else(|| bad(format!("no {key}")))
+        };
+        trainer.step = number("step")?;
+        trainer.optimizer.step = number("adam-step")?;
+        Ok(trainer)
+    }
+}
+
+/// The top-level config fields in which `a` and `b` differ.
+fn differences(a: &TrainConfig, b: &TrainConfig) -> String {
+    let (Ok(serde_json::Value::Object(a)), Ok(serde_json::Value::Object(b))) =
+        (serde_json::to_value(a), serde_json::to_value(b))
+    else {
+        return "?".into();
+    };
+    let keys: Vec<String> = a
+        .iter()
+        .filter(|(k, v)| b.get(*k) != Some(v))
+        .map(|(k, v)| {
+            format!(
+                "{k} (saved {v}, now {})",
+                b.get(k).map_or("-".into(), |x| x.to_string())
+            )
+        })
+        .collect();
+    keys.join(", ")
+}

@@ -1,0 +1,142 @@
+//! The trainer end to end on a tiny generated dataset: it learns (overfits a handful of samples),
+//! resumes bit-identically, and refuses bad inputs clearly.
+
+#![allow(clippy::unwrap_used, clippy::expect_used)]
+
+use std::{path::Path, sync::Arc};
+
+use matching_policy::network::{EncoderConfig, NetConfig};
+use matching_sim::dataset::{DatasetConfig, generate};
+use matching_train::{
+    data::{self, TaskSet},
+    run::{RunOptions, run},
+    trainer::{TrainConfig, Trainer, batch_samples},
+};
+
+fn tiny_dataset(dir: &Path) -> Vec<TaskSet> {
+    let config = DatasetConfig {
+        sets: 2,
+        realisations: 3,
+        frames_per_trajectory: 6,
+        width: 64,
+        height: 48,
+        ..DatasetConfig::default()
+    };
+    generate(&config, dir, 2, &|_, _| {}).unwrap();
+    data::read_dir(dir).unwrap()
+}
+
+fn tiny_config() -> TrainConfig {
+    let mut config = TrainConfig {
+        network: NetConfig {
+            width: 32,
+            heads: 2,
+            blocks: 2,
+            mlp_hidden: 48,
+            node_frequencies: 6,
+            edge_frequencies: 3,
+            encoder: EncoderConfig {
+                frequencies: 4,
+                hidden: 16,
+                width: 16,
+            },
+        },
+        batch: 4,
+        steps: 300,
+        lr: 3e-3,
+        warmup: 20,
+        ..TrainConfig::default()
+    };
+    config.samples.perturbation = 0.0;
+    config.samples.gripper_flip = 0.0;
+    config
+}
+
+#[test]
+fn training_overfits_a_handful_of_samples() {
+    let dir = tempfile::tempdir().unwrap();
+    let sets = tiny_dataset(&dir.path().join("data"));
+    let config = TrainConfig {
+        steps: 500,
+        ..tiny_config()
+    };
+    // The same four samples every step (fresh diffusion noise each time): the loss must fall
+    // tenfold.
+    let samples = batch_samples(&sets, &config, 0, 0).unwrap();
+    let mut trainer = Trainer::new(config).unwrap();
+    let mean = |t: &mut Trainer| (0..5).map(|_| t.train_step(&samples).loss).sum::<f32>() / 5.0;
+    let first = mean(&mut trainer);
+    while trainer.step < config.steps {
+        trainer.train_step(&samples);
+    }
+    let late = mean(&mut trainer);
+    assert!(
+        late < first / 10.0,
+        "loss {first:.4} → {late:.4}: not a tenfold drop"
+    );
+}
+
+#[test]
+fn a_resumed_run_continues_exactly() {
+    let dir = tempfile::tempdir().unwrap();
+    let sets = Arc::new(tiny_dataset(&dir.path().join("data")));
+    let config = TrainConfig {
+        steps: 10,
+        ..tiny_config()
+    };
+    let options = |name: &str, resume, every| RunOptions {
+        dir: dir.path().join(name),
+        log_every: 5,
+        checkpoint_every: every,
+        resume,
+        progress: false,
+    };
+    run(config, Arc::clone(&sets), &[], &options("a", false, 10)).unwrap();
+    let a = Trainer::resume(&dir.path().join("a/state.safetensors"), config).unwrap();
+    // Run b stops after 5 steps (its state on disk), then resumes to 10.
+    let mut partial = Trainer::new(config).unwrap();
+    for step in 0..5 {
+        partial.train_step(&batch_samples(&sets, &config, step, 0).unwrap());
+    }
+    std::fs::create_dir_all(dir.path().join("b")).unwrap();
+    partial
+        .save_state(&dir.path().join("b/state.safetensors"))
+        .unwrap();
+    run(config, Arc::clone(&sets), &[], &options("b", true, 5)).unwrap();
+    let resumed = Trainer::resume(&dir.path().join("b/state.safetensors"), config).unwrap();
+    assert_eq!(resumed.step, 10);
+    assert_eq!(resumed.network.params.values, a.network.params.values);
+    assert_eq!(resumed.ema, a.ema);
+    assert_eq!(resumed.optimizer, a.optimizer);
+    for file in ["policy.safetensors", "loss.png", "log.csv", "config.json"] {
+        assert!(dir.path().join("b").join(file).exists(), "{file}");
+    }
+    // A state from a run of another config is refused, naming what differs.
+    let other = TrainConfig {
+        steps: 20,
+        ..config
+    };
+    let refused = run(other, Arc::clone(&sets), &[], &options("b", true, 5)).unwrap_err();
+    assert!(format!("{refused:#}").contains("steps"), "{refused:#}");
+}
+
+#[test]
+fn bad_inputs_are_refused_clearly() {
+    let dir = tempfile::tempdir().unwrap();
+    let empty = data::read_dir(dir.path()).unwrap_err().to_string();
+    assert!(
+        empty.contains("no MatchingEngine task-set files"),
+        "{empty}"
+    );
+    let missing = data::read_dir(&dir.path().join("nope"))
+        .unwrap_err()
+        .to_string();
+    assert!(missing.contains("nope"), "{missing}");
+    std::fs::write(dir.path().join("broken.mcap"), b"not mcap").unwrap();
+    let broken = data::read_dir(dir.path()).unwrap_err().to_string();
+    assert!(broken.contains("broken.mcap"), "{broken}");
+    let not_state = Trainer::resume(&dir.path().join("broken.mcap"), tiny_config())
+        .unwrap_err()
+        .to_string();
+    assert!(not_state.contains("broken.mcap"), "{not_state}");
+}
