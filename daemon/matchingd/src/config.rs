@@ -46,8 +46,11 @@ pub struct SupervisorConfig {
 #[derive(Debug, Clone, Deserialize, PartialEq)]
 #[serde(deny_unknown_fields, default, rename_all = "kebab-case")]
 pub struct SimConfig {
-    /// Seed of the task set (MatchingEngine, training split).
+    /// Seed of the task set (MatchingEngine).
     pub task_seed: u64,
+    /// The split the task set's objects come from: `train`, `shape` (held-out instances) or
+    /// `category` (a held-out category).
+    pub split: matching_sim::split::Split,
     /// Only accept a task of this family (the first seed from `task-seed` on that draws it).
     pub family: Option<String>,
     /// Seed of the reference layout (where the demo is recorded).
@@ -167,6 +170,7 @@ impl Default for SimConfig {
     fn default() -> Self {
         Self {
             task_seed: 1,
+            split: matching_sim::split::Split::Train,
             family: Some("pick-place".into()),
             layout_seed: 1,
             layout: "layout-easy".into(),

@@ -178,6 +178,15 @@ pub fn run(config_path: Option<PathBuf>, out: PathBuf, timeout: Duration) -> any
     Ok(outcome.success)
 }
 
+/// The config spelling of a split.
+fn split_name(split: matching_sim::split::Split) -> &'static str {
+    match split {
+        matching_sim::split::Split::Train => "train",
+        matching_sim::split::Split::Shape => "shape",
+        matching_sim::split::Split::Category => "category",
+    }
+}
+
 /// The TOML text of a config.
 pub fn toml_of(config: &Config) -> anyhow::Result<String> {
     let family = config
@@ -193,7 +202,7 @@ pub fn toml_of(config: &Config) -> anyhow::Result<String> {
         .map(|c| format!("checkpoint = {:?}\n", c.display().to_string()))
         .unwrap_or_default();
     Ok(format!(
-        "instance = {:?}\ndata-dir = {:?}\n\n[supervisor]\nroles = {:?}\nheartbeat-timeout-ms = {}\nrestart-backoff-ms = {}\nmax-restart-backoff-ms = {}\n\n[sim]\ntask-seed = {}\n{family}layout-seed = {}\nlayout = {:?}\ncamera-hz = {:?}\ncameras = {}\nwidth = {}\nheight = {}\n\n[matcher]\nmatching = {:?}\n\n[planner]\nschedule = {:?}\ncontroller-hz = {:?}\nmax-speed-m-s = {:?}\nmax-rotation-rad-s = {:?}\ncommand-deadline-ms = {}\nchunk-timeout-ms = {}\n\n[policy]\n{checkpoint}denoising-steps = {}\nseed = {}\n",
+        "instance = {:?}\ndata-dir = {:?}\n\n[supervisor]\nroles = {:?}\nheartbeat-timeout-ms = {}\nrestart-backoff-ms = {}\nmax-restart-backoff-ms = {}\n\n[sim]\ntask-seed = {}\nsplit = {:?}\n{family}layout-seed = {}\nlayout = {:?}\ncamera-hz = {:?}\ncameras = {}\nwidth = {}\nheight = {}\n\n[matcher]\nmatching = {:?}\n\n[planner]\nschedule = {:?}\ncontroller-hz = {:?}\nmax-speed-m-s = {:?}\nmax-rotation-rad-s = {:?}\ncommand-deadline-ms = {}\nchunk-timeout-ms = {}\n\n[policy]\n{checkpoint}denoising-steps = {}\nseed = {}\n",
         config.instance,
         config.data_dir.display().to_string(),
         config.supervisor.roles,
@@ -201,6 +210,7 @@ pub fn toml_of(config: &Config) -> anyhow::Result<String> {
         config.supervisor.restart_backoff_ms,
         config.supervisor.max_restart_backoff_ms,
         config.sim.task_seed,
+        split_name(config.sim.split),
         config.sim.layout_seed,
         config.sim.layout,
         config.sim.camera_hz,

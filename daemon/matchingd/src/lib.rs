@@ -5,6 +5,7 @@ pub mod bench_cmd;
 pub mod config;
 pub mod demo_cmd;
 pub mod demo_store;
+pub mod eval_cmd;
 pub mod heartbeat;
 pub mod recorder;
 pub mod roles;

@@ -61,6 +61,9 @@ enum Command {
         #[arg(long)]
         config: PathBuf,
     },
+    /// Closed-loop evaluation at one of the paper's levels, every episode through the real
+    /// daemon; writes results.md, results.json and results.png.
+    Eval(matchingd::eval_cmd::EvalOptions),
     /// MatchingEngine: generate and inspect synthetic datasets.
     Dataset {
         #[command(subcommand)]
@@ -80,6 +83,7 @@ fn main() -> std::process::ExitCode {
     let cli = Cli::parse();
     let result = match cli.command {
         Command::Dataset { command } => dataset_cmd::run(command),
+        Command::Eval(options) => matchingd::eval_cmd::run(&options).map(|_| ()),
         Command::BenchPipeline {
             seconds,
             out,

@@ -12,7 +12,6 @@ use matching_sim::{
     layout::{LayoutPerturbation, Workspace, perturb_layout, sample_layout},
     render::{Camera, DepthNoise, OBJECT_ID_OFFSET, RenderedView, Renderer, default_cameras},
     rng::SimRng,
-    split::Split,
     task::TaskSpec,
     world::{ObjectState, World},
 };
@@ -34,7 +33,7 @@ pub struct SimScene {
 pub fn sim_scene(config: &SimConfig) -> anyhow::Result<SimScene> {
     let mut seed = config.task_seed;
     let spec = loop {
-        let spec = TaskSpec::sample(&mut SimRng::new(seed), Split::Train)?;
+        let spec = TaskSpec::sample(&mut SimRng::new(seed), config.split)?;
         if config
             .family
             .as_deref()

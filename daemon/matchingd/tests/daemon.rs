@@ -338,3 +338,43 @@ fn a_configured_checkpoint_runs_the_diffusion_policy() {
         "only {answered} chunks from the diffusion policy"
     );
 }
+
+#[test]
+fn a_tiny_evaluation_writes_a_table_and_json_that_agree() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("eval");
+    let status = std::process::Command::new(env!("CARGO_BIN_EXE_matchingd"))
+        .args([
+            "eval",
+            "--episodes",
+            "2",
+            "--family",
+            "pick-place",
+            "--timeout-s",
+            "45",
+        ])
+        .arg("--out")
+        .arg(&out)
+        .status()
+        .unwrap();
+    assert!(status.success());
+    let json: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("results.json")).unwrap()).unwrap();
+    let episodes = json["episodes"].as_array().unwrap();
+    assert_eq!(episodes.len(), 2);
+    assert_eq!(json["policy"], "retarget");
+    let successes = episodes.iter().filter(|e| e["success"] == true).count();
+    let table = std::fs::read_to_string(out.join("results.md")).unwrap();
+    let all = table.lines().find(|l| l.contains("| all |")).unwrap();
+    assert!(
+        all.contains(&format!("({successes}/2)")),
+        "{all} vs {successes} in the JSON"
+    );
+    assert!(
+        table.contains("| layout-easy | retarget | pick-place |"),
+        "{table}"
+    );
+    assert!(out.join("results.png").exists());
+    // Distinct task seeds, each episode replayable from its index.
+    assert_ne!(episodes[0]["task_seed"], episodes[1]["task_seed"]);
+}

@@ -1,0 +1,283 @@
+//! `matchingd eval`: closed-loop evaluation at the paper's levels, every episode through the real
+//! daemon (supervisor, sim, matcher, policy and planner processes over iceoryx2): an expert demo in
+//! a fresh task set's reference layout, the episode in the level's perturbation of it, judged by
+//! the task's success predicate within a timeout. Writes a markdown table, a JSON file with every
+//! episode and a PNG bar chart; any episode replays from its index and can be recorded as MCAP.
+
+use std::{
+    collections::BTreeMap,
+    path::{Path, PathBuf},
+    time::Duration,
+};
+
+use anyhow::Context;
+use matching_sim::split::Split;
+
+use crate::{
+    config::Config,
+    demo_cmd::{run_episode, start_on_sim},
+    scene::sim_scene,
+};
+
+/// The paper's evaluation levels (METHOD.md, "Evaluation levels").
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum, serde::Serialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Level {
+    /// Objects turned −30°..30° and shifted 3–5 cm.
+    LayoutEasy,
+    /// Objects turned 90°..150° and shifted 3–5 cm.
+    LayoutHard,
+    /// Held-out instances of seen categories, Layout-Easy poses.
+    Shape,
+    /// A held-out category (teapot), Layout-Easy poses.
+    Category,
+}
+
+impl Level {
+    fn layout(self) -> &'static str {
+        match self {
+            Level::LayoutHard => "layout-hard",
+            _ => "layout-easy",
+        }
+    }
+
+    fn split(self) -> Split {
+        match self {
+            Level::Shape => Split::Shape,
+            Level::Category => Split::Category,
+            _ => Split::Train,
+        }
+    }
+}
+
+/// What to evaluate (the `eval` command's arguments).
+#[derive(Debug, Clone, clap::Args)]
+pub struct EvalOptions {
+    /// A learned checkpoint (without one: the retargeting baseline, or the base config's).
+    #[arg(long)]
+    pub checkpoint: Option<PathBuf>,
+    /// The level.
+    #[arg(long, value_enum, default_value = "layout-easy")]
+    pub level: Level,
+    /// Episodes (task seeds `seed`, `seed + 1`, ...).
+    #[arg(long, default_value_t = 20)]
+    pub episodes: usize,
+    /// First task seed (the training data draws its own).
+    #[arg(long, default_value_t = 1_000_000)]
+    pub seed: u64,
+    /// Planner schedule: overlap, half or whole (default: the base config's).
+    #[arg(long)]
+    pub planner: Option<String>,
+    /// Only this task family (all families by default).
+    #[arg(long)]
+    pub family: Option<String>,
+    /// Seconds before an episode counts as failed.
+    #[arg(long, default_value_t = 60)]
+    pub timeout_s: u64,
+    /// A base config file (default: the embedded default).
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+    /// Where the results go.
+    #[arg(long, default_value = "out/eval")]
+    pub out: PathBuf,
+    /// Run only this episode again and record it as MCAP.
+    #[arg(long)]
+    pub replay: Option<usize>,
+}
+
+/// One episode's outcome.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct EpisodeResult {
+    /// Its index (replay with `--replay INDEX`).
+    pub episode: usize,
+    /// The task seed.
+    pub task_seed: u64,
+    /// The layout seed.
+    pub layout_seed: u64,
+    /// The task family.
+    pub family: String,
+    /// The objects' categories.
+    pub objects: Vec<String>,
+    /// Whether the success predicate held before the timeout.
+    pub success: bool,
+    /// Seconds from the episode's start to success (or the timeout).
+    pub seconds: f64,
+}
+
+/// Per family: (successes, episodes, mean seconds of the successes).
+pub fn summary(results: &[EpisodeResult]) -> BTreeMap<String, (usize, usize, f64)> {
+    let mut rows: BTreeMap<String, (usize, usize, f64)> = BTreeMap::new();
+    for r in results {
+        let row = rows.entry(r.family.clone()).or_default();
+        row.1 += 1;
+        if r.success {
+            row.0 += 1;
+            row.2 += r.seconds;
+        }
+    }
+    for row in rows.values_mut() {
+        row.2 /= row.0.max(1) as f64;
+    }
+    rows
+}
+
+/// The markdown table of `results`.
+pub fn table(level: Level, policy: &str, results: &[EpisodeResult]) -> String {
+    let mut out = String::from(
+        "| level | policy | family | success | episodes | mean seconds to success |\n|---|---|---|---|---|---|\n",
+    );
+    let level = serde_json::to_value(level)
+        .ok()
+        .and_then(|v| v.as_str().map(str::to_owned))
+        .unwrap_or_default();
+    let rows = summary(results);
+    let (mut ok, mut all) = (0, 0);
+    for (family, (s, n, secs)) in &rows {
+        ok += s;
+        all += n;
+        out += &format!(
+            "| {level} | {policy} | {family} | {:.0} % ({s}/{n}) | {n} | {secs:.1} |\n",
+            100.0 * *s as f64 / *n as f64
+        );
+    }
+    out += &format!(
+        "| {level} | {policy} | all | {:.0} % ({ok}/{all}) | {all} | |\n",
+        100.0 * ok as f64 / all.max(1) as f64
+    );
+    out
+}
+
+/// The config of episode `i`.
+fn episode_config(base: &Config, options: &EvalOptions, i: usize) -> Config {
+    let mut c = base.clone();
+    c.instance = format!("eval-{}-{i}", std::process::id());
+    c.data_dir = options.out.join("episodes").join(format!("{i:04}"));
+    c.sim.task_seed = options.seed + i as u64;
+    c.sim.layout_seed = options.seed + i as u64;
+    c.sim.layout = options.level.layout().into();
+    c.sim.split = options.level.split();
+    c.sim.family.clone_from(&options.family);
+    if options.checkpoint.is_some() {
+        c.policy.checkpoint.clone_from(&options.checkpoint);
+    }
+    if let Some(p) = &options.planner {
+        c.planner.schedule.clone_from(p);
+    }
+    c
+}
+
+/// Runs the evaluation; returns every episode's result.
+pub fn run(options: &EvalOptions) -> anyhow::Result<Vec<EpisodeResult>> {
+    let base = match &options.config {
+        Some(p) => Config::load(p)?,
+        None => Config::default(),
+    };
+    std::fs::create_dir_all(&options.out)
+        .with_context(|| format!("creating {}", options.out.display()))?;
+    let policy = if options.checkpoint.is_some() || base.policy.checkpoint.is_some() {
+        "learned"
+    } else {
+        "retarget"
+    };
+    let episodes: Vec<usize> = match options.replay {
+        Some(i) => vec![i],
+        None => (0..options.episodes).collect(),
+    };
+    let bar = indicatif::ProgressBar::new(episodes.len() as u64);
+    bar.set_style(
+        indicatif::ProgressStyle::with_template(
+            "{elapsed_precise} [{bar:30}] {pos}/{len} episodes, {msg}",
+        )
+        .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
+    );
+    let mut results = Vec::with_capacity(episodes.len());
+    for &i in &episodes {
+        let config = episode_config(&base, options, i);
+        config.validate()?;
+        let scene = sim_scene(&config.sim)?;
+        let record = options
+            .replay
+            .map(|_| options.out.join(format!("episode-{i:04}.mcap")));
+        let (daemon, mut client) = start_on_sim(&config, record.as_deref())?;
+        let outcome = run_episode(
+            &mut client,
+            &config,
+            1,
+            Duration::from_secs(options.timeout_s),
+        )?;
+        drop(daemon);
+        results.push(EpisodeResult {
+            episode: i,
+            task_seed: config.sim.task_seed,
+            layout_seed: config.sim.layout_seed,
+            family: scene.spec.family.name().to_owned(),
+            objects: scene
+                .spec
+                .objects
+                .iter()
+                .map(|o| o.category.name().to_owned())
+                .collect(),
+            success: outcome.success,
+            seconds: outcome.seconds,
+        });
+        let ok = results.iter().filter(|r| r.success).count();
+        bar.set_message(format!("{ok}/{} succeeded", results.len()));
+        bar.inc(1);
+    }
+    bar.finish();
+    write_outputs(options, policy, &results)?;
+    Ok(results)
+}
+
+fn write_outputs(
+    options: &EvalOptions,
+    policy: &str,
+    results: &[EpisodeResult],
+) -> anyhow::Result<()> {
+    let md = table(options.level, policy, results);
+    let md_path = options.out.join("results.md");
+    std::fs::write(&md_path, &md).with_context(|| format!("writing {}", md_path.display()))?;
+    let json_path = options.out.join("results.json");
+    let json = serde_json::json!({
+        "level": options.level,
+        "policy": policy,
+        "checkpoint": options.checkpoint,
+        "timeout_s": options.timeout_s,
+        "episodes": results,
+    });
+    std::fs::write(&json_path, serde_json::to_string_pretty(&json)?)
+        .with_context(|| format!("writing {}", json_path.display()))?;
+    bar_chart(&summary(results), &options.out.join("results.png"))?;
+    println!("{md}");
+    println!("results: {} and {}", md_path.display(), json_path.display());
+    Ok(())
+}
+
+/// One bar per family, its height the success rate.
+fn bar_chart(rows: &BTreeMap<String, (usize, usize, f64)>, path: &Path) -> anyhow::Result<()> {
+    let (w, h) = (40 + 40 * rows.len().max(1) as u32, 240u32);
+    let mut rgb = vec![255u8; (w * h * 3) as usize];
+    for (b, (s, n, _)) in rows.values().enumerate() {
+        let rate = *s as f32 / (*n).max(1) as f32;
+        let top = (h - 20) - ((h - 40) as f32 * rate) as u32;
+        for y in top..h - 20 {
+            for x in 30 + 40 * b as u32..30 + 40 * b as u32 + 28 {
+                let at = ((y * w + x) * 3) as usize;
+                rgb[at..at + 3].copy_from_slice(&[40, 120, 200]);
+            }
+        }
+    }
+    for x in 20..w {
+        let at = (((h - 20) * w + x) * 3) as usize;
+        rgb[at..at + 3].copy_from_slice(&[0, 0, 0]);
+    }
+    let file =
+        std::fs::File::create(path).with_context(|| format!("writing {}", path.display()))?;
+    let mut encoder = png::Encoder::new(std::io::BufWriter::new(file), w, h);
+    encoder.set_color(png::ColorType::Rgb);
+    encoder.set_depth(png::BitDepth::Eight);
+    let mut writer = encoder.write_header()?;
+    writer.write_image_data(&rgb)?;
+    writer.finish()?;
+    Ok(())
+}
