@@ -3,5 +3,6 @@
 //! with its log and loss curve (`run`).
 
 pub mod data;
+pub mod pretrain;
 pub mod run;
 pub mod trainer;

@@ -52,9 +52,11 @@ fn io_err(path: &Path) -> impl Fn(std::io::Error) -> TrainError + '_ {
     }
 }
 
-/// Runs (or resumes) training to `config.steps`; returns the log.
+/// Runs (or resumes) training to `config.steps`, from `init`'s weights when given (a fresh
+/// initialisation otherwise); returns the log.
 pub fn run(
     config: TrainConfig,
+    init: Option<matching_policy::network::Network>,
     train: Arc<Vec<TaskSet>>,
     validation: &[TaskSet],
     options: &RunOptions,
@@ -66,6 +68,8 @@ pub fn run(
     let log_path = dir.join("log.csv");
     let mut trainer = if options.resume && state_path.exists() {
         Trainer::resume(&state_path, config)?
+    } else if let Some(network) = init {
+        Trainer::from_network(config, network)
     } else {
         Trainer::new(config).map_err(|e| TrainError::State {
             path: config_path.display().to_string(),

@@ -91,7 +91,14 @@ fn a_resumed_run_continues_exactly() {
         resume,
         progress: false,
     };
-    run(config, Arc::clone(&sets), &[], &options("a", false, 10)).unwrap();
+    run(
+        config,
+        None,
+        Arc::clone(&sets),
+        &[],
+        &options("a", false, 10),
+    )
+    .unwrap();
     let a = Trainer::resume(&dir.path().join("a/state.safetensors"), config).unwrap();
     // Run b stops after 5 steps (its state on disk), then resumes to 10.
     let mut partial = Trainer::new(config).unwrap();
@@ -102,7 +109,7 @@ fn a_resumed_run_continues_exactly() {
     partial
         .save_state(&dir.path().join("b/state.safetensors"))
         .unwrap();
-    run(config, Arc::clone(&sets), &[], &options("b", true, 5)).unwrap();
+    run(config, None, Arc::clone(&sets), &[], &options("b", true, 5)).unwrap();
     let resumed = Trainer::resume(&dir.path().join("b/state.safetensors"), config).unwrap();
     assert_eq!(resumed.step, 10);
     assert_eq!(resumed.network.params.values, a.network.params.values);
@@ -116,7 +123,7 @@ fn a_resumed_run_continues_exactly() {
         steps: 20,
         ..config
     };
-    let refused = run(other, Arc::clone(&sets), &[], &options("b", true, 5)).unwrap_err();
+    let refused = run(other, None, Arc::clone(&sets), &[], &options("b", true, 5)).unwrap_err();
     assert!(format!("{refused:#}").contains("steps"), "{refused:#}");
 }
 
@@ -139,4 +146,29 @@ fn bad_inputs_are_refused_clearly() {
         .unwrap_err()
         .to_string();
     assert!(not_state.contains("broken.mcap"), "{not_state}");
+}
+
+#[test]
+fn occupancy_pretraining_teaches_the_encoder_surface_shape() {
+    use matching_train::pretrain::{PretrainConfig, pretrain_encoder};
+    let mut network = matching_policy::network::Network::new(tiny_config().network, 3).unwrap();
+    let before = network.params.values.clone();
+    let config = PretrainConfig {
+        steps: 300,
+        groups: 16,
+        instances: 6,
+        lr: 3e-3,
+        ..PretrainConfig::default()
+    };
+    let losses = pretrain_encoder(&mut network, &config, |_, _| {}).unwrap();
+    let mean = |s: &[f32]| s.iter().sum::<f32>() / s.len() as f32;
+    let (first, last) = (mean(&losses[..20]), mean(&losses[losses.len() - 20..]));
+    assert!(last < 0.85 * first, "occupancy loss {first:.3} → {last:.3}");
+    // Only the encoder's weights moved.
+    let encoder = network.encoder_params();
+    assert_ne!(
+        network.params.values[encoder.clone()],
+        before[encoder.clone()]
+    );
+    assert_eq!(network.params.values[encoder.end..], before[encoder.end..]);
 }

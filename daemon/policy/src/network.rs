@@ -283,14 +283,22 @@ struct BlockActs {
     activated: Vec<f32>,
 }
 
+/// Buffers of the local geometry encoder's forward and backward passes.
+#[derive(Debug, Clone, Default)]
+pub struct EncoderWorkspace {
+    hidden: Vec<f32>,
+    activated: Vec<f32>,
+    points: Vec<f32>,
+    geometry: Vec<f32>,
+    argmax: Vec<u32>,
+    dpoints: Vec<f32>,
+    dhidden: Vec<f32>,
+}
+
 /// Activations of one segment.
 #[derive(Debug, Clone, Default)]
 struct SegmentActs {
-    enc_hidden: Vec<f32>,
-    enc_activated: Vec<f32>,
-    enc_points: Vec<f32>,
-    geometry: Vec<f32>,
-    argmax: Vec<u32>,
+    encoder: EncoderWorkspace,
     spatial_bias: Vec<f32>,
     identity_bias: Vec<f32>,
     blocks: Vec<BlockActs>,
@@ -330,8 +338,6 @@ struct GradScratch {
     dhidden: Vec<f32>,
     dbias: [Vec<f32>; 2],
     dgeometry: Vec<f32>,
-    dpoints: Vec<f32>,
-    denc: Vec<f32>,
 }
 
 /// Sizes `v` to `len` zeros (an accumulator).
@@ -528,38 +534,7 @@ impl Network {
         let lay = &self.layout;
 
         // Local geometry: a PointNet over each node's group, max-pooled.
-        let points = seg.group_offsets.last().copied().unwrap_or(0) as usize;
-        fit_overwritten(&mut acts.enc_hidden, points * c.encoder.hidden);
-        fit_overwritten(&mut acts.enc_activated, points * c.encoder.hidden);
-        fit_overwritten(&mut acts.enc_points, points * c.encoder.width);
-        fit_overwritten(&mut acts.geometry, rows * c.encoder.width);
-        acts.argmax.clear();
-        acts.argmax.resize(rows * c.encoder.width, 0);
-        let enc = (&lay.enc_in, &lay.enc_out);
-        ops::linear_forward(
-            &mut acts.enc_hidden,
-            &seg.point_features,
-            self.p(&enc.0.w),
-            self.p(&enc.0.b),
-            enc.0.fan_in,
-            false,
-        );
-        ops::gelu_forward(&mut acts.enc_activated, &acts.enc_hidden);
-        ops::linear_forward(
-            &mut acts.enc_points,
-            &acts.enc_activated,
-            self.p(&enc.1.w),
-            self.p(&enc.1.b),
-            enc.1.fan_in,
-            false,
-        );
-        ops::max_pool_forward(
-            &mut acts.geometry,
-            &mut acts.argmax,
-            &acts.enc_points,
-            &seg.group_offsets,
-            c.encoder.width,
-        );
+        self.encode_groups(&mut acts.encoder, &seg.point_features, &seg.group_offsets);
 
         // Edge biases of every block at once.
         let bias_cols = c.blocks * heads;
@@ -603,7 +578,7 @@ impl Network {
             );
             ops::matmul(
                 x,
-                Operand::new(&acts.geometry, rows, c.encoder.width),
+                Operand::new(&acts.encoder.geometry, rows, c.encoder.width),
                 Operand::new(self.p(&lay.embed_geometry), c.encoder.width, w),
                 true,
             );
@@ -845,7 +820,7 @@ impl Network {
         let bias_cols = c.blocks * heads;
         for segment in Segment::ALL.into_iter().rev() {
             let seg = &batch.segments[segment as usize];
-            let acts = &ws.segments[segment as usize];
+            let acts = &mut ws.segments[segment as usize];
             let scratch = &mut ws.grad;
             let rows = seg.rows;
             let is_action = segment == Segment::Action;
@@ -996,7 +971,7 @@ impl Network {
             );
             ops::matmul(
                 &mut grads[lay.embed_geometry.clone()],
-                Operand::new(&acts.geometry, rows, c.encoder.width).t(),
+                Operand::new(&acts.encoder.geometry, rows, c.encoder.width).t(),
                 Operand::new(&dx, rows, w),
                 true,
             );
@@ -1010,46 +985,111 @@ impl Network {
 
     fn encoder_backward(
         &self,
-        acts: &SegmentActs,
+        acts: &mut SegmentActs,
         seg: &SegmentInput,
         dx: &[f32],
         scratch: &mut GradScratch,
         grads: &mut [f32],
     ) {
         let c = &self.config;
-        let lay = &self.layout;
-        let rows = seg.rows;
-        let points = seg.group_offsets.last().copied().unwrap_or(0) as usize;
-        fit_overwritten(&mut scratch.dgeometry, rows * c.encoder.width);
+        fit_overwritten(&mut scratch.dgeometry, seg.rows * c.encoder.width);
         ops::matmul(
             &mut scratch.dgeometry,
-            Operand::new(dx, rows, c.width),
-            Operand::new(self.p(&lay.embed_geometry), c.encoder.width, c.width).t(),
+            Operand::new(dx, seg.rows, c.width),
+            Operand::new(
+                self.p(&self.layout.embed_geometry),
+                c.encoder.width,
+                c.width,
+            )
+            .t(),
             false,
         );
-        fit(&mut scratch.dpoints, points * c.encoder.width);
-        ops::max_pool_backward(
-            &mut scratch.dpoints,
+        self.encode_groups_backward(
+            &mut acts.encoder,
+            &seg.point_features,
             &scratch.dgeometry,
-            &acts.argmax,
-            c.encoder.width,
+            grads,
         );
-        fit_overwritten(&mut scratch.denc, points * c.encoder.hidden);
+    }
+
+    /// The local geometry encoder over point groups: `point_features` (`[points,
+    /// point_feature_width]`, encoded relative positions), group `g` being rows
+    /// `group_offsets[g]..group_offsets[g + 1]`; returns `[groups, encoder.width]` (zeros for an
+    /// empty group).
+    pub fn encode_groups<'w>(
+        &self,
+        ws: &'w mut EncoderWorkspace,
+        point_features: &[f32],
+        group_offsets: &[u32],
+    ) -> &'w [f32] {
+        let c = &self.config.encoder;
+        let lay = &self.layout;
+        let points = group_offsets.last().copied().unwrap_or(0) as usize;
+        let groups = group_offsets.len().saturating_sub(1);
+        fit_overwritten(&mut ws.hidden, points * c.hidden);
+        fit_overwritten(&mut ws.activated, points * c.hidden);
+        fit_overwritten(&mut ws.points, points * c.width);
+        fit_overwritten(&mut ws.geometry, groups * c.width);
+        ws.argmax.clear();
+        ws.argmax.resize(groups * c.width, 0);
+        let (first, second) = (&lay.enc_in, &lay.enc_out);
+        ops::linear_forward(
+            &mut ws.hidden,
+            point_features,
+            self.p(&first.w),
+            self.p(&first.b),
+            first.fan_in,
+            false,
+        );
+        ops::gelu_forward(&mut ws.activated, &ws.hidden);
+        ops::linear_forward(
+            &mut ws.points,
+            &ws.activated,
+            self.p(&second.w),
+            self.p(&second.b),
+            second.fan_in,
+            false,
+        );
+        ops::max_pool_forward(
+            &mut ws.geometry,
+            &mut ws.argmax,
+            &ws.points,
+            group_offsets,
+            c.width,
+        );
+        &ws.geometry
+    }
+
+    /// The backward of [`Network::encode_groups`] (run just before on `ws`): adds the encoder's
+    /// gradients to `grads`, given `dgeometry`, the gradient at its output.
+    pub fn encode_groups_backward(
+        &self,
+        ws: &mut EncoderWorkspace,
+        point_features: &[f32],
+        dgeometry: &[f32],
+        grads: &mut [f32],
+    ) {
+        let c = &self.config.encoder;
+        let lay = &self.layout;
+        let points = ws.points.len() / c.width;
+        fit(&mut ws.dpoints, points * c.width);
+        ops::max_pool_backward(&mut ws.dpoints, dgeometry, &ws.argmax, c.width);
+        fit_overwritten(&mut ws.dhidden, points * c.hidden);
         let (dw, db) = linear_grads(grads, &lay.enc_out);
         ops::linear_backward(
-            &scratch.dpoints,
-            &acts.enc_activated,
+            &ws.dpoints,
+            &ws.activated,
             self.p(&lay.enc_out.w),
-            c.encoder.hidden,
+            c.hidden,
             dw,
             db,
-            Some((&mut scratch.denc, false)),
+            Some((&mut ws.dhidden, false)),
         );
-        ops::gelu_backward(&mut scratch.denc, &acts.enc_hidden);
+        ops::gelu_backward(&mut ws.dhidden, &ws.hidden);
         let (dw, db) = linear_grads(grads, &lay.enc_in);
         ops::linear_backward(
-            &scratch.denc,
-            &seg.point_features,
+            &ws.dhidden,
+            point_features,
             self.p(&lay.enc_in.w),
             lay.enc_in.fan_in,
             dw,

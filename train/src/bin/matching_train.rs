@@ -6,6 +6,7 @@ use anyhow::Context;
 use clap::{Parser, Subcommand};
 use matching_train::{
     data,
+    pretrain::{PretrainConfig, pretrain_encoder},
     run::{RunOptions, run},
     trainer::TrainConfig,
 };
@@ -60,6 +61,29 @@ enum Command {
         /// Steps between checkpoints.
         #[arg(long, default_value_t = 200)]
         checkpoint_every: u64,
+        /// Start from this checkpoint's weights (e.g. `pretrain-encoder`'s output); its network
+        /// config wins over --width and --blocks.
+        #[arg(long)]
+        init: Option<PathBuf>,
+    },
+    /// Occupancy pre-training of the local geometry encoder on simulator meshes; writes a policy
+    /// checkpoint whose encoder is trained (the rest freshly initialised) for `train --init`.
+    PretrainEncoder {
+        /// The checkpoint to write.
+        #[arg(long)]
+        out: PathBuf,
+        /// Optimiser steps.
+        #[arg(long, default_value_t = 2000)]
+        steps: u64,
+        /// Token width of the network the encoder belongs to.
+        #[arg(long, default_value_t = 64)]
+        width: usize,
+        /// Blocks of that network.
+        #[arg(long, default_value_t = 4)]
+        blocks: usize,
+        /// Seed.
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
     },
 }
 
@@ -79,6 +103,7 @@ fn main() -> anyhow::Result<()> {
             seed,
             log_every,
             checkpoint_every,
+            init,
         } => {
             let mut config = TrainConfig {
                 steps,
@@ -90,6 +115,14 @@ fn main() -> anyhow::Result<()> {
             };
             config.network.width = width;
             config.network.blocks = blocks;
+            let init = match &init {
+                Some(path) => {
+                    let network = matching_policy::checkpoint::load(path)?.network;
+                    config.network = network.config;
+                    Some(network)
+                }
+                None => None,
+            };
             config.network.validate()?;
             eprintln!("reading task sets from {}", data_dir.display());
             let train = data::read_dir(&data_dir)?;
@@ -110,7 +143,7 @@ fn main() -> anyhow::Result<()> {
                 resume,
                 progress: true,
             };
-            let log = run(config, Arc::new(train), &validation, &options)
+            let log = run(config, init, Arc::new(train), &validation, &options)
                 .with_context(|| format!("training run {}", out.display()))?;
             if let Some(last) = log.last() {
                 eprintln!(
@@ -123,6 +156,47 @@ fn main() -> anyhow::Result<()> {
                     out.join("policy.safetensors").display()
                 );
             }
+            Ok(())
+        }
+        Command::PretrainEncoder {
+            out,
+            steps,
+            width,
+            blocks,
+            seed,
+        } => {
+            let mut network_config = matching_policy::network::NetConfig {
+                width,
+                blocks,
+                ..Default::default()
+            };
+            network_config.validate()?;
+            network_config.encoder = matching_policy::network::NetConfig::default().encoder;
+            let mut network = matching_policy::network::Network::new(network_config, seed)?;
+            let config = PretrainConfig {
+                steps,
+                seed,
+                ..PretrainConfig::default()
+            };
+            let bar = indicatif::ProgressBar::new(steps);
+            let losses = pretrain_encoder(&mut network, &config, |step, loss| {
+                bar.set_position(step);
+                if step % 20 == 0 {
+                    bar.set_message(format!("occupancy loss {loss:.4}"));
+                }
+            })?;
+            bar.finish();
+            let tail = &losses[losses.len().saturating_sub(50)..];
+            let mean = tail.iter().sum::<f32>() / tail.len().max(1) as f32;
+            let info = std::collections::HashMap::from([
+                ("pretrain-steps".to_owned(), steps.to_string()),
+                ("pretrain-occupancy-loss".to_owned(), mean.to_string()),
+            ]);
+            matching_policy::checkpoint::save(&out, &network, &info)?;
+            eprintln!(
+                "occupancy loss {mean:.4} (last 50 steps); encoder: {}",
+                out.display()
+            );
             Ok(())
         }
     }
