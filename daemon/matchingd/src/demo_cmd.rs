@@ -93,17 +93,38 @@ pub fn run_episode(
     episode_id: u64,
     timeout: Duration,
 ) -> anyhow::Result<EpisodeOutcome> {
+    run_episode_with_demos(client, config, episode_id, timeout, 1)
+}
+
+/// [`run_episode`] with `demos` expert demos: the first in the task's reference layout, the
+/// others in other layouts of the same task set.
+pub fn run_episode_with_demos(
+    client: &mut Client,
+    config: &Config,
+    episode_id: u64,
+    timeout: Duration,
+    demos: usize,
+) -> anyhow::Result<EpisodeOutcome> {
     let scene = sim_scene(&config.sim)?;
     let renderer = sim_renderer(&config.sim)?;
-    let frames = record_demo(&scene, &renderer, 3)?;
-    let demo_id = episode_id;
-    let ack = client.push_demo(demo_id, &frames)?;
-    tracing::info!(
-        demo = demo_id,
-        frames = ack.frames_received,
-        "demo persisted"
-    );
-    client.start_episode(episode_id, &[demo_id])?;
+    let mut demo_ids = Vec::with_capacity(demos);
+    for d in 0..demos.max(1) {
+        let frames = record_demo(
+            &scene.with_demo_layout(&config.sim, d as u64)?,
+            &renderer,
+            3,
+        )?;
+        // The first demo has the episode's id; further ones above 2³².
+        let demo_id = episode_id + ((d as u64) << 32);
+        let ack = client.push_demo(demo_id, &frames)?;
+        tracing::info!(
+            demo = demo_id,
+            frames = ack.frames_received,
+            "demo persisted"
+        );
+        demo_ids.push(demo_id);
+    }
+    client.start_episode(episode_id, &demo_ids)?;
     let started = Instant::now();
     let mut success = false;
     while started.elapsed() < timeout && !success {

@@ -15,7 +15,7 @@ use matching_sim::split::Split;
 
 use crate::{
     config::Config,
-    demo_cmd::{run_episode, start_on_sim},
+    demo_cmd::{run_episode_with_demos, start_on_sim},
     scene::sim_scene,
 };
 
@@ -83,6 +83,14 @@ pub struct EvalOptions {
     /// Run only this episode again and record it as MCAP.
     #[arg(long)]
     pub replay: Option<usize>,
+    /// Demonstrations per episode (1 or 2).
+    #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u8).range(1..=2))]
+    pub demos: u8,
+    /// Run the paper's ablation grid at this level instead: planner overlap / half / whole ×
+    /// 1 / 2 demos × learned (with --checkpoint) / retargeting policy, one folder per cell and
+    /// `grid.md` over all.
+    #[arg(long)]
+    pub grid: bool,
 }
 
 /// One episode's outcome.
@@ -166,8 +174,62 @@ fn episode_config(base: &Config, options: &EvalOptions, i: usize) -> Config {
     c
 }
 
+/// Runs the ablation grid (see [`EvalOptions::grid`]): every cell's folder and `grid.md`.
+pub fn run_grid(options: &EvalOptions) -> anyhow::Result<()> {
+    let mut policies: Vec<Option<PathBuf>> = vec![None];
+    if options.checkpoint.is_some() {
+        policies.insert(0, options.checkpoint.clone());
+    }
+    let mut grid = String::new();
+    for checkpoint in &policies {
+        for planner in ["overlap", "half", "whole"] {
+            for demos in [1u8, 2] {
+                let policy = if checkpoint.is_some() {
+                    "learned"
+                } else {
+                    "retarget"
+                };
+                let cell = EvalOptions {
+                    checkpoint: checkpoint.clone(),
+                    planner: Some(planner.into()),
+                    demos,
+                    grid: false,
+                    out: options.out.join(format!("{policy}-{planner}-{demos}demo")),
+                    ..options.clone()
+                };
+                let results = run(&cell)?;
+                let label = format!("{policy}, {planner}, {demos} demo(s)");
+                let table = table(options.level, &label, &results);
+                if grid.is_empty() {
+                    grid.push_str(
+                        table
+                            .lines()
+                            .take(2)
+                            .collect::<Vec<_>>()
+                            .join("\n")
+                            .as_str(),
+                    );
+                    grid.push('\n');
+                }
+                if let Some(all) = table.lines().find(|l| l.contains("| all |")) {
+                    grid.push_str(all);
+                    grid.push('\n');
+                }
+            }
+        }
+    }
+    let path = options.out.join("grid.md");
+    std::fs::write(&path, &grid).with_context(|| format!("writing {}", path.display()))?;
+    println!("{grid}\ngrid: {}", path.display());
+    Ok(())
+}
+
 /// Runs the evaluation; returns every episode's result.
 pub fn run(options: &EvalOptions) -> anyhow::Result<Vec<EpisodeResult>> {
+    if options.grid {
+        run_grid(options)?;
+        return Ok(Vec::new());
+    }
     let base = match &options.config {
         Some(p) => Config::load(p)?,
         None => Config::default(),
@@ -199,11 +261,12 @@ pub fn run(options: &EvalOptions) -> anyhow::Result<Vec<EpisodeResult>> {
             .replay
             .map(|_| options.out.join(format!("episode-{i:04}.mcap")));
         let (daemon, mut client) = start_on_sim(&config, record.as_deref())?;
-        let outcome = run_episode(
+        let outcome = run_episode_with_demos(
             &mut client,
             &config,
             1,
             Duration::from_secs(options.timeout_s),
+            options.demos as usize,
         )?;
         drop(daemon);
         results.push(EpisodeResult {
@@ -243,6 +306,8 @@ fn write_outputs(
         "policy": policy,
         "checkpoint": options.checkpoint,
         "timeout_s": options.timeout_s,
+        "demos": options.demos,
+        "planner": options.planner,
         "episodes": results,
     });
     std::fs::write(&json_path, serde_json::to_string_pretty(&json)?)

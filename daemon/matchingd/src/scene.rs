@@ -73,6 +73,26 @@ pub fn sim_scene(config: &SimConfig) -> anyhow::Result<SimScene> {
     })
 }
 
+impl SimScene {
+    /// The same task set with the demo recorded in another layout (the `index`-th extra demo;
+    /// index 0 is the scene itself).
+    pub fn with_demo_layout(&self, config: &SimConfig, index: u64) -> anyhow::Result<SimScene> {
+        if index == 0 {
+            return Ok(SimScene {
+                spec: self.spec.clone(),
+                reference: self.reference.clone(),
+                live: self.live.clone(),
+            });
+        }
+        let mut rng = SimRng::new(config.layout_seed ^ (0xDE30_0000 + index));
+        Ok(SimScene {
+            spec: self.spec.clone(),
+            reference: sample_layout(&self.spec, &Workspace::default(), &mut rng)?,
+            live: self.live.clone(),
+        })
+    }
+}
+
 /// The simulator's cameras: 3 around the table.
 pub fn sim_renderer(config: &SimConfig) -> anyhow::Result<Renderer> {
     let mut cameras = default_cameras(config.width, config.height)?;
