@@ -132,6 +132,8 @@ pub struct Batch {
     pub actions_per_sample: usize,
     samples: Vec<SampleNodes>,
     config: NetConfig,
+    /// The action segment's key buffers, kept between rebuilds.
+    action_keys: [Vec<(Segment, usize)>; 2],
 }
 
 /// A frame's nodes: positions (gripper frame) and validity, gripper nodes first.
@@ -191,7 +193,8 @@ fn push_token(out: &mut Vec<f32>, frequencies: usize, t: &Token) {
 /// One edge under construction: (key segment, key row within it, displacement key − query, type).
 type Edge = (Segment, usize, Vec3, usize);
 
-/// Edge lists under construction: slots per query, keys as (segment, row within it).
+/// Edge lists under construction: slots per query, keys as (segment, row within it). Built in
+/// buffers that the caller hands over and gets back, so a rebuild allocates nothing.
 struct EdgeBuilder {
     slots: usize,
     keys: Vec<(Segment, usize)>,
@@ -201,30 +204,41 @@ struct EdgeBuilder {
 
 impl EdgeBuilder {
     fn new(slots: usize, frequencies: usize) -> Self {
+        Self::reusing(slots, frequencies, Vec::new(), Vec::new())
+    }
+
+    /// A builder writing into `keys` and `features` (cleared).
+    fn reusing(
+        slots: usize,
+        frequencies: usize,
+        mut keys: Vec<(Segment, usize)>,
+        mut features: Vec<f32>,
+    ) -> Self {
+        keys.clear();
+        features.clear();
         Self {
             slots,
-            keys: Vec::new(),
-            features: Vec::new(),
+            keys,
+            features,
             frequencies,
         }
     }
 
-    /// Adds one query's edges, packed into its first slots: (key segment, key row within it,
-    /// displacement key − query, type).
-    fn push_query(&mut self, edges: &[Edge]) {
-        let placed: Vec<Option<Edge>> = edges.iter().copied().map(Some).collect();
-        self.push_query_placed(&placed);
+    /// Adds one query's edges, packed into its first slots.
+    fn push_query(&mut self, edges: impl IntoIterator<Item = Edge>) {
+        self.push_query_placed(edges.into_iter().map(Some));
     }
 
-    /// Adds one query's edges, slot by slot (`None`: the slot is unused).
-    fn push_query_placed(&mut self, edges: &[Option<Edge>]) {
-        debug_assert!(edges.len() <= self.slots);
+    /// Adds one query's edges, slot by slot (`None`: the slot is unused); missing trailing slots
+    /// are unused.
+    fn push_query_placed(&mut self, edges: impl IntoIterator<Item = Option<Edge>>) {
         let width = encoding_width(self.frequencies) + EDGE_TYPES;
         let pe = encoding_width(self.frequencies);
         let start = self.features.len();
         self.features.resize(start + self.slots * width, 0.0);
+        let mut edges = edges.into_iter();
         for s in 0..self.slots {
-            match edges.get(s).copied().flatten() {
+            match edges.next().flatten() {
                 Some((segment, row, delta, kind)) => {
                     self.keys.push((segment, row));
                     let f = &mut self.features[start + s * width..start + (s + 1) * width];
@@ -234,9 +248,11 @@ impl EdgeBuilder {
                 None => self.keys.push((Segment::Action, usize::MAX)),
             }
         }
+        debug_assert!(edges.next().is_none(), "more edges than slots");
     }
 
-    /// Writes the edges into `edges` and `features` (global rows from the segments' offsets).
+    /// Writes the edges into `edges` and `features` (global rows from the segments' offsets);
+    /// returns the key buffer for reuse.
     fn finish_into(
         self,
         segment: Segment,
@@ -244,20 +260,18 @@ impl EdgeBuilder {
         total_rows: usize,
         edges: &mut Edges,
         features: &mut Vec<f32>,
-    ) {
-        let keys = self
-            .keys
-            .into_iter()
-            .map(|(segment, row)| {
-                if row == usize::MAX {
-                    NO_KEY
-                } else {
-                    (offsets[segment as usize] + row) as u32
-                }
-            })
-            .collect();
-        *edges = Edges::new(self.slots, keys, total_rows, offsets[segment as usize]);
+    ) -> Vec<(Segment, usize)> {
+        edges.keys.clear();
+        edges.keys.extend(self.keys.iter().map(|&(segment, row)| {
+            if row == usize::MAX {
+                NO_KEY
+            } else {
+                (offsets[segment as usize] + row) as u32
+            }
+        }));
+        edges.index(self.slots, total_rows, offsets[segment as usize]);
         *features = self.features;
+        self.keys
     }
 }
 
@@ -286,19 +300,16 @@ fn push_groups(seg: &mut SegmentInput, frame: &GraphFrame, frequencies: usize) {
 
 /// The spatial edges of query `q` of a frame whose tokens start at `base` of `segment`: slot `k`
 /// is node `k` (a dense frame), unused where the node is missing (but never for `q` itself).
-fn spatial_edges(
+fn spatial_edges<'a>(
     segment: Segment,
     base: usize,
-    positions: &[Vec3; FRAME_NODES],
-    valid: &[bool; FRAME_NODES],
+    positions: &'a [Vec3; FRAME_NODES],
+    valid: &'a [bool; FRAME_NODES],
     q: usize,
-) -> Vec<Option<Edge>> {
-    (0..FRAME_NODES)
-        .map(|k| {
-            (valid[k] || k == q)
-                .then(|| (segment, base + k, positions[k] - positions[q], EDGE_SPATIAL))
-        })
-        .collect()
+) -> impl Iterator<Item = Option<Edge>> + 'a {
+    (0..FRAME_NODES).map(move |k| {
+        (valid[k] || k == q).then(|| (segment, base + k, positions[k] - positions[q], EDGE_SPATIAL))
+    })
 }
 
 impl Batch {
@@ -357,7 +368,7 @@ impl Batch {
                             },
                         },
                     );
-                    spatial.push_query_placed(&spatial_edges(
+                    spatial.push_query_placed(spatial_edges(
                         Segment::Demo,
                         base,
                         positions,
@@ -379,7 +390,7 @@ impl Batch {
                             ));
                         }
                     }
-                    identity.push_query(&id);
+                    identity.push_query(id);
                 }
             }
             demo.rows += frames.len() * FRAME_NODES;
@@ -425,6 +436,7 @@ impl Batch {
             actions_per_sample,
             samples,
             config: *config,
+            action_keys: Default::default(),
         }
     }
 
@@ -469,7 +481,7 @@ impl Batch {
                         time: 0.0,
                     },
                 );
-                spatial.push_query_placed(&spatial_edges(
+                spatial.push_query_placed(spatial_edges(
                     Segment::Current,
                     base,
                     &positions,
@@ -487,7 +499,7 @@ impl Batch {
                         ));
                     }
                 }
-                identity.push_query(&id);
+                identity.push_query(id);
             }
             sample.current_positions = positions;
             sample.current_valid = valid;
@@ -515,15 +527,28 @@ impl Batch {
         self.samples.len()
     }
 
-    /// Sets the action segment: `actions[sample · actions_per_sample + k]`.
+    /// Sets the action segment: `actions[sample · actions_per_sample + k]`. Reuses the
+    /// segment's buffers: after the first call, this allocates nothing.
     pub fn set_actions(&mut self, actions: &[ActionNodes]) {
         let k_count = self.actions_per_sample;
         assert_eq!(actions.len(), self.samples() * k_count, "actions per batch");
         let nf = self.config.node_frequencies;
         let ef = self.config.edge_frequencies;
-        let mut spatial = EdgeBuilder::new(FRAME_NODES, ef);
-        let mut identity = EdgeBuilder::new(1 + k_count, ef);
+        let (offsets, total) = (self.offsets(), self.total_rows);
         let seg = &mut self.segments[Segment::Action as usize];
+        let [spatial_keys, identity_keys] = std::mem::take(&mut self.action_keys);
+        let mut spatial = EdgeBuilder::reusing(
+            FRAME_NODES,
+            ef,
+            spatial_keys,
+            std::mem::take(&mut seg.spatial_features),
+        );
+        let mut identity = EdgeBuilder::reusing(
+            1 + k_count,
+            ef,
+            identity_keys,
+            std::mem::take(&mut seg.identity_features),
+        );
         seg.features.clear();
         seg.point_features.clear();
         seg.group_offsets.clear();
@@ -549,23 +574,22 @@ impl Batch {
                             time: (k + 1) as f32 / k_count as f32,
                         },
                     );
-                    let mut sp: Vec<_> = (0..GRIPPER_KEYPOINT_COUNT)
-                        .map(|j| (Segment::Action, base + j, a.keypoints[j] - p, EDGE_SPATIAL))
-                        .collect();
-                    sp.extend(
-                        (GRIPPER_KEYPOINT_COUNT..FRAME_NODES)
-                            .filter(|&n| cur.current_valid[n])
-                            .map(|n| {
-                                (
-                                    Segment::Current,
-                                    cur.current_row + n,
-                                    cur.current_positions[n] - p,
-                                    EDGE_ACTION_FROM_SCENE,
-                                )
-                            }),
-                    );
-                    spatial.push_query(&sp);
-                    let mut id = vec![
+                    // Spatial: this frame's gripper nodes, then the current frame's scene nodes.
+                    let own = (0..GRIPPER_KEYPOINT_COUNT)
+                        .map(|j| (Segment::Action, base + j, a.keypoints[j] - p, EDGE_SPATIAL));
+                    let scene = (GRIPPER_KEYPOINT_COUNT..FRAME_NODES)
+                        .filter(|&n| cur.current_valid[n])
+                        .map(|n| {
+                            (
+                                Segment::Current,
+                                cur.current_row + n,
+                                cur.current_positions[n] - p,
+                                EDGE_ACTION_FROM_SCENE,
+                            )
+                        });
+                    spatial.push_query(own.chain(scene));
+                    // Identity: itself, the current gripper node, the same node earlier.
+                    let fixed = [
                         (Segment::Action, base + q, Vec3::ZERO, EDGE_SELF),
                         (
                             Segment::Current,
@@ -574,33 +598,32 @@ impl Batch {
                             EDGE_ACTION_FROM_CURRENT,
                         ),
                     ];
-                    id.extend((0..k).map(|j| {
+                    let earlier = (0..k).map(|j| {
                         (
                             Segment::Action,
                             sample_base + j * GRIPPER_KEYPOINT_COUNT + q,
                             frames[j].keypoints[q] - p,
                             EDGE_ACTION_FROM_ACTION,
                         )
-                    }));
-                    identity.push_query(&id);
+                    });
+                    identity.push_query(fixed.into_iter().chain(earlier));
                 }
             }
         }
-        let (offsets, total) = (self.offsets(), self.total_rows);
-        let seg = &mut self.segments[Segment::Action as usize];
-        spatial.finish_into(
+        let spatial_keys = spatial.finish_into(
             Segment::Action,
             offsets,
             total,
             &mut seg.spatial,
             &mut seg.spatial_features,
         );
-        identity.finish_into(
+        let identity_keys = identity.finish_into(
             Segment::Action,
             offsets,
             total,
             &mut seg.identity,
             &mut seg.identity_features,
         );
+        self.action_keys = [spatial_keys, identity_keys];
     }
 }

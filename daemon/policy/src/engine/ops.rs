@@ -330,8 +330,22 @@ impl Edges {
     /// Builds the key-major index over `total_rows` key rows, for queries whose first global row
     /// is `query_row0`, and detects dense frames.
     pub fn new(slots: usize, keys: Vec<u32>, total_rows: usize, query_row0: usize) -> Self {
-        let mut counts = vec![0u32; total_rows + 1];
-        for &k in &keys {
+        let mut edges = Self {
+            keys,
+            ..Self::default()
+        };
+        edges.index(slots, total_rows, query_row0);
+        edges
+    }
+
+    /// Rebuilds the index after `keys` changed (reusing every buffer).
+    pub fn index(&mut self, slots: usize, total_rows: usize, query_row0: usize) {
+        self.slots = slots;
+        self.query_row0 = query_row0;
+        let counts = &mut self.by_key_offsets;
+        counts.clear();
+        counts.resize(total_rows + 1, 0);
+        for &k in &self.keys {
             if k != NO_KEY {
                 counts[k as usize + 1] += 1;
             }
@@ -339,29 +353,29 @@ impl Edges {
         for r in 0..total_rows {
             counts[r + 1] += counts[r];
         }
-        let mut fill = counts.clone();
-        let mut by_key = vec![0u32; counts[total_rows] as usize];
-        for (e, &k) in keys.iter().enumerate() {
+        self.by_key.clear();
+        self.by_key.resize(counts[total_rows] as usize, 0);
+        // Fill by key, advancing each key's cursor (kept in the offsets, restored after).
+        for (e, &k) in self.keys.iter().enumerate() {
             if k != NO_KEY {
-                by_key[fill[k as usize] as usize] = e as u32;
-                fill[k as usize] += 1;
+                let at = &mut counts[k as usize];
+                self.by_key[*at as usize] = e as u32;
+                *at += 1;
             }
         }
-        let frames = (1..=MAX_FRAME_SLOTS).contains(&slots)
-            && !keys.is_empty()
-            && keys.iter().enumerate().all(|(e, &k)| {
+        for r in (1..=total_rows).rev() {
+            counts[r] = counts[r - 1];
+        }
+        if let Some(first) = counts.first_mut() {
+            *first = 0;
+        }
+        self.frames = (1..=MAX_FRAME_SLOTS).contains(&slots)
+            && !self.keys.is_empty()
+            && self.keys.len().is_multiple_of(slots * slots)
+            && self.keys.iter().enumerate().all(|(e, &k)| {
                 let (i, s) = (e / slots, e % slots);
                 k == NO_KEY || k as usize == query_row0 + (i / slots) * slots + s
-            })
-            && keys.len().is_multiple_of(slots * slots);
-        Self {
-            slots,
-            keys,
-            by_key_offsets: counts,
-            by_key,
-            frames,
-            query_row0,
-        }
+            });
     }
 
     /// Queries.
