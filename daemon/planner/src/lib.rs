@@ -1,4 +1,5 @@
-//! Overlapping-chunk planning: which actions of a chunk run, and setpoints at the controller rate.
+//! Overlapping-chunk planning: which actions of a chunk run, and setpoints at the controller rate;
+//! the arm model and its inverse kinematics in [`robot`].
 //!
 //! ```
 //! use matching_geometry::pose::{Pose3, Vec3};
@@ -10,6 +11,8 @@
 //! assert_eq!(stream.remaining_waypoints(), 4);
 //! assert_eq!(stream.seed_in(Pose3::IDENTITY).len(), 4);
 //! ```
+
+pub mod robot;
 
 use std::collections::VecDeque;
 
