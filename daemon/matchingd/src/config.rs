@@ -136,6 +136,13 @@ pub struct PlannerConfig {
     pub command_deadline_ms: u64,
     /// A chunk request unanswered this long is sent again, milliseconds.
     pub chunk_timeout_ms: u64,
+    /// The arm, for joint targets by IK: `generic6` (the bundled 6-DoF arm) or a URDF file;
+    /// without one, commands carry only the gripper pose.
+    pub robot: Option<String>,
+    /// The URDF link the chain starts at (the world frame).
+    pub base_link: String,
+    /// The URDF link at the gripper's tool centre point.
+    pub tool_link: String,
 }
 
 impl Default for Config {
@@ -199,6 +206,9 @@ impl Default for PlannerConfig {
             max_rotation_rad_s: 1.5,
             command_deadline_ms: 50,
             chunk_timeout_ms: 1500,
+            robot: None,
+            base_link: "base_link".into(),
+            tool_link: "tool0".into(),
         }
     }
 }
@@ -227,6 +237,23 @@ impl Config {
         let config: Config = toml::from_str(text).map_err(|e| anyhow::anyhow!("{e}"))?;
         config.validate()?;
         Ok(config)
+    }
+
+    /// The arm of `planner.robot`, when set.
+    pub fn arm(
+        &self,
+    ) -> Result<Option<matching_planner::robot::Robot>, matching_planner::robot::RobotError> {
+        use matching_planner::robot::{GENERIC6_URDF, Robot};
+        let p = &self.planner;
+        match p.robot.as_deref() {
+            None => Ok(None),
+            Some("generic6") => {
+                Robot::from_urdf(GENERIC6_URDF, &p.base_link, &p.tool_link).map(Some)
+            }
+            Some(path) => {
+                Robot::from_urdf_file(Path::new(path), &p.base_link, &p.tool_link).map(Some)
+            }
+        }
     }
 
     /// Checks every value, naming the first bad key.
@@ -336,6 +363,14 @@ impl Config {
             self.policy.denoising_steps,
             "within 1..=100",
         )?;
+        if self.planner.robot.is_some()
+            && let Err(e) = self.arm()
+        {
+            bail!(
+                "config: planner.robot = {:?}: {e}",
+                self.planner.robot.as_deref().unwrap_or_default()
+            );
+        }
         if let Some(c) = &self.policy.checkpoint
             && let Err(e) = matching_policy::checkpoint::load(c)
         {
@@ -429,6 +464,17 @@ mod tests {
             "{file}"
         );
         assert_eq!(Config::parse("").unwrap(), Config::default());
+        let robot = Config::parse("[planner]\nrobot = \"/nonexistent/arm.urdf\"\n")
+            .unwrap_err()
+            .to_string();
+        assert!(
+            robot.contains("planner.robot") && robot.contains("/nonexistent/arm.urdf"),
+            "{robot}"
+        );
+        let link = Config::parse("[planner]\nrobot = \"generic6\"\ntool-link = \"hand\"\n")
+            .unwrap_err()
+            .to_string();
+        assert!(link.contains("hand"), "{link}");
         let steps = Config::parse("[policy]\ndenoising-steps = 0\n")
             .unwrap_err()
             .to_string();

@@ -216,6 +216,12 @@ pub fn toml_of(config: &Config) -> anyhow::Result<String> {
         .as_ref()
         .map(|f| format!("family = {f:?}\n"))
         .unwrap_or_default();
+    let robot = config
+        .planner
+        .robot
+        .as_ref()
+        .map(|r| format!("robot = {r:?}\n"))
+        .unwrap_or_default();
     let checkpoint = config
         .policy
         .checkpoint
@@ -223,7 +229,7 @@ pub fn toml_of(config: &Config) -> anyhow::Result<String> {
         .map(|c| format!("checkpoint = {:?}\n", c.display().to_string()))
         .unwrap_or_default();
     Ok(format!(
-        "instance = {:?}\ndata-dir = {:?}\n\n[supervisor]\nroles = {:?}\nheartbeat-timeout-ms = {}\nrestart-backoff-ms = {}\nmax-restart-backoff-ms = {}\n\n[sim]\ntask-seed = {}\nsplit = {:?}\n{family}layout-seed = {}\nlayout = {:?}\ncamera-hz = {:?}\ncameras = {}\nwidth = {}\nheight = {}\n\n[matcher]\nmatching = {:?}\n\n[planner]\nschedule = {:?}\ncontroller-hz = {:?}\nmax-speed-m-s = {:?}\nmax-rotation-rad-s = {:?}\ncommand-deadline-ms = {}\nchunk-timeout-ms = {}\n\n[policy]\n{checkpoint}denoising-steps = {}\nseed = {}\n",
+        "instance = {:?}\ndata-dir = {:?}\n\n[supervisor]\nroles = {:?}\nheartbeat-timeout-ms = {}\nrestart-backoff-ms = {}\nmax-restart-backoff-ms = {}\n\n[sim]\ntask-seed = {}\nsplit = {:?}\n{family}layout-seed = {}\nlayout = {:?}\ncamera-hz = {:?}\ncameras = {}\nwidth = {}\nheight = {}\n\n[matcher]\nmatching = {:?}\n\n[planner]\nschedule = {:?}\ncontroller-hz = {:?}\nmax-speed-m-s = {:?}\nmax-rotation-rad-s = {:?}\ncommand-deadline-ms = {}\nchunk-timeout-ms = {}\n{robot}base-link = {:?}\ntool-link = {:?}\n\n[policy]\n{checkpoint}denoising-steps = {}\nseed = {}\n",
         config.instance,
         config.data_dir.display().to_string(),
         config.supervisor.roles,
@@ -245,6 +251,8 @@ pub fn toml_of(config: &Config) -> anyhow::Result<String> {
         config.planner.max_rotation_rad_s,
         config.planner.command_deadline_ms,
         config.planner.chunk_timeout_ms,
+        config.planner.base_link,
+        config.planner.tool_link,
         config.policy.denoising_steps,
         config.policy.seed,
     ))

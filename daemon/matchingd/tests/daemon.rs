@@ -378,3 +378,38 @@ fn a_tiny_evaluation_writes_a_table_and_json_that_agree() {
     // Distinct task seeds, each episode replayable from its index.
     assert_ne!(episodes[0]["task_seed"], episodes[1]["task_seed"]);
 }
+
+#[test]
+fn with_an_arm_configured_commands_carry_ik_joint_targets() {
+    use matching_planner::robot::Robot;
+    let mut s = start_with("arm", |config, _| {
+        config.planner.robot = Some("generic6".into());
+    });
+    let commands = s.client.arm_commands().unwrap();
+    run_episode(&mut s.client, &s.config, 4, Duration::from_secs(6)).unwrap();
+    let arm = Robot::generic6();
+    let mut checked = 0;
+    while let Some(c) = commands.receive().unwrap() {
+        let c = *c.payload();
+        if c.episode_id != 4 || c.joint_count == 0 {
+            continue;
+        }
+        assert_eq!(c.joint_count, 6);
+        let q: Vec<f64> = c.joint_targets[..6].iter().map(|v| f64::from(*v)).collect();
+        for (v, j) in q.iter().zip(&arm.joints) {
+            assert!(
+                *v >= j.lower - 1e-6 && *v <= j.upper + 1e-6,
+                "{} out of its limits",
+                j.name
+            );
+        }
+        let reached = arm.forward_pose(&q).unwrap();
+        let target = matching_geometry::pose::pose_from_array(&c.world_from_gripper);
+        assert!(
+            (reached.translation - target.translation).length() < 1e-3,
+            "FK of the joint targets misses the commanded pose"
+        );
+        checked += 1;
+    }
+    assert!(checked > 50, "only {checked} commands with joint targets");
+}

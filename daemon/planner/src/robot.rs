@@ -4,6 +4,7 @@
 
 use std::path::Path;
 
+use matching_geometry::pose::{Pose3, Quat, Vec3};
 use nalgebra::{DMatrix, DVector, Isometry3, Translation3, UnitQuaternion, Vector3, Vector6};
 
 /// The bundled generic 6-DoF arm (`robots/generic6.urdf`; base `base_link`, tool `tool0`).
@@ -91,6 +92,20 @@ pub struct Robot {
     pub joints: Vec<ChainJoint>,
     /// `last_joint_from_tool`.
     pub last_from_tool: Isometry3<f64>,
+}
+
+/// A pose of the workspace's (f32) type as an f64 isometry.
+pub fn isometry_of(pose: &Pose3) -> Isometry3<f64> {
+    let (t, q) = (pose.translation, pose.rotation);
+    Isometry3::from_parts(
+        Translation3::new(f64::from(t.x), f64::from(t.y), f64::from(t.z)),
+        UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(
+            f64::from(q.w),
+            f64::from(q.x),
+            f64::from(q.y),
+            f64::from(q.z),
+        )),
+    )
 }
 
 fn pose_of(origin: &urdf_rs::Pose) -> Isometry3<f64> {
@@ -256,6 +271,41 @@ impl Robot {
         Ok(jac)
     }
 
+    /// A start for IK when no joint state is known: every joint at the middle of its range (0 for
+    /// an unlimited one), bent by 0.3 (rad or m, within the limits) so the chain is not singular.
+    pub fn rest(&self) -> Vec<f64> {
+        self.joints
+            .iter()
+            .map(|j| {
+                let mid = if j.lower.is_finite() && j.upper.is_finite() {
+                    0.5 * (j.lower + j.upper)
+                } else {
+                    0.0
+                };
+                (mid + 0.3).clamp(j.lower, j.upper)
+            })
+            .collect()
+    }
+
+    /// [`Robot::inverse`] for a gripper pose of the workspace's (f32) pose type.
+    pub fn inverse_pose(
+        &self,
+        base_from_tool: &Pose3,
+        seed: &[f64],
+    ) -> Result<Vec<f64>, RobotError> {
+        self.inverse(&isometry_of(base_from_tool), seed)
+    }
+
+    /// [`Robot::forward`] as the workspace's (f32) pose type.
+    pub fn forward_pose(&self, q: &[f64]) -> Result<Pose3, RobotError> {
+        let t = self.forward(q)?;
+        let (v, r) = (t.translation.vector, t.rotation);
+        Ok(Pose3::from_parts(
+            Vec3::new(v.x as f32, v.y as f32, v.z as f32),
+            Quat::from_xyzw(r.i as f32, r.j as f32, r.k as f32, r.w as f32).normalize(),
+        ))
+    }
+
     /// Damped-least-squares IK for `base_from_tool`, from `seed` (the current joints), with the
     /// result inside the joint limits; an error when the pose is not reached to 1e-5 m and
     /// 1e-4 rad.
@@ -326,6 +376,16 @@ mod tests {
         let home = robot.forward(&[0.0; 6]).unwrap();
         // Straight up: 0.15 + 0.10 + 0.40 + 0.35 + 0.08 + 0.06 + 0.12 m.
         assert!((home.translation.vector.z - 1.26).abs() < 1e-9);
+    }
+
+    #[test]
+    fn poses_convert_both_ways() {
+        let robot = Robot::generic6();
+        let q = robot.rest();
+        let pose = robot.forward_pose(&q).unwrap();
+        let back = robot.inverse_pose(&pose, &q).unwrap();
+        let again = robot.forward_pose(&back).unwrap();
+        assert!((again.translation - pose.translation).length() < 1e-4);
     }
 
     #[test]

@@ -9,7 +9,7 @@ use matching_client::{
     monotonic_nanos,
     services::{Services, Svc, ipc},
 };
-use matching_geometry::pose::{pose_from_array, pose_to_array};
+use matching_geometry::pose::{Pose3, pose_from_array, pose_to_array};
 use matching_ipc_schema::{
     Action as WireAction, ActionChunk, ArmCommand, CHUNK_ACTIONS, ChunkRequest, EpisodeControl,
     MessageHeader, RobotState, SCHEMA_VERSION, episode, role, services as names,
@@ -60,6 +60,12 @@ pub fn run(config: &Config) -> anyhow::Result<()> {
     let mut outstanding: Option<(u64, u64)> = None; // (request sequence, sent at)
     let mut sequence = 0u64;
     let mut holding = true;
+    // Joint targets by IK when an arm is configured: the previous solution seeds the next one;
+    // a pose IK cannot reach is not sent, the last reachable one is held instead.
+    let arm = config.arm()?;
+    let mut joints: Option<Vec<f64>> = None;
+    let mut last_reachable: Option<Pose3> = None;
+    let mut ik_failures = 0u64;
     event_loop(&waitset, |id| {
         if id.has_event_from(&tick_guard) {
             while let Some(s) = episodes
@@ -160,7 +166,7 @@ pub fn run(config: &Config) -> anyhow::Result<()> {
             } else {
                 now
             };
-            let command = ArmCommand {
+            let mut command = ArmCommand {
                 header: MessageHeader::new(sequence, behind),
                 episode_id,
                 world_from_gripper: pose_to_array(&setpoint.world_from_gripper),
@@ -169,6 +175,46 @@ pub fn run(config: &Config) -> anyhow::Result<()> {
                 deadline_nanos: now + deadline_nanos,
                 ..ArmCommand::default()
             };
+            if let Some(arm) = &arm {
+                let seed = joints.clone().or_else(|| {
+                    robot
+                        .filter(|r| r.joint_count as usize == arm.joints.len())
+                        .map(|r| {
+                            r.joints[..arm.joints.len()]
+                                .iter()
+                                .map(|v| f64::from(*v))
+                                .collect()
+                        })
+                });
+                let seed = seed.unwrap_or_else(|| arm.rest());
+                match arm.inverse_pose(&setpoint.world_from_gripper, &seed) {
+                    Ok(q) => {
+                        command.joint_count = q.len() as u32;
+                        for (slot, v) in command.joint_targets.iter_mut().zip(&q) {
+                            *slot = *v as f32;
+                        }
+                        joints = Some(q);
+                        last_reachable = Some(setpoint.world_from_gripper);
+                    }
+                    Err(e) => {
+                        ik_failures += 1;
+                        if ik_failures.is_power_of_two() {
+                            tracing::warn!(
+                                failures = ik_failures,
+                                "planner: holding the last reachable pose: {e}"
+                            );
+                        }
+                        command.hold = 1;
+                        if let (Some(pose), Some(q)) = (last_reachable, &joints) {
+                            command.world_from_gripper = pose_to_array(&pose);
+                            command.joint_count = q.len() as u32;
+                            for (slot, v) in command.joint_targets.iter_mut().zip(q) {
+                                *slot = *v as f32;
+                            }
+                        }
+                    }
+                }
+            }
             commands.send(command)?;
             heart.processed();
         }
