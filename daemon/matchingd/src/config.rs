@@ -143,6 +143,8 @@ pub struct PlannerConfig {
     pub base_link: String,
     /// The URDF link at the gripper's tool centre point.
     pub tool_link: String,
+    /// Every joint's acceleration limit, rad/s² (or m/s²), with an arm configured.
+    pub max_joint_acceleration: f64,
 }
 
 impl Default for Config {
@@ -209,6 +211,7 @@ impl Default for PlannerConfig {
             robot: None,
             base_link: "base_link".into(),
             tool_link: "tool0".into(),
+            max_joint_acceleration: 10.0,
         }
     }
 }
@@ -362,6 +365,13 @@ impl Config {
             "policy.denoising-steps",
             self.policy.denoising_steps,
             "within 1..=100",
+        )?;
+        check(
+            self.planner.max_joint_acceleration > 0.0
+                && self.planner.max_joint_acceleration <= 1000.0,
+            "planner.max-joint-acceleration",
+            self.planner.max_joint_acceleration,
+            "within (0, 1000] rad/s²",
         )?;
         if self.planner.robot.is_some()
             && let Err(e) = self.arm()

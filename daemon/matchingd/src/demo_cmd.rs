@@ -229,7 +229,7 @@ pub fn toml_of(config: &Config) -> anyhow::Result<String> {
         .map(|c| format!("checkpoint = {:?}\n", c.display().to_string()))
         .unwrap_or_default();
     Ok(format!(
-        "instance = {:?}\ndata-dir = {:?}\n\n[supervisor]\nroles = {:?}\nheartbeat-timeout-ms = {}\nrestart-backoff-ms = {}\nmax-restart-backoff-ms = {}\n\n[sim]\ntask-seed = {}\nsplit = {:?}\n{family}layout-seed = {}\nlayout = {:?}\ncamera-hz = {:?}\ncameras = {}\nwidth = {}\nheight = {}\n\n[matcher]\nmatching = {:?}\n\n[planner]\nschedule = {:?}\ncontroller-hz = {:?}\nmax-speed-m-s = {:?}\nmax-rotation-rad-s = {:?}\ncommand-deadline-ms = {}\nchunk-timeout-ms = {}\n{robot}base-link = {:?}\ntool-link = {:?}\n\n[policy]\n{checkpoint}denoising-steps = {}\nseed = {}\n",
+        "instance = {:?}\ndata-dir = {:?}\n\n[supervisor]\nroles = {:?}\nheartbeat-timeout-ms = {}\nrestart-backoff-ms = {}\nmax-restart-backoff-ms = {}\n\n[sim]\ntask-seed = {}\nsplit = {:?}\n{family}layout-seed = {}\nlayout = {:?}\ncamera-hz = {:?}\ncameras = {}\nwidth = {}\nheight = {}\n\n[matcher]\nmatching = {:?}\n\n[planner]\nschedule = {:?}\ncontroller-hz = {:?}\nmax-speed-m-s = {:?}\nmax-rotation-rad-s = {:?}\ncommand-deadline-ms = {}\nchunk-timeout-ms = {}\n{robot}base-link = {:?}\ntool-link = {:?}\nmax-joint-acceleration = {:?}\n\n[policy]\n{checkpoint}denoising-steps = {}\nseed = {}\n",
         config.instance,
         config.data_dir.display().to_string(),
         config.supervisor.roles,
@@ -253,6 +253,7 @@ pub fn toml_of(config: &Config) -> anyhow::Result<String> {
         config.planner.chunk_timeout_ms,
         config.planner.base_link,
         config.planner.tool_link,
+        config.planner.max_joint_acceleration,
         config.policy.denoising_steps,
         config.policy.seed,
     ))

@@ -389,6 +389,7 @@ fn with_an_arm_configured_commands_carry_ik_joint_targets() {
     run_episode(&mut s.client, &s.config, 4, Duration::from_secs(6)).unwrap();
     let arm = Robot::generic6();
     let mut checked = 0;
+    let mut last: Option<(u64, Vec<f64>)> = None;
     while let Some(c) = commands.receive().unwrap() {
         let c = *c.payload();
         if c.episode_id != 4 || c.joint_count == 0 {
@@ -409,6 +410,19 @@ fn with_an_arm_configured_commands_carry_ik_joint_targets() {
             (reached.translation - target.translation).length() < 1e-3,
             "FK of the joint targets misses the commanded pose"
         );
+        // Commands respect the joints' velocity limits (100 Hz; a gap in the sequence numbers
+        // allows that many periods).
+        if let Some((sequence, previous)) = &last {
+            let periods = (c.header.sequence - sequence) as f64;
+            for ((a, b), j) in q.iter().zip(previous).zip(&arm.joints) {
+                assert!(
+                    (a - b).abs() <= j.velocity * 0.01 * periods + 1e-4,
+                    "{} too fast",
+                    j.name
+                );
+            }
+        }
+        last = Some((c.header.sequence, q));
         checked += 1;
     }
     assert!(checked > 50, "only {checked} commands with joint targets");

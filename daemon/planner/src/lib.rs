@@ -12,6 +12,7 @@
 //! assert_eq!(stream.seed_in(Pose3::IDENTITY).len(), 4);
 //! ```
 
+pub mod joint_limits;
 pub mod robot;
 
 use std::collections::VecDeque;

@@ -312,7 +312,7 @@ impl Robot {
     pub fn inverse(&self, target: &Isometry3<f64>, seed: &[f64]) -> Result<Vec<f64>, RobotError> {
         self.check(seed)?;
         const ITERATIONS: usize = 300;
-        const DAMPING: f64 = 0.02;
+        const DAMPING: f64 = 0.1;
         let mut q: Vec<f64> = seed
             .iter()
             .zip(&self.joints)
@@ -330,7 +330,9 @@ impl Robot {
             let error = Vector6::new(dp.x, dp.y, dp.z, dr.x, dr.y, dr.z);
             let jac = self.jacobian(&q)?;
             let jjt = &jac * jac.transpose();
-            let damped = jjt + DMatrix::identity(6, 6) * (DAMPING * DAMPING);
+            // Damping that fades as the error does: robust far away, Gauss–Newton near the goal.
+            let lambda = DAMPING * error.norm().min(1.0) + 1e-6;
+            let damped = jjt + DMatrix::identity(6, 6) * (lambda * lambda);
             let Some(solve) = damped.cholesky() else {
                 return Err(RobotError::Singular(0.0));
             };

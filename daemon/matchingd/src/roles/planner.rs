@@ -9,12 +9,12 @@ use matching_client::{
     monotonic_nanos,
     services::{Services, Svc, ipc},
 };
-use matching_geometry::pose::{Pose3, pose_from_array, pose_to_array};
+use matching_geometry::pose::{pose_from_array, pose_to_array};
 use matching_ipc_schema::{
     Action as WireAction, ActionChunk, ArmCommand, CHUNK_ACTIONS, ChunkRequest, EpisodeControl,
     MessageHeader, RobotState, SCHEMA_VERSION, episode, role, services as names,
 };
-use matching_planner::{ChunkStream, Limits, Setpoint};
+use matching_planner::{ChunkStream, Limits, Setpoint, joint_limits::JointLimiter};
 
 use crate::{
     config::Config,
@@ -61,10 +61,10 @@ pub fn run(config: &Config) -> anyhow::Result<()> {
     let mut sequence = 0u64;
     let mut holding = true;
     // Joint targets by IK when an arm is configured: the previous solution seeds the next one;
-    // a pose IK cannot reach is not sent, the last reachable one is held instead.
+    // a pose IK cannot reach is not sent: the joints hold the last reachable target instead.
     let arm = config.arm()?;
     let mut joints: Option<Vec<f64>> = None;
-    let mut last_reachable: Option<Pose3> = None;
+    let mut limiter: Option<JointLimiter> = None;
     let mut ik_failures = 0u64;
     event_loop(&waitset, |id| {
         if id.has_event_from(&tick_guard) {
@@ -187,14 +187,10 @@ pub fn run(config: &Config) -> anyhow::Result<()> {
                         })
                 });
                 let seed = seed.unwrap_or_else(|| arm.rest());
-                match arm.inverse_pose(&setpoint.world_from_gripper, &seed) {
+                let target = match arm.inverse_pose(&setpoint.world_from_gripper, &seed) {
                     Ok(q) => {
-                        command.joint_count = q.len() as u32;
-                        for (slot, v) in command.joint_targets.iter_mut().zip(&q) {
-                            *slot = *v as f32;
-                        }
-                        joints = Some(q);
-                        last_reachable = Some(setpoint.world_from_gripper);
+                        joints = Some(q.clone());
+                        q
                     }
                     Err(e) => {
                         ik_failures += 1;
@@ -205,14 +201,21 @@ pub fn run(config: &Config) -> anyhow::Result<()> {
                             );
                         }
                         command.hold = 1;
-                        if let (Some(pose), Some(q)) = (last_reachable, &joints) {
-                            command.world_from_gripper = pose_to_array(&pose);
-                            command.joint_count = q.len() as u32;
-                            for (slot, v) in command.joint_targets.iter_mut().zip(q) {
-                                *slot = *v as f32;
-                            }
-                        }
+                        seed
                     }
+                };
+                // Joint velocity, acceleration and position limits; the commanded pose is where
+                // the limited joints put the gripper.
+                let limiter = limiter.get_or_insert_with(|| {
+                    JointLimiter::new(arm, config.planner.max_joint_acceleration, &target)
+                });
+                let q = limiter.step(&target, period.as_secs_f64());
+                command.joint_count = q.len() as u32;
+                for (slot, v) in command.joint_targets.iter_mut().zip(q) {
+                    *slot = *v as f32;
+                }
+                if let Ok(pose) = arm.forward_pose(q) {
+                    command.world_from_gripper = pose_to_array(&pose);
                 }
             }
             commands.send(command)?;
