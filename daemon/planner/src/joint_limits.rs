@@ -58,6 +58,8 @@ impl JointLimiter {
     /// One step of `dt` seconds toward `target`; returns the commanded positions.
     pub fn step(&mut self, target: &[f64], dt: f64) -> &[f64] {
         let a = self.acceleration;
+        // Six parallel per-joint arrays: an index reads clearer than a six-way zip.
+        #[allow(clippy::needless_range_loop)]
         for i in 0..self.q.len() {
             let up = Self::braking_speed(self.upper[i] - self.q[i], a, dt).min(self.velocity[i]);
             let down = Self::braking_speed(self.q[i] - self.lower[i], a, dt).min(self.velocity[i]);
@@ -95,7 +97,7 @@ mod tests {
             let robot = Robot::generic6();
             let (a, dt) = (8.0, 0.01);
             let mut limiter = JointLimiter::new(&robot, a, &robot.rest());
-            let mut previous_v = vec![0.0; 6];
+            let mut previous_v = [0.0; 6];
             for target in &targets {
                 for _ in 0..hold {
                     limiter.step(target, dt);
