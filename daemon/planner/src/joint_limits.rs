@@ -13,6 +13,8 @@ pub struct JointLimiter {
     acceleration: f64,
     q: Vec<f64>,
     v: Vec<f64>,
+    /// The previous step's target (for the target's velocity).
+    last_target: Option<Vec<f64>>,
 }
 
 impl JointLimiter {
@@ -30,6 +32,7 @@ impl JointLimiter {
             velocity: robot.joints.iter().map(|j| j.velocity).collect(),
             acceleration: acceleration.max(1e-6),
             v: vec![0.0; lower.len()],
+            last_target: None,
             lower,
             upper,
             q,
@@ -63,19 +66,29 @@ impl JointLimiter {
         for i in 0..self.q.len() {
             let up = Self::braking_speed(self.upper[i] - self.q[i], a, dt).min(self.velocity[i]);
             let down = Self::braking_speed(self.q[i] - self.lower[i], a, dt).min(self.velocity[i]);
-            // Toward the target as fast as allows stopping on it, and never past a limit.
+            // The target's own velocity (feed-forward, so a moving target is followed without
+            // lag), plus closing the gap as fast as allows stopping on it; never past a limit.
+            let moving = self
+                .last_target
+                .as_ref()
+                .map_or(0.0, |t| (target[i] - t[i]) / dt)
+                .clamp(-self.velocity[i], self.velocity[i]);
             let toward = target[i] - self.q[i];
-            let want = if toward >= 0.0 {
+            let closing = if toward >= 0.0 {
                 Self::braking_speed(toward, a, dt).min(toward / dt)
             } else {
                 -Self::braking_speed(-toward, a, dt).min(-toward / dt)
             };
-            let mut v = want.clamp(-down, up);
+            let mut v = (moving + closing).clamp(-down, up);
             v = v.clamp(self.v[i] - a * dt, self.v[i] + a * dt);
             // Decelerating may still leave a sliver past the limit after rounding: stop at it.
             let q = (self.q[i] + v * dt).clamp(self.lower[i], self.upper[i]);
             self.v[i] = (q - self.q[i]) / dt;
             self.q[i] = q;
+        }
+        match &mut self.last_target {
+            Some(t) => t.copy_from_slice(target),
+            None => self.last_target = Some(target.to_vec()),
         }
         &self.q
     }
@@ -111,6 +124,23 @@ mod tests {
                 }
             }
         }
+    }
+
+    #[test]
+    fn a_moving_target_is_followed_without_lag() {
+        let robot = Robot::generic6();
+        let mut limiter = JointLimiter::new(&robot, 8.0, &[0.0; 6]);
+        let mut gap: f64 = 0.0;
+        for i in 0..300 {
+            // 0.5 rad/s on every joint, within the velocity limits.
+            let target = [0.005 * i as f64; 6];
+            limiter.step(&target, 0.01);
+            if i > 100 {
+                gap = gap.max((limiter.positions()[0] - target[0]).abs());
+            }
+        }
+        // One 10 ms step behind (0.005 rad) at most.
+        assert!(gap < 0.0075, "lag {gap}");
     }
 
     #[test]

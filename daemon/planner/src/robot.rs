@@ -287,6 +287,42 @@ impl Robot {
             .collect()
     }
 
+    /// IK without a good seed (no joint state yet): [`Robot::inverse`] from [`Robot::rest`], then
+    /// from `tries` deterministic spread-out seeds within the limits; the first that converges.
+    pub fn inverse_anywhere(
+        &self,
+        target: &Isometry3<f64>,
+        tries: usize,
+    ) -> Result<Vec<f64>, RobotError> {
+        let mut last = match self.inverse(target, &self.rest()) {
+            Ok(q) => return Ok(q),
+            Err(e) => e,
+        };
+        let mut state = 0x9E37_79B9_7F4A_7C15u64;
+        for _ in 0..tries {
+            let seed: Vec<f64> = self
+                .joints
+                .iter()
+                .map(|j| {
+                    state = state
+                        .wrapping_mul(6_364_136_223_846_793_005)
+                        .wrapping_add(1);
+                    let u = (state >> 11) as f64 / (1u64 << 53) as f64;
+                    let (lo, hi) = (
+                        j.lower.max(-std::f64::consts::PI),
+                        j.upper.min(std::f64::consts::PI),
+                    );
+                    lo + (hi - lo) * u
+                })
+                .collect();
+            match self.inverse(target, &seed) {
+                Ok(q) => return Ok(q),
+                Err(e) => last = e,
+            }
+        }
+        Err(last)
+    }
+
     /// [`Robot::inverse`] for a gripper pose of the workspace's (f32) pose type.
     pub fn inverse_pose(
         &self,
@@ -311,7 +347,7 @@ impl Robot {
     /// 1e-4 rad.
     pub fn inverse(&self, target: &Isometry3<f64>, seed: &[f64]) -> Result<Vec<f64>, RobotError> {
         self.check(seed)?;
-        const ITERATIONS: usize = 300;
+        const ITERATIONS: usize = 500;
         const DAMPING: f64 = 0.1;
         let mut q: Vec<f64> = seed
             .iter()
@@ -346,7 +382,7 @@ impl Robot {
                 stalled = 0;
             } else {
                 stalled += 1;
-                if stalled > 30 {
+                if stalled > 60 {
                     break;
                 }
             }
@@ -376,8 +412,28 @@ mod tests {
         let robot = Robot::generic6();
         assert_eq!(robot.joints.len(), 6);
         let home = robot.forward(&[0.0; 6]).unwrap();
-        // Straight up: 0.15 + 0.10 + 0.40 + 0.35 + 0.08 + 0.06 + 0.12 m.
-        assert!((home.translation.vector.z - 1.26).abs() < 1e-9);
+        // Straight up: 0.15 + 0.10 + 0.45 + 0.42 + 0.08 + 0.06 + 0.12 m.
+        assert!((home.translation.vector.z - 1.38).abs() < 1e-9);
+    }
+
+    #[test]
+    fn ik_without_a_seed_finds_a_top_down_grasp_pose() {
+        let robot = Robot::generic6();
+        // The gripper pointing down (tool z along −z world) over the table.
+        for (x, y, z, yaw) in [
+            (0.5, 0.1, 0.25, 0.3),
+            (0.35, 0.0, 0.35, 0.0),
+            (0.6, -0.2, 0.1, -1.0),
+        ] {
+            let target = Isometry3::from_parts(
+                Translation3::new(x, y, z),
+                UnitQuaternion::from_euler_angles(0.0, 0.0, yaw)
+                    * UnitQuaternion::from_euler_angles(std::f64::consts::PI, 0.0, 0.0),
+            );
+            let q = robot.inverse_anywhere(&target, 64).unwrap();
+            let reached = robot.forward(&q).unwrap();
+            assert!((reached.translation.vector - target.translation.vector).norm() < 1e-4);
+        }
     }
 
     #[test]
@@ -388,6 +444,11 @@ mod tests {
         let back = robot.inverse_pose(&pose, &q).unwrap();
         let again = robot.forward_pose(&back).unwrap();
         assert!((again.translation - pose.translation).length() < 1e-4);
+        assert!(again.rotation.angle_between(pose.rotation) < 1e-3);
+        // And the conversion itself keeps the rotation.
+        let iso = isometry_of(&pose);
+        let fk = robot.forward(&q).unwrap();
+        assert!((iso.rotation.angle_to(&fk.rotation)) < 1e-5);
     }
 
     #[test]

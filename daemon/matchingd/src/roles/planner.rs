@@ -14,7 +14,9 @@ use matching_ipc_schema::{
     Action as WireAction, ActionChunk, ArmCommand, CHUNK_ACTIONS, ChunkRequest, EpisodeControl,
     MessageHeader, RobotState, SCHEMA_VERSION, episode, role, services as names,
 };
-use matching_planner::{ChunkStream, Limits, Setpoint, joint_limits::JointLimiter};
+use matching_planner::{
+    ChunkStream, Limits, Setpoint, joint_limits::JointLimiter, robot::isometry_of,
+};
 
 use crate::{
     config::Config,
@@ -186,8 +188,12 @@ pub fn run(config: &Config) -> anyhow::Result<()> {
                                 .collect()
                         })
                 });
+                let solved = match &seed {
+                    Some(seed) => arm.inverse_pose(&setpoint.world_from_gripper, seed),
+                    None => arm.inverse_anywhere(&isometry_of(&setpoint.world_from_gripper), 64),
+                };
                 let seed = seed.unwrap_or_else(|| arm.rest());
-                let target = match arm.inverse_pose(&setpoint.world_from_gripper, &seed) {
+                let target = match solved {
                     Ok(q) => {
                         joints = Some(q.clone());
                         q
@@ -197,6 +203,7 @@ pub fn run(config: &Config) -> anyhow::Result<()> {
                         if ik_failures.is_power_of_two() {
                             tracing::warn!(
                                 failures = ik_failures,
+                                target = ?setpoint.world_from_gripper,
                                 "planner: holding the last reachable pose: {e}"
                             );
                         }
@@ -204,8 +211,9 @@ pub fn run(config: &Config) -> anyhow::Result<()> {
                         seed
                     }
                 };
-                // Joint velocity, acceleration and position limits; the commanded pose is where
-                // the limited joints put the gripper.
+                // Joint velocity, acceleration and position limits on the joint targets (the
+                // pose stays the planner's setpoint, which the limited joints follow one step
+                // behind).
                 let limiter = limiter.get_or_insert_with(|| {
                     JointLimiter::new(arm, config.planner.max_joint_acceleration, &target)
                 });
@@ -213,9 +221,6 @@ pub fn run(config: &Config) -> anyhow::Result<()> {
                 command.joint_count = q.len() as u32;
                 for (slot, v) in command.joint_targets.iter_mut().zip(q) {
                     *slot = *v as f32;
-                }
-                if let Ok(pose) = arm.forward_pose(q) {
-                    command.world_from_gripper = pose_to_array(&pose);
                 }
             }
             commands.send(command)?;
