@@ -128,6 +128,12 @@ pub fn run(config: &Config, config_path: &Path, record: Option<&Path>) -> anyhow
     let mut watchdog = sd_notify::watchdog_enabled().map(|d| d / 2);
     let mut last_watchdog = Instant::now();
     while !stop.load(std::sync::atomic::Ordering::Relaxed) {
+        // A recording that was asked for and failed stops the daemon (with the recorder's error
+        // below) rather than leaving it running unrecorded.
+        if recorder.as_ref().is_some_and(|r| r.is_finished()) {
+            tracing::error!("supervisor: the recorder stopped; stopping the daemon");
+            break;
+        }
         while let Some(sample) = beats
             .receive()
             .map_err(|e| ipc("receiving heartbeats")(&e))?

@@ -429,3 +429,33 @@ fn with_an_arm_configured_commands_carry_ik_joint_targets() {
     }
     assert!(checked > 50, "only {checked} commands with joint targets");
 }
+
+#[test]
+fn a_recording_that_cannot_be_written_stops_the_daemon_with_the_reason() {
+    let dir = tempfile::tempdir().unwrap();
+    let taken = dir.path().join("episode.mcap");
+    std::fs::write(&taken, b"someone else's recording").unwrap();
+    let config = Config {
+        instance: format!("test-recfail-{}", std::process::id()),
+        data_dir: dir.path().join("data"),
+        ..Config::default()
+    };
+    let path = dir.path().join("matchingd.toml");
+    std::fs::write(&path, toml_of(&config).unwrap()).unwrap();
+    let out = std::process::Command::new(env!("CARGO_BIN_EXE_matchingd"))
+        .arg("run")
+        .arg("--config")
+        .arg(&path)
+        .arg("--record")
+        .arg(&taken)
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        stderr.contains("episode.mcap") && stderr.contains("exists"),
+        "{stderr}"
+    );
+    // Nothing was overwritten.
+    assert_eq!(std::fs::read(&taken).unwrap(), b"someone else's recording");
+}
