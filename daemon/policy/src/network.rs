@@ -406,6 +406,18 @@ impl Network {
         &self.params.values[r.clone()]
     }
 
+    /// `y (+)= x · lin.w + lin.b`.
+    fn linear(&self, y: &mut [f32], x: &[f32], lin: &Linear, accumulate: bool) {
+        ops::linear_forward(y, x, self.p(&lin.w), self.p(&lin.b), lin.fan_in, accumulate);
+    }
+
+    /// `y = LN(x)` with `n`'s scale and shift, sizing `y` and `stats` to `x`'s rows.
+    fn norm(&self, y: &mut Vec<f32>, stats: &mut Vec<[f32; 2]>, x: &[f32], n: &Norm) {
+        fit_overwritten(y, x.len());
+        fit_stats(stats, x.len() / n.gamma.len());
+        ops::layer_norm_forward(y, stats, x, self.p(&n.gamma), self.p(&n.beta));
+    }
+
     /// Multiply-adds of one forward pass over `segments` of `batch` (matmuls, edge biases and
     /// attention), for FLOP accounting.
     pub fn forward_macs(&self, batch: &Batch, segments: &[Segment]) -> usize {
@@ -450,39 +462,17 @@ impl Network {
         let w = self.config.width;
         let rows = x.len() / w;
         let p = call.params;
-        fit_overwritten(&mut a.normed, rows * w);
-        fit_stats(&mut a.stats, rows);
-        ops::layer_norm_forward(
-            &mut a.normed,
-            &mut a.stats,
-            x,
-            self.p(&p.norm.gamma),
-            self.p(&p.norm.beta),
-        );
+        self.norm(&mut a.normed, &mut a.stats, x, &p.norm);
         let (k_all, v_all) = kv;
         let seg_rows = call.row0 * w..(call.row0 + rows) * w;
         for (dst, lin) in [(&mut *k_all, &p.k), (&mut *v_all, &p.v)] {
-            ops::linear_forward(
-                &mut dst[seg_rows.clone()],
-                &a.normed,
-                self.p(&lin.w),
-                self.p(&lin.b),
-                w,
-                false,
-            );
+            self.linear(&mut dst[seg_rows.clone()], &a.normed, lin, false);
         }
         if !call.queries {
             return;
         }
         fit_overwritten(&mut a.q, rows * w);
-        ops::linear_forward(
-            &mut a.q,
-            &a.normed,
-            self.p(&p.q.w),
-            self.p(&p.q.b),
-            w,
-            false,
-        );
+        self.linear(&mut a.q, &a.normed, &p.q, false);
         fit_overwritten(&mut a.probs, call.edges.keys.len() * call.shape.heads);
         fit_overwritten(&mut a.mixed, rows * w);
         ops::attention_forward(
@@ -497,7 +487,7 @@ impl Network {
         );
         fit_overwritten(out, rows * w);
         out.copy_from_slice(x);
-        ops::linear_forward(out, &a.mixed, self.p(&p.o.w), self.p(&p.o.b), w, true);
+        self.linear(out, &a.mixed, &p.o, true);
     }
 
     /// Runs one segment of `batch`, reading the keys and values that the segments before it left
@@ -568,14 +558,7 @@ impl Network {
         {
             let x = &mut acts.blocks[0].input;
             fit_overwritten(x, rows * w);
-            ops::linear_forward(
-                x,
-                &seg.features,
-                self.p(&lay.embed_features.w),
-                self.p(&lay.embed_features.b),
-                lay.embed_features.fan_in,
-                false,
-            );
+            self.linear(x, &seg.features, &lay.embed_features, false);
             ops::matmul(
                 x,
                 Operand::new(&acts.encoder.geometry, rows, c.encoder.width),
@@ -631,25 +614,15 @@ impl Network {
                 break;
             }
             let f = c.mlp_hidden;
-            fit_overwritten(&mut b.mlp_normed, rows * w);
-            fit_stats(&mut b.mlp_stats, rows);
-            ops::layer_norm_forward(
+            self.norm(
                 &mut b.mlp_normed,
                 &mut b.mlp_stats,
                 &b.after_identity,
-                self.p(&bp.mlp_norm.gamma),
-                self.p(&bp.mlp_norm.beta),
+                &bp.mlp_norm,
             );
             fit_overwritten(&mut b.hidden, rows * f);
             fit_overwritten(&mut b.activated, rows * f);
-            ops::linear_forward(
-                &mut b.hidden,
-                &b.mlp_normed,
-                self.p(&bp.up.w),
-                self.p(&bp.up.b),
-                w,
-                false,
-            );
+            self.linear(&mut b.hidden, &b.mlp_normed, &bp.up, false);
             ops::gelu_forward(&mut b.activated, &b.hidden);
             let out = if last {
                 &mut acts.final_x
@@ -658,38 +631,21 @@ impl Network {
             };
             fit_overwritten(out, rows * w);
             out.copy_from_slice(&b.after_identity);
-            ops::linear_forward(
-                out,
-                &b.activated,
-                self.p(&bp.down.w),
-                self.p(&bp.down.b),
-                f,
-                true,
-            );
+            self.linear(out, &b.activated, &bp.down, true);
         }
 
         if !is_action {
             acts.output.clear();
             return &acts.output;
         }
-        fit_overwritten(&mut acts.head_normed, rows * w);
-        fit_stats(&mut acts.head_stats, rows);
-        ops::layer_norm_forward(
+        self.norm(
             &mut acts.head_normed,
             &mut acts.head_stats,
             &acts.final_x,
-            self.p(&lay.head_norm.gamma),
-            self.p(&lay.head_norm.beta),
+            &lay.head_norm,
         );
         fit_overwritten(&mut acts.output, rows * OUTPUT_WIDTH);
-        ops::linear_forward(
-            &mut acts.output,
-            &acts.head_normed,
-            self.p(&lay.head.w),
-            self.p(&lay.head.b),
-            w,
-            false,
-        );
+        self.linear(&mut acts.output, &acts.head_normed, &lay.head, false);
         &acts.output
     }
 
@@ -1033,23 +989,9 @@ impl Network {
         ws.argmax.clear();
         ws.argmax.resize(groups * c.width, 0);
         let (first, second) = (&lay.enc_in, &lay.enc_out);
-        ops::linear_forward(
-            &mut ws.hidden,
-            point_features,
-            self.p(&first.w),
-            self.p(&first.b),
-            first.fan_in,
-            false,
-        );
+        self.linear(&mut ws.hidden, point_features, first, false);
         ops::gelu_forward(&mut ws.activated, &ws.hidden);
-        ops::linear_forward(
-            &mut ws.points,
-            &ws.activated,
-            self.p(&second.w),
-            self.p(&second.b),
-            second.fan_in,
-            false,
-        );
+        self.linear(&mut ws.points, &ws.activated, second, false);
         ops::max_pool_forward(
             &mut ws.geometry,
             &mut ws.argmax,
