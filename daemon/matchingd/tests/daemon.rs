@@ -392,7 +392,9 @@ fn with_an_arm_configured_commands_carry_ik_joint_targets() {
     let mut last: Option<(u64, Vec<f64>)> = None;
     while let Some(c) = commands.receive().unwrap() {
         let c = *c.payload();
-        if c.episode_id != 4 || c.joint_count == 0 {
+        // A held command's joints stay at the last reachable target while its pose is the
+        // unreachable setpoint (the planner's contract): only commands that move are compared.
+        if c.episode_id != 4 || c.joint_count == 0 || c.hold != 0 {
             continue;
         }
         assert_eq!(c.joint_count, 6);
