@@ -45,8 +45,10 @@ pub fn top_down_gripper(tcp_in_world: Vec3, yaw_rad: f32) -> Pose3 {
 
 /// The angle in radians of the rotation that takes `a` to `b`, in `[0, π]`.
 pub fn rotation_angle_between(a: Quat, b: Quat) -> f32 {
-    let d = a.dot(b).abs().min(1.0);
-    2.0 * d.acos()
+    // 2·atan2(|v|, |w|) of the relative rotation: exact near 0, where 2·acos(|a·b|) loses
+    // about 1e-3 rad to f32 rounding.
+    let r = a.inverse() * b;
+    2.0 * r.xyz().length().atan2(r.w.abs())
 }
 
 /// The signed rotation angle of `q` about the unit axis `axis` (swing–twist decomposition), in
