@@ -13,6 +13,8 @@
 
 use iceoryx2::prelude::ZeroCopySend;
 
+pub mod layout;
+
 /// Version of the whole schema; a message with another version is dropped and counted.
 pub const SCHEMA_VERSION: u32 = 1;
 /// Most cameras in one scene frame.

@@ -59,3 +59,26 @@ fn type_names_are_versioned() {
         ]
     );
 }
+
+#[test]
+fn the_committed_wire_layout_is_current() {
+    let committed = include_str!("../wire-layout.json");
+    assert!(
+        committed == matching_ipc_schema::layout::wire_layout_json(),
+        "ipc-schema/wire-layout.json is stale: run `cargo run -p matching-ipc-schema --example wire-layout > ipc-schema/wire-layout.json`"
+    );
+}
+
+#[test]
+fn every_field_is_described() {
+    // A field left out of `layout::wire_layouts` would leave a gap wider than padding.
+    for t in matching_ipc_schema::layout::wire_layouts() {
+        let mut end = 0;
+        for f in &t.fields {
+            assert!(f.offset >= end, "{}.{} overlaps", t.name, f.name);
+            assert!(f.offset - end < 8, "{}: gap before {}", t.name, f.name);
+            end = f.offset + f.size;
+        }
+        assert!(t.size - end < 8, "{}: gap at the end", t.name);
+    }
+}
