@@ -1,0 +1,331 @@
+"""A Meta-World adapter: RGB-D scene frames from three of the scene's cameras, ground-truth
+correspondences from the object geoms, demos from the shipped scripted experts, and ArmCommands
+mapped to Meta-World's 4-d action (``pip install 'matching-client[metaworld]'``; renders with
+``MUJOCO_GL=egl``, which needs Debian's ``libegl1`` and ``libgl1-mesa-dri``).
+
+Segmentation follows the daemon's simulator: object id 0 background (and the arm), 1 the table,
+2 the gripper, 3 + i the i-th manipulated object (a body under the world other than the table,
+the robot and the mocap).
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+from typing import Any, Sequence
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+import mujoco  # noqa: E402
+import numpy as np  # noqa: E402
+
+from . import wire  # noqa: E402
+from .client import Frame  # noqa: E402
+from .cloud import camera_info, organized_cloud, pinhole_from_fovy, pose7  # noqa: E402
+
+DEFAULT_CAMERAS = ("corner", "corner2", "corner3")
+"""The three scene cameras frames are rendered from."""
+ACTION_SCALE_M = 0.01
+"""Meta-World's hand moves ``action[:3] * 0.01`` m per step."""
+
+_TABLE_BODIES = ("tablelink", "RetainingWall")
+_ROBOT_ROOT = "base"
+_GRIPPER_BODY = "hand"
+_NOT_OBJECTS = (*_TABLE_BODIES, _ROBOT_ROOT, "mocap")
+# OpenCV camera axes (x right, y down, z forward) from MuJoCo's (x right, y up, looking along -z).
+_CV_FROM_MJ = np.diag([1.0, -1.0, -1.0])
+
+
+def make_env(task: str, variant: int, benchmark: Any = None) -> Any:
+    """The ML45 train environment ``task`` (e.g. ``pick-place-v3``) on its ``variant``-th train
+    task (object and goal positions), fully observable so the scripted expert can run."""
+    import metaworld
+
+    benchmark = benchmark or metaworld.ML45(seed=0)
+    if task not in benchmark.train_classes:
+        known = ", ".join(sorted(benchmark.train_classes))
+        held_out = task in benchmark.test_classes
+        raise ValueError(f"{task} is {'a held-out ML45 test task' if held_out else 'not an ML45 train task'}; "
+                         f"train tasks: {known}")
+    tasks = [t for t in benchmark.train_tasks if t.env_name == task]
+    env = benchmark.train_classes[task]()
+    env.set_task(tasks[variant % len(tasks)])
+    env._partially_observable = False  # set_task resets it; the experts read the goal
+    return env
+
+
+def expert(task: str) -> Any:
+    """Meta-World's scripted expert for ``task``."""
+    from metaworld.policies import ENV_POLICY_MAP
+
+    return ENV_POLICY_MAP[task]()
+
+
+def action_from_command(command: wire.ArmCommand, tcp_in_world: np.ndarray) -> np.ndarray:
+    """Meta-World's action for an ArmCommand: the translation to the command's gripper position in
+    units of 1 cm, clipped to [-1, 1], and the gripper (+1 close, -1 open). Orientation is fixed in
+    Meta-World and is ignored."""
+    delta = np.asarray(command.world_from_gripper[:3], dtype=np.float64) - np.asarray(tcp_in_world)
+    action = np.empty(4)
+    action[:3] = np.clip(delta / ACTION_SCALE_M, -1.0, 1.0)
+    action[3] = 1.0 if command.gripper_close else -1.0
+    return action
+
+
+@dataclass
+class _Surface:
+    geom: int
+    points_in_geom: np.ndarray
+
+
+def _sample_geom_surface(model: mujoco.MjModel, geom: int, count: int, rng: np.random.Generator) -> np.ndarray:
+    """``count`` points uniformly on geom ``geom``'s surface, in the geom's frame."""
+    kind = model.geom_type[geom]
+    size = model.geom_size[geom]
+    if kind == mujoco.mjtGeom.mjGEOM_MESH:
+        mesh = model.geom_dataid[geom]
+        verts = model.mesh_vert[model.mesh_vertadr[mesh]: model.mesh_vertadr[mesh] + model.mesh_vertnum[mesh]]
+        faces = model.mesh_face[model.mesh_faceadr[mesh]: model.mesh_faceadr[mesh] + model.mesh_facenum[mesh]]
+        a, b, c = (verts[faces[:, i]] for i in range(3))
+        area = 0.5 * np.linalg.norm(np.cross(b - a, c - a), axis=1)
+        face = rng.choice(len(faces), count, p=area / area.sum())
+        r1, r2 = rng.random(count), rng.random(count)
+        s = np.sqrt(r1)
+        return ((1 - s)[:, None] * a[face] + (s * (1 - r2))[:, None] * b[face] + (s * r2)[:, None] * c[face])
+    if kind in (mujoco.mjtGeom.mjGEOM_SPHERE, mujoco.mjtGeom.mjGEOM_ELLIPSOID):
+        d = rng.normal(size=(count, 3))
+        d /= np.linalg.norm(d, axis=1, keepdims=True)
+        radii = size if kind == mujoco.mjtGeom.mjGEOM_ELLIPSOID else np.full(3, size[0])
+        return d * radii
+    if kind == mujoco.mjtGeom.mjGEOM_BOX:
+        half = size
+        areas = np.array([half[1] * half[2], half[0] * half[2], half[0] * half[1]]).repeat(2)
+        face = rng.choice(6, count, p=areas / areas.sum())
+        p = rng.uniform(-1.0, 1.0, size=(count, 3)) * half
+        axis = face // 2
+        p[np.arange(count), axis] = np.where(face % 2 == 0, -1.0, 1.0) * half[axis]
+        return p
+    if kind in (mujoco.mjtGeom.mjGEOM_CYLINDER, mujoco.mjtGeom.mjGEOM_CAPSULE):
+        radius, half = size[0], size[1]
+        side = 2 * np.pi * radius * 2 * half
+        ends = (np.pi * radius**2 if kind == mujoco.mjtGeom.mjGEOM_CYLINDER else 2 * np.pi * radius**2)
+        on_side = rng.random(count) < side / (side + 2 * ends)
+        angle = rng.uniform(0, 2 * np.pi, count)
+        p = np.zeros((count, 3))
+        p[:, 0], p[:, 1] = radius * np.cos(angle), radius * np.sin(angle)
+        p[:, 2] = rng.uniform(-half, half, count)
+        end = ~on_side
+        sign = np.where(rng.random(count) < 0.5, -1.0, 1.0)
+        if kind == mujoco.mjtGeom.mjGEOM_CYLINDER:
+            rr = radius * np.sqrt(rng.random(count))
+            p[end, 0], p[end, 1] = (rr * np.cos(angle))[end], (rr * np.sin(angle))[end]
+            p[end, 2] = (sign * half)[end]
+        else:
+            d = rng.normal(size=(count, 3))
+            d /= np.linalg.norm(d, axis=1, keepdims=True)
+            d[:, 2] = np.abs(d[:, 2]) * sign
+            p[end] = (d * radius)[end] + np.stack([np.zeros(count), np.zeros(count), sign * half], 1)[end]
+        return p
+    raise ValueError(f"geom {geom}: no surface sampler for geom type {kind}")
+
+
+class MetaWorldScene:
+    """Scene frames of a Meta-World environment for matchingd.
+
+    Renders RGB, depth and segmentation from ``cameras`` at ``width``×``height`` (shadows off),
+    back-projects them into organized world-frame clouds and, with ``anchors_per_object`` > 0,
+    appends ground-truth anchor points: fixed points on each object's visual geoms (the same ids in
+    every frame and episode of the task), placed by the geom's current pose and valid where some
+    camera sees them (within ``visibility_tolerance_m`` of its depth)."""
+
+    def __init__(self, env: Any, cameras: Sequence[str] = DEFAULT_CAMERAS, width: int = 128, height: int = 128,
+                 anchors_per_object: int = 128, visibility_tolerance_m: float = 0.01, seed: int = 0,
+                 rgb: bool = True) -> None:
+        self.env = env
+        self.model: mujoco.MjModel = env.model
+        self.data: mujoco.MjData = env.data
+        self.cameras = list(cameras)
+        self.width, self.height = width, height
+        self.rgb = rgb
+        self.visibility_tolerance_m = visibility_tolerance_m
+        m = self.model
+        if len(self.cameras) > wire.MAX_CAMERAS:
+            raise ValueError(f"{len(self.cameras)} cameras (at most {wire.MAX_CAMERAS})")
+        for name in self.cameras:
+            if mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_CAMERA, name) < 0:
+                known = [m.camera(i).name for i in range(m.ncam)]
+                raise ValueError(f"no camera {name!r} in the scene (it has {known})")
+        m.vis.quality.shadowsize = 512
+        m.vis.quality.offsamples = 0
+        m.vis.global_.offwidth = max(m.vis.global_.offwidth, width)
+        m.vis.global_.offheight = max(m.vis.global_.offheight, height)
+        self._renderer = mujoco.Renderer(m, height, width)
+        self.object_bodies = [b for b in range(1, m.nbody)
+                              if m.body_parentid[b] == 0 and m.body(b).name not in _NOT_OBJECTS]
+        self.geom_object_id = self._geom_object_ids()
+        rng = np.random.default_rng(seed)
+        self._anchors: list[list[_Surface]] = [
+            self._object_surfaces(root, anchors_per_object, rng) for root in self.object_bodies
+        ] if anchors_per_object > 0 else []
+
+    # --- segmentation ---------------------------------------------------------------------
+    def _geom_object_ids(self) -> np.ndarray:
+        m = self.model
+        gripper = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, _GRIPPER_BODY)
+
+        def in_subtree(body: int, root: int) -> bool:
+            while body > 0:
+                if body == root:
+                    return True
+                body = m.body_parentid[body]
+            return False
+
+        ids = np.zeros(m.ngeom, np.uint8)
+        for g in range(m.ngeom):
+            body = m.geom_bodyid[g]
+            root = m.body_rootid[body]
+            root_name = m.body(root).name
+            if root_name in _TABLE_BODIES:
+                ids[g] = wire.OBJECT_ID_TABLE
+            elif gripper >= 0 and in_subtree(body, gripper):
+                ids[g] = wire.OBJECT_ID_GRIPPER
+            elif root in self.object_bodies:
+                ids[g] = wire.OBJECT_ID_FIRST + self.object_bodies.index(root)
+        return ids
+
+    def _visible_geoms(self, root: int) -> list[int]:
+        m = self.model
+        return [g for g in range(m.ngeom)
+                if m.body_rootid[m.geom_bodyid[g]] == root and m.geom_group[g] <= 2 and m.geom_rgba[g, 3] > 0]
+
+    def _object_surfaces(self, root: int, count: int, rng: np.random.Generator) -> list[_Surface]:
+        geoms = self._visible_geoms(root)
+        if not geoms:
+            return []
+        areas = np.array([self._geom_area(g) for g in geoms])
+        share = rng.multinomial(count, areas / areas.sum())
+        return [_Surface(g, _sample_geom_surface(self.model, g, n, rng)) for g, n in zip(geoms, share) if n > 0]
+
+    def _geom_area(self, geom: int) -> float:
+        m = self.model
+        kind, size = m.geom_type[geom], m.geom_size[geom]
+        if kind == mujoco.mjtGeom.mjGEOM_MESH:
+            mesh = m.geom_dataid[geom]
+            verts = m.mesh_vert[m.mesh_vertadr[mesh]: m.mesh_vertadr[mesh] + m.mesh_vertnum[mesh]]
+            faces = m.mesh_face[m.mesh_faceadr[mesh]: m.mesh_faceadr[mesh] + m.mesh_facenum[mesh]]
+            a, b, c = (verts[faces[:, i]] for i in range(3))
+            return float(0.5 * np.linalg.norm(np.cross(b - a, c - a), axis=1).sum())
+        if kind == mujoco.mjtGeom.mjGEOM_SPHERE:
+            return float(4 * np.pi * size[0] ** 2)
+        if kind == mujoco.mjtGeom.mjGEOM_ELLIPSOID:  # Knud Thomsen's approximation
+            a, b, c = size ** 1.6
+            return float(4 * np.pi * ((a * b + a * c + b * c) / 3) ** (1 / 1.6))
+        if kind == mujoco.mjtGeom.mjGEOM_BOX:
+            x, y, z = size
+            return float(8 * (x * y + y * z + x * z))
+        if kind == mujoco.mjtGeom.mjGEOM_CYLINDER:
+            return float(4 * np.pi * size[0] * size[1] + 2 * np.pi * size[0] ** 2)
+        if kind == mujoco.mjtGeom.mjGEOM_CAPSULE:
+            return float(4 * np.pi * size[0] * size[1] + 4 * np.pi * size[0] ** 2)
+        raise ValueError(f"geom {geom}: no surface area for geom type {kind}")
+
+    # --- frames ---------------------------------------------------------------------------
+    def tcp_in_world(self) -> np.ndarray:
+        """The tool centre point, world frame, metres."""
+        return np.asarray(self.env.tcp_center, dtype=np.float64)
+
+    def world_from_gripper(self) -> np.ndarray:
+        """``[x, y, z, qx, qy, qz, qw]`` of the gripper: the tool centre point with the hand's
+        orientation."""
+        hand = self.data.body(_GRIPPER_BODY)
+        w, x, y, z = hand.xquat
+        return np.concatenate([self.tcp_in_world(), [x, y, z, w]])
+
+    def gripper_closed(self) -> bool:
+        """Whether the fingers are closed (the last action's gripper command was to close)."""
+        return bool(self.data.ctrl[0] > 0.0) if self.model.nu else False
+
+    def world_from_camera(self, name: str) -> tuple[np.ndarray, np.ndarray]:
+        """``(rotation, translation)`` of camera ``name`` in the world, OpenCV axes."""
+        cam = self.data.camera(name)
+        return cam.xmat.reshape(3, 3) @ _CV_FROM_MJ, cam.xpos.copy()
+
+    def intrinsics(self, name: str) -> tuple[float, float, float, float]:
+        """``(fx, fy, cx, cy)`` of camera ``name`` at this scene's image size."""
+        return pinhole_from_fovy(float(self.model.camera(name).fovy[0]), self.width, self.height)
+
+    def render(self, name: str) -> tuple[np.ndarray | None, np.ndarray, np.ndarray]:
+        """``(rgb, depth_m, object_ids)`` of camera ``name``."""
+        r = self._renderer
+        rgb = None
+        if self.rgb:
+            r.update_scene(self.data, camera=name)
+            rgb = r.render().copy()
+        r.enable_depth_rendering()
+        r.update_scene(self.data, camera=name)
+        depth = r.render().copy()
+        r.disable_depth_rendering()
+        r.enable_segmentation_rendering()
+        r.update_scene(self.data, camera=name)
+        seg = r.render()
+        r.disable_segmentation_rendering()
+        geom = np.where(seg[..., 1] == int(mujoco.mjtObj.mjOBJ_GEOM), seg[..., 0], -1)
+        ids = np.where(geom >= 0, self.geom_object_id[np.clip(geom, 0, None)], wire.OBJECT_ID_NONE)
+        far = self.model.stat.extent * self.model.vis.map.zfar
+        depth[depth >= 0.99 * far] = 0.0
+        return rgb, depth, ids.astype(np.uint8)
+
+    def anchors_in_world(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``(positions (n, 3), object ids (n,), anchor ids (n,))`` of every anchor now."""
+        positions, objects, anchor_ids = [], [], []
+        for i, surfaces in enumerate(self._anchors):
+            next_id = 0
+            for s in surfaces:
+                geom = self.data.geom(s.geom)
+                positions.append(s.points_in_geom @ geom.xmat.reshape(3, 3).T + geom.xpos)
+                objects.append(np.full(len(s.points_in_geom), wire.OBJECT_ID_FIRST + i))
+                anchor_ids.append(np.arange(next_id, next_id + len(s.points_in_geom)))
+                next_id += len(s.points_in_geom)
+        if not positions:
+            return np.zeros((0, 3)), np.zeros(0, np.uint8), np.zeros(0, np.uint32)
+        return np.concatenate(positions), np.concatenate(objects).astype(np.uint8), np.concatenate(anchor_ids)
+
+    def frame(self) -> Frame:
+        """The current scene frame: every camera's organized cloud, then the anchor points."""
+        mujoco.mj_forward(self.model, self.data)
+        clouds, cameras, depths = [], [], []
+        first = 0
+        for name in self.cameras:
+            rgb, depth, ids = self.render(name)
+            k = self.intrinsics(name)
+            rotation, translation = self.world_from_camera(name)
+            clouds.append(organized_cloud(depth, k, rotation, translation, rgb, ids))
+            cameras.append(camera_info(self.width, self.height, k, pose7(rotation, translation), first))
+            depths.append((depth, k, rotation, translation))
+            first += self.width * self.height
+        positions, objects, anchor_ids = self.anchors_in_world()
+        anchors = np.zeros(len(positions), wire.CLOUD_POINT_DTYPE)
+        anchors["position_in_world"] = positions
+        anchors["object_id"] = objects
+        anchors["anchor"] = anchor_ids
+        anchors["valid"] = self._visible(positions, depths)
+        return Frame(self.world_from_gripper(), self.gripper_closed(), cameras,
+                     np.concatenate([*clouds, anchors]), len(anchors))
+
+    def _visible(self, positions: np.ndarray, depths: list[tuple[np.ndarray, Any, np.ndarray, np.ndarray]]) -> np.ndarray:
+        seen = np.zeros(len(positions), bool)
+        for depth, (fx, fy, cx, cy), rotation, translation in depths:
+            p = (positions - translation) @ rotation  # camera frame
+            z = p[:, 2]
+            with np.errstate(divide="ignore", invalid="ignore"):
+                u = np.rint(p[:, 0] / z * fx + cx)
+                v = np.rint(p[:, 1] / z * fy + cy)
+            inside = (z > 0) & (u >= 0) & (u < self.width) & (v >= 0) & (v < self.height)
+            ui, vi = u[inside].astype(int), v[inside].astype(int)
+            near = np.abs(depth[vi, ui] - z[inside]) < self.visibility_tolerance_m
+            seen[np.flatnonzero(inside)[near]] = True
+        return seen
+
+    def close(self) -> None:
+        """Frees the renderer's GL context."""
+        self._renderer.close()
