@@ -1,10 +1,12 @@
 #!/usr/bin/env bash
-# The test command of the README: format check, clippy with warnings denied, the tests, the docs.
-# Needs a Rust toolchain (rustup, with rustfmt and clippy) and cargo-nextest; installs nextest if
-# it is missing.
+# The test command of the README: format check, clippy with warnings denied, the Rust tests, the
+# docs, and the Python client's tests against the daemon. Needs a Rust toolchain (rustup, with
+# rustfmt and clippy) and python3 with venv; installs cargo-nextest, the Python client's venv and
+# Mesa's EGL when they are missing.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 . scripts/require-toolchain.sh
+. scripts/python-env.sh
 require_toolchain
 export CARGO_TERM_COLOR="${CARGO_TERM_COLOR:-never}"
 if ! cargo nextest --version >/dev/null 2>&1; then
@@ -30,3 +32,8 @@ echo "== doc tests"
 cargo test --workspace --doc --locked
 echo "== cargo doc"
 RUSTDOCFLAGS="-D warnings" cargo doc --workspace --no-deps --locked
+echo "== Python client (pytest, against target/debug/matchingd)"
+python_env
+cargo build -q -p matchingd --locked
+target_dir="$(cargo metadata --format-version 1 --no-deps | "$PY" -c 'import json, sys; print(json.load(sys.stdin)["target_directory"])')"
+MATCHINGD="$target_dir/debug/matchingd" NO_COLOR=1 "$PY" -m pytest -q clients/python/tests

@@ -331,7 +331,7 @@ class Client:
         frame.check()
         if self._scene is None:
             self._scene = (
-                self._pubsub(Services.SCENE_FRAME, iox2.Slice[wire.CloudPoint], 4, wire.SceneFrameHeader)
+                self._pubsub(Services.SCENE_FRAME, iox2.Slice[wire.CloudPoint], 2, wire.SceneFrameHeader)
                 .publisher_builder()
                 .initial_max_slice_len(1)
                 .allocation_strategy(iox2.AllocationStrategy.PowerOfTwo)

@@ -11,9 +11,12 @@ the robot and the mocap).
 from __future__ import annotations
 
 import os
+import sys
 from dataclasses import dataclass
 from typing import Any, Sequence
 
+# MuJoCo picks its GL back end when it is first imported.
+_GL_CHOSEN_BEFORE_US = "mujoco" in sys.modules and "MUJOCO_GL" not in os.environ
 os.environ.setdefault("MUJOCO_GL", "egl")
 
 import mujoco  # noqa: E402
@@ -159,7 +162,14 @@ class MetaWorldScene:
         m.vis.quality.offsamples = 0
         m.vis.global_.offwidth = max(m.vis.global_.offwidth, width)
         m.vis.global_.offheight = max(m.vis.global_.offheight, height)
-        self._renderer = mujoco.Renderer(m, height, width)
+        try:
+            self._renderer = mujoco.Renderer(m, height, width)
+        except mujoco.FatalError as e:
+            hint = (" mujoco was imported (perhaps by metaworld) before matching_client.meta_world set "
+                    "MUJOCO_GL=egl: set MUJOCO_GL=egl in the environment, or import this module first."
+                    if _GL_CHOSEN_BEFORE_US else
+                    " Headless rendering needs EGL: sudo apt-get install libegl1 libgl1-mesa-dri.")
+            raise RuntimeError(f"cannot render Meta-World offscreen ({e}).{hint}") from None
         self.object_bodies = [b for b in range(1, m.nbody)
                               if m.body_parentid[b] == 0 and m.body(b).name not in _NOT_OBJECTS]
         self.geom_object_id = self._geom_object_ids()
