@@ -68,6 +68,10 @@ pub trait Policy: Send {
 /// Tolerances of the baseline's progress tracking.
 const REACHED_M: f32 = 0.02;
 const REACHED_RAD: f32 = 0.2;
+/// A gripper this close to the segment from demo frame t to t + 1, beyond t, has passed frame t
+/// (a planner's smoothing and an arm's lag cut corners, so it may never come within
+/// [`REACHED_M`] of t itself), metres.
+const PASSED_M: f32 = 0.03;
 /// An object has moved between two demo frames when its nodes moved this far on average, metres.
 const MOVED_M: f32 = 0.01;
 
@@ -202,6 +206,32 @@ impl RetargetPolicy {
     }
 }
 
+/// Whether the gripper at `now` (closed: `closed`) has reached target `t`: within [`REACHED_M`]
+/// and [`REACHED_RAD`] of it with its gripper state, or passed it: on the way to target `t + 1`
+/// (within [`PASSED_M`] of the segment between them, beyond `t`), in the gripper state of both
+/// and oriented like `t`. A gripper change is never passed, only reached.
+fn reached_or_passed(targets: &[(Pose3, bool)], t: usize, now: &Pose3, closed: bool) -> bool {
+    let (pose, target_closed) = targets[t];
+    if closed != target_closed || rotation_angle_between(pose.rotation, now.rotation) >= REACHED_RAD
+    {
+        return false;
+    }
+    if (pose.translation - now.translation).length() < REACHED_M {
+        return true;
+    }
+    let Some(&(after, after_closed)) = targets.get(t + 1) else {
+        return false;
+    };
+    let segment = after.translation - pose.translation;
+    let length_sq = segment.length_squared();
+    if after_closed != closed || length_sq < 1e-8 {
+        return false;
+    }
+    let along = (now.translation - pose.translation).dot(segment) / length_sq;
+    let nearest = pose.translation + segment * along.clamp(0.0, 1.0);
+    along > 0.0 && (now.translation - nearest).length() < PASSED_M
+}
+
 impl Policy for RetargetPolicy {
     fn name(&self) -> &'static str {
         "retarget"
@@ -225,17 +255,11 @@ impl Policy for RetargetPolicy {
             return Err(PolicyError::NoDemo);
         }
         let now = graph.current.world_from_gripper;
-        let reached = |t: usize| {
-            let (pose, closed) = targets[t];
-            (pose.translation - now.translation).length() < REACHED_M
-                && rotation_angle_between(pose.rotation, now.rotation) < REACHED_RAD
-                && closed == graph.current.gripper_closed
-        };
         let start = self.next_frame.unwrap_or(0).min(targets.len() - 1);
-        // The furthest demo frame at or after the expected one that the gripper is already at.
+        // The furthest demo frame at or after the expected one that the gripper is at or past.
         let mut next = start;
         for t in start..targets.len() {
-            if reached(t) {
+            if reached_or_passed(&targets, t, &now, graph.current.gripper_closed) {
                 next = t + 1;
             }
         }
@@ -256,5 +280,51 @@ impl Policy for RetargetPolicy {
     fn reset(&mut self) {
         self.targets = None;
         self.next_frame = None;
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use matching_geometry::pose::Quat;
+
+    fn at(x: f32, y: f32, closed: bool) -> (Pose3, bool) {
+        (
+            Pose3::from_parts(Vec3::new(x, y, 0.3), Quat::IDENTITY),
+            closed,
+        )
+    }
+
+    #[test]
+    fn a_gripper_cutting_the_corner_has_passed_the_keyframe() {
+        // An L-shaped path: the gripper rounds the corner at (0.1, 0) 2.5 cm inside it.
+        let targets = [
+            at(0.0, 0.0, false),
+            at(0.1, 0.0, false),
+            at(0.1, 0.1, false),
+        ];
+        let now = at(0.08, 0.025, false).0;
+        // 3.2 cm from the corner itself: not "reached" ...
+        assert!((targets[1].0.translation - now.translation).length() >= REACHED_M);
+        // ... but on the way to the next frame, beyond the corner.
+        assert!(reached_or_passed(&targets, 1, &now, false));
+        // Behind the corner (not yet towards the next frame) it has not passed it.
+        let before = at(0.05, 0.0, false).0;
+        assert!(!reached_or_passed(&targets, 1, &before, false));
+        // Far from the segment it has not passed it.
+        let astray = at(0.2, 0.05, false).0;
+        assert!(!reached_or_passed(&targets, 1, &astray, false));
+    }
+
+    #[test]
+    fn a_gripper_change_must_be_reached() {
+        let targets = [at(0.0, 0.0, false), at(0.1, 0.0, true), at(0.1, 0.1, true)];
+        // Past the grasp frame but still open: the grasp has not happened.
+        let now = at(0.1, 0.025, false).0;
+        assert!(!reached_or_passed(&targets, 1, &now, false));
+        assert!(reached_or_passed(&targets, 1, &now, true));
+        // The frame before a gripper change is not passed on the way (states differ).
+        let towards = at(0.05, 0.01, false).0;
+        assert!(!reached_or_passed(&targets, 0, &towards, false));
     }
 }
