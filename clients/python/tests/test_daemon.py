@@ -62,7 +62,12 @@ def test_push_a_demo_and_receive_arm_commands(tmp_path) -> None:
     with Daemon(work_dir=tmp_path / "daemon") as client:
         ack = client.push_demo_file(41, tmp_path / "demo.mcap")
         assert ack.persisted == 1 and ack.frames_received == len(demo)
-        commands = client.arm_commands()
+        # The daemon's persisted file reads back in Python as what was pushed.
+        persisted = read_demo(tmp_path / "daemon" / "data" / "demos" / "demo-0000000041.mcap")
+        assert [f.stamp_nanos for f in persisted] == [f.stamp_nanos for f in demo]
+        assert np.array_equal(persisted[-1].points, demo[-1].points)
+        assert persisted[-1].gripper_closed and persisted[-1].anchor_points == 96
+        commands, chunks = client.arm_commands(), client.action_chunks()
         client.start_episode(7, [41])
         box = np.array([0.45, 0.1, 0.03])  # moved
         gripper = box + [0.0, 0.0, 0.25]
@@ -74,6 +79,8 @@ def test_push_a_demo_and_receive_arm_commands(tmp_path) -> None:
             time.sleep(0.05)
             moving += [c for c in commands.receive() if c.episode_id == 7 and not c.hold]
         assert len(moving) >= 5, "no arm commands for the episode within 30 s"
+        chunk = next(c for c in chunks.receive() if c.episode_id == 7)
+        assert chunk.count == wire.CHUNK_ACTIONS
         target = np.array(moving[-1].world_from_gripper[:3])
         assert np.all(np.isfinite(target))
         # The retargeted motion heads down towards the moved box, not the demo's box.
