@@ -15,7 +15,7 @@ python_env() {
     fi
   fi
   PY="$venv/bin/python"
-  if ! "$PY" -c "import matching_client, metaworld, pytest" >/dev/null 2>&1; then
+  if ! "$PY" -c "import matching_client, metaworld, pytest, mypy" >/dev/null 2>&1; then
     echo "installing the Python client with Meta-World into $venv (pip install -e 'clients/python[metaworld,test]')"
     local log="$venv/pip-install.log"
     if ! { "$PY" -m pip install --upgrade pip && "$PY" -m pip install -e 'clients/python[metaworld,test]'; } >"$log" 2>&1; then

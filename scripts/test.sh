@@ -36,4 +36,5 @@ echo "== Python client (pytest, against target/debug/matchingd)"
 python_env
 cargo build -q -p matchingd --locked
 target_dir="$(cargo metadata --format-version 1 --no-deps | "$PY" -c 'import json, sys; print(json.load(sys.stdin)["target_directory"])')"
+"$PY" -m mypy --ignore-missing-imports clients/python/matching_client
 MATCHINGD="$target_dir/debug/matchingd" NO_COLOR=1 "$PY" -m pytest -q clients/python/tests

@@ -9,7 +9,7 @@ import ctypes
 import os
 import time
 from dataclasses import dataclass, field
-from typing import Generic, Iterable, Sequence, TypeVar
+from typing import Any, Generic, Iterable, Sequence, TypeVar
 
 import iceoryx2 as iox2
 import numpy as np
@@ -161,15 +161,15 @@ class Client:
         self._episode_notifier = self._notifier(Services.EPISODE)
         self._robot_state = self._pubsub(Services.ROBOT_STATE, wire.RobotState, 4).publisher_builder().create()
         self._robot_state_notifier = self._notifier(Services.ROBOT_STATE)
-        self._scene = None
-        self._scene_notifier = None
+        self._scene: Any = None
+        self._scene_notifier: Any = None
         self._heartbeat = self._pubsub(Services.HEARTBEAT, wire.Heartbeat, 64).subscriber_builder().create()
 
     # --- services, with the QoS of clients/rust/src/services.rs -----------------------------
     def _service_name(self, service: str) -> iox2.ServiceName:
         return iox2.ServiceName.new(Services.name(self.instance, service))
 
-    def _pubsub(self, service: str, payload: object, buffer: int, header: object = None) -> object:
+    def _pubsub(self, service: str, payload: Any, buffer: int, header: Any = None) -> Any:
         builder = self._node.service_builder(self._service_name(service)).publish_subscribe(payload)
         if header is not None:
             builder = builder.user_header(header)
@@ -186,7 +186,7 @@ class Client:
         except Exception as e:  # iceoryx2 raises its own exception types
             raise ClientError(f"opening service `{service}`: {e!r}") from e
 
-    def _reqres(self, service: str, request: object, response: object, header: object = None) -> object:
+    def _reqres(self, service: str, request: Any, response: Any, header: Any = None) -> Any:
         builder = self._node.service_builder(self._service_name(service)).request_response(request, response)
         if header is not None:
             builder = builder.request_header(header)
@@ -307,7 +307,7 @@ class Client:
         return self._episode_request(control)
 
     # --- streams ------------------------------------------------------------------------------
-    def publish_robot_state(self, world_from_gripper: Sequence[float], gripper_closed: bool,
+    def publish_robot_state(self, world_from_gripper: Sequence[float] | np.ndarray, gripper_closed: bool,
                             joints: Sequence[float] = ()) -> None:
         """Publishes the robot's state (for a robot driver or a simulator outside the daemon)."""
         if len(joints) > wire.MAX_JOINTS:

@@ -22,6 +22,7 @@ _PACKED_POINT = np.dtype(
     [("position_in_world", "<f4", 3), ("rgb", "u1", 3), ("valid", "u1"), ("object_id", "u1"),
      ("part_id", "u1"), ("anchor", "<u4")]
 )
+_POINT_FIELDS = ("position_in_world", "rgb", "valid", "object_id", "part_id", "anchor")
 _CAMERA = struct.Struct("<II4f7fI")
 
 
@@ -52,7 +53,7 @@ def decode_frame(data: bytes) -> Frame:
         raise ValueError(f"demo frame record claims {count} points in {len(data) - offset} bytes")
     packed = np.frombuffer(data, _PACKED_POINT, count, offset)
     points = np.zeros(count, wire.CLOUD_POINT_DTYPE)
-    for name in _PACKED_POINT.names:
+    for name in _POINT_FIELDS:
         points[name] = packed[name]
     return Frame(pose, closed, cameras, points, anchor_points, stamp)
 
@@ -65,7 +66,7 @@ def encode_frame(frame: Frame) -> bytes:
         out.append(_CAMERA.pack(c.width, c.height, *c.k, *c.world_from_camera, c.first_point))
     out.append(struct.pack("<II", frame.anchor_points, len(frame.points)))
     packed = np.zeros(len(frame.points), _PACKED_POINT)
-    for name in _PACKED_POINT.names:
+    for name in _POINT_FIELDS:
         packed[name] = frame.points[name]
     out.append(packed.tobytes())
     return b"".join(out)

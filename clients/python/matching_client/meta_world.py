@@ -61,7 +61,8 @@ def expert(task: str) -> Any:
     """Meta-World's scripted expert for ``task``."""
     from metaworld.policies import ENV_POLICY_MAP
 
-    return ENV_POLICY_MAP[task]()
+    policy: Any = ENV_POLICY_MAP[task]
+    return policy()
 
 
 def action_from_command(command: wire.ArmCommand, tcp_in_world: np.ndarray) -> np.ndarray:

@@ -135,11 +135,11 @@ def main(argv: list[str] | None = None) -> int:
             client.push_demo(d + 1, frames)
             demo_ids.append(d + 1)
             print(f"  demo {d + 1}: variant {d}, {steps} expert steps, {len(frames)} frames pushed", flush=True)
-        for e in range(args.episodes):
-            record = run_episode(client, env, scene, e + 1, demo_ids, FIRST_EPISODE_VARIANT + e, args.max_steps,
+        for i in range(args.episodes):
+            record = run_episode(client, env, scene, i + 1, demo_ids, FIRST_EPISODE_VARIANT + i, args.max_steps,
                                  args.frame_every, args.step_period_ms / 1000.0)
             records.append(record)
-            print(f"  episode {e + 1}/{args.episodes}: variant {record['variant']}, "
+            print(f"  episode {i + 1}/{args.episodes}: variant {record['variant']}, "
                   f"{'success' if record['success'] else 'failure'} after {record['steps']} steps "
                   f"({record['seconds']} s)", flush=True)
     scene.close()
