@@ -4,8 +4,8 @@ mapped to Meta-World's 4-d action (``pip install 'matching-client[metaworld]'``;
 ``MUJOCO_GL=egl``, which needs Debian's ``libegl1`` and ``libgl1-mesa-dri``).
 
 Segmentation follows the daemon's simulator: object id 0 background (and the arm), 1 the table,
-2 the gripper, 3 + i the i-th manipulated object (a body under the world other than the table,
-the robot and the mocap).
+2 the gripper, 3 + i the i-th object: the bodies under the world other than the table, the robot
+and the mocap, then the task's goal marker (site ``goal``) where the task renders one.
 """
 
 from __future__ import annotations
@@ -35,6 +35,8 @@ _TABLE_BODIES = ("tablelink", "RetainingWall")
 _ROBOT_ROOT = "base"
 _GRIPPER_BODY = "hand"
 _NOT_OBJECTS = (*_TABLE_BODIES, _ROBOT_ROOT, "mocap")
+GOAL_SITE = "goal"
+"""The site of a task's goal marker: an object of its own where the task renders it."""
 # OpenCV camera axes (x right, y down, z forward) from MuJoCo's (x right, y up, looking along -z).
 _CV_FROM_MJ = np.diag([1.0, -1.0, -1.0])
 
@@ -78,59 +80,79 @@ def action_from_command(command: wire.ArmCommand, tcp_in_world: np.ndarray) -> n
 
 @dataclass
 class _Surface:
-    geom: int
-    points_in_geom: np.ndarray
+    """Anchor points fixed on one geom or site, in its own frame."""
+
+    kind: mujoco.mjtObj
+    index: int
+    points: np.ndarray
 
 
-def _sample_geom_surface(model: mujoco.MjModel, geom: int, count: int, rng: np.random.Generator) -> np.ndarray:
-    """``count`` points uniformly on geom ``geom``'s surface, in the geom's frame."""
-    kind = model.geom_type[geom]
-    size = model.geom_size[geom]
+def _mesh_triangles(model: mujoco.MjModel, mesh: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    verts = model.mesh_vert[model.mesh_vertadr[mesh]: model.mesh_vertadr[mesh] + model.mesh_vertnum[mesh]]
+    faces = model.mesh_face[model.mesh_faceadr[mesh]: model.mesh_faceadr[mesh] + model.mesh_facenum[mesh]]
+    return verts[faces[:, 0]], verts[faces[:, 1]], verts[faces[:, 2]]
+
+
+def _surface_area(model: mujoco.MjModel, kind: int, size: np.ndarray, mesh: int) -> float:
+    """The surface area of a MuJoCo shape (``mjtGeom``) of ``size``, m²."""
     if kind == mujoco.mjtGeom.mjGEOM_MESH:
-        mesh = model.geom_dataid[geom]
-        verts = model.mesh_vert[model.mesh_vertadr[mesh]: model.mesh_vertadr[mesh] + model.mesh_vertnum[mesh]]
-        faces = model.mesh_face[model.mesh_faceadr[mesh]: model.mesh_faceadr[mesh] + model.mesh_facenum[mesh]]
-        a, b, c = (verts[faces[:, i]] for i in range(3))
+        a, b, c = _mesh_triangles(model, mesh)
+        return float(0.5 * np.linalg.norm(np.cross(b - a, c - a), axis=1).sum())
+    if kind == mujoco.mjtGeom.mjGEOM_SPHERE:
+        return float(4 * np.pi * size[0] ** 2)
+    if kind == mujoco.mjtGeom.mjGEOM_ELLIPSOID:  # Knud Thomsen's approximation
+        x, y, z = size**1.6
+        return float(4 * np.pi * ((x * y + x * z + y * z) / 3) ** (1 / 1.6))
+    if kind == mujoco.mjtGeom.mjGEOM_BOX:
+        x, y, z = size
+        return float(8 * (x * y + y * z + x * z))
+    if kind == mujoco.mjtGeom.mjGEOM_CYLINDER:
+        return float(4 * np.pi * size[0] * size[1] + 2 * np.pi * size[0] ** 2)
+    if kind == mujoco.mjtGeom.mjGEOM_CAPSULE:
+        return float(4 * np.pi * size[0] * size[1] + 4 * np.pi * size[0] ** 2)
+    raise ValueError(f"no surface area for geom type {kind}")
+
+
+def _sample_surface(model: mujoco.MjModel, kind: int, size: np.ndarray, mesh: int, count: int,
+                    rng: np.random.Generator) -> np.ndarray:
+    """``count`` points uniformly on a MuJoCo shape's surface, in its frame."""
+    if kind == mujoco.mjtGeom.mjGEOM_MESH:
+        a, b, c = _mesh_triangles(model, mesh)
         area = 0.5 * np.linalg.norm(np.cross(b - a, c - a), axis=1)
-        face = rng.choice(len(faces), count, p=area / area.sum())
+        face = rng.choice(len(a), count, p=area / area.sum())
         r1, r2 = rng.random(count), rng.random(count)
         s = np.sqrt(r1)
-        return ((1 - s)[:, None] * a[face] + (s * (1 - r2))[:, None] * b[face] + (s * r2)[:, None] * c[face])
+        return (1 - s)[:, None] * a[face] + (s * (1 - r2))[:, None] * b[face] + (s * r2)[:, None] * c[face]
     if kind in (mujoco.mjtGeom.mjGEOM_SPHERE, mujoco.mjtGeom.mjGEOM_ELLIPSOID):
         d = rng.normal(size=(count, 3))
         d /= np.linalg.norm(d, axis=1, keepdims=True)
-        radii = size if kind == mujoco.mjtGeom.mjGEOM_ELLIPSOID else np.full(3, size[0])
-        return d * radii
+        return d * (size if kind == mujoco.mjtGeom.mjGEOM_ELLIPSOID else np.full(3, size[0]))
     if kind == mujoco.mjtGeom.mjGEOM_BOX:
-        half = size
-        areas = np.array([half[1] * half[2], half[0] * half[2], half[0] * half[1]]).repeat(2)
+        areas = np.array([size[1] * size[2], size[0] * size[2], size[0] * size[1]]).repeat(2)
         face = rng.choice(6, count, p=areas / areas.sum())
-        p = rng.uniform(-1.0, 1.0, size=(count, 3)) * half
+        p = rng.uniform(-1.0, 1.0, size=(count, 3)) * size
         axis = face // 2
-        p[np.arange(count), axis] = np.where(face % 2 == 0, -1.0, 1.0) * half[axis]
+        p[np.arange(count), axis] = np.where(face % 2 == 0, -1.0, 1.0) * size[axis]
         return p
     if kind in (mujoco.mjtGeom.mjGEOM_CYLINDER, mujoco.mjtGeom.mjGEOM_CAPSULE):
         radius, half = size[0], size[1]
-        side = 2 * np.pi * radius * 2 * half
-        ends = (np.pi * radius**2 if kind == mujoco.mjtGeom.mjGEOM_CYLINDER else 2 * np.pi * radius**2)
-        on_side = rng.random(count) < side / (side + 2 * ends)
+        side = 4 * np.pi * radius * half
+        ends = np.pi * radius**2 * (1 if kind == mujoco.mjtGeom.mjGEOM_CYLINDER else 2)
+        end = rng.random(count) >= side / (side + 2 * ends)
         angle = rng.uniform(0, 2 * np.pi, count)
-        p = np.zeros((count, 3))
-        p[:, 0], p[:, 1] = radius * np.cos(angle), radius * np.sin(angle)
-        p[:, 2] = rng.uniform(-half, half, count)
-        end = ~on_side
         sign = np.where(rng.random(count) < 0.5, -1.0, 1.0)
+        p = np.stack([radius * np.cos(angle), radius * np.sin(angle), rng.uniform(-half, half, count)], 1)
         if kind == mujoco.mjtGeom.mjGEOM_CYLINDER:
-            rr = radius * np.sqrt(rng.random(count))
-            p[end, 0], p[end, 1] = (rr * np.cos(angle))[end], (rr * np.sin(angle))[end]
-            p[end, 2] = (sign * half)[end]
+            r = radius * np.sqrt(rng.random(count))
+            cap = np.stack([r * np.cos(angle), r * np.sin(angle), sign * half], 1)
         else:
             d = rng.normal(size=(count, 3))
             d /= np.linalg.norm(d, axis=1, keepdims=True)
             d[:, 2] = np.abs(d[:, 2]) * sign
-            p[end] = (d * radius)[end] + np.stack([np.zeros(count), np.zeros(count), sign * half], 1)[end]
+            cap = d * radius + np.stack([np.zeros(count), np.zeros(count), sign * half], 1)
+        p[end] = cap[end]
         return p
-    raise ValueError(f"geom {geom}: no surface sampler for geom type {kind}")
+    raise ValueError(f"no surface sampler for geom type {kind}")
 
 
 class MetaWorldScene:
@@ -173,72 +195,60 @@ class MetaWorldScene:
             raise RuntimeError(f"cannot render Meta-World offscreen ({e}).{hint}") from None
         self.object_bodies = [b for b in range(1, m.nbody)
                               if m.body_parentid[b] == 0 and m.body(b).name not in _NOT_OBJECTS]
-        self.geom_object_id = self._geom_object_ids()
+        goal = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, GOAL_SITE)
+        self.goal_site = goal if goal >= 0 and m.site_rgba[goal, 3] > 0 and m.site_group[goal] <= 2 else None
+        self.object_names = [m.body(b).name for b in self.object_bodies] + (
+            [GOAL_SITE] if self.goal_site is not None else [])
+        """The objects in object-id order (id 3 + i)."""
+        self.geom_object_id = np.array([self._body_object_id(m.geom_bodyid[g]) for g in range(m.ngeom)], np.uint8)
+        self.site_object_id = np.array([self._body_object_id(m.site_bodyid[i]) for i in range(m.nsite)], np.uint8)
+        if self.goal_site is not None:
+            self.site_object_id[self.goal_site] = wire.OBJECT_ID_FIRST + len(self.object_bodies)
         rng = np.random.default_rng(seed)
-        self._anchors: list[list[_Surface]] = [
-            self._object_surfaces(root, anchors_per_object, rng) for root in self.object_bodies
-        ] if anchors_per_object > 0 else []
+        self._anchors: list[list[_Surface]] = []
+        if anchors_per_object > 0:
+            self._anchors = [self._spread(self._body_shapes(root), anchors_per_object, rng)
+                             for root in self.object_bodies]
+            if self.goal_site is not None:
+                self._anchors.append(self._spread([(mujoco.mjtObj.mjOBJ_SITE, self.goal_site)],
+                                                  anchors_per_object, rng))
 
-    # --- segmentation ---------------------------------------------------------------------
-    def _geom_object_ids(self) -> np.ndarray:
+    # --- segmentation and anchors -------------------------------------------------------------
+    def _body_object_id(self, body: int) -> int:
         m = self.model
-        gripper = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, _GRIPPER_BODY)
+        root = m.body_rootid[body]
+        if m.body(root).name in _TABLE_BODIES:
+            return wire.OBJECT_ID_TABLE
+        b = body
+        while b > 0:
+            if m.body(b).name == _GRIPPER_BODY:
+                return wire.OBJECT_ID_GRIPPER
+            b = m.body_parentid[b]
+        if root in self.object_bodies:
+            return wire.OBJECT_ID_FIRST + self.object_bodies.index(root)
+        return wire.OBJECT_ID_NONE
 
-        def in_subtree(body: int, root: int) -> bool:
-            while body > 0:
-                if body == root:
-                    return True
-                body = m.body_parentid[body]
-            return False
-
-        ids = np.zeros(m.ngeom, np.uint8)
-        for g in range(m.ngeom):
-            body = m.geom_bodyid[g]
-            root = m.body_rootid[body]
-            root_name = m.body(root).name
-            if root_name in _TABLE_BODIES:
-                ids[g] = wire.OBJECT_ID_TABLE
-            elif gripper >= 0 and in_subtree(body, gripper):
-                ids[g] = wire.OBJECT_ID_GRIPPER
-            elif root in self.object_bodies:
-                ids[g] = wire.OBJECT_ID_FIRST + self.object_bodies.index(root)
-        return ids
-
-    def _visible_geoms(self, root: int) -> list[int]:
+    def _body_shapes(self, root: int) -> list[tuple[mujoco.mjtObj, int]]:
+        """The rendered geoms of the bodies under ``root``."""
         m = self.model
-        return [g for g in range(m.ngeom)
+        return [(mujoco.mjtObj.mjOBJ_GEOM, g) for g in range(m.ngeom)
                 if m.body_rootid[m.geom_bodyid[g]] == root and m.geom_group[g] <= 2 and m.geom_rgba[g, 3] > 0]
 
-    def _object_surfaces(self, root: int, count: int, rng: np.random.Generator) -> list[_Surface]:
-        geoms = self._visible_geoms(root)
-        if not geoms:
-            return []
-        areas = np.array([self._geom_area(g) for g in geoms])
-        share = rng.multinomial(count, areas / areas.sum())
-        return [_Surface(g, _sample_geom_surface(self.model, g, n, rng)) for g, n in zip(geoms, share) if n > 0]
-
-    def _geom_area(self, geom: int) -> float:
+    def _shape(self, kind: mujoco.mjtObj, index: int) -> tuple[int, np.ndarray, int]:
         m = self.model
-        kind, size = m.geom_type[geom], m.geom_size[geom]
-        if kind == mujoco.mjtGeom.mjGEOM_MESH:
-            mesh = m.geom_dataid[geom]
-            verts = m.mesh_vert[m.mesh_vertadr[mesh]: m.mesh_vertadr[mesh] + m.mesh_vertnum[mesh]]
-            faces = m.mesh_face[m.mesh_faceadr[mesh]: m.mesh_faceadr[mesh] + m.mesh_facenum[mesh]]
-            a, b, c = (verts[faces[:, i]] for i in range(3))
-            return float(0.5 * np.linalg.norm(np.cross(b - a, c - a), axis=1).sum())
-        if kind == mujoco.mjtGeom.mjGEOM_SPHERE:
-            return float(4 * np.pi * size[0] ** 2)
-        if kind == mujoco.mjtGeom.mjGEOM_ELLIPSOID:  # Knud Thomsen's approximation
-            a, b, c = size ** 1.6
-            return float(4 * np.pi * ((a * b + a * c + b * c) / 3) ** (1 / 1.6))
-        if kind == mujoco.mjtGeom.mjGEOM_BOX:
-            x, y, z = size
-            return float(8 * (x * y + y * z + x * z))
-        if kind == mujoco.mjtGeom.mjGEOM_CYLINDER:
-            return float(4 * np.pi * size[0] * size[1] + 2 * np.pi * size[0] ** 2)
-        if kind == mujoco.mjtGeom.mjGEOM_CAPSULE:
-            return float(4 * np.pi * size[0] * size[1] + 4 * np.pi * size[0] ** 2)
-        raise ValueError(f"geom {geom}: no surface area for geom type {kind}")
+        if kind == mujoco.mjtObj.mjOBJ_GEOM:
+            return int(m.geom_type[index]), m.geom_size[index], int(m.geom_dataid[index])
+        return int(m.site_type[index]), m.site_size[index], -1
+
+    def _spread(self, shapes: list[tuple[mujoco.mjtObj, int]], count: int,
+                rng: np.random.Generator) -> list[_Surface]:
+        """``count`` anchors over ``shapes``, by surface area."""
+        if not shapes:
+            return []
+        areas = np.array([_surface_area(self.model, *self._shape(k, i)) for k, i in shapes])
+        share = rng.multinomial(count, areas / areas.sum())
+        return [_Surface(k, i, _sample_surface(self.model, *self._shape(k, i), n, rng))
+                for (k, i), n in zip(shapes, share) if n > 0]
 
     # --- frames ---------------------------------------------------------------------------
     def tcp_in_world(self) -> np.ndarray:
@@ -280,8 +290,12 @@ class MetaWorldScene:
         r.update_scene(self.data, camera=name)
         seg = r.render()
         r.disable_segmentation_rendering()
-        geom = np.where(seg[..., 1] == int(mujoco.mjtObj.mjOBJ_GEOM), seg[..., 0], -1)
-        ids = np.where(geom >= 0, self.geom_object_id[np.clip(geom, 0, None)], wire.OBJECT_ID_NONE)
+        index, kind = seg[..., 0], seg[..., 1]
+        ids = np.full(index.shape, wire.OBJECT_ID_NONE, np.uint8)
+        geom = kind == int(mujoco.mjtObj.mjOBJ_GEOM)
+        site = kind == int(mujoco.mjtObj.mjOBJ_SITE)
+        ids[geom] = self.geom_object_id[index[geom]]
+        ids[site] = self.site_object_id[index[site]]
         far = self.model.stat.extent * self.model.vis.map.zfar
         depth[depth >= 0.99 * far] = 0.0
         return rgb, depth, ids.astype(np.uint8)
@@ -292,11 +306,11 @@ class MetaWorldScene:
         for i, surfaces in enumerate(self._anchors):
             next_id = 0
             for s in surfaces:
-                geom = self.data.geom(s.geom)
-                positions.append(s.points_in_geom @ geom.xmat.reshape(3, 3).T + geom.xpos)
-                objects.append(np.full(len(s.points_in_geom), wire.OBJECT_ID_FIRST + i))
-                anchor_ids.append(np.arange(next_id, next_id + len(s.points_in_geom)))
-                next_id += len(s.points_in_geom)
+                shape = self.data.geom(s.index) if s.kind == mujoco.mjtObj.mjOBJ_GEOM else self.data.site(s.index)
+                positions.append(s.points @ shape.xmat.reshape(3, 3).T + shape.xpos)
+                objects.append(np.full(len(s.points), wire.OBJECT_ID_FIRST + i))
+                anchor_ids.append(np.arange(next_id, next_id + len(s.points)))
+                next_id += len(s.points)
         if not positions:
             return np.zeros((0, 3)), np.zeros(0, np.uint8), np.zeros(0, np.uint32)
         return np.concatenate(positions), np.concatenate(objects).astype(np.uint8), np.concatenate(anchor_ids)

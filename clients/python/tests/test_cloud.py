@@ -71,9 +71,19 @@ def test_meta_world_object_points_lie_on_its_surface() -> None:
             error = _cylinder_surface_distance(p_in_geom, radius, half_height)
             assert np.percentile(error, 95) < 0.002, f"camera {scene.cameras[i]}: worst {error.max()} m"
             assert np.median(error) < 0.001
+        # Anchors: 128 on the puck, 128 on the goal marker (a sphere site), each on its surface.
+        assert scene.object_names == ["obj", "goal"]
         anchors = frame.points[len(frame.points) - frame.anchor_points:]
-        assert frame.anchor_points == 128 and anchors["valid"].sum() > 10
-        p_in_geom = (anchors["position_in_world"] - d.geom_xpos[geom]) @ d.geom_xmat[geom].reshape(3, 3)
+        assert frame.anchor_points == 256
+        puck = anchors[anchors["object_id"] == wire.OBJECT_ID_FIRST]
+        assert len(puck) == 128 and puck["valid"].sum() > 10
+        assert sorted(puck["anchor"]) == list(range(128))
+        p_in_geom = (puck["position_in_world"] - d.geom_xpos[geom]) @ d.geom_xmat[geom].reshape(3, 3)
         assert _cylinder_surface_distance(p_in_geom, radius, half_height).max() < 1e-5
+        goal = anchors[anchors["object_id"] == wire.OBJECT_ID_FIRST + 1]
+        site = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, "goal")
+        distance = np.linalg.norm(goal["position_in_world"] - d.site_xpos[site], axis=1)
+        assert len(goal) == 128 and np.allclose(distance, m.site_size[site][0], atol=1e-5)
+        assert (cloud["object_id"] == wire.OBJECT_ID_FIRST + 1).sum() > 0, "the goal marker is not segmented"
     finally:
         scene.close()
