@@ -3,9 +3,13 @@ back-projection of a depth image into world-frame ``CloudPoint`` arrays."""
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+from typing import Sequence
+
 import numpy as np
 
 from . import wire
+from .client import Frame
 
 
 def pinhole_from_fovy(fovy_deg: float, width: int, height: int) -> tuple[float, float, float, float]:
@@ -93,3 +97,40 @@ def organized_cloud(
     if object_ids is not None:
         points["object_id"] = np.asarray(object_ids, dtype=np.uint8).reshape(-1)
     return points
+
+
+@dataclass
+class RgbdView:
+    """One camera's images and calibration at one instant (OpenCV camera axes)."""
+
+    depth_m: np.ndarray
+    """H×W z-depth, metres (0 or non-finite: no return)."""
+    k: tuple[float, float, float, float]
+    """``(fx, fy, cx, cy)``, pixels."""
+    world_rotation_camera: np.ndarray
+    world_translation_camera: np.ndarray
+    rgb: np.ndarray | None = None
+    """H×W×3 sRGB, optional."""
+    object_ids: np.ndarray | None = None
+    """H×W segmentation (``CloudPoint.object_id``), optional."""
+
+
+def frame_from_views(views: Sequence[RgbdView], world_from_gripper: Sequence[float] | np.ndarray,
+                     gripper_closed: bool, anchors: np.ndarray | None = None) -> Frame:
+    """A scene (or demo) frame from up to ``wire.MAX_CAMERAS`` RGB-D views: their organized
+    clouds camera after camera, with ``CameraInfo`` for each, then ``anchors`` (a
+    ``CLOUD_POINT_DTYPE`` array of ground-truth anchor points, if any)."""
+    if not 1 <= len(views) <= wire.MAX_CAMERAS:
+        raise ValueError(f"a frame takes 1 to {wire.MAX_CAMERAS} views, got {len(views)}")
+    clouds, cameras = [], []
+    first = 0
+    for v in views:
+        height, width = np.shape(v.depth_m)
+        clouds.append(organized_cloud(v.depth_m, v.k, v.world_rotation_camera, v.world_translation_camera,
+                                      v.rgb, v.object_ids))
+        cameras.append(camera_info(width, height, v.k, pose7(v.world_rotation_camera, v.world_translation_camera),
+                                   first))
+        first += width * height
+    extra = anchors if anchors is not None else np.zeros(0, wire.CLOUD_POINT_DTYPE)
+    return Frame(np.asarray(world_from_gripper, dtype=np.float64), gripper_closed, cameras,
+                 np.concatenate([*clouds, extra]), len(extra))

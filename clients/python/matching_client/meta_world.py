@@ -24,7 +24,7 @@ import numpy as np  # noqa: E402
 
 from . import wire  # noqa: E402
 from .client import Frame  # noqa: E402
-from .cloud import camera_info, organized_cloud, pinhole_from_fovy, pose7  # noqa: E402
+from .cloud import RgbdView, frame_from_views, pinhole_from_fovy  # noqa: E402
 
 DEFAULT_CAMERAS = ("corner", "corner2", "corner3")
 """The three scene cameras frames are rendered from."""
@@ -318,29 +318,24 @@ class MetaWorldScene:
     def frame(self) -> Frame:
         """The current scene frame: every camera's organized cloud, then the anchor points."""
         mujoco.mj_forward(self.model, self.data)
-        clouds, cameras, depths = [], [], []
-        first = 0
+        views = []
         for name in self.cameras:
             rgb, depth, ids = self.render(name)
-            k = self.intrinsics(name)
             rotation, translation = self.world_from_camera(name)
-            clouds.append(organized_cloud(depth, k, rotation, translation, rgb, ids))
-            cameras.append(camera_info(self.width, self.height, k, pose7(rotation, translation), first))
-            depths.append((depth, k, rotation, translation))
-            first += self.width * self.height
+            views.append(RgbdView(depth, self.intrinsics(name), rotation, translation, rgb, ids))
         positions, objects, anchor_ids = self.anchors_in_world()
         anchors = np.zeros(len(positions), wire.CLOUD_POINT_DTYPE)
         anchors["position_in_world"] = positions
         anchors["object_id"] = objects
         anchors["anchor"] = anchor_ids
-        anchors["valid"] = self._visible(positions, depths)
-        return Frame(self.world_from_gripper(), self.gripper_closed(), cameras,
-                     np.concatenate([*clouds, anchors]), len(anchors))
+        anchors["valid"] = self._visible(positions, views)
+        return frame_from_views(views, self.world_from_gripper(), self.gripper_closed(), anchors)
 
-    def _visible(self, positions: np.ndarray, depths: list[tuple[np.ndarray, Any, np.ndarray, np.ndarray]]) -> np.ndarray:
+    def _visible(self, positions: np.ndarray, views: list[RgbdView]) -> np.ndarray:
         seen = np.zeros(len(positions), bool)
-        for depth, (fx, fy, cx, cy), rotation, translation in depths:
-            p = (positions - translation) @ rotation  # camera frame
+        for view in views:
+            depth, (fx, fy, cx, cy) = view.depth_m, view.k
+            p = (positions - view.world_translation_camera) @ view.world_rotation_camera  # camera frame
             z = p[:, 2]
             with np.errstate(divide="ignore", invalid="ignore"):
                 u = np.rint(p[:, 0] / z * fx + cx)

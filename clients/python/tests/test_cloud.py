@@ -5,7 +5,14 @@ import numpy as np
 import pytest
 
 from matching_client import wire
-from matching_client.cloud import organized_cloud, pinhole_from_fovy, pose7, quat_xyzw_from_matrix
+from matching_client.cloud import (
+    RgbdView,
+    frame_from_views,
+    organized_cloud,
+    pinhole_from_fovy,
+    pose7,
+    quat_xyzw_from_matrix,
+)
 
 
 def test_a_flat_wall_back_projects_to_its_plane() -> None:
@@ -20,6 +27,23 @@ def test_a_flat_wall_back_projects_to_its_plane() -> None:
     # The principal point's neighbourhood is on the optical axis.
     centre = cloud["position_in_world"][cloud["valid"] == 1].mean(axis=0)
     assert np.allclose(centre[:2], [1.0, 0.0], atol=0.01)
+
+
+def test_views_make_one_frame_camera_after_camera() -> None:
+    small = RgbdView(np.full((4, 6), 1.0), pinhole_from_fovy(50.0, 6, 4), np.eye(3), np.zeros(3))
+    large = RgbdView(np.full((8, 10), 2.0), pinhole_from_fovy(50.0, 10, 8), np.eye(3), np.array([0.0, 0.0, 1.0]),
+                     object_ids=np.full((8, 10), wire.OBJECT_ID_FIRST))
+    anchors = np.zeros(3, wire.CLOUD_POINT_DTYPE)
+    anchors["anchor"] = [0, 1, 2]
+    frame = frame_from_views([small, large], [0.1, 0.2, 0.3, 0, 0, 0, 1], True, anchors)
+    frame.check()
+    assert [c.first_point for c in frame.cameras] == [0, 24]
+    assert [(c.width, c.height) for c in frame.cameras] == [(6, 4), (10, 8)]
+    assert len(frame.points) == 24 + 80 + 3 and frame.anchor_points == 3
+    assert np.allclose(frame.points["position_in_world"][24:104, 2], 3.0)
+    assert (frame.points["object_id"][24:104] == wire.OBJECT_ID_FIRST).all()
+    with pytest.raises(ValueError, match="1 to 4 views"):
+        frame_from_views([small] * 5, np.zeros(7), False)
 
 
 def test_quaternion_round_trip() -> None:
