@@ -10,6 +10,7 @@ and the mocap, then the task's goal marker (site ``goal``) where the task render
 
 from __future__ import annotations
 
+import functools
 import os
 import sys
 from dataclasses import dataclass
@@ -41,12 +42,18 @@ GOAL_SITE = "goal"
 _CV_FROM_MJ = np.diag([1.0, -1.0, -1.0])
 
 
+@functools.lru_cache(maxsize=1)
+def ml45() -> Any:
+    """Meta-World's ML45 benchmark (seed 0), built once per process (it takes seconds)."""
+    import metaworld
+
+    return metaworld.ML45(seed=0)
+
+
 def make_env(task: str, variant: int, benchmark: Any = None) -> Any:
     """The ML45 train environment ``task`` (e.g. ``pick-place-v3``) on its ``variant``-th train
     task (object and goal positions), fully observable so the scripted expert can run."""
-    import metaworld
-
-    benchmark = benchmark or metaworld.ML45(seed=0)
+    benchmark = benchmark or ml45()
     if task not in benchmark.train_classes:
         known = ", ".join(sorted(benchmark.train_classes))
         held_out = task in benchmark.test_classes
@@ -162,11 +169,15 @@ class MetaWorldScene:
     back-projects them into organized world-frame clouds and, with ``anchors_per_object`` > 0,
     appends ground-truth anchor points: fixed points on each object's visual geoms (the same ids in
     every frame and episode of the task), placed by the geom's current pose and valid where some
-    camera sees them (within ``visibility_tolerance_m`` of its depth)."""
+    camera sees them (within ``visibility_tolerance_m`` of its depth). With ``upright``, a camera
+    mounted upside down (Meta-World's corner cameras: the world's up points down in their raw
+    images) has its images turned by 180° and its frame turned about the optical axis to match, so
+    images look the right way up (descriptor networks are not rotation invariant); the cloud is the
+    same either way."""
 
     def __init__(self, env: Any, cameras: Sequence[str] = DEFAULT_CAMERAS, width: int = 128, height: int = 128,
                  anchors_per_object: int = 128, visibility_tolerance_m: float = 0.01, seed: int = 0,
-                 rgb: bool = True) -> None:
+                 rgb: bool = True, upright: bool = True) -> None:
         self.env = env
         self.model: mujoco.MjModel = env.model
         self.data: mujoco.MjData = env.data
@@ -181,6 +192,8 @@ class MetaWorldScene:
             if mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_CAMERA, name) < 0:
                 known = [m.camera(i).name for i in range(m.ncam)]
                 raise ValueError(f"no camera {name!r} in the scene (it has {known})")
+        mujoco.mj_forward(m, self.data)
+        self._turned = {name: upright and self._upside_down(name) for name in self.cameras}
         m.vis.quality.shadowsize = 512
         m.vis.quality.offsamples = 0
         m.vis.global_.offwidth = max(m.vis.global_.offwidth, width)
@@ -266,10 +279,18 @@ class MetaWorldScene:
         """Whether the fingers are closed (the last action's gripper command was to close)."""
         return bool(self.data.ctrl[0] > 0.0) if self.model.nu else False
 
+    def _upside_down(self, name: str) -> bool:
+        rotation = self.data.camera(name).xmat.reshape(3, 3) @ _CV_FROM_MJ
+        return bool((rotation.T @ np.array([0.0, 0.0, 1.0]))[1] > 0.0)  # world up points image-down
+
     def world_from_camera(self, name: str) -> tuple[np.ndarray, np.ndarray]:
-        """``(rotation, translation)`` of camera ``name`` in the world, OpenCV axes."""
+        """``(rotation, translation)`` of camera ``name`` in the world, OpenCV axes (turned about
+        the optical axis for an upside-down camera with ``upright``)."""
         cam = self.data.camera(name)
-        return cam.xmat.reshape(3, 3) @ _CV_FROM_MJ, cam.xpos.copy()
+        rotation = cam.xmat.reshape(3, 3) @ _CV_FROM_MJ
+        if self._turned[name]:
+            rotation = rotation @ np.diag([-1.0, -1.0, 1.0])
+        return rotation, cam.xpos.copy()
 
     def intrinsics(self, name: str) -> tuple[float, float, float, float]:
         """``(fx, fy, cx, cy)`` of camera ``name`` at this scene's image size."""
@@ -298,6 +319,9 @@ class MetaWorldScene:
         ids[site] = self.site_object_id[index[site]]
         far = self.model.stat.extent * self.model.vis.map.zfar
         depth[depth >= 0.99 * far] = 0.0
+        if self._turned[name]:  # 180° about the principal point, which is the image centre
+            rgb = None if rgb is None else np.ascontiguousarray(rgb[::-1, ::-1])
+            depth, ids = np.ascontiguousarray(depth[::-1, ::-1]), np.ascontiguousarray(ids[::-1, ::-1])
         return rgb, depth, ids.astype(np.uint8)
 
     def anchors_in_world(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

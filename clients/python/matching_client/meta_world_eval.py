@@ -22,7 +22,7 @@ import numpy as np
 
 from .client import Client, Frame
 from .daemon import Daemon
-from .meta_world import DEFAULT_CAMERAS, MetaWorldScene, action_from_command, expert, make_env
+from .meta_world import DEFAULT_CAMERAS, MetaWorldScene, action_from_command, expert, make_env, ml45
 
 FIRST_EPISODE_VARIANT = 10
 """Episodes use train variants from here on; demos use variants below it."""
@@ -110,9 +110,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.episodes < 1:
         p.error("--episodes must be at least 1")
 
-    import metaworld
-
-    benchmark = metaworld.ML45(seed=0)
+    benchmark = ml45()
     try:
         env = make_env(args.task, 0, benchmark)
     except ValueError as e:

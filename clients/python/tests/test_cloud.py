@@ -71,7 +71,8 @@ def _cylinder_surface_distance(p_in_geom: np.ndarray, radius: float, half_height
     return np.abs(outside + inside)
 
 
-def test_meta_world_object_points_lie_on_its_surface() -> None:
+@pytest.mark.parametrize("upright", [True, False])
+def test_meta_world_object_points_lie_on_its_surface(upright: bool) -> None:
     pytest.importorskip("metaworld")
     import mujoco
 
@@ -79,8 +80,13 @@ def test_meta_world_object_points_lie_on_its_surface() -> None:
 
     env = make_env("pick-place-v3", 0)
     env.reset()
-    scene = MetaWorldScene(env, width=256, height=256)
+    scene = MetaWorldScene(env, width=256, height=256, upright=upright)
     try:
+        # The corner cameras hang upside down; upright images have the world's up pointing up.
+        for name in scene.cameras:
+            rotation, _ = scene.world_from_camera(name)
+            up_in_image_y = (rotation.T @ np.array([0.0, 0.0, 1.0]))[1]  # OpenCV: y points down
+            assert (up_in_image_y < 0) == upright, name
         frame = scene.frame()
         m, d = env.model, env.data
         geom = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, "objGeom")
