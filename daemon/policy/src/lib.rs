@@ -24,7 +24,7 @@ pub use diffusion_policy::DiffusionPolicy;
 use matching_correspond::{GraphFrame, KeypointGraph, SCENE_NODES};
 use matching_geometry::{
     fit::rigid_fit,
-    pose::{Pose3, Vec3, normalized, rotation_angle_between},
+    pose::{Pose3, Quat, Vec3, normalized, rotation_angle_between},
 };
 
 /// Actions per chunk (K).
@@ -152,7 +152,9 @@ fn anchor_object(demo: &[GraphFrame], t: usize) -> Option<u8> {
 }
 
 /// The rigid motion of `object` from its demo frame-0 nodes to its nodes in `current`, from the
-/// nodes valid in both; all objects' nodes when the object alone has fewer than three.
+/// nodes valid in both; a translation (their mean displacement) when the object has only one or
+/// two such nodes (a small marker's rotation is not observable); all objects' nodes when it has
+/// none.
 fn fit_object(first: &GraphFrame, current: &GraphFrame, object: Option<u8>) -> Pose3 {
     let pairs = |only: Option<u8>| -> (Vec<Vec3>, Vec<Vec3>) {
         (0..SCENE_NODES)
@@ -161,6 +163,10 @@ fn fit_object(first: &GraphFrame, current: &GraphFrame, object: Option<u8>) -> P
             .unzip()
     };
     let (from, to) = pairs(object);
+    if (1..3).contains(&from.len()) {
+        let shift = to.iter().zip(&from).map(|(t, f)| *t - *f).sum::<Vec3>() / from.len() as f32;
+        return Pose3::from_parts(shift, Quat::IDENTITY);
+    }
     rigid_fit(&from, &to)
         .or_else(|| {
             let (from, to) = pairs(None);
@@ -285,8 +291,9 @@ impl Policy for RetargetPolicy {
 
 #[cfg(test)]
 mod tests {
+    use std::f32::consts::FRAC_PI_2;
+
     use super::*;
-    use matching_geometry::pose::Quat;
 
     fn at(x: f32, y: f32, closed: bool) -> (Pose3, bool) {
         (
@@ -314,6 +321,42 @@ mod tests {
         // Far from the segment it has not passed it.
         let astray = at(0.2, 0.05, false).0;
         assert!(!reached_or_passed(&targets, 1, &astray, false));
+    }
+
+    #[test]
+    fn an_object_with_one_or_two_nodes_moves_by_translation() {
+        let frame = |nodes: &[(usize, Vec3, u8)]| {
+            let mut f = GraphFrame {
+                world_from_gripper: Pose3::IDENTITY,
+                gripper_closed: false,
+                nodes: [None; SCENE_NODES],
+                node_object: [3; SCENE_NODES],
+                groups: Default::default(),
+            };
+            for &(n, p, o) in nodes {
+                f.nodes[n] = Some(p);
+                f.node_object[n] = o;
+            }
+            f
+        };
+        // A marker (object 4) with one node shifted 10 cm; three nodes of object 3 turned 90°.
+        let first = frame(&[
+            (0, Vec3::new(0.5, 0.0, 0.0), 4),
+            (1, Vec3::new(0.1, 0.0, 0.0), 3),
+            (2, Vec3::new(0.0, 0.1, 0.0), 3),
+            (3, Vec3::new(0.0, 0.0, 0.1), 3),
+        ]);
+        let current = frame(&[
+            (0, Vec3::new(0.6, 0.0, 0.0), 4),
+            (1, Vec3::new(0.0, 0.1, 0.0), 3),
+            (2, Vec3::new(-0.1, 0.0, 0.0), 3),
+            (3, Vec3::new(0.0, 0.0, 0.1), 3),
+        ]);
+        let marker = fit_object(&first, &current, Some(4));
+        assert!((marker.translation - Vec3::new(0.1, 0.0, 0.0)).length() < 1e-6);
+        assert!(rotation_angle_between(marker.rotation, Quat::IDENTITY) < 1e-6);
+        let turned = fit_object(&first, &current, Some(3));
+        assert!((rotation_angle_between(turned.rotation, Quat::IDENTITY) - FRAC_PI_2).abs() < 1e-4);
     }
 
     #[test]
