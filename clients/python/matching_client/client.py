@@ -129,6 +129,31 @@ class Subscription(Generic[T]):
             time.sleep(0.001)
 
 
+class GraphSubscription:
+    """A subscriber to the matcher's keypoint graphs; ``receive`` returns copies."""
+
+    def __init__(self, subscriber: Any) -> None:
+        self._subscriber = subscriber
+
+    def receive(self) -> list[tuple[wire.KeypointGraphHeader, list[wire.KeypointFrame]]]:
+        """Every graph received since the last call, oldest first: its header and its frames
+        (each demo's frames, then the current frame)."""
+        out = []
+        while True:
+            sample = self._subscriber.receive()
+            if sample is None:
+                return out
+            header = wire.KeypointGraphHeader.from_buffer_copy(sample.user_header().contents)
+            # iceoryx2 0.10's Python Slice.len() counts bytes for wide element types: the element
+            # count comes from the sample header.
+            count = sample.header.number_of_elements
+            size = ctypes.sizeof(wire.KeypointFrame)
+            raw = ctypes.string_at(sample.payload_ptr, count * size)
+            frames = [wire.KeypointFrame.from_buffer_copy(raw, i * size) for i in range(count)]
+            sample.delete()
+            out.append((header, frames))
+
+
 class Client:
     """A connection to one daemon instance (the ``instance`` key of its config).
 
@@ -355,6 +380,14 @@ class Client:
         """A subscription to the policy's action chunks."""
         return Subscription(self._pubsub(Services.ACTION_CHUNK, wire.ActionChunk, 16).subscriber_builder().create(),
                             wire.ActionChunk)
+
+    def keypoint_graphs(self) -> GraphSubscription:
+        """A subscription to the matcher's keypoint graphs (for inspection and visualisation)."""
+        return GraphSubscription(
+            self._pubsub(Services.KEYPOINT_GRAPH, iox2.Slice[wire.KeypointFrame], 2, wire.KeypointGraphHeader)
+            .subscriber_builder()
+            .create()
+        )
 
     def status(self) -> list[wire.Heartbeat]:
         """The heartbeats received since the last call (every role sends one about every 100 ms)."""

@@ -67,7 +67,7 @@ def test_push_a_demo_and_receive_arm_commands(tmp_path) -> None:
         assert [f.stamp_nanos for f in persisted] == [f.stamp_nanos for f in demo]
         assert np.array_equal(persisted[-1].points, demo[-1].points)
         assert persisted[-1].gripper_closed and persisted[-1].anchor_points == 96
-        commands, chunks = client.arm_commands(), client.action_chunks()
+        commands, chunks, graphs = client.arm_commands(), client.action_chunks(), client.keypoint_graphs()
         client.start_episode(7, [41])
         box = np.array([0.45, 0.1, 0.03])  # moved
         gripper = box + [0.0, 0.0, 0.25]
@@ -81,6 +81,12 @@ def test_push_a_demo_and_receive_arm_commands(tmp_path) -> None:
         assert len(moving) >= 5, "no arm commands for the episode within 30 s"
         chunk = next(c for c in chunks.receive() if c.episode_id == 7)
         assert chunk.count == wire.CHUNK_ACTIONS
+        header, frames = graphs.receive()[-1]
+        assert header.episode_id == 7 and header.demo_count == 1
+        assert len(frames) == header.frames_per_demo + 1  # the demo's keyframes, then the current one
+        current = frames[-1]
+        assert sum(current.scene_valid) == wire.SCENE_NODES and set(current.scene_object) == {wire.OBJECT_ID_FIRST}
+        assert abs(current.world_from_gripper[2] - gripper[2]) < 1e-6
         target = np.array(moving[-1].world_from_gripper[:3])
         assert np.all(np.isfinite(target))
         # The retargeted motion heads down towards the moved box, not the demo's box.
