@@ -138,7 +138,7 @@ class GraphSubscription:
     def receive(self) -> list[tuple[wire.KeypointGraphHeader, list[wire.KeypointFrame]]]:
         """Every graph received since the last call, oldest first: its header and its frames
         (each demo's frames, then the current frame)."""
-        out = []
+        out: list[tuple[wire.KeypointGraphHeader, list[wire.KeypointFrame]]] = []
         while True:
             sample = self._subscriber.receive()
             if sample is None:
