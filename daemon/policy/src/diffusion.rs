@@ -1,5 +1,5 @@
 //! Diffusion over the action frames: the squared-cosine schedule, the normalised action space,
-//! the 7-d flow target per gripper node, x̂₀ from the flow (rigid SVD fit), and the DDIM sampler
+//! the 7-d flow target per gripper node, x̂₀ from the flow (least-squares rigid fit), and the DDIM sampler
 //! with overlap seeding.
 //!
 //! An action k (0-based; j = k + 1) lives in a normalised 7-vector `[t / (1 cm·j), r / (3°·j), g]`
@@ -128,8 +128,8 @@ pub fn flow_target(
 }
 
 /// x̂₀ of action `k` from the network's flow at its gripper nodes: node positions
-/// `x̃ + ∇p_R + mean ∇p_t`, then the rigid SVD fit from the gripper keypoints; the gripper
-/// `ã + ∇a` (mean over nodes). `None` when the fit is degenerate.
+/// `x̃ + ∇p_R + mean ∇p_t`, then the least-squares rigid fit from the gripper keypoints; the
+/// gripper `ã + ∇a` (mean over nodes). `None` when the fit is degenerate.
 pub fn denoised(noisy: &ActionVector, flow: &[f32], k: usize) -> Option<ActionVector> {
     let (st, sr) = scales(k);
     let pose = pose_of(noisy, k);
@@ -247,7 +247,7 @@ mod tests {
     }
 
     proptest! {
-        /// The exact flow target gives back the clean action through x̂₀ (SVD fit from
+        /// The exact flow target gives back the clean action through x̂₀ (rigid fit from
         /// noise-free keypoints recovers the SE(3)).
         #[test]
         fn the_true_flow_recovers_the_clean_action(seed in 0u64..10_000, k in 0usize..8) {
