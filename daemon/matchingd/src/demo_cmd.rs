@@ -166,6 +166,16 @@ pub fn run(config_path: Option<PathBuf>, out: PathBuf, timeout: Duration) -> any
     config.instance = format!("demo-{}", std::process::id());
     config.data_dir = out.clone();
     let recording = out.join("episode.mcap");
+    // A re-run replaces the previous run's recording in its own output folder (the recorder
+    // refuses to overwrite a file).
+    match std::fs::remove_file(&recording) {
+        Err(e) if e.kind() != std::io::ErrorKind::NotFound => {
+            return Err(e).with_context(|| {
+                format!("removing the previous recording {}", recording.display())
+            });
+        }
+        _ => {}
+    }
     let (daemon, mut client) = start_on_sim(&config, Some(&recording))?;
     let scene = sim_scene(&config.sim)?;
     println!(
