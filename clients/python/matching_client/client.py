@@ -9,7 +9,7 @@ import ctypes
 import os
 import time
 from dataclasses import dataclass, field
-from typing import Any, Generic, Iterable, Sequence, TypeVar
+from typing import Any, Callable, Generic, Iterable, Sequence, TypeVar
 
 import iceoryx2 as iox2
 import numpy as np
@@ -92,15 +92,33 @@ class Frame:
         return scene
 
 
-T = TypeVar("T", bound=ctypes.Structure)
+T = TypeVar("T")
+W = TypeVar("W", bound=ctypes.Structure)
+
+
+def fixed_size(payload: type[W]) -> Callable[[Any], W]:
+    """Decodes a sample of a fixed-size service into a copy of its ``payload``."""
+    return lambda sample: payload.from_buffer_copy(sample.payload().contents)
+
+
+def keypoint_graph(sample: Any) -> tuple[wire.KeypointGraphHeader, list[wire.KeypointFrame]]:
+    """Decodes a keypoint-graph sample into copies of its header and frames (each demo's frames,
+    then the current frame)."""
+    header = wire.KeypointGraphHeader.from_buffer_copy(sample.user_header().contents)
+    # iceoryx2 0.10's Python Slice.len() counts bytes for wide element types: the element count
+    # comes from the sample header.
+    count = sample.header.number_of_elements
+    size = ctypes.sizeof(wire.KeypointFrame)
+    raw = ctypes.string_at(sample.payload_ptr, count * size)
+    return header, [wire.KeypointFrame.from_buffer_copy(raw, i * size) for i in range(count)]
 
 
 class Subscription(Generic[T]):
-    """A subscriber to one of the daemon's fixed-size services; ``receive`` returns copies."""
+    """A subscriber to one of the daemon's services; ``receive`` returns decoded copies."""
 
-    def __init__(self, subscriber: iox2.Subscriber, payload: type[T]) -> None:
+    def __init__(self, subscriber: Any, decode: Callable[[Any], T]) -> None:
         self._subscriber = subscriber
-        self._payload = payload
+        self._decode = decode
 
     def receive(self) -> list[T]:
         """Every message received since the last call, oldest first (copies)."""
@@ -109,7 +127,7 @@ class Subscription(Generic[T]):
             sample = self._subscriber.receive()
             if sample is None:
                 return out
-            out.append(self._payload.from_buffer_copy(sample.payload().contents))
+            out.append(self._decode(sample))
             sample.delete()
 
     def latest(self) -> T | None:
@@ -127,31 +145,6 @@ class Subscription(Generic[T]):
             if time.monotonic() > deadline:
                 raise DaemonTimeout(f"no {what} within {timeout_s} s (is `matchingd run` running for this instance?)")
             time.sleep(0.001)
-
-
-class GraphSubscription:
-    """A subscriber to the matcher's keypoint graphs; ``receive`` returns copies."""
-
-    def __init__(self, subscriber: Any) -> None:
-        self._subscriber = subscriber
-
-    def receive(self) -> list[tuple[wire.KeypointGraphHeader, list[wire.KeypointFrame]]]:
-        """Every graph received since the last call, oldest first: its header and its frames
-        (each demo's frames, then the current frame)."""
-        out: list[tuple[wire.KeypointGraphHeader, list[wire.KeypointFrame]]] = []
-        while True:
-            sample = self._subscriber.receive()
-            if sample is None:
-                return out
-            header = wire.KeypointGraphHeader.from_buffer_copy(sample.user_header().contents)
-            # iceoryx2 0.10's Python Slice.len() counts bytes for wide element types: the element
-            # count comes from the sample header.
-            count = sample.header.number_of_elements
-            size = ctypes.sizeof(wire.KeypointFrame)
-            raw = ctypes.string_at(sample.payload_ptr, count * size)
-            frames = [wire.KeypointFrame.from_buffer_copy(raw, i * size) for i in range(count)]
-            sample.delete()
-            out.append((header, frames))
 
 
 class Client:
@@ -188,7 +181,10 @@ class Client:
         self._robot_state_notifier = self._notifier(Services.ROBOT_STATE)
         self._scene: Any = None
         self._scene_notifier: Any = None
-        self._heartbeat = self._pubsub(Services.HEARTBEAT, wire.Heartbeat, 64).subscriber_builder().create()
+        self._heartbeat = Subscription(
+            self._pubsub(Services.HEARTBEAT, wire.Heartbeat, 64).subscriber_builder().create(),
+            fixed_size(wire.Heartbeat),
+        )
 
     # --- services, with the QoS of clients/rust/src/services.rs -----------------------------
     def _service_name(self, service: str) -> iox2.ServiceName:
@@ -246,7 +242,7 @@ class Client:
         self._sequence += 1
         return wire.MessageHeader(wire.SCHEMA_VERSION, 0, self._sequence, stamp_nanos)
 
-    def _wait_response(self, pending: iox2.PendingResponse, response: type[T], role: str) -> T:
+    def _wait_response(self, pending: iox2.PendingResponse, response: type[W], role: str) -> W:
         deadline = time.monotonic() + self.timeout_s
         while True:
             answer = pending.receive()
@@ -374,24 +370,25 @@ class Client:
     def arm_commands(self) -> Subscription[wire.ArmCommand]:
         """A subscription to the planner's arm commands."""
         return Subscription(self._pubsub(Services.ARM_COMMAND, wire.ArmCommand, 64).subscriber_builder().create(),
-                            wire.ArmCommand)
+                            fixed_size(wire.ArmCommand))
 
     def action_chunks(self) -> Subscription[wire.ActionChunk]:
         """A subscription to the policy's action chunks."""
         return Subscription(self._pubsub(Services.ACTION_CHUNK, wire.ActionChunk, 16).subscriber_builder().create(),
-                            wire.ActionChunk)
+                            fixed_size(wire.ActionChunk))
 
-    def keypoint_graphs(self) -> GraphSubscription:
+    def keypoint_graphs(self) -> Subscription[tuple[wire.KeypointGraphHeader, list[wire.KeypointFrame]]]:
         """A subscription to the matcher's keypoint graphs (for inspection and visualisation)."""
-        return GraphSubscription(
+        return Subscription(
             self._pubsub(Services.KEYPOINT_GRAPH, iox2.Slice[wire.KeypointFrame], 2, wire.KeypointGraphHeader)
             .subscriber_builder()
-            .create()
+            .create(),
+            keypoint_graph,
         )
 
     def status(self) -> list[wire.Heartbeat]:
         """The heartbeats received since the last call (every role sends one about every 100 ms)."""
-        return Subscription(self._heartbeat, wire.Heartbeat).receive()
+        return self._heartbeat.receive()
 
     def wait_for_roles(self, roles: Iterable[int], timeout_s: float = 30.0) -> None:
         """Waits until every role in ``roles`` (``wire.Role`` values) has sent a heartbeat."""
