@@ -59,11 +59,17 @@ def make_env(task: str, variant: int, benchmark: Any = None) -> Any:
         held_out = task in benchmark.test_classes
         raise ValueError(f"{task} is {'a held-out ML45 test task' if held_out else 'not an ML45 train task'}; "
                          f"train tasks: {known}")
-    tasks = [t for t in benchmark.train_tasks if t.env_name == task]
     env = benchmark.train_classes[task]()
+    set_variant(env, task, variant, benchmark)
+    return env
+
+
+def set_variant(env: Any, task: str, variant: int, benchmark: Any = None) -> None:
+    """Puts ``env`` (an ML45 train environment of ``task``) on its ``variant``-th train task, fully
+    observable; the next ``reset`` places the objects and the goal of that variant."""
+    tasks = [t for t in (benchmark or ml45()).train_tasks if t.env_name == task]
     env.set_task(tasks[variant % len(tasks)])
     env._partially_observable = False  # set_task resets it; the experts read the goal
-    return env
 
 
 def expert(task: str) -> Any:
@@ -322,7 +328,7 @@ class MetaWorldScene:
         if self._turned[name]:  # 180° about the principal point, which is the image centre
             rgb = None if rgb is None else np.ascontiguousarray(rgb[::-1, ::-1])
             depth, ids = np.ascontiguousarray(depth[::-1, ::-1]), np.ascontiguousarray(ids[::-1, ::-1])
-        return rgb, depth, ids.astype(np.uint8)
+        return rgb, depth, ids
 
     def anchors_in_world(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """``(positions (n, 3), object ids (n,), anchor ids (n,))`` of every anchor now."""

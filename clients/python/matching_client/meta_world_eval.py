@@ -22,7 +22,14 @@ import numpy as np
 
 from .client import Client, Frame
 from .daemon import Daemon
-from .meta_world import DEFAULT_CAMERAS, MetaWorldScene, action_from_command, expert, make_env, ml45
+from .meta_world import (
+    DEFAULT_CAMERAS,
+    MetaWorldScene,
+    action_from_command,
+    expert,
+    make_env,
+    set_variant,
+)
 
 FIRST_EPISODE_VARIANT = 10
 """Episodes use train variants from here on; demos use variants below it."""
@@ -33,8 +40,7 @@ def record_demo(env: Any, scene: MetaWorldScene, task: str, variant: int, every:
     """Runs the scripted expert on ``variant``; returns its frames (every ``every`` steps, at
     gripper changes and at success) and the steps it took. Raises ``RuntimeError`` when the expert
     fails."""
-    env.set_task(env._matching_tasks[variant % len(env._matching_tasks)])
-    env._partially_observable = False
+    set_variant(env, task, variant)
     obs, _ = env.reset()
     policy = expert(task)
     frames = [scene.frame()]
@@ -54,11 +60,11 @@ def record_demo(env: Any, scene: MetaWorldScene, task: str, variant: int, every:
     raise RuntimeError(f"the scripted expert did not solve {task} variant {variant} in {max_steps} steps")
 
 
-def run_episode(client: Client, env: Any, scene: MetaWorldScene, episode_id: int, demo_ids: list[int],
-                variant: int, max_steps: int, frame_every: int, step_period_s: float) -> dict[str, Any]:
+def run_episode(client: Client, env: Any, scene: MetaWorldScene, task: str, episode_id: int,
+                demo_ids: list[int], variant: int, max_steps: int, frame_every: int,
+                step_period_s: float) -> dict[str, Any]:
     """One closed-loop episode; returns its record (success, steps, seconds)."""
-    env.set_task(env._matching_tasks[variant % len(env._matching_tasks)])
-    env._partially_observable = False
+    set_variant(env, task, variant)
     env.reset()
     commands = client.arm_commands()
     client.start_episode(episode_id, demo_ids)
@@ -110,12 +116,10 @@ def main(argv: list[str] | None = None) -> int:
     if args.episodes < 1:
         p.error("--episodes must be at least 1")
 
-    benchmark = ml45()
     try:
-        env = make_env(args.task, 0, benchmark)
+        env = make_env(args.task, 0)
     except ValueError as e:
         p.error(str(e))
-    env._matching_tasks = [t for t in benchmark.train_tasks if t.env_name == args.task]
     env.max_path_length = max(env.max_path_length, args.max_steps)
     scene = MetaWorldScene(env, cameras=args.cameras.split(","), width=args.size, height=args.size)
     sections: dict[str, dict[str, Any]] = {"planner": {"max-speed-m-s": args.max_speed}}
@@ -134,8 +138,8 @@ def main(argv: list[str] | None = None) -> int:
             demo_ids.append(d + 1)
             print(f"  demo {d + 1}: variant {d}, {steps} expert steps, {len(frames)} frames pushed", flush=True)
         for i in range(args.episodes):
-            record = run_episode(client, env, scene, i + 1, demo_ids, FIRST_EPISODE_VARIANT + i, args.max_steps,
-                                 args.frame_every, args.step_period_ms / 1000.0)
+            record = run_episode(client, env, scene, args.task, i + 1, demo_ids, FIRST_EPISODE_VARIANT + i,
+                                 args.max_steps, args.frame_every, args.step_period_ms / 1000.0)
             records.append(record)
             print(f"  episode {i + 1}/{args.episodes}: variant {record['variant']}, "
                   f"{'success' if record['success'] else 'failure'} after {record['steps']} steps "
