@@ -93,8 +93,9 @@ def test_push_a_demo_and_receive_arm_commands(tmp_path) -> None:
         assert target[2] < gripper[2]
         assert np.linalg.norm(target[:2] - box[:2]) < np.linalg.norm(target[:2] - [0.5, 0.0])
         assert moving[-1].deadline_nanos > moving[-1].header.capture_stamp_nanos
-        roles = {beat.role for beat in client.status()}
-        assert {wire.Role.MATCHER, wire.Role.POLICY, wire.Role.PLANNER} <= roles
+        # Every role is still beating after the episode (waits for each one's next heartbeat; the
+        # heartbeats since the last drain may not yet include all three).
+        client.wait_for_roles((wire.Role.MATCHER, wire.Role.POLICY, wire.Role.PLANNER), timeout_s=5.0)
         client.stop_episode(7)
 
 
