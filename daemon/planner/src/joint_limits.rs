@@ -2,7 +2,7 @@
 //! faster than its velocity limit, changes its velocity by no more than the acceleration limit
 //! allows, and brakes early enough that it never passes its position limits.
 
-use crate::robot::Robot;
+use crate::{braking_speed, robot::Robot};
 
 /// The limiter's state: the joints' last commanded positions and velocities.
 #[derive(Debug, Clone, PartialEq)]
@@ -49,23 +49,14 @@ impl JointLimiter {
         &self.v
     }
 
-    /// The fastest speed toward a limit `distance` away from which one can still stop before it
-    /// in steps of `dt` at deceleration `a`.
-    fn braking_speed(distance: f64, a: f64, dt: f64) -> f64 {
-        let d = distance.max(0.0);
-        // v·dt + v²/(2a) ≤ d (the step taken now, then braking).
-        let half = a * dt;
-        (-half + (half * half + 2.0 * a * d).sqrt()).max(0.0)
-    }
-
     /// One step of `dt` seconds toward `target`; returns the commanded positions.
     pub fn step(&mut self, target: &[f64], dt: f64) -> &[f64] {
         let a = self.acceleration;
         // Six parallel per-joint arrays: an index reads clearer than a six-way zip.
         #[allow(clippy::needless_range_loop)]
         for i in 0..self.q.len() {
-            let up = Self::braking_speed(self.upper[i] - self.q[i], a, dt).min(self.velocity[i]);
-            let down = Self::braking_speed(self.q[i] - self.lower[i], a, dt).min(self.velocity[i]);
+            let up = braking_speed(self.upper[i] - self.q[i], a, dt).min(self.velocity[i]);
+            let down = braking_speed(self.q[i] - self.lower[i], a, dt).min(self.velocity[i]);
             // The target's own velocity (feed-forward, so a moving target is followed without
             // lag), plus closing the gap as fast as allows stopping on it; never past a limit.
             let moving = self
@@ -75,9 +66,9 @@ impl JointLimiter {
                 .clamp(-self.velocity[i], self.velocity[i]);
             let toward = target[i] - self.q[i];
             let closing = if toward >= 0.0 {
-                Self::braking_speed(toward, a, dt).min(toward / dt)
+                braking_speed(toward, a, dt).min(toward / dt)
             } else {
-                -Self::braking_speed(-toward, a, dt).min(-toward / dt)
+                -braking_speed(-toward, a, dt).min(-toward / dt)
             };
             let mut v = (moving + closing).clamp(-down, up);
             v = v.clamp(self.v[i] - a * dt, self.v[i] + a * dt);

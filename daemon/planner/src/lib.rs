@@ -7,17 +7,19 @@
 //! let start = Setpoint { world_from_gripper: Pose3::IDENTITY, gripper_closed: false };
 //! let mut stream = ChunkStream::new(start, Limits::default(), 100.0);
 //! let actions: Vec<(Pose3, bool)> = (1..=8).map(|k| (Pose3::from_translation(Vec3::X * 0.01 * k as f32), false)).collect();
-//! stream.load_chunk(Pose3::IDENTITY, &actions, Schedule::Overlap);
+//! stream.load_chunk(Pose3::IDENTITY, false, &actions, Schedule::Overlap);
 //! assert_eq!(stream.remaining_waypoints(), 4);
 //! assert_eq!(stream.seed_in(Pose3::IDENTITY).len(), 4);
 //! ```
 
+pub mod controller;
+pub mod follower;
 pub mod joint_limits;
 pub mod robot;
 
 use std::collections::VecDeque;
 
-use matching_geometry::pose::{Pose3, normalized, rotation_angle_between};
+use matching_geometry::pose::{Pose3, Vec3, normalized, rotation_angle_between};
 
 /// Which part of a chunk is executed.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -50,13 +52,17 @@ impl Schedule {
     }
 }
 
-/// Speed limits of the stream.
+/// Speed and acceleration limits of the Cartesian stream.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Limits {
     /// Largest translation speed, m/s.
     pub max_speed_m_s: f32,
     /// Largest rotation speed, rad/s.
     pub max_rotation_rad_s: f32,
+    /// Largest translational acceleration, m/s².
+    pub max_acceleration_m_s2: f32,
+    /// Largest angular acceleration, rad/s².
+    pub max_angular_acceleration_rad_s2: f32,
 }
 
 impl Default for Limits {
@@ -64,8 +70,40 @@ impl Default for Limits {
         Self {
             max_speed_m_s: 0.25,
             max_rotation_rad_s: 1.5,
+            max_acceleration_m_s2: 2.0,
+            max_angular_acceleration_rad_s2: 12.0,
         }
     }
+}
+
+impl Limits {
+    /// Seconds to reach full speed from rest (the slower of translation and rotation).
+    fn ramp_s(&self) -> f32 {
+        (self.max_speed_m_s / self.max_acceleration_m_s2.max(1e-6))
+            .max(self.max_rotation_rad_s / self.max_angular_acceleration_rad_s2.max(1e-6))
+    }
+
+    /// Seconds from `from` to `to` at full speed (translation and rotation arrive together).
+    fn full_speed_s(&self, from: &Pose3, to: &Pose3) -> f32 {
+        ((to.translation - from.translation).length() / self.max_speed_m_s)
+            .max(rotation_angle_between(from.rotation, to.rotation) / self.max_rotation_rad_s)
+    }
+}
+
+/// The fastest speed toward a point `distance` away from which one can still stop on it in steps
+/// of `dt` seconds at deceleration `a` (any unit of length, its speed and acceleration).
+pub(crate) fn braking_speed(distance: f64, a: f64, dt: f64) -> f64 {
+    let d = distance.max(0.0);
+    // v·dt + v²/(2a) ≤ d: the step taken now, then braking.
+    let half = a * dt;
+    (-half + (half * half + 2.0 * a * d).sqrt()).max(0.0)
+}
+
+/// Distance from `p` to the segment `a`–`b`, metres.
+fn distance_to_segment(p: Vec3, a: Vec3, b: Vec3) -> f32 {
+    let ab = b - a;
+    let t = ((p - a).dot(ab) / ab.length_squared().max(1e-12)).clamp(0.0, 1.0);
+    (a + ab * t - p).length()
 }
 
 /// One setpoint of the stream.
@@ -77,14 +115,22 @@ pub struct Setpoint {
     pub gripper_closed: bool,
 }
 
-/// Setpoints at the controller rate through a chunk's executed waypoints.
+/// The reference trajectory through a chunk's executed waypoints at the controller rate: straight
+/// lines in translation and slerp in rotation between waypoints, translation and rotation
+/// arriving together, the speed ramped under the acceleration limits. The stream comes to rest
+/// exactly on the last waypoint and on every waypoint where the gripper changes, and waits there
+/// until the follower has settled ([`ChunkStream::step`]) before the gripper changes.
 #[derive(Debug, Clone)]
 pub struct ChunkStream {
     setpoint: Setpoint,
     limits: Limits,
     period_s: f32,
+    /// Speed as a fraction of full speed, in [0, 1].
+    speed: f32,
     waypoints: VecDeque<(Pose3, bool)>,
     seed: Vec<(Pose3, bool)>,
+    /// The gripper state that takes effect once the follower has settled on the stop it waits at.
+    gripper_change: Option<bool>,
 }
 
 impl ChunkStream {
@@ -94,8 +140,10 @@ impl ChunkStream {
             setpoint: start,
             limits,
             period_s: 1.0 / controller_hz.max(1.0),
+            speed: 0.0,
             waypoints: VecDeque::new(),
             seed: Vec::new(),
+            gripper_change: None,
         }
     }
 
@@ -104,10 +152,23 @@ impl ChunkStream {
         self.setpoint
     }
 
-    /// Replaces the plan with chunk `actions` (relative to `world_from_current`) under `schedule`.
+    /// The stream's limits.
+    pub fn limits(&self) -> Limits {
+        self.limits
+    }
+
+    /// Hands over to chunk `actions` (relative to `world_from_current`, the gripper pose the
+    /// chunk was predicted from, when the gripper was `closed_when_predicted`) under `schedule`.
+    /// The waypoint being approached is kept (so the motion goes on without a stop), and the
+    /// chunk's executed waypoints replace any after it from where the reference has got to since
+    /// the prediction: leading actions in the gripper state of the prediction are dropped when
+    /// the gripper has changed since (they lead up to that change), then the actions before the
+    /// chunk's path segment nearest the setpoint (a chunk predicted from an earlier pose would
+    /// otherwise send the arm back), never past a gripper change still to come.
     pub fn load_chunk(
         &mut self,
         world_from_current: Pose3,
+        closed_when_predicted: bool,
         actions: &[(Pose3, bool)],
         schedule: Schedule,
     ) {
@@ -116,7 +177,18 @@ impl ChunkStream {
             .map(|(p, g)| (normalized(world_from_current * *p), *g))
             .collect();
         let n = schedule.executed(in_world.len());
-        self.waypoints = in_world[..n].iter().copied().collect();
+        let closed = self.gripper_change.unwrap_or(self.setpoint.gripper_closed);
+        let mut origin = world_from_current;
+        let mut done = 0;
+        if closed != closed_when_predicted {
+            while done + 1 < n && in_world[done].1 == closed_when_predicted {
+                origin = in_world[done].0;
+                done += 1;
+            }
+        }
+        let first = done + self.progress_along(origin, &in_world[done..n]);
+        self.waypoints.truncate(1);
+        self.waypoints.extend(in_world[first..n].iter().copied());
         self.seed = if schedule == Schedule::Overlap {
             in_world[n..].to_vec()
         } else {
@@ -124,9 +196,46 @@ impl ChunkStream {
         };
     }
 
+    /// The index of the first of `actions` (a path from `origin`) still ahead of the setpoint:
+    /// the end of the path segment nearest to it (the later on a tie), limited to the first
+    /// gripper change and to the last action.
+    fn progress_along(&self, origin: Pose3, actions: &[(Pose3, bool)]) -> usize {
+        let here = self.setpoint.world_from_gripper.translation;
+        let closed = self.gripper_change.unwrap_or(self.setpoint.gripper_closed);
+        let mut best = (f32::INFINITY, 0);
+        let mut from = origin.translation;
+        for (i, (to, g)) in actions.iter().enumerate() {
+            if *g != closed {
+                return best.1.min(i);
+            }
+            let distance = distance_to_segment(here, from, to.translation);
+            if distance <= best.0 {
+                best = (distance, i);
+            }
+            from = to.translation;
+        }
+        best.1.min(actions.len().saturating_sub(1))
+    }
+
     /// Waypoints still to reach.
     pub fn remaining_waypoints(&self) -> usize {
         self.waypoints.len()
+    }
+
+    /// Whether the plan is done: no waypoint left and no gripper change waiting.
+    pub fn is_idle(&self) -> bool {
+        self.waypoints.is_empty() && self.gripper_change.is_none()
+    }
+
+    /// Seconds left to the last waypoint at full speed (a lower bound on the time the plan lasts).
+    pub fn remaining_s(&self) -> f32 {
+        let mut from = self.setpoint.world_from_gripper;
+        let mut total = 0.0;
+        for (to, _) in &self.waypoints {
+            total += self.limits.full_speed_s(&from, to);
+            from = *to;
+        }
+        total
     }
 
     /// The unexecuted actions of the current chunk, relative to `world_from_current`.
@@ -138,37 +247,93 @@ impl ChunkStream {
             .collect()
     }
 
-    /// Drops the plan; the stream holds its last setpoint.
+    /// Drops the plan and stops where it is (the stream holds its last setpoint).
     pub fn clear(&mut self) {
         self.waypoints.clear();
         self.seed.clear();
+        self.speed = 0.0;
+        self.gripper_change = None;
     }
 
-    /// Advances one controller period toward the next waypoint and returns the new setpoint (the
-    /// held one when no waypoint is left).
-    pub fn step(&mut self) -> Setpoint {
-        let Some(&(target, closed)) = self.waypoints.front() else {
-            return self.setpoint;
-        };
-        let from = self.setpoint.world_from_gripper;
-        let distance = (target.translation - from.translation).length();
-        let angle = rotation_angle_between(from.rotation, target.rotation);
-        let max_step = self.limits.max_speed_m_s * self.period_s;
-        let max_turn = self.limits.max_rotation_rad_s * self.period_s;
-        let fraction = (max_step / distance.max(1e-9))
-            .min(max_turn / angle.max(1e-9))
-            .min(1.0);
-        if fraction >= 1.0 {
-            self.setpoint = Setpoint {
-                world_from_gripper: target,
-                gripper_closed: closed,
-            };
-            self.waypoints.pop_front();
+    /// Whether waypoint `i` is one the stream stops on: the last, or one where the gripper changes.
+    fn stops_at(&self, i: usize) -> bool {
+        let before = if i == 0 {
+            self.setpoint.gripper_closed
         } else {
-            self.setpoint.world_from_gripper = Pose3::from_parts(
-                from.translation.lerp(target.translation, fraction),
-                from.rotation.slerp(target.rotation, fraction).normalize(),
-            );
+            self.waypoints[i - 1].1
+        };
+        i + 1 == self.waypoints.len() || self.waypoints[i].1 != before
+    }
+
+    /// Full-speed seconds from the setpoint to the next stop.
+    fn to_next_stop_s(&self) -> f32 {
+        let mut from = self.setpoint.world_from_gripper;
+        let mut total = 0.0;
+        for (i, (to, _)) in self.waypoints.iter().enumerate() {
+            total += self.limits.full_speed_s(&from, to);
+            if self.stops_at(i) {
+                break;
+            }
+            from = *to;
+        }
+        total
+    }
+
+    /// Advances one controller period and returns the new setpoint (the held one when no waypoint
+    /// is left). `settled`: the follower of this reference has arrived where it is, so a gripper
+    /// change waiting at this stop may happen.
+    pub fn step(&mut self, settled: bool) -> Setpoint {
+        if let Some(closed) = self.gripper_change {
+            if !settled {
+                return self.setpoint;
+            }
+            // The gripper changes at rest; the motion goes on from the next period.
+            self.setpoint.gripper_closed = closed;
+            self.gripper_change = None;
+            return self.setpoint;
+        }
+        if self.waypoints.is_empty() {
+            self.speed = 0.0;
+            return self.setpoint;
+        }
+        let dt = self.period_s;
+        let ramp = self.limits.ramp_s().max(dt);
+        let cap = braking_speed(
+            f64::from(self.to_next_stop_s()),
+            1.0 / f64::from(ramp),
+            f64::from(dt),
+        ) as f32;
+        self.speed = cap
+            .min(1.0)
+            .clamp(self.speed - dt / ramp, self.speed + dt / ramp)
+            .max(0.0);
+        // Full-speed seconds to cover in this period; a waypoint reached leaves the rest for the
+        // next segment, except on a stop.
+        let mut budget = self.speed * dt;
+        while let Some(&(target, closed)) = self.waypoints.front() {
+            let from = self.setpoint.world_from_gripper;
+            let needed = self.limits.full_speed_s(&from, &target);
+            let stop = self.stops_at(0);
+            // A waypoint within a microsecond at full speed counts as reached (rounding would
+            // otherwise have the braking speed approach it forever).
+            if needed > budget + 1e-6 {
+                let fraction = budget / needed.max(1e-12);
+                self.setpoint.world_from_gripper = Pose3::from_parts(
+                    from.translation.lerp(target.translation, fraction),
+                    from.rotation.slerp(target.rotation, fraction).normalize(),
+                );
+                break;
+            }
+            budget -= needed;
+            self.setpoint.world_from_gripper = target;
+            self.waypoints.pop_front();
+            if closed != self.setpoint.gripper_closed {
+                self.gripper_change = Some(closed);
+            }
+            if stop {
+                self.speed = 0.0;
+                break;
+            }
         }
         self.setpoint
     }
@@ -181,40 +346,55 @@ mod tests {
     use proptest::prelude::*;
 
     proptest! {
+        /// The reference keeps to the speed limits, passes every waypoint in order, and rests
+        /// exactly on the last one and on each where the gripper changes, changing the gripper
+        /// only there.
         #[test]
-        fn steps_respect_limits_and_reach_every_waypoint(xs in proptest::collection::vec(-0.3f32..0.3, 8), turn in -2.0f32..2.0) {
+        fn the_reference_keeps_its_limits_and_stops_on_gripper_changes(
+            xs in proptest::collection::vec(-0.3f32..0.3, 8),
+            turn in -2.0f32..2.0,
+            close_at in 0usize..8,
+        ) {
             let start = Setpoint { world_from_gripper: Pose3::IDENTITY, gripper_closed: false };
             let limits = Limits::default();
             let mut stream = ChunkStream::new(start, limits, 100.0);
             let actions: Vec<(Pose3, bool)> = xs.iter().enumerate().map(|(k, x)| {
-                (Pose3::from_parts(Vec3::new(*x, 0.1 * k as f32, 0.0), Quat::from_rotation_z(turn * k as f32 / 8.0)), k >= 4)
+                (Pose3::from_parts(Vec3::new(*x, 0.1 * k as f32, 0.0), Quat::from_rotation_z(turn * k as f32 / 8.0)), k >= close_at)
             }).collect();
-            stream.load_chunk(Pose3::IDENTITY, &actions, Schedule::Whole);
+            stream.load_chunk(Pose3::IDENTITY, false, &actions, Schedule::Whole);
             let mut previous = start;
-            let mut reached = 0;
+            let mut passed = 0;
             for _ in 0..100_000 {
-                if stream.remaining_waypoints() == 0 { break; }
+                if stream.is_idle() && passed == 8 { break; }
                 let before = stream.remaining_waypoints();
-                let s = stream.step();
+                let s = stream.step(true);
                 let moved = (s.world_from_gripper.translation - previous.world_from_gripper.translation).length();
                 prop_assert!(moved <= limits.max_speed_m_s * 0.01 + 1e-5);
                 prop_assert!(rotation_angle_between(s.world_from_gripper.rotation, previous.world_from_gripper.rotation) <= limits.max_rotation_rad_s * 0.01 + 1e-3);
-                if stream.remaining_waypoints() < before {
-                    let target = actions[reached].0;
-                    prop_assert!((s.world_from_gripper.translation - target.translation).length() < 1e-6);
-                    prop_assert!(rotation_angle_between(s.world_from_gripper.rotation, target.rotation) < 1e-3);
-                    prop_assert_eq!(s.gripper_closed, actions[reached].1);
-                    reached += 1;
+                if s.gripper_closed != previous.gripper_closed {
+                    // Only at rest on the waypoint where it changes.
+                    prop_assert_eq!(s.world_from_gripper, previous.world_from_gripper);
+                    let (at, _) = actions[close_at];
+                    prop_assert!((s.world_from_gripper.translation - at.translation).length() < 1e-5);
                 }
+                let popped = before - stream.remaining_waypoints();
+                for (k, (at, _)) in actions.iter().enumerate().skip(passed).take(popped) {
+                    if k == 7 || (k == close_at && k > 0) {
+                        prop_assert!((s.world_from_gripper.translation - at.translation).length() < 1e-5, "stop {k} missed");
+                        prop_assert!(rotation_angle_between(s.world_from_gripper.rotation, at.rotation) < 1e-3);
+                    }
+                }
+                passed += popped;
                 previous = s;
             }
-            prop_assert_eq!(reached, 8);
+            prop_assert_eq!(passed, 8);
+            prop_assert!(stream.setpoint().gripper_closed);
         }
     }
 
     #[test]
     fn schedules_split_the_chunk() {
-        let actions: Vec<(Pose3, bool)> = (0..8)
+        let actions: Vec<(Pose3, bool)> = (1..=8)
             .map(|k| (Pose3::from_translation(Vec3::X * k as f32), false))
             .collect();
         let start = Setpoint {
@@ -222,21 +402,23 @@ mod tests {
             gripper_closed: false,
         };
         let mut s = ChunkStream::new(start, Limits::default(), 100.0);
-        s.load_chunk(Pose3::IDENTITY, &actions, Schedule::Half);
+        s.load_chunk(Pose3::IDENTITY, false, &actions, Schedule::Half);
         assert_eq!(
             (s.remaining_waypoints(), s.seed_in(Pose3::IDENTITY).len()),
             (4, 0)
         );
-        s.load_chunk(Pose3::IDENTITY, &actions, Schedule::Whole);
+        // A handover keeps the waypoint being approached.
+        s.load_chunk(Pose3::IDENTITY, false, &actions, Schedule::Whole);
         assert_eq!(
             (s.remaining_waypoints(), s.seed_in(Pose3::IDENTITY).len()),
-            (8, 0)
+            (9, 0)
         );
+        s.clear();
         let frame = Pose3::from_translation(Vec3::new(0.0, 1.0, 0.0));
-        s.load_chunk(frame, &actions, Schedule::Overlap);
+        s.load_chunk(frame, false, &actions, Schedule::Overlap);
         let seed = s.seed_in(frame);
         assert_eq!(seed.len(), 4);
-        assert!((seed[0].0.translation - Vec3::X * 4.0).length() < 1e-6);
+        assert!((seed[0].0.translation - Vec3::X * 5.0).length() < 1e-6);
         assert_eq!(Schedule::parse("overlap"), Some(Schedule::Overlap));
         assert_eq!(Schedule::parse("bogus"), None);
     }

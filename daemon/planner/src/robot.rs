@@ -11,7 +11,7 @@ use nalgebra::{DMatrix, DVector, Isometry3, Translation3, UnitQuaternion, Vector
 pub const GENERIC6_URDF: &str = include_str!("../robots/generic6.urdf");
 
 /// What went wrong with a robot model or an IK query.
-#[derive(Debug, thiserror::Error, PartialEq)]
+#[derive(Debug, Clone, thiserror::Error, PartialEq)]
 pub enum RobotError {
     /// The URDF does not parse.
     #[error("URDF: {0}")]
@@ -47,6 +47,16 @@ pub enum RobotError {
     /// IK stopped where the chain is singular.
     #[error("IK: stuck in a singular configuration (manipulability {0:.2e})")]
     Singular(f64),
+    /// The solution lies on another IK branch, or past a singularity, from the joints now.
+    #[error(
+        "IK: joint {joint} would move {by_rad:.3} rad in one period, beyond its speed limit (another branch or a singularity)"
+    )]
+    BranchJump {
+        /// Index of the joint that moves most.
+        joint: usize,
+        /// How far it would move, rad (or m).
+        by_rad: f64,
+    },
     /// A joint vector of the wrong length.
     #[error("{got} joint values for a chain of {want} joints")]
     JointCount {

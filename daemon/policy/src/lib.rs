@@ -215,14 +215,15 @@ impl RetargetPolicy {
 /// Whether the gripper at `now` (closed: `closed`) has reached target `t`: within [`REACHED_M`]
 /// and [`REACHED_RAD`] of it with its gripper state, or passed it: on the way to target `t + 1`
 /// (within [`PASSED_M`] of the segment between them, beyond `t`), in the gripper state of both
-/// and oriented like `t`. A gripper change is never passed, only reached.
+/// and oriented between the two as far along. A gripper change is never passed, only reached.
 fn reached_or_passed(targets: &[(Pose3, bool)], t: usize, now: &Pose3, closed: bool) -> bool {
     let (pose, target_closed) = targets[t];
-    if closed != target_closed || rotation_angle_between(pose.rotation, now.rotation) >= REACHED_RAD
-    {
+    if closed != target_closed {
         return false;
     }
-    if (pose.translation - now.translation).length() < REACHED_M {
+    if (pose.translation - now.translation).length() < REACHED_M
+        && rotation_angle_between(pose.rotation, now.rotation) < REACHED_RAD
+    {
         return true;
     }
     let Some(&(after, after_closed)) = targets.get(t + 1) else {
@@ -235,7 +236,11 @@ fn reached_or_passed(targets: &[(Pose3, bool)], t: usize, now: &Pose3, closed: b
     }
     let along = (now.translation - pose.translation).dot(segment) / length_sq;
     let nearest = pose.translation + segment * along.clamp(0.0, 1.0);
-    along > 0.0 && (now.translation - nearest).length() < PASSED_M
+    // Turning from t's orientation toward t + 1's on the way.
+    let on_the_way = pose.rotation.slerp(after.rotation, along.clamp(0.0, 1.0));
+    along > 0.0
+        && (now.translation - nearest).length() < PASSED_M
+        && rotation_angle_between(on_the_way, now.rotation) < REACHED_RAD
 }
 
 impl Policy for RetargetPolicy {

@@ -4,8 +4,11 @@
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 
 use matching_correspond::{GraphConfig, Identity, ObservedFrame, ObservedPoint, build_graph};
-use matching_planner::{ChunkStream, Limits, Schedule, Setpoint};
-use matching_policy::{Policy, RetargetPolicy};
+use matching_planner::{
+    Schedule,
+    controller::{Controller, ControllerSettings, RobotObservation},
+};
+use matching_policy::{Action, Policy, RetargetPolicy};
 use matching_sim::{
     categories::Category,
     dataset::{execute_realisation, world_at_step},
@@ -94,34 +97,62 @@ fn run(family: TaskFamily, categories: &[Category], seed: u64, schedule: Schedul
     .unwrap();
     let mut world = World::new(spec.objects.clone(), live).unwrap();
     let mut policy = RetargetPolicy::default();
-    let start = Setpoint {
-        world_from_gripper: world.gripper.world_from_gripper,
-        gripper_closed: false,
-    };
-    let mut stream = ChunkStream::new(start, Limits::default(), 100.0);
-    for _ in 0..6000 {
-        if stream.remaining_waypoints() == 0 {
+    // The planner role's controller, answered at once by the policy on the newest render.
+    let mut controller = Controller::new(
+        ControllerSettings {
+            schedule,
+            ..ControllerSettings::default()
+        },
+        None,
+    );
+    const PERIOD_NANOS: u64 = 10_000_000;
+    for tick in 0..6000u64 {
+        let now_nanos = tick * PERIOD_NANOS;
+        controller.observe(&RobotObservation {
+            world_from_gripper: world.gripper.world_from_gripper,
+            gripper_closed: world.gripper.closed,
+            joints: Vec::new(),
+            stamp_nanos: now_nanos,
+        });
+        let t = controller.tick(now_nanos);
+        if let Some(request) = t.request {
             let now = observe(&world, &renderer, &mut rng);
-            // Without a correspondence (everything occluded) the stream holds its pose.
+            // Without a correspondence (everything occluded) the request stays unanswered and
+            // the arm holds; it is asked again after the timeout.
             if let Ok(graph) = build_graph(
                 std::slice::from_ref(&demo_frames),
                 &now,
                 &GraphConfig::default(),
             ) {
-                let actions = policy.predict(&graph, &[]).unwrap();
+                let current_from_request =
+                    now.world_from_gripper.inverse() * request.world_from_current;
+                let seed: Vec<Action> = request
+                    .seed
+                    .iter()
+                    .map(|(p, g)| Action {
+                        current_from_action: current_from_request * *p,
+                        gripper_closed: *g,
+                    })
+                    .collect();
+                let actions = policy.predict(&graph, &seed).unwrap();
                 let relative: Vec<_> = actions
                     .iter()
                     .map(|a| (a.current_from_action, a.gripper_closed))
                     .collect();
-                stream.load_chunk(now.world_from_gripper, &relative, schedule);
+                assert!(controller.offer_chunk(
+                    request.sequence,
+                    now.world_from_gripper,
+                    &relative,
+                    now_nanos
+                ));
             }
         }
-        let s = stream.step();
-        assert!(s.world_from_gripper.is_finite(), "setpoint {s:?}");
+        let c = t.command;
+        assert!(c.world_from_gripper.is_finite(), "command {c:?}");
         world
             .step(&GripperCommand {
-                world_from_gripper: s.world_from_gripper,
-                close: s.gripper_closed,
+                world_from_gripper: c.world_from_gripper,
+                close: c.gripper_closed,
             })
             .unwrap();
         if spec.success(&world) {
