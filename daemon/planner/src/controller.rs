@@ -195,6 +195,17 @@ pub struct Counters {
 /// joint's velocity limit.
 pub const MAX_TARGET_STEPS: f64 = 1.5;
 
+/// A chunk taken and not yet handed over.
+#[derive(Debug, Clone)]
+struct PendingChunk {
+    /// The gripper pose it was predicted from.
+    world_from_predicted: Pose3,
+    /// The gripper state when it was asked for.
+    closed_when_asked: bool,
+    /// Its actions relative to `world_from_predicted`, inside the workspace.
+    actions: Vec<(Pose3, bool)>,
+}
+
 /// The planner's state for one episode (see the module's documentation).
 #[derive(Debug, Clone)]
 pub struct Controller {
@@ -206,9 +217,8 @@ pub struct Controller {
     limiter: Option<JointLimiter>,
     /// The last joint target IK reached.
     reachable: Option<Vec<f64>>,
-    /// The next chunk (the pose it was predicted from, the gripper state when it was asked for,
-    /// its actions relative to that pose, inside the workspace), waiting for the handover.
-    pending: Option<(Pose3, bool, Vec<(Pose3, bool)>)>,
+    /// The next chunk, waiting for the handover.
+    pending: Option<PendingChunk>,
     /// Chunks handed over to the reference this episode.
     loaded: u64,
     /// The request waiting for its answer: (sequence, sent at, gripper closed then).
@@ -340,7 +350,11 @@ impl Controller {
                 (current_from_world * in_world, *g)
             })
             .collect();
-        self.pending = Some((world_from_current, closed_when_asked, inside));
+        self.pending = Some(PendingChunk {
+            world_from_predicted: world_from_current,
+            closed_when_asked,
+            actions: inside,
+        });
         true
     }
 
@@ -390,9 +404,14 @@ impl Controller {
 
         // Hand over to a waiting chunk while the reference approaches its last waypoint.
         if stream.remaining_waypoints() <= 1
-            && let Some((frame, closed, actions)) = self.pending.take()
+            && let Some(chunk) = self.pending.take()
         {
-            stream.load_chunk(frame, closed, &actions, self.settings.schedule);
+            stream.load_chunk(
+                chunk.world_from_predicted,
+                chunk.closed_when_asked,
+                &chunk.actions,
+                self.settings.schedule,
+            );
             self.loaded += 1;
         }
         let mut hold = if fresh {
