@@ -250,7 +250,7 @@ pub struct ArmCommand {
     pub joint_count: u32,
     /// Joint targets from inverse kinematics.
     pub joint_targets: [f32; MAX_JOINTS],
-    /// 1 when this command holds the last safe pose (no fresh chunk).
+    /// Why the arm holds the last safe pose: one of [`hold`] (`hold::MOVING` when it does not).
     pub hold: u32,
     /// The command must not be executed after this monotonic time, nanoseconds.
     pub deadline_nanos: u64,
@@ -307,6 +307,18 @@ pub struct DemoAck {
     pub persisted: u32,
     /// Frames received so far.
     pub frames_received: u32,
+}
+
+/// Values of [`ArmCommand::hold`].
+pub mod hold {
+    /// Executing a chunk.
+    pub const MOVING: u32 = 0;
+    /// No chunk to execute: before the first, or the next one is late.
+    pub const NO_CHUNK: u32 = 1;
+    /// The robot state is older than the planner's timeout (or there is none).
+    pub const STALE_STATE: u32 = 2;
+    /// Inverse kinematics cannot reach the pose: the joints hold the last reachable target.
+    pub const UNREACHABLE: u32 = 3;
 }
 
 /// Episode commands.

@@ -334,6 +334,17 @@ class Status:
     NAMES = {0: "ok", 1: "bad schema", 2: "bad message", 3: "storage failed", 4: "unknown"}
 
 
+class Hold:
+    """Values of ``ArmCommand.hold``: why the arm holds (``MOVING`` when it does not)."""
+
+    MOVING = 0
+    NO_CHUNK = 1
+    STALE_STATE = 2
+    UNREACHABLE = 3
+
+    NAMES = {0: "moving", 1: "no chunk", 2: "stale robot state", 3: "unreachable"}
+
+
 class EpisodeCommand:
     """Episode commands."""
 

@@ -132,6 +132,16 @@ pub struct PlannerConfig {
     pub max_speed_m_s: f32,
     /// Largest gripper rotation speed, rad/s.
     pub max_rotation_rad_s: f32,
+    /// Largest gripper acceleration, m/s².
+    pub max_acceleration_m_s2: f32,
+    /// Largest gripper angular acceleration, rad/s².
+    pub max_angular_acceleration_rad_s2: f32,
+    /// Smallest x, y, z the gripper is commanded to, world frame, metres.
+    pub workspace_min: [f32; 3],
+    /// Largest x, y, z.
+    pub workspace_max: [f32; 3],
+    /// Robot state older than this holds the arm, milliseconds.
+    pub state_timeout_ms: u64,
     /// Each arm command expires this long after it is sent, milliseconds.
     pub command_deadline_ms: u64,
     /// A chunk request unanswered this long is sent again, milliseconds.
@@ -206,6 +216,11 @@ impl Default for PlannerConfig {
             controller_hz: 100.0,
             max_speed_m_s: 0.25,
             max_rotation_rad_s: 1.5,
+            max_acceleration_m_s2: 2.0,
+            max_angular_acceleration_rad_s2: 12.0,
+            workspace_min: [-0.1, -0.7, 0.0],
+            workspace_max: [1.1, 0.7, 1.0],
+            state_timeout_ms: 250,
             command_deadline_ms: 50,
             chunk_timeout_ms: 1500,
             robot: None,
@@ -411,6 +426,34 @@ impl Config {
             "within (0, 10]",
         )?;
         check(
+            self.planner.max_acceleration_m_s2 > 0.0 && self.planner.max_acceleration_m_s2 <= 50.0,
+            "planner.max-acceleration-m-s2",
+            self.planner.max_acceleration_m_s2,
+            "within (0, 50]",
+        )?;
+        check(
+            self.planner.max_angular_acceleration_rad_s2 > 0.0
+                && self.planner.max_angular_acceleration_rad_s2 <= 200.0,
+            "planner.max-angular-acceleration-rad-s2",
+            self.planner.max_angular_acceleration_rad_s2,
+            "within (0, 200]",
+        )?;
+        let (lo, hi) = (self.planner.workspace_min, self.planner.workspace_max);
+        check(
+            lo.iter()
+                .zip(&hi)
+                .all(|(a, b)| a.is_finite() && b.is_finite() && a < b),
+            "planner.workspace-min / planner.workspace-max",
+            format!("{lo:?} / {hi:?}"),
+            "finite, each minimum below its maximum",
+        )?;
+        check(
+            self.planner.state_timeout_ms >= 10,
+            "planner.state-timeout-ms",
+            self.planner.state_timeout_ms,
+            "at least 10",
+        )?;
+        check(
             self.planner.command_deadline_ms >= 1,
             "planner.command-deadline-ms",
             self.planner.command_deadline_ms,
@@ -429,6 +472,30 @@ impl Config {
     pub fn schedule(&self) -> matching_planner::Schedule {
         matching_planner::Schedule::parse(&self.planner.schedule)
             .unwrap_or(matching_planner::Schedule::Overlap)
+    }
+
+    /// The planner's controller settings.
+    pub fn controller_settings(&self) -> matching_planner::controller::ControllerSettings {
+        use matching_geometry::pose::Vec3;
+        let p = &self.planner;
+        matching_planner::controller::ControllerSettings {
+            schedule: self.schedule(),
+            limits: matching_planner::Limits {
+                max_speed_m_s: p.max_speed_m_s,
+                max_rotation_rad_s: p.max_rotation_rad_s,
+                max_acceleration_m_s2: p.max_acceleration_m_s2,
+                max_angular_acceleration_rad_s2: p.max_angular_acceleration_rad_s2,
+            },
+            controller_hz: p.controller_hz,
+            command_deadline_nanos: p.command_deadline_ms * 1_000_000,
+            chunk_timeout_nanos: p.chunk_timeout_ms * 1_000_000,
+            state_timeout_nanos: p.state_timeout_ms * 1_000_000,
+            workspace: matching_planner::controller::Workspace {
+                min: Vec3::from_array(p.workspace_min),
+                max: Vec3::from_array(p.workspace_max),
+            },
+            joint_acceleration: p.max_joint_acceleration,
+        }
     }
 }
 

@@ -19,13 +19,14 @@
 //! use matching_planner::controller::{Controller, ControllerSettings, Hold, RobotObservation};
 //! let mut c = Controller::new(ControllerSettings::default(), None);
 //! let state = RobotObservation { world_from_gripper: Pose3::IDENTITY, gripper_closed: false, joints: vec![], stamp_nanos: 0 };
+//! assert!(c.tick(0).is_none(), "no command before the first robot state");
 //! c.observe(&state);
-//! let tick = c.tick(1_000_000);
+//! let tick = c.tick(1_000_000).expect("a command once the state is known");
 //! assert_eq!(tick.command.hold, Hold::NoChunk);
 //! let request = tick.request.expect("the first chunk is asked for at once");
 //! let actions: Vec<(Pose3, bool)> = (1..=8).map(|k| (Pose3::from_translation(Vec3::X * 0.01 * k as f32), false)).collect();
-//! assert!(c.offer_chunk(request.sequence, Pose3::IDENTITY, &actions, 2_000_000));
-//! assert_eq!(c.tick(11_000_000).command.hold, Hold::Moving);
+//! assert!(c.offer_chunk(request.sequence, Pose3::IDENTITY, &actions, 0, 2_000_000));
+//! assert_eq!(c.tick(11_000_000).map(|t| t.command.hold), Some(Hold::Moving));
 //! ```
 
 use std::collections::VecDeque;
@@ -142,6 +143,9 @@ pub struct Command {
     pub hold: Hold,
     /// Not to be executed after this monotonic time, nanoseconds.
     pub deadline_nanos: u64,
+    /// Capture time of the scene behind the chunk being executed, monotonic nanoseconds (0
+    /// before the first chunk).
+    pub capture_nanos: u64,
 }
 
 /// A chunk to ask the policy for.
@@ -184,7 +188,7 @@ pub struct Counters {
     pub ik_failures: u64,
     /// Waypoints moved into the workspace box.
     pub clamped: u64,
-    /// Ticks held on a stale or missing robot state.
+    /// Ticks held on a stale robot state.
     pub stale: u64,
     /// IK solutions refused for moving a joint more than [`MAX_TARGET_STEPS`] steps of its
     /// speed limit at once (another branch, or a singularity); counted in `ik_failures` too.
@@ -204,6 +208,8 @@ struct PendingChunk {
     closed_when_asked: bool,
     /// Its actions relative to `world_from_predicted`, inside the workspace.
     actions: Vec<(Pose3, bool)>,
+    /// Capture time of the scene it was predicted from, monotonic nanoseconds.
+    capture_nanos: u64,
 }
 
 /// The planner's state for one episode (see the module's documentation).
@@ -221,6 +227,8 @@ pub struct Controller {
     pending: Option<PendingChunk>,
     /// Chunks handed over to the reference this episode.
     loaded: u64,
+    /// Capture time behind the chunk being executed (0 before the first).
+    executing_capture_nanos: u64,
     /// The request waiting for its answer: (sequence, sent at, gripper closed then).
     outstanding: Option<(u64, u64, bool)>,
     sequence: u64,
@@ -251,6 +259,7 @@ impl Controller {
             reachable: None,
             pending: None,
             loaded: 0,
+            executing_capture_nanos: 0,
             outstanding: None,
             sequence: 0,
             latencies: VecDeque::new(),
@@ -305,13 +314,15 @@ impl Controller {
     }
 
     /// Offers the policy's answer to request `sequence`: `actions` relative to
-    /// `world_from_current`. Only the answer to the outstanding request is taken (true); any other
-    /// (late, duplicate, another episode's) is refused.
+    /// `world_from_current`, predicted from the scene captured at `capture_nanos`. Only the answer
+    /// to the outstanding request is taken (true); any other (late, duplicate, another
+    /// episode's) is refused.
     pub fn offer_chunk(
         &mut self,
         sequence: u64,
         world_from_current: Pose3,
         actions: &[(Pose3, bool)],
+        capture_nanos: u64,
         now_nanos: u64,
     ) -> bool {
         let Some((expected, sent, closed_when_asked)) = self.outstanding else {
@@ -354,6 +365,7 @@ impl Controller {
             world_from_predicted: world_from_current,
             closed_when_asked,
             actions: inside,
+            capture_nanos,
         });
         true
     }
@@ -368,26 +380,13 @@ impl Controller {
     }
 
     /// One controller period at `now_nanos`: the command to send, and a chunk request when one is
-    /// due.
-    pub fn tick(&mut self, now_nanos: u64) -> Tick {
+    /// due; nothing before the first robot state (there is no pose to hold).
+    pub fn tick(&mut self, now_nanos: u64) -> Option<Tick> {
         let dt = (1.0 / self.settings.controller_hz) as f32;
         let fresh = self.state.as_ref().is_some_and(|s| {
             now_nanos.saturating_sub(s.stamp_nanos) <= self.settings.state_timeout_nanos
         });
-        let Some(state) = self.state.clone() else {
-            self.counters.stale += 1;
-            // Nothing is known of the arm: an explicit hold with no pose to go to.
-            return Tick {
-                command: Command {
-                    world_from_gripper: Pose3::IDENTITY,
-                    gripper_closed: false,
-                    joints: Vec::new(),
-                    hold: Hold::StaleState,
-                    deadline_nanos: now_nanos + self.settings.command_deadline_nanos,
-                },
-                request: None,
-            };
-        };
+        let state = self.state.clone()?;
         let limits = self.settings.limits;
         let expected_latency_s = self.expected_latency_s();
         let start = Setpoint {
@@ -413,6 +412,7 @@ impl Controller {
                 self.settings.schedule,
             );
             self.loaded += 1;
+            self.executing_capture_nanos = chunk.capture_nanos;
         }
         let mut hold = if fresh {
             Hold::Moving
@@ -479,16 +479,17 @@ impl Controller {
             joints = q;
             self.arm = Some(arm);
         }
-        Tick {
+        Some(Tick {
             command: Command {
                 world_from_gripper: pose,
                 gripper_closed: reference.gripper_closed,
                 joints,
                 hold,
                 deadline_nanos: now_nanos + self.settings.command_deadline_nanos,
+                capture_nanos: self.executing_capture_nanos,
             },
             request,
-        }
+        })
     }
 
     /// IK of `pose` seeded by the last commanded joints (or the robot's, or anywhere), through
@@ -628,7 +629,7 @@ mod tests {
             while self.queue.front().is_some_and(|(due, _)| *due <= tick) {
                 let (_, r) = self.queue.pop_front().unwrap_or_else(|| unreachable!());
                 let actions = (self.chunk)(&r);
-                c.offer_chunk(r.sequence, r.world_from_current, &actions, tick * PERIOD);
+                c.offer_chunk(r.sequence, r.world_from_current, &actions, 0, tick * PERIOD);
             }
         }
     }
@@ -647,7 +648,9 @@ mod tests {
             c.observe(&observation(pose, t * PERIOD));
             policy.answer(t, c);
             let loaded = c.loaded;
-            let tick = c.tick(t * PERIOD);
+            let tick = c
+                .tick(t * PERIOD)
+                .unwrap_or_else(|| unreachable!("a state was observed"));
             policy.take(t, tick.request);
             pose = tick.command.world_from_gripper;
             out.push((tick.command, c.loaded != loaded));
@@ -855,7 +858,7 @@ mod tests {
             .all(|(c, _)| c.world_from_gripper == last.world_from_gripper);
         assert!(rest, "the arm moved while no chunk was there");
         // A chunk for a request never sent, or the answer to an old one, is refused.
-        assert!(!c.offer_chunk(999, Pose3::IDENTITY, &steady(8), 4_000_000_000));
+        assert!(!c.offer_chunk(999, Pose3::IDENTITY, &steady(8), 0, 4_000_000_000));
         // The unanswered request is sent again after the timeout.
         for t in 400..700 {
             c.observe(&observation(last.world_from_gripper, t * PERIOD));
@@ -869,15 +872,24 @@ mod tests {
         let settings = ControllerSettings::default();
         let mut c = Controller::new(settings, None);
         c.observe(&observation(start_pose(), 0));
-        let first = c.tick(0).request.unwrap_or_else(|| unreachable!());
-        assert!(c.offer_chunk(first.sequence, first.world_from_current, &steady(8), PERIOD));
+        let first = c
+            .tick(0)
+            .and_then(|t| t.request)
+            .unwrap_or_else(|| unreachable!());
+        assert!(c.offer_chunk(
+            first.sequence,
+            first.world_from_current,
+            &steady(8),
+            0,
+            PERIOD
+        ));
         let mut last = None;
         for t in 1..400u64 {
             // The robot stops reporting after 0.5 s.
             if t < 50 {
                 c.observe(&observation(start_pose(), t * PERIOD));
             }
-            let tick = c.tick(t * PERIOD);
+            let tick = c.tick(t * PERIOD).unwrap_or_else(|| unreachable!());
             if t > 80 {
                 assert_eq!(tick.command.hold, Hold::StaleState, "tick {t}");
                 assert!(tick.request.is_none());
@@ -885,13 +897,13 @@ mod tests {
             last = Some(tick.command);
         }
         let held = last.unwrap_or_else(|| unreachable!()).world_from_gripper;
-        let again = c.tick(400 * PERIOD);
+        let again = c.tick(400 * PERIOD).unwrap_or_else(|| unreachable!());
         assert_eq!(
             again.command.world_from_gripper, held,
             "the arm moved on a stale state"
         );
         c.observe(&observation(held, 401 * PERIOD));
-        let resumed = c.tick(401 * PERIOD);
+        let resumed = c.tick(401 * PERIOD).unwrap_or_else(|| unreachable!());
         assert_ne!(resumed.command.hold, Hold::StaleState);
         assert!(c.counters().stale > 300);
     }

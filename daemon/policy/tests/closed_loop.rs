@@ -114,7 +114,7 @@ fn run(family: TaskFamily, categories: &[Category], seed: u64, schedule: Schedul
             joints: Vec::new(),
             stamp_nanos: now_nanos,
         });
-        let t = controller.tick(now_nanos);
+        let t = controller.tick(now_nanos).unwrap();
         if let Some(request) = t.request {
             let now = observe(&world, &renderer, &mut rng);
             // Without a correspondence (everything occluded) the request stays unanswered and
@@ -143,6 +143,7 @@ fn run(family: TaskFamily, categories: &[Category], seed: u64, schedule: Schedul
                     request.sequence,
                     now.world_from_gripper,
                     &relative,
+                    now_nanos,
                     now_nanos
                 ));
             }
