@@ -4,10 +4,10 @@
 use std::path::{Path, PathBuf};
 
 use anyhow::{Context, bail};
-use serde::Deserialize;
+use serde::{Deserialize, Serialize};
 
 /// The whole configuration.
-#[derive(Debug, Clone, Deserialize, PartialEq)]
+#[derive(Debug, Clone, Deserialize, Serialize, PartialEq)]
 #[serde(deny_unknown_fields, default, rename_all = "kebab-case")]
 pub struct Config {
     /// Prefix of every iceoryx2 service (`matchingd/<instance>/...`): one per daemon on a host.
@@ -29,7 +29,7 @@ pub struct Config {
 }
 
 /// Supervisor settings.
-#[derive(Debug, Clone, Deserialize, PartialEq)]
+#[derive(Debug, Clone, Deserialize, Serialize, PartialEq)]
 #[serde(deny_unknown_fields, default, rename_all = "kebab-case")]
 pub struct SupervisorConfig {
     /// The roles to run, each as its own process.
@@ -43,7 +43,7 @@ pub struct SupervisorConfig {
 }
 
 /// The simulator.
-#[derive(Debug, Clone, Deserialize, PartialEq)]
+#[derive(Debug, Clone, Deserialize, Serialize, PartialEq)]
 #[serde(deny_unknown_fields, default, rename_all = "kebab-case")]
 pub struct SimConfig {
     /// Seed of the task set (MatchingEngine).
@@ -51,12 +51,17 @@ pub struct SimConfig {
     /// The split the task set's objects come from: `train`, `shape` (held-out instances) or
     /// `category` (a held-out category).
     pub split: matching_sim::split::Split,
-    /// Only accept a task of this family (the first seed from `task-seed` on that draws it).
+    /// Only accept a task of this family (the first seed from `task-seed` on that draws it);
+    /// `any` (written for `None`) takes the task of `task-seed` whatever its family.
+    #[serde(with = "any_family")]
     pub family: Option<String>,
     /// Seed of the reference layout (where the demo is recorded).
     pub layout_seed: u64,
     /// The episode's layout: `reference`, `layout-easy` or `layout-hard`.
     pub layout: String,
+    /// What the simulated arm executes: `pose` (each command's gripper pose) or `joints` (its
+    /// IK joint targets, through forward kinematics of `planner.robot`).
+    pub execute: String,
     /// Scene frames per second.
     pub camera_hz: f64,
     /// Cameras used, of the 3 around the table (front, left, right).
@@ -67,8 +72,24 @@ pub struct SimConfig {
     pub height: u32,
 }
 
+/// `sim.family` in TOML: a family's name, or `any` for none (a missing key means the default).
+mod any_family {
+    use serde::{Deserialize, Deserializer, Serializer};
+
+    const ANY: &str = "any";
+
+    pub fn serialize<S: Serializer>(family: &Option<String>, s: S) -> Result<S::Ok, S::Error> {
+        s.serialize_str(family.as_deref().unwrap_or(ANY))
+    }
+
+    pub fn deserialize<'de, D: Deserializer<'de>>(d: D) -> Result<Option<String>, D::Error> {
+        let name = String::deserialize(d)?;
+        Ok((name != ANY).then_some(name))
+    }
+}
+
 /// The capture role.
-#[derive(Debug, Clone, Deserialize, PartialEq)]
+#[derive(Debug, Clone, Deserialize, Serialize, PartialEq)]
 #[serde(deny_unknown_fields, default, rename_all = "kebab-case")]
 pub struct CaptureConfig {
     /// A MatchingEngine task-set MCAP file to replay as the camera source.
@@ -90,7 +111,7 @@ impl Default for CaptureConfig {
 }
 
 /// The matcher.
-#[derive(Debug, Clone, Deserialize, PartialEq)]
+#[derive(Debug, Clone, Deserialize, Serialize, PartialEq)]
 #[serde(deny_unknown_fields, default, rename_all = "kebab-case")]
 pub struct MatcherConfig {
     /// Where correspondences come from: `gt` (the simulator's ground truth).
@@ -98,7 +119,7 @@ pub struct MatcherConfig {
 }
 
 /// The policy.
-#[derive(Debug, Clone, Deserialize, PartialEq)]
+#[derive(Debug, Clone, Deserialize, Serialize, PartialEq)]
 #[serde(deny_unknown_fields, default, rename_all = "kebab-case")]
 pub struct PolicyConfig {
     /// A learned checkpoint (safetensors, see `matching_policy::checkpoint`): the diffusion
@@ -121,7 +142,7 @@ impl Default for PolicyConfig {
 }
 
 /// The planner.
-#[derive(Debug, Clone, Deserialize, PartialEq)]
+#[derive(Debug, Clone, Deserialize, Serialize, PartialEq)]
 #[serde(deny_unknown_fields, default, rename_all = "kebab-case")]
 pub struct PlannerConfig {
     /// `overlap`, `half` or `whole`.
@@ -193,6 +214,7 @@ impl Default for SimConfig {
             family: Some("pick-place".into()),
             layout_seed: 1,
             layout: "layout-easy".into(),
+            execute: "pose".into(),
             camera_hz: 10.0,
             cameras: 3,
             width: 160,
@@ -336,7 +358,7 @@ impl Config {
                 known,
                 "sim.family",
                 format!("{f:?}"),
-                "a task family such as pick-place, grasp-lift, open-slider",
+                "any, or a task family such as pick-place, grasp-lift, open-slider",
             )?;
         }
         check(
@@ -344,6 +366,13 @@ impl Config {
             "sim.layout",
             format!("{:?}", self.sim.layout),
             "reference, layout-easy or layout-hard",
+        )?;
+        check(
+            self.sim.execute == "pose"
+                || (self.sim.execute == "joints" && self.planner.robot.is_some()),
+            "sim.execute",
+            format!("{:?}", self.sim.execute),
+            "pose, or joints with planner.robot set",
         )?;
         check(
             (1.0..=60.0).contains(&self.sim.camera_hz),
@@ -502,6 +531,22 @@ impl Config {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_written_config_reads_back_the_same() {
+        let mut config = Config::default();
+        config.sim.execute = "joints".into();
+        config.sim.family = None;
+        config.planner.robot = Some("generic6".into());
+        config.planner.workspace_min = [0.1, -0.5, 0.02];
+        config.policy.denoising_steps = 6;
+        config.capture.r#loop = false;
+        let text = crate::demo_cmd::toml_of(&config).unwrap_or_else(|e| panic!("{e}"));
+        assert_eq!(
+            Config::parse(&text).unwrap_or_else(|e| panic!("{e}\n{text}")),
+            config
+        );
+    }
 
     #[test]
     fn errors_name_the_key_and_value() {

@@ -210,61 +210,7 @@ pub fn run(config_path: Option<PathBuf>, out: PathBuf, timeout: Duration) -> any
 }
 
 /// The config spelling of a split.
-fn split_name(split: matching_sim::split::Split) -> &'static str {
-    match split {
-        matching_sim::split::Split::Train => "train",
-        matching_sim::split::Split::Shape => "shape",
-        matching_sim::split::Split::Category => "category",
-    }
-}
-
-/// The TOML text of a config.
+/// The TOML text of a config (what [`Config::parse`] reads back).
 pub fn toml_of(config: &Config) -> anyhow::Result<String> {
-    let family = config
-        .sim
-        .family
-        .as_ref()
-        .map(|f| format!("family = {f:?}\n"))
-        .unwrap_or_default();
-    let robot = config
-        .planner
-        .robot
-        .as_ref()
-        .map(|r| format!("robot = {r:?}\n"))
-        .unwrap_or_default();
-    let checkpoint = config
-        .policy
-        .checkpoint
-        .as_ref()
-        .map(|c| format!("checkpoint = {:?}\n", c.display().to_string()))
-        .unwrap_or_default();
-    Ok(format!(
-        "instance = {:?}\ndata-dir = {:?}\n\n[supervisor]\nroles = {:?}\nheartbeat-timeout-ms = {}\nrestart-backoff-ms = {}\nmax-restart-backoff-ms = {}\n\n[sim]\ntask-seed = {}\nsplit = {:?}\n{family}layout-seed = {}\nlayout = {:?}\ncamera-hz = {:?}\ncameras = {}\nwidth = {}\nheight = {}\n\n[matcher]\nmatching = {:?}\n\n[planner]\nschedule = {:?}\ncontroller-hz = {:?}\nmax-speed-m-s = {:?}\nmax-rotation-rad-s = {:?}\ncommand-deadline-ms = {}\nchunk-timeout-ms = {}\n{robot}base-link = {:?}\ntool-link = {:?}\nmax-joint-acceleration = {:?}\n\n[policy]\n{checkpoint}denoising-steps = {}\nseed = {}\n",
-        config.instance,
-        config.data_dir.display().to_string(),
-        config.supervisor.roles,
-        config.supervisor.heartbeat_timeout_ms,
-        config.supervisor.restart_backoff_ms,
-        config.supervisor.max_restart_backoff_ms,
-        config.sim.task_seed,
-        split_name(config.sim.split),
-        config.sim.layout_seed,
-        config.sim.layout,
-        config.sim.camera_hz,
-        config.sim.cameras,
-        config.sim.width,
-        config.sim.height,
-        config.matcher.matching,
-        config.planner.schedule,
-        config.planner.controller_hz,
-        config.planner.max_speed_m_s,
-        config.planner.max_rotation_rad_s,
-        config.planner.command_deadline_ms,
-        config.planner.chunk_timeout_ms,
-        config.planner.base_link,
-        config.planner.tool_link,
-        config.planner.max_joint_acceleration,
-        config.policy.denoising_steps,
-        config.policy.seed,
-    ))
+    toml::to_string(config).map_err(|e| anyhow::anyhow!("writing the config as TOML: {e}"))
 }

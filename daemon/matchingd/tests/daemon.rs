@@ -380,14 +380,35 @@ fn a_tiny_evaluation_writes_a_table_and_json_that_agree() {
 }
 
 #[test]
-fn with_an_arm_configured_commands_carry_ik_joint_targets() {
+fn in_joint_mode_the_arm_executes_ik_joint_targets_and_the_task_succeeds() {
     use matching_planner::robot::Robot;
     let mut s = start_with("arm", |config, _| {
         config.planner.robot = Some("generic6".into());
+        config.sim.execute = "joints".into();
     });
     let commands = s.client.arm_commands().unwrap();
-    run_episode(&mut s.client, &s.config, 4, Duration::from_secs(6)).unwrap();
+    let services = Services::new(&s.config.instance, "test-arm-states").unwrap();
+    let states = services
+        .subscriber::<matching_ipc_schema::RobotState>(names::ROBOT_STATE, 4)
+        .unwrap();
+    // The simulated arm moves only by the joint targets' forward kinematics.
+    let outcome = run_episode(&mut s.client, &s.config, 4, Duration::from_secs(120)).unwrap();
+    assert!(
+        outcome.success,
+        "the task did not succeed in joint mode within {:.0} s",
+        outcome.seconds
+    );
     let arm = Robot::generic6();
+    let mut state = None;
+    while let Some(x) = states.receive().unwrap() {
+        state = Some(*x.payload());
+    }
+    let state = state.expect("robot state");
+    assert_eq!(state.joint_count, 6, "the robot state carries the joints");
+    let q: Vec<f64> = state.joints[..6].iter().map(|v| f64::from(*v)).collect();
+    let at = arm.forward_pose(&q).unwrap();
+    let reported = matching_geometry::pose::pose_from_array(&state.world_from_gripper);
+    assert!((at.translation - reported.translation).length() < 1e-4);
     let mut checked = 0;
     let mut errors = Vec::new();
     let mut last: Option<(u64, Vec<f64>)> = None;

@@ -190,14 +190,13 @@ pub struct Counters {
     pub clamped: u64,
     /// Ticks held on a stale robot state.
     pub stale: u64,
-    /// IK solutions refused for moving a joint more than [`MAX_TARGET_STEPS`] steps of its
-    /// speed limit at once (another branch, or a singularity); counted in `ik_failures` too.
+    /// IK solutions refused for lying on another branch (a joint more than
+    /// [`MAX_JOINT_JUMP_RAD`] from the commanded joints); counted in `ik_failures` too.
     pub branch_jumps: u64,
 }
 
-/// The most an IK solution may move any joint from the previous target, in periods at the
-/// joint's velocity limit.
-pub const MAX_TARGET_STEPS: f64 = 1.5;
+/// The most an IK solution may differ from the commanded joints in any joint, rad (or m).
+pub const MAX_JOINT_JUMP_RAD: f64 = 0.5;
 
 /// A chunk taken and not yet handed over.
 #[derive(Debug, Clone)]
@@ -510,29 +509,23 @@ impl Controller {
             Some(seed) => arm.inverse_pose(pose, seed),
             None => arm.inverse_anywhere(&isometry_of(pose), 64),
         };
-        // A solution that moves a joint faster than its limit allows from the previous target
-        // is another IK branch or the edge of a singularity: getting there would take the arm
-        // off the path, so it counts as unreachable from here.
+        // A solution far from the joints now is another IK branch: getting there would sweep
+        // the arm through the workspace, so it counts as unreachable from here. (Near a
+        // singularity, where a small motion needs fast joints, the pace below slows the pose.)
         let solved = solved.and_then(|q| {
-            let Some(previous) = &self.last_target else {
-                return Ok(q);
-            };
-            let (joint, steps) = q
+            let Some(seed) = &seed else { return Ok(q) };
+            let (joint, by_rad) = q
                 .iter()
-                .zip(previous)
-                .zip(&arm.joints)
-                .map(|((a, b), j)| (a - b).abs() / (j.velocity * f64::from(dt)))
+                .zip(seed)
+                .map(|(a, b)| (a - b).abs())
                 .enumerate()
                 .fold(
                     (0, 0.0),
                     |best, (i, d)| if d > best.1 { (i, d) } else { best },
                 );
-            if steps > MAX_TARGET_STEPS {
+            if by_rad > MAX_JOINT_JUMP_RAD {
                 self.counters.branch_jumps += 1;
-                Err(RobotError::BranchJump {
-                    joint,
-                    by_rad: (q[joint] - previous[joint]).abs(),
-                })
+                Err(RobotError::BranchJump { joint, by_rad })
             } else {
                 Ok(q)
             }

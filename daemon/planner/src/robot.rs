@@ -47,10 +47,8 @@ pub enum RobotError {
     /// IK stopped where the chain is singular.
     #[error("IK: stuck in a singular configuration (manipulability {0:.2e})")]
     Singular(f64),
-    /// The solution lies on another IK branch, or past a singularity, from the joints now.
-    #[error(
-        "IK: joint {joint} would move {by_rad:.3} rad in one period, beyond its speed limit (another branch or a singularity)"
-    )]
+    /// The solution lies on another IK branch than the joints now.
+    #[error("IK: the solution is on another branch (joint {joint} would jump {by_rad:.2} rad)")]
     BranchJump {
         /// Index of the joint that moves most.
         joint: usize,

@@ -98,7 +98,7 @@ pub fn run(config: &Config) -> anyhow::Result<()> {
         let snapshot = Snapshot::from_views(&cameras, views, anchors);
         let stamp = monotonic_nanos();
         camera.frame(&snapshot, frame.world_from_gripper, frame.closed, stamp)?;
-        camera.state(frame.world_from_gripper, frame.closed, stamp)?;
+        camera.state(frame.world_from_gripper, frame.closed, &[], stamp)?;
         heart.processed();
         index += 1;
         if index == frames.len() {

@@ -79,20 +79,25 @@ impl CameraPublisher {
         Ok(())
     }
 
-    /// Publishes the robot's state.
+    /// Publishes the robot's state (`joints`: measured joint positions, empty when unknown).
     pub fn state(
         &mut self,
         world_from_gripper: [f32; 7],
         gripper_closed: bool,
+        joints: &[f32],
         stamp_nanos: u64,
     ) -> Result<(), ClientError> {
         self.sequence += 1;
-        let state = RobotState {
+        let mut state = RobotState {
             header: MessageHeader::new(self.sequence, stamp_nanos),
             world_from_gripper,
             gripper_closed: u32::from(gripper_closed),
+            joint_count: joints.len().min(matching_ipc_schema::MAX_JOINTS) as u32,
             ..RobotState::default()
         };
+        for (slot, q) in state.joints.iter_mut().zip(joints) {
+            *slot = *q;
+        }
         self.states.send(state)
     }
 }

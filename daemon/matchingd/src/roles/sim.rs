@@ -1,6 +1,8 @@
 //! The sim role: the embedded default robot and cameras. It obeys arm commands (ignoring and
-//! counting any past its deadline), publishes robot state and scene frames at the camera rate, and
-//! reports the task's success predicate in its heartbeat flag.
+//! counting any past its deadline) — their gripper pose, or with `sim.execute = "joints"` their
+//! joint targets through the arm's forward kinematics — publishes robot state (with the joints in
+//! joint mode) and scene frames at the camera rate, and reports the task's success predicate in
+//! its heartbeat flag.
 
 use std::time::Duration;
 
@@ -52,6 +54,13 @@ pub fn run(config: &Config) -> anyhow::Result<()> {
     let mut rng = SimRng::new(config.sim.layout_seed ^ 0x51);
     let mut late = 0u64;
     let mut episode = 0u64;
+    // Joint mode: the arm executes the joint targets; its pose is their forward kinematics.
+    let arm = if config.sim.execute == "joints" {
+        config.arm()?
+    } else {
+        None
+    };
+    let mut joints: Vec<f32> = Vec::new();
 
     let result = event_loop(&waitset, |id| {
         let mut publish_state = false;
@@ -74,9 +83,33 @@ pub fn run(config: &Config) -> anyhow::Result<()> {
                     tracing::warn!(late, "sim: arm command past its deadline ignored");
                     continue;
                 }
+                let world_from_gripper = match &arm {
+                    None => pose_from_array(&command.world_from_gripper),
+                    Some(arm) => {
+                        let n = command.joint_count as usize;
+                        let q: Vec<f64> = command.joint_targets
+                            [..n.min(command.joint_targets.len())]
+                            .iter()
+                            .map(|v| f64::from(*v))
+                            .collect();
+                        match arm.forward_pose(&q) {
+                            Ok(pose) => {
+                                joints = command.joint_targets[..q.len()].to_vec();
+                                pose
+                            }
+                            Err(e) => {
+                                heart.dropped();
+                                tracing::warn!(
+                                    "sim: a command without usable joint targets ignored: {e}"
+                                );
+                                continue;
+                            }
+                        }
+                    }
+                };
                 episode = command.episode_id;
                 world.step(&GripperCommand {
-                    world_from_gripper: pose_from_array(&command.world_from_gripper),
+                    world_from_gripper,
                     close: command.gripper_close != 0,
                 })?;
                 heart.processed();
@@ -91,7 +124,7 @@ pub fn run(config: &Config) -> anyhow::Result<()> {
             publish_state = true;
         }
         if publish_state {
-            camera.state(pose, world.gripper.closed, monotonic_nanos())?;
+            camera.state(pose, world.gripper.closed, &joints, monotonic_nanos())?;
         }
         if id.has_event_from(&heart_guard) {
             heart.set(episode, u32::from(scene.spec.success(&world)));
