@@ -311,9 +311,9 @@ pub struct DemoAck {
 
 /// Values of [`ArmCommand::hold`].
 pub mod hold {
-    /// Executing a chunk.
+    /// Executing a chunk (or coming to rest at its end).
     pub const MOVING: u32 = 0;
-    /// No chunk to execute: before the first, or the next one is late.
+    /// At rest with no chunk to execute: before the first, or the next one is late.
     pub const NO_CHUNK: u32 = 1;
     /// The robot state is older than the planner's timeout (or there is none).
     pub const STALE_STATE: u32 = 2;

@@ -127,7 +127,10 @@ fn beats_of(client: &Client, role: u32, wait: Duration) -> Vec<matching_ipc_sche
 
 #[test]
 fn a_killed_policy_is_restarted_and_no_command_outlives_its_deadline() {
-    let mut s = start("kill");
+    // A slow restart, so the plan runs out while the policy is down.
+    let mut s = start_with("kill", |config, _| {
+        config.supervisor.restart_backoff_ms = 2000;
+    });
     let scene_demo = matchingd::scene::record_demo(
         &matchingd::scene::sim_scene(&s.config.sim).unwrap(),
         &matchingd::scene::sim_renderer(&s.config.sim).unwrap(),
@@ -142,6 +145,8 @@ fn a_killed_policy_is_restarted_and_no_command_outlives_its_deadline() {
         .last()
         .unwrap()
         .pid;
+    // Only what the planner sends from the kill on counts below.
+    while commands.receive().unwrap().is_some() {}
     rustix::process::kill_process(
         rustix::process::Pid::from_raw(policy_pid as i32).unwrap(),
         rustix::process::Signal::KILL,
@@ -149,18 +154,42 @@ fn a_killed_policy_is_restarted_and_no_command_outlives_its_deadline() {
     .unwrap();
     // Every command the planner sends while the policy is down, and after, carries a deadline in
     // the future when it is sent; the simulator counts (as dropped) any it receives too late.
+    // While it is down the arm holds still, each command saying why: no chunk arrives, so none
+    // is executed.
     let started = Instant::now();
     let mut restarted = None;
+    let mut held: Vec<[f32; 7]> = Vec::new();
     while started.elapsed() < Duration::from_secs(20) && restarted.is_none() {
         restarted = client_policy_pid(&s.client).filter(|pid| *pid != policy_pid);
         while let Some(c) = commands.receive().unwrap() {
-            assert!(c.payload().deadline_nanos > c.payload().header.capture_stamp_nanos);
+            let c = c.payload();
+            assert!(c.deadline_nanos > c.header.capture_stamp_nanos);
+            if restarted.is_none() && c.hold == matching_ipc_schema::hold::NO_CHUNK {
+                held.push(c.world_from_gripper);
+            }
         }
+        std::thread::sleep(Duration::from_millis(5));
     }
     assert!(
         restarted.is_some(),
         "the supervisor did not restart the policy"
     );
+    assert!(
+        held.len() > 50,
+        "only {} commands held while the policy was down",
+        held.len()
+    );
+    // At rest on the plan's last waypoint (within the follower's settling tolerance).
+    let rest = matching_geometry::pose::pose_from_array(&held[held.len() - 1]).translation;
+    let spread = held
+        .iter()
+        .map(|p| (matching_geometry::pose::pose_from_array(p).translation - rest).length())
+        .fold(0.0f32, f32::max);
+    assert!(
+        spread < 2e-3,
+        "the arm moved {spread} m while holding for a chunk"
+    );
+    assert!(held[held.len() - 20..].windows(2).all(|w| w[0] == w[1]));
     // The restarted policy joins the running episode and answers chunk requests again.
     let chunks = s.client.action_chunks().unwrap();
     let started = Instant::now();

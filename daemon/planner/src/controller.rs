@@ -43,9 +43,9 @@ use crate::{
 /// Why a command holds (or that it does not).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Hold {
-    /// Executing a chunk.
+    /// Executing a chunk (or coming to rest at its end).
     Moving,
-    /// No chunk to execute: before the first, or the next one is late.
+    /// At rest with no chunk to execute: before the first, or the next one is late.
     NoChunk,
     /// The robot state is older than the timeout (or there is none).
     StaleState,
@@ -424,14 +424,17 @@ impl Controller {
         } else {
             self.counters.stale += 1;
         }
+        let reference = stream.setpoint();
+        let mut pose = follower.step(&reference.world_from_gripper, dt);
         if stream.is_idle() && hold == Hold::Moving {
-            hold = Hold::NoChunk;
             if self.dry_since.is_none() && self.pending.is_none() && self.loaded > 0 {
                 self.dry_since = Some(now_nanos);
             }
+            // Holding once the last motion has come to rest.
+            if follower.settled_on(&reference.world_from_gripper) {
+                hold = Hold::NoChunk;
+            }
         }
-        let reference = stream.setpoint();
-        let mut pose = follower.step(&reference.world_from_gripper, dt);
 
         // The request: when the plan left no longer covers the expected latency plus a lead.
         let mut request = None;
