@@ -53,6 +53,19 @@ enum Command {
         #[arg(long)]
         quick: bool,
     },
+    /// The arm-command stream at a high controller rate under the full pipeline (joint mode with
+    /// the bundled arm): deadline misses, missed ticks and jitter; prints them and writes JSON.
+    BenchStream {
+        /// Controller rate, Hz.
+        #[arg(long, default_value_t = 500.0)]
+        hz: f64,
+        /// How long, seconds.
+        #[arg(long, default_value_t = 600)]
+        seconds: u64,
+        /// Where the JSON and the run's data go.
+        #[arg(long, default_value = "out/bench")]
+        out: PathBuf,
+    },
     /// Run one role (the supervisor starts these).
     Role {
         /// sim, matcher, policy or planner.
@@ -89,6 +102,9 @@ fn main() -> std::process::ExitCode {
             out,
             quick,
         } => matchingd::bench_cmd::run(seconds, out, quick),
+        Command::BenchStream { hz, seconds, out } => {
+            matchingd::bench_stream::run(hz, seconds, &out)
+        }
         Command::Demo {
             config,
             out,
