@@ -167,6 +167,8 @@ pub struct PlannerConfig {
     pub command_deadline_ms: u64,
     /// A chunk request unanswered this long is sent again, milliseconds.
     pub chunk_timeout_ms: u64,
+    /// Chunk requests are at least this far apart, milliseconds.
+    pub min_request_interval_ms: u64,
     /// The arm, for joint targets by IK: `generic6` (the bundled 6-DoF arm) or a URDF file;
     /// without one, commands carry only the gripper pose.
     pub robot: Option<String>,
@@ -245,6 +247,7 @@ impl Default for PlannerConfig {
             state_timeout_ms: 250,
             command_deadline_ms: 50,
             chunk_timeout_ms: 1500,
+            min_request_interval_ms: 50,
             robot: None,
             base_link: "base_link".into(),
             tool_link: "tool0".into(),
@@ -489,6 +492,12 @@ impl Config {
             "at least 1",
         )?;
         check(
+            self.planner.min_request_interval_ms < self.planner.chunk_timeout_ms,
+            "planner.min-request-interval-ms",
+            self.planner.min_request_interval_ms,
+            "below planner.chunk-timeout-ms",
+        )?;
+        check(
             self.planner.chunk_timeout_ms >= 50,
             "planner.chunk-timeout-ms",
             self.planner.chunk_timeout_ms,
@@ -518,6 +527,7 @@ impl Config {
             controller_hz: p.controller_hz,
             command_deadline_nanos: p.command_deadline_ms * 1_000_000,
             chunk_timeout_nanos: p.chunk_timeout_ms * 1_000_000,
+            min_request_interval_nanos: p.min_request_interval_ms * 1_000_000,
             state_timeout_nanos: p.state_timeout_ms * 1_000_000,
             workspace: matching_planner::controller::Workspace {
                 min: Vec3::from_array(p.workspace_min),

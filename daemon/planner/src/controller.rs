@@ -93,6 +93,9 @@ pub struct ControllerSettings {
     pub command_deadline_nanos: u64,
     /// A chunk request unanswered this long is sent again, nanoseconds.
     pub chunk_timeout_nanos: u64,
+    /// Requests are at least this far apart, nanoseconds (when the task is done, every chunk is
+    /// empty and would otherwise be asked for again at the controller rate).
+    pub min_request_interval_nanos: u64,
     /// Robot state older than this holds the arm, nanoseconds.
     pub state_timeout_nanos: u64,
     /// The box commanded positions stay inside.
@@ -109,6 +112,7 @@ impl Default for ControllerSettings {
             controller_hz: 100.0,
             command_deadline_nanos: 50_000_000,
             chunk_timeout_nanos: 2_000_000_000,
+            min_request_interval_nanos: 50_000_000,
             state_timeout_nanos: 250_000_000,
             workspace: Workspace::default(),
             joint_acceleration: 8.0,
@@ -228,6 +232,10 @@ pub struct Controller {
     loaded: u64,
     /// Capture time behind the chunk being executed (0 before the first).
     executing_capture_nanos: u64,
+    /// Whether the last chunk handed over had any motion left to do.
+    last_chunk_moved: bool,
+    /// When the last request was sent.
+    last_request_nanos: Option<u64>,
     /// The request waiting for its answer: (sequence, sent at, gripper closed then).
     outstanding: Option<(u64, u64, bool)>,
     sequence: u64,
@@ -259,6 +267,8 @@ impl Controller {
             pending: None,
             loaded: 0,
             executing_capture_nanos: 0,
+            last_chunk_moved: false,
+            last_request_nanos: None,
             outstanding: None,
             sequence: 0,
             latencies: VecDeque::new(),
@@ -335,16 +345,16 @@ impl Controller {
             self.latencies.pop_front();
         }
         self.latencies.push_back(now_nanos.saturating_sub(sent));
-        let margin = match (self.dry_since, &self.stream) {
-            (Some(since), _) => {
-                self.handovers.late += 1;
-                -(now_nanos.saturating_sub(since) as f64 * 1e-9) as f32
-            }
-            (None, Some(stream)) => stream.remaining_s(),
-            (None, None) => 0.0,
-        };
-        // The first chunk of an episode is not a handover.
-        if self.loaded > 0 {
+        // The first chunk of an episode is not a handover, nor one after a chunk with no motion.
+        if self.loaded > 0 && self.last_chunk_moved {
+            let margin = match (self.dry_since, &self.stream) {
+                (Some(since), _) => {
+                    self.handovers.late += 1;
+                    -(now_nanos.saturating_sub(since) as f64 * 1e-9) as f32
+                }
+                (None, Some(stream)) => stream.remaining_s(),
+                (None, None) => 0.0,
+            };
             self.handovers.margins_s.push(margin);
         }
         self.dry_since = None;
@@ -412,6 +422,7 @@ impl Controller {
             );
             self.loaded += 1;
             self.executing_capture_nanos = chunk.capture_nanos;
+            self.last_chunk_moved = stream.remaining_s() > 1e-3;
         }
         let mut hold = if fresh {
             Hold::Moving
@@ -442,7 +453,11 @@ impl Controller {
             now_nanos.saturating_sub(at) > self.settings.chunk_timeout_nanos
         });
         let lead = limits.ramp_s() + 2.0 * dt;
+        let spaced = self.last_request_nanos.is_none_or(|at| {
+            now_nanos.saturating_sub(at) >= self.settings.min_request_interval_nanos
+        });
         if fresh
+            && spaced
             && self.pending.is_none()
             && (self.outstanding.is_none() || stale_request)
             && stream.remaining_s() <= expected_latency_s + lead
@@ -458,6 +473,7 @@ impl Controller {
                 seed: stream.seed_in(here),
             });
             self.outstanding = Some((self.sequence, now_nanos, reference.gripper_closed));
+            self.last_request_nanos = Some(now_nanos);
         }
 
         let mut joints = Vec::new();
