@@ -80,6 +80,15 @@ def expert(task: str) -> Any:
     return policy()
 
 
+def workspace(env: Any, margin_m: float = 0.05) -> tuple[list[float], list[float]]:
+    """The box (min, max, world frame, metres) the planner keeps the gripper in for ``env``: the
+    hand's mocap box, grown by ``margin_m`` for the offset between the hand and the tool centre
+    point (Meta-World clamps the hand to its box itself)."""
+    low = np.asarray(env.mocap_low, dtype=np.float64) - margin_m
+    high = np.asarray(env.mocap_high, dtype=np.float64) + margin_m
+    return [float(v) for v in low], [float(v) for v in high]
+
+
 def action_from_command(command: wire.ArmCommand, tcp_in_world: np.ndarray) -> np.ndarray:
     """Meta-World's action for an ArmCommand: the translation to the command's gripper position in
     units of 1 cm, clipped to [-1, 1], and the gripper (+1 close, -1 open). Orientation is fixed in

@@ -29,6 +29,7 @@ from .meta_world import (
     expert,
     make_env,
     set_variant,
+    workspace,
 )
 
 FIRST_EPISODE_VARIANT = 10
@@ -122,7 +123,10 @@ def main(argv: list[str] | None = None) -> int:
         p.error(str(e))
     env.max_path_length = max(env.max_path_length, args.max_steps)
     scene = MetaWorldScene(env, cameras=args.cameras.split(","), width=args.size, height=args.size)
-    sections: dict[str, dict[str, Any]] = {"planner": {"max-speed-m-s": args.max_speed}}
+    low, high = workspace(env)
+    sections: dict[str, dict[str, Any]] = {
+        "planner": {"max-speed-m-s": args.max_speed, "workspace-min": low, "workspace-max": high}
+    }
     if args.checkpoint:
         sections["policy"] = {"checkpoint": str(Path(args.checkpoint).resolve())}
     work = args.out / "daemon" if args.out else None

@@ -337,8 +337,8 @@ class Status:
 class Hold:
     """Values of ``ArmCommand.hold``: why the arm holds (``MOVING`` when it does not)."""
 
-    MOVING = 0
-    NO_CHUNK = 1
+    MOVING = 0  # executing a chunk, or coming to rest at its end
+    NO_CHUNK = 1  # at rest, nothing to execute
     STALE_STATE = 2
     UNREACHABLE = 3
 

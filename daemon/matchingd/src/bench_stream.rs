@@ -25,6 +25,8 @@ use crate::{
 pub struct StreamReport {
     /// Controller rate, Hz.
     pub controller_hz: f64,
+    /// The planner's real-time priority (0: the normal scheduler).
+    pub realtime_priority: u8,
     /// Seconds measured.
     pub seconds: f64,
     /// Commands received.
@@ -45,7 +47,12 @@ pub struct StreamReport {
 
 /// Runs the stream at `controller_hz` for `seconds` and returns its report (`out`: the daemon's
 /// data).
-pub fn measure(controller_hz: f64, seconds: u64, out: &Path) -> anyhow::Result<StreamReport> {
+pub fn measure(
+    controller_hz: f64,
+    realtime_priority: u8,
+    seconds: u64,
+    out: &Path,
+) -> anyhow::Result<StreamReport> {
     let instance = format!("bench-stream-{}", std::process::id());
     let mut config = Config {
         data_dir: out.join(&instance),
@@ -53,6 +60,7 @@ pub fn measure(controller_hz: f64, seconds: u64, out: &Path) -> anyhow::Result<S
         ..Config::default()
     };
     config.planner.controller_hz = controller_hz;
+    config.planner.realtime_priority = realtime_priority;
     config.planner.robot = Some("generic6".into());
     config.sim.execute = "joints".into();
     let (_daemon, mut client) = start_on_sim(&config, None)?;
@@ -64,6 +72,7 @@ pub fn measure(controller_hz: f64, seconds: u64, out: &Path) -> anyhow::Result<S
     let mut jitter = Histogram::<u64>::new(3)?;
     let mut report = StreamReport {
         controller_hz,
+        realtime_priority,
         seconds: 0.0,
         commands: 0,
         sim_deadline_misses: 0,
@@ -136,12 +145,18 @@ pub fn measure(controller_hz: f64, seconds: u64, out: &Path) -> anyhow::Result<S
 }
 
 /// The `bench-stream` command: prints the report and writes `out/stream.json`.
-pub fn run(controller_hz: f64, seconds: u64, out: &Path) -> anyhow::Result<()> {
+pub fn run(
+    controller_hz: f64,
+    realtime_priority: u8,
+    seconds: u64,
+    out: &Path,
+) -> anyhow::Result<()> {
     std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
-    let r = measure(controller_hz, seconds, out)?;
+    let r = measure(controller_hz, realtime_priority, seconds, out)?;
     println!(
-        "{} Hz for {:.0} s: {} commands; deadline misses: {} at the simulator, {} received late; {} missed ticks; jitter p50 / p99 / p99.9 / max {:.0} / {:.0} / {:.0} / {:.0} µs; {} starved, {} unreachable",
+        "{} Hz (real-time priority {}) for {:.0} s: {} commands; deadline misses: {} at the simulator, {} received late; {} missed ticks; jitter p50 / p99 / p99.9 / max {:.0} / {:.0} / {:.0} / {:.0} µs; {} starved, {} unreachable",
         r.controller_hz,
+        r.realtime_priority,
         r.seconds,
         r.commands,
         r.sim_deadline_misses,

@@ -178,6 +178,10 @@ pub struct PlannerConfig {
     pub tool_link: String,
     /// Every joint's acceleration limit, rad/s² (or m/s²), with an arm configured.
     pub max_joint_acceleration: f64,
+    /// Real-time (SCHED_FIFO) priority of the planner process, 1–99, or 0 for the normal
+    /// scheduler; needs CAP_SYS_NICE or an RLIMIT_RTPRIO (systemd: `LimitRTPRIO=`), and falls back
+    /// to the normal scheduler with a warning without them.
+    pub realtime_priority: u8,
 }
 
 impl Default for Config {
@@ -252,6 +256,7 @@ impl Default for PlannerConfig {
             base_link: "base_link".into(),
             tool_link: "tool0".into(),
             max_joint_acceleration: 10.0,
+            realtime_priority: 0,
         }
     }
 }
@@ -490,6 +495,12 @@ impl Config {
             "planner.command-deadline-ms",
             self.planner.command_deadline_ms,
             "at least 1",
+        )?;
+        check(
+            self.planner.realtime_priority <= 99,
+            "planner.realtime-priority",
+            self.planner.realtime_priority,
+            "0 (off) or 1..=99",
         )?;
         check(
             self.planner.min_request_interval_ms < self.planner.chunk_timeout_ms,

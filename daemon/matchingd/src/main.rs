@@ -62,6 +62,9 @@ enum Command {
         /// How long, seconds.
         #[arg(long, default_value_t = 600)]
         seconds: u64,
+        /// The planner's real-time priority (0: the normal scheduler).
+        #[arg(long, default_value_t = 0)]
+        realtime_priority: u8,
         /// Where the JSON and the run's data go.
         #[arg(long, default_value = "out/bench")]
         out: PathBuf,
@@ -102,9 +105,12 @@ fn main() -> std::process::ExitCode {
             out,
             quick,
         } => matchingd::bench_cmd::run(seconds, out, quick),
-        Command::BenchStream { hz, seconds, out } => {
-            matchingd::bench_stream::run(hz, seconds, &out)
-        }
+        Command::BenchStream {
+            hz,
+            seconds,
+            realtime_priority,
+            out,
+        } => matchingd::bench_stream::run(hz, realtime_priority, seconds, &out),
         Command::Demo {
             config,
             out,

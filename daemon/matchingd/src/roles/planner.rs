@@ -111,8 +111,32 @@ fn report(controller: &Controller, episode_id: u64) {
     );
 }
 
+/// Moves this process to the real-time FIFO scheduler at `priority` (0: leaves it alone); a
+/// refusal is a warning, not an error (the stream still runs, with the normal scheduler's jitter).
+#[allow(unsafe_code)] // sched_setscheduler(2) has no safe wrapper in rustix
+fn set_realtime_priority(priority: u8) {
+    if priority == 0 {
+        return;
+    }
+    let param = libc::sched_param {
+        sched_priority: i32::from(priority),
+    };
+    // SAFETY: `param` is a valid sched_param for the whole call; pid 0 is this process.
+    let rc = unsafe { libc::sched_setscheduler(0, libc::SCHED_FIFO, &param) };
+    if rc == 0 {
+        tracing::info!(priority, "planner: real-time FIFO scheduling");
+    } else {
+        tracing::warn!(
+            priority,
+            "planner: real-time scheduling refused ({}): running with the normal scheduler; grant CAP_SYS_NICE or LimitRTPRIO={priority} in the systemd unit",
+            std::io::Error::last_os_error()
+        );
+    }
+}
+
 /// Runs the planner role until SIGTERM.
 pub fn run(config: &Config) -> anyhow::Result<()> {
+    set_realtime_priority(config.planner.realtime_priority);
     let period = Duration::from_secs_f64(1.0 / config.planner.controller_hz);
     let mut controller = Controller::new(config.controller_settings(), config.arm()?);
 
