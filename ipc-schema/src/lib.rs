@@ -315,7 +315,7 @@ pub mod hold {
     pub const MOVING: u32 = 0;
     /// At rest with no chunk to execute: before the first, or the next one is late.
     pub const NO_CHUNK: u32 = 1;
-    /// The robot state is older than the planner's timeout (or there is none).
+    /// The robot state is older than the planner's timeout.
     pub const STALE_STATE: u32 = 2;
     /// Inverse kinematics cannot reach the pose: the joints hold the last reachable target.
     pub const UNREACHABLE: u32 = 3;

@@ -3,15 +3,15 @@
 //! (pose, IK joint targets, gripper, deadline), and says when to ask for the next chunk.
 //!
 //! - The reference ([`ChunkStream`]) runs through the executed waypoints; the commanded pose
-//!   ([`CartesianFollower`]) follows it within the speed and acceleration limits, clamped into the
-//!   workspace box; with an arm, IK (seeded by the last commanded joints) and the
+//!   ([`CartesianFollower`]) follows it within the speed and acceleration limits and inside the
+//!   workspace box (braking before its faces); with an arm, IK (seeded by the last commanded joints) and the
 //!   [`JointLimiter`] turn it into joint targets within the joints' limits.
 //! - Hold, with the reason in the command: no chunk to execute ([`Hold::NoChunk`]), robot state
 //!   older than the timeout ([`Hold::StaleState`]: the reference stops, the follower brakes onto
 //!   it), or a pose IK cannot reach ([`Hold::Unreachable`]: the joints stay at the last reachable
 //!   target, and the command's pose is that target's).
 //! - Handover: the next chunk is requested once the plan left is no longer than the recent chunk
-//!   latency plus a lead (the time to brake and two periods), so it normally arrives before the
+//!   latency plus a lead (the time to reach full speed and two periods), so it normally arrives before the
 //!   reference needs it; [`Controller::handovers`] reports each chunk's margin.
 //!
 //! ```
@@ -47,7 +47,7 @@ pub enum Hold {
     Moving,
     /// At rest with no chunk to execute: before the first, or the next one is late.
     NoChunk,
-    /// The robot state is older than the timeout (or there is none).
+    /// The robot state is older than the timeout.
     StaleState,
     /// IK cannot reach the pose: the joints hold the last reachable target.
     Unreachable,
