@@ -582,6 +582,25 @@ mod tests {
             nested.contains("planner.controller-hz") && nested.contains('5'),
             "{nested}"
         );
+        for (text, key) in [
+            (
+                "[planner]\nrealtime-priority = 120\n",
+                "planner.realtime-priority",
+            ),
+            (
+                "[planner]\nworkspace-min = [0.0, 0.0, 2.0]\n",
+                "planner.workspace-min",
+            ),
+            (
+                "[planner]\nstate-timeout-ms = 1\n",
+                "planner.state-timeout-ms",
+            ),
+            ("[sim]\nexecute = \"joints\"\n", "sim.execute"),
+            ("[sim]\nfamily = \"juggling\"\n", "sim.family"),
+        ] {
+            let e = Config::parse(text).unwrap_err().to_string();
+            assert!(e.contains(key), "{text}: {e}");
+        }
         let schedule = Config::parse("[planner]\nschedule = \"sometimes\"\n")
             .unwrap_err()
             .to_string();
