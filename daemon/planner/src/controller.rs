@@ -291,11 +291,6 @@ impl Controller {
         };
     }
 
-    /// The arm, when configured.
-    pub fn arm(&self) -> Option<&Robot> {
-        self.arm.as_ref()
-    }
-
     /// The episode's handovers.
     pub fn handovers(&self) -> &Handovers {
         &self.handovers

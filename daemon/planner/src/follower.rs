@@ -77,16 +77,6 @@ impl CartesianFollower {
         self.pose
     }
 
-    /// Linear velocity, m/s (world frame).
-    pub fn velocity(&self) -> Vec3 {
-        self.velocity
-    }
-
-    /// Angular velocity, rad/s (world frame).
-    pub fn angular_velocity(&self) -> Vec3 {
-        self.angular
-    }
-
     /// Whether the follower rests on `reference` (within [`SETTLED_M`] and [`SETTLED_RAD`], and
     /// slower than one step of acceleration).
     pub fn settled_on(&self, reference: &Pose3) -> bool {

@@ -152,11 +152,6 @@ impl ChunkStream {
         self.setpoint
     }
 
-    /// The stream's limits.
-    pub fn limits(&self) -> Limits {
-        self.limits
-    }
-
     /// Hands over to chunk `actions` (relative to `world_from_current`, the gripper pose the
     /// chunk was predicted from, when the gripper was `closed_when_predicted`) under `schedule`.
     /// The waypoint being approached is kept (so the motion goes on without a stop), and the
