@@ -626,6 +626,14 @@ mod tests {
     }
 
     impl<F: FnMut(&Request) -> Vec<(Pose3, bool)>> Policy<F> {
+        fn new(latency: u64, chunk: F) -> Self {
+            Self {
+                latency,
+                queue: VecDeque::new(),
+                chunk,
+            }
+        }
+
         fn take(&mut self, tick: u64, request: Option<Request>) {
             if let Some(r) = request {
                 self.queue.push_back((tick + self.latency, r));
@@ -723,14 +731,10 @@ mod tests {
             };
             let mut c = Controller::new(settings, None);
             let mut next = chunks.into_iter().cycle();
-            let mut policy = Policy {
-                latency,
-                queue: VecDeque::new(),
-                chunk: |_: &Request| {
-                    let chunk = next.next().unwrap_or_default();
-                    chunk.iter().map(|(t, yaw, g)| (Pose3::from_parts(Vec3::from_array(*t), Quat::from_rotation_z(*yaw)), *g)).collect()
-                },
-            };
+            let mut policy = Policy::new(latency, |_: &Request| {
+                let chunk = next.next().unwrap_or_default();
+                chunk.iter().map(|(t, yaw, g)| (Pose3::from_parts(Vec3::from_array(*t), Quat::from_rotation_z(*yaw)), *g)).collect()
+            });
             let commands = run(&mut c, &mut policy, start_pose(), 1500);
             let l = settings.limits;
             let dt = 0.01f32;
@@ -766,14 +770,13 @@ mod tests {
             let arm = Robot::generic6();
             let mut c = Controller::new(settings, Some(arm.clone()));
             let mut next = chunks.into_iter().cycle();
-            let mut policy = Policy {
-                latency: 3,
-                queue: VecDeque::new(),
-                chunk: |_: &Request| {
+            let mut policy = Policy::new(
+                3,
+                |_: &Request| {
                     let chunk = next.next().unwrap_or_default();
                     chunk.iter().map(|(t, yaw)| (Pose3::from_parts(Vec3::from_array(*t), Quat::from_rotation_y(*yaw)), false)).collect()
                 },
-            };
+            );
             let commands = run(&mut c, &mut policy, start_pose(), 400);
             let ws = settings.workspace;
             let dt = 0.01;
@@ -804,11 +807,7 @@ mod tests {
     #[test]
     fn a_steady_policy_is_followed_without_a_late_handover() {
         let mut c = Controller::new(ControllerSettings::default(), None);
-        let mut policy = Policy {
-            latency: 5,
-            queue: VecDeque::new(),
-            chunk: circle(),
-        };
+        let mut policy = Policy::new(5, circle());
         let commands = run(&mut c, &mut policy, start_pose(), 1000);
         let h = c.handovers();
         assert!(h.margins_s.len() > 10, "{h:?}");
@@ -829,11 +828,7 @@ mod tests {
     #[test]
     fn a_slow_policy_makes_late_handovers_and_the_arm_holds_meanwhile() {
         let mut c = Controller::new(ControllerSettings::default(), None);
-        let mut policy = Policy {
-            latency: 60,
-            queue: VecDeque::new(),
-            chunk: circle(),
-        };
+        let mut policy = Policy::new(60, circle());
         let commands = run(&mut c, &mut policy, start_pose(), 1000);
         let h = c.handovers();
         assert!(h.late > 0 && h.margins_s.iter().any(|m| *m < 0.0), "{h:?}");
@@ -849,14 +844,10 @@ mod tests {
     fn without_an_answer_the_arm_holds_and_no_unasked_chunk_runs() {
         let mut c = Controller::new(ControllerSettings::default(), None);
         let mut answered = 0;
-        let mut policy = Policy {
-            latency: 2,
-            queue: VecDeque::new(),
-            chunk: |_: &Request| {
-                answered += 1;
-                if answered == 1 { steady(8) } else { Vec::new() }
-            },
-        };
+        let mut policy = Policy::new(2, |_: &Request| {
+            answered += 1;
+            if answered == 1 { steady(8) } else { Vec::new() }
+        });
         let commands = run(&mut c, &mut policy, start_pose(), 400);
         let last = &commands[399].0;
         assert_eq!(last.hold, Hold::NoChunk);
@@ -920,16 +911,12 @@ mod tests {
         let arm = Robot::generic6();
         let mut c = Controller::new(ControllerSettings::default(), Some(arm.clone()));
         let start = start_pose();
-        let mut policy = Policy {
-            latency: 1,
-            queue: VecDeque::new(),
-            // Outside the box, and where it is clamped to, (1.1, 0.7, 1.0), past the arm's reach.
-            chunk: |r: &Request| {
-                let far = Pose3::from_parts(Vec3::new(1.3, 0.9, 1.2), start.rotation);
-                let relative = r.world_from_current.inverse() * far;
-                vec![(relative, false); 8]
-            },
-        };
+        // Outside the box, and where it is clamped to, (1.1, 0.7, 1.0), past the arm's reach.
+        let mut policy = Policy::new(1, |r: &Request| {
+            let far = Pose3::from_parts(Vec3::new(1.3, 0.9, 1.2), start.rotation);
+            let relative = r.world_from_current.inverse() * far;
+            vec![(relative, false); 8]
+        });
         let commands = run(&mut c, &mut policy, start, 800);
         let held: Vec<&Command> = commands
             .iter()
