@@ -15,7 +15,7 @@ use std::{
 use anyhow::Context;
 use hdrhistogram::Histogram;
 use matching_client::{
-    monotonic_nanos,
+    Client, monotonic_nanos,
     services::{Services, ipc},
 };
 use matching_ipc_schema::{
@@ -28,6 +28,39 @@ use crate::{
     demo_cmd::start_on_sim,
     scene::{record_demo, sim_renderer, sim_scene},
 };
+
+/// Restarts the episode of the task's expert demo every 15 s, so the arm keeps moving through a
+/// long benchmark (the baseline ends still after its demo).
+pub(crate) struct EpisodeCycle {
+    episode: u64,
+    started: Option<Instant>,
+}
+
+impl EpisodeCycle {
+    /// Records the expert demo of `config`'s task and pushes it as demo 1.
+    pub(crate) fn new(client: &mut Client, config: &Config) -> anyhow::Result<Self> {
+        let demo = record_demo(&sim_scene(&config.sim)?, &sim_renderer(&config.sim)?, 3)?;
+        client.push_demo(1, &demo)?;
+        Ok(Self {
+            episode: 0,
+            started: None,
+        })
+    }
+
+    /// Starts the next episode when there is none yet or the current one is 15 s old; returns
+    /// the episode running and whether it has just started.
+    pub(crate) fn poll(&mut self, client: &mut Client) -> anyhow::Result<(u64, bool)> {
+        let due = self
+            .started
+            .is_none_or(|t| t.elapsed() > Duration::from_secs(15));
+        if due {
+            self.episode += 1;
+            client.start_episode(self.episode, &[1])?;
+            self.started = Some(Instant::now());
+        }
+        Ok((self.episode, due))
+    }
+}
 
 /// One cell of the grid.
 #[derive(Debug, Clone, Copy)]
@@ -85,9 +118,7 @@ pub fn measure(
         .map_err(|e| ipc("graphs")(&e))?;
     let chunks = client.action_chunks()?;
     let commands = client.arm_commands()?;
-    let scene = sim_scene(&config.sim)?;
-    let demo = record_demo(&scene, &sim_renderer(&config.sim)?, 3)?;
-    client.push_demo(1, &demo)?;
+    let mut episodes = EpisodeCycle::new(&mut client, &config)?;
 
     let stop = Arc::new(AtomicBool::new(false));
     let load = case.loaded.then(|| {
@@ -105,16 +136,10 @@ pub fn measure(
         Histogram::new(3)?,
         Histogram::new(3)?,
     ];
-    let (mut episode, mut last_command_stamp) = (0u64, 0u64);
+    let mut last_command_stamp = 0u64;
     let started = Instant::now();
-    let mut episode_started = Instant::now() - Duration::from_secs(3600);
     while started.elapsed() < Duration::from_secs(seconds) {
-        // A new episode every 15 s keeps the arm moving (the baseline ends still after its demo).
-        if episode_started.elapsed() > Duration::from_secs(15) {
-            episode += 1;
-            client.start_episode(episode, &[1])?;
-            episode_started = Instant::now();
-        }
+        episodes.poll(&mut client)?;
         let mut idle = true;
         while let Some(s) = frames.receive().map_err(|e| ipc("frame")(&e))? {
             hist[0].record(

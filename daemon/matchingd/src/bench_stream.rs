@@ -14,11 +14,7 @@ use hdrhistogram::Histogram;
 use matching_client::monotonic_nanos;
 use matching_ipc_schema::{ArmCommand, hold, role};
 
-use crate::{
-    config::Config,
-    demo_cmd::start_on_sim,
-    scene::{record_demo, sim_renderer, sim_scene},
-};
+use crate::{bench_cmd::EpisodeCycle, config::Config, demo_cmd::start_on_sim};
 
 /// What the stream came to.
 #[derive(Debug, Clone, serde::Serialize)]
@@ -65,8 +61,7 @@ pub fn measure(
     config.sim.execute = "joints".into();
     let (_daemon, mut client) = start_on_sim(&config, None)?;
     let commands = client.arm_commands()?;
-    let demo = record_demo(&sim_scene(&config.sim)?, &sim_renderer(&config.sim)?, 3)?;
-    client.push_demo(1, &demo)?;
+    let mut episodes = EpisodeCycle::new(&mut client, &config)?;
 
     let period_nanos = (1e9 / controller_hz) as u64;
     let mut jitter = Histogram::<u64>::new(3)?;
@@ -83,16 +78,11 @@ pub fn measure(
         unreachable: 0,
     };
     let mut last: Option<ArmCommand> = None;
-    let mut episode = 0u64;
     let started = Instant::now();
-    let mut episode_started = started - Duration::from_secs(3600);
     let mut progress = started;
     while started.elapsed() < Duration::from_secs(seconds) {
-        // A new episode every 15 s keeps the arm moving (the baseline ends still after its demo).
-        if episode_started.elapsed() > Duration::from_secs(15) {
-            episode += 1;
-            client.start_episode(episode, &[1])?;
-            episode_started = Instant::now();
+        let (episode, new) = episodes.poll(&mut client)?;
+        if new {
             last = None;
         }
         let mut idle = true;
