@@ -3,6 +3,8 @@
 //! with its log and loss curve (`run`).
 
 pub mod data;
+pub mod descriptor;
+pub mod descriptor_eval;
 pub mod pretrain;
 pub mod run;
 pub mod trainer;

@@ -21,6 +21,13 @@
 
 use std::collections::{HashMap, HashSet};
 
+pub mod dense_match;
+pub mod descriptor;
+pub mod real;
+pub mod rgbd;
+pub mod segment;
+pub mod track;
+
 use matching_geometry::{
     fit::farthest_point_sampling,
     keyframes::select_keyframes,
@@ -46,9 +53,53 @@ pub enum CorrespondError {
         /// Identified points in the current frame.
         current_points: usize,
     },
-    /// Keyframe selection failed.
+    /// Keyframe selection failed, or a camera is invalid.
     #[error(transparent)]
     Geometry(#[from] matching_geometry::GeometryError),
+    /// An RGB-D view or frame that cannot be used.
+    #[error("bad RGB-D view: {reason}")]
+    BadView {
+        /// What is wrong.
+        reason: String,
+    },
+    /// A view without a single pixel with depth.
+    #[error("view {view} has no pixel with depth (is the depth stream running?)")]
+    NoDepth {
+        /// The view (camera) index.
+        view: usize,
+    },
+    /// An object no view sees with depth.
+    #[error("object {object} has an empty mask in every view")]
+    EmptyMask {
+        /// Its label.
+        object: u8,
+    },
+    /// Segmentation found no table plane or no object.
+    #[error("segmentation failed: {reason}")]
+    Segmentation {
+        /// What is wrong.
+        reason: String,
+    },
+    /// A model file that cannot be read or is not one of ours.
+    #[error("model {path}: {reason}")]
+    Model {
+        /// The file.
+        path: String,
+        /// What is wrong.
+        reason: String,
+    },
+    /// A model whose tensors or outputs have the wrong shape.
+    #[error("model {path}: {tensor} should be {expected}, found {found}")]
+    ModelShape {
+        /// The file.
+        path: String,
+        /// The tensor or output.
+        tensor: String,
+        /// The expected shape.
+        expected: String,
+        /// The shape found.
+        found: String,
+    },
 }
 
 /// A correspondence identity: the same physical (or semantic) point in every frame.

@@ -49,6 +49,18 @@ impl PinholeIntrinsics {
         Ok(k)
     }
 
+    /// Intrinsics from `k = [fx, fy, cx, cy]` (the wire and dataset layout).
+    pub fn from_k(width: u32, height: u32, k: [f32; 4]) -> Self {
+        Self {
+            width,
+            height,
+            fx: k[0],
+            fy: k[1],
+            cx: k[2],
+            cy: k[3],
+        }
+    }
+
     /// Checks that the image is non-empty and the focal lengths positive and finite.
     pub fn validate(&self) -> Result<(), GeometryError> {
         if self.width == 0 || self.height == 0 {

@@ -114,8 +114,39 @@ impl Default for CaptureConfig {
 #[derive(Debug, Clone, Deserialize, Serialize, PartialEq)]
 #[serde(deny_unknown_fields, default, rename_all = "kebab-case")]
 pub struct MatcherConfig {
-    /// Where correspondences come from: `gt` (the simulator's ground truth).
+    /// Where correspondences come from: `gt` (the simulator's ground-truth anchors),
+    /// `two-stage` (RGB-D only: view alignment and dense matching, then tracking) or `naive`
+    /// (the ablation: descriptors fused in 3D, matched in 3D, then tracking).
     pub matching: String,
+    /// The built-in descriptor's checkpoint for `two-stage` and `naive` (from `matching-train
+    /// train-descriptor`); the one shipped in the build when unset.
+    pub descriptor: Option<PathBuf>,
+}
+
+impl MatcherConfig {
+    /// The matching method of a real-matching setting, `None` for `gt`.
+    pub fn method(&self) -> Option<matching_correspond::dense_match::MatchingMethod> {
+        use matching_correspond::dense_match::MatchingMethod;
+        match self.matching.as_str() {
+            "two-stage" => Some(MatchingMethod::TwoStage),
+            "naive" => Some(MatchingMethod::Naive),
+            _ => None,
+        }
+    }
+
+    /// The configured built-in descriptor.
+    pub fn load_descriptor(
+        &self,
+    ) -> Result<
+        matching_correspond::descriptor::BuiltinDescriptor,
+        matching_correspond::CorrespondError,
+    > {
+        use matching_correspond::descriptor::BuiltinDescriptor;
+        match &self.descriptor {
+            Some(path) => BuiltinDescriptor::load(path),
+            None => BuiltinDescriptor::embedded(),
+        }
+    }
 }
 
 /// The policy.
@@ -233,6 +264,7 @@ impl Default for MatcherConfig {
     fn default() -> Self {
         Self {
             matching: "gt".into(),
+            descriptor: None,
         }
     }
 }
@@ -407,11 +439,16 @@ impl Config {
             "within 6..=960",
         )?;
         check(
-            self.matcher.matching == "gt",
+            ["gt", "two-stage", "naive"].contains(&self.matcher.matching.as_str()),
             "matcher.matching",
             format!("{:?}", self.matcher.matching),
-            "gt (two-stage and naive come with the real-matching issue)",
+            "gt, two-stage or naive",
         )?;
+        if self.matcher.method().is_some()
+            && let Err(e) = self.matcher.load_descriptor()
+        {
+            bail!("config: matcher.descriptor: {e}");
+        }
         check(
             (1..=matching_policy::diffusion::TRAIN_STEPS).contains(&self.policy.denoising_steps),
             "policy.denoising-steps",

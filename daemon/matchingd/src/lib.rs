@@ -2,6 +2,7 @@
 //! that wire the libraries to iceoryx2 services, the demo store and the `demo` command.
 
 pub mod bench_cmd;
+pub mod bench_correspond;
 pub mod bench_stream;
 pub mod config;
 pub mod demo_cmd;

@@ -69,6 +69,17 @@ enum Command {
         #[arg(long, default_value = "out/bench")]
         out: PathBuf,
     },
+    /// The RGB-D correspondence path on simulator renders: episode-start matching, the whole
+    /// episode start and per-frame tracking, two-stage against naive; prints a table and writes
+    /// JSON.
+    BenchCorrespond {
+        /// Tasks (task seeds of the embedded default) to run.
+        #[arg(long, default_value_t = 5)]
+        tasks: u64,
+        /// Where the JSON goes.
+        #[arg(long, default_value = "out/bench")]
+        out: PathBuf,
+    },
     /// Run one role (the supervisor starts these).
     Role {
         /// sim, matcher, policy or planner.
@@ -111,6 +122,7 @@ fn main() -> std::process::ExitCode {
             realtime_priority,
             out,
         } => matchingd::bench_stream::run(hz, realtime_priority, seconds, &out),
+        Command::BenchCorrespond { tasks, out } => matchingd::bench_correspond::run(tasks, &out),
         Command::Demo {
             config,
             out,

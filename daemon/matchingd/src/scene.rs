@@ -3,8 +3,12 @@
 
 use anyhow::Context;
 use matching_client::DemoFrame;
-use matching_correspond::{Identity, ObservedFrame, ObservedPoint};
+use matching_correspond::{
+    Identity, ObservedFrame, ObservedPoint,
+    rgbd::{RgbdFrame, RgbdView},
+};
 use matching_geometry::pose::{pose_from_array, pose_to_array};
+use matching_geometry::{camera::PinholeIntrinsics, pose::Vec3};
 use matching_ipc_schema::{CameraInfo, CloudPoint, NO_ANCHOR, SCHEMA_VERSION, SceneFrameHeader};
 use matching_sim::{
     dataset::{execute_realisation, world_at_step},
@@ -252,6 +256,91 @@ pub fn record_demo(
     Ok(frames)
 }
 
+/// Refuses frames of another schema version, with non-finite values or inconsistent counts.
+fn check_frame(header: &SceneFrameHeader, points: &[CloudPoint]) -> Result<(), FrameProblem> {
+    if header.header.schema_version != SCHEMA_VERSION {
+        return Err(FrameProblem::Schema(header.header.schema_version));
+    }
+    if !header.world_from_gripper.iter().all(|v| v.is_finite()) {
+        return Err(FrameProblem::NonFinite);
+    }
+    let anchors = header.anchor_points as usize;
+    if anchors > points.len() || header.camera_count as usize > header.cameras.len() {
+        return Err(FrameProblem::Malformed(format!(
+            "{anchors} anchor points and {} cameras in a frame of {} points",
+            header.camera_count,
+            points.len()
+        )));
+    }
+    if points
+        .iter()
+        .any(|p| p.valid == 1 && !p.position_in_world.iter().all(|v| v.is_finite()))
+    {
+        return Err(FrameProblem::NonFinite);
+    }
+    Ok(())
+}
+
+/// The RGB-D views of a scene frame (its organized points, camera after camera): depth along
+/// each camera's optical axis, colour, and the source's object labels when it has any (a source
+/// without segmentation leaves `object_id` 0 on every valid point). Frames `observe` refuses,
+/// and cameras whose points do not fit the frame, are refused.
+pub fn rgbd_frame(
+    header: &SceneFrameHeader,
+    points: &[CloudPoint],
+) -> Result<RgbdFrame, FrameProblem> {
+    check_frame(header, points)?;
+    let cloud = &points[..points.len() - header.anchor_points as usize];
+    let views = header.cameras[..header.camera_count as usize]
+        .iter()
+        .enumerate()
+        .map(|(c, info)| {
+            let n = info.width as usize * info.height as usize;
+            let first = info.first_point as usize;
+            let camera_points = cloud.get(first..first + n).ok_or_else(|| {
+                FrameProblem::Malformed(format!(
+                    "camera {c} ({}x{} from point {first}) overruns the {} organized points",
+                    info.width,
+                    info.height,
+                    cloud.len()
+                ))
+            })?;
+            let world_from_camera = pose_from_array(&info.world_from_camera);
+            let camera_from_world = world_from_camera.inverse();
+            let depth_m = camera_points
+                .iter()
+                .map(|p| {
+                    if p.valid == 1 {
+                        (camera_from_world * Vec3::from(p.position_in_world))
+                            .z
+                            .max(0.0)
+                    } else {
+                        0.0
+                    }
+                })
+                .collect();
+            let labelled = camera_points
+                .iter()
+                .any(|p| p.valid == 1 && p.object_id != 0);
+            let intrinsics = PinholeIntrinsics::from_k(info.width, info.height, info.k);
+            RgbdView::new(
+                intrinsics,
+                world_from_camera,
+                depth_m,
+                camera_points.iter().map(|p| p.rgb).collect(),
+                labelled.then(|| camera_points.iter().map(|p| p.object_id).collect()),
+            )
+            .map_err(|e| FrameProblem::Malformed(format!("camera {c}: {e}")))
+        })
+        .collect::<Result<Vec<_>, _>>()?;
+    Ok(RgbdFrame {
+        world_from_gripper: pose_from_array(&header.world_from_gripper),
+        gripper_closed: header.gripper_closed != 0,
+        stamp_nanos: header.header.capture_stamp_nanos,
+        views,
+    })
+}
+
 /// Why a frame was dropped.
 #[derive(Debug, PartialEq, Eq)]
 pub enum FrameProblem {
@@ -279,27 +368,10 @@ pub fn observe(
     header: &SceneFrameHeader,
     points: &[CloudPoint],
 ) -> Result<ObservedFrame, FrameProblem> {
-    if header.header.schema_version != SCHEMA_VERSION {
-        return Err(FrameProblem::Schema(header.header.schema_version));
-    }
-    if !header.world_from_gripper.iter().all(|v| v.is_finite()) {
-        return Err(FrameProblem::NonFinite);
-    }
+    check_frame(header, points)?;
     let anchors = header.anchor_points as usize;
-    if anchors > points.len() || header.camera_count as usize > header.cameras.len() {
-        return Err(FrameProblem::Malformed(format!(
-            "{anchors} anchor points and {} cameras in a frame of {} points",
-            header.camera_count,
-            points.len()
-        )));
-    }
     let cloud = &points[..points.len() - anchors];
     let mut observed = Vec::with_capacity(cloud.len() / 8 + anchors);
-    for p in points {
-        if p.valid == 1 && !p.position_in_world.iter().all(|v| v.is_finite()) {
-            return Err(FrameProblem::NonFinite);
-        }
-    }
     for p in cloud {
         if p.valid == 1 && p.object_id >= OBJECT_ID_OFFSET {
             observed.push(ObservedPoint {
@@ -384,6 +456,45 @@ mod tests {
         assert!(matches!(
             observe(&header, &points).unwrap_err(),
             FrameProblem::Malformed(_)
+        ));
+    }
+
+    #[test]
+    fn rgbd_views_of_a_rendered_frame_carry_its_depth_colour_and_labels() {
+        let config = SimConfig::default();
+        let scene = sim_scene(&config).unwrap();
+        let renderer = sim_renderer(&config).unwrap();
+        let world = World::new(scene.spec.objects.clone(), scene.live.clone()).unwrap();
+        let views = renderer.render(&world, &DepthNoise::default(), &mut SimRng::new(0));
+        let snapshot = Snapshot::from_views(renderer.cameras(), views.clone(), Vec::new());
+        let mut header = SceneFrameHeader {
+            header: MessageHeader::new(1, 5),
+            camera_count: 3,
+            world_from_gripper: pose_to_array(&world.gripper.world_from_gripper),
+            ..SceneFrameHeader::default()
+        };
+        header.cameras[..3].copy_from_slice(&snapshot.cameras());
+        let points: Vec<CloudPoint> = (0..snapshot.cloud_points())
+            .map(|i| snapshot.point(i))
+            .collect();
+        let frame = rgbd_frame(&header, &points).unwrap();
+        assert_eq!(frame.views.len(), 3);
+        for (rgbd, rendered) in frame.views.iter().zip(&views) {
+            for (a, b) in rgbd.depth_m.iter().zip(&rendered.depth_m) {
+                assert!((a - b).abs() < 1e-4, "{a} vs {b}");
+            }
+            assert_eq!(rgbd.rgb, rendered.rgb);
+            let labels = rgbd.labels.as_ref().unwrap();
+            for (i, l) in labels.iter().enumerate() {
+                if rendered.depth_m[i] > 0.0 {
+                    assert_eq!(*l, rendered.object_id[i]);
+                }
+            }
+        }
+        header.cameras[2].first_point += 10;
+        assert!(matches!(
+            rgbd_frame(&header, &points).unwrap_err(),
+            FrameProblem::Malformed(why) if why.contains("camera 2")
         ));
     }
 }

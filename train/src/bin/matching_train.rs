@@ -4,8 +4,11 @@ use std::{path::PathBuf, sync::Arc};
 
 use anyhow::Context;
 use clap::{Parser, Subcommand};
+use matching_correspond::{dense_match::MatchingMethod, descriptor::BuiltinDescriptor};
 use matching_train::{
     data,
+    descriptor::{DescriptorTrainConfig, train_descriptor},
+    descriptor_eval::{Level, MatchEvalConfig, score_matching},
     pretrain::{PretrainConfig, pretrain_encoder},
     run::{RunOptions, run},
     trainer::TrainConfig,
@@ -66,6 +69,19 @@ enum Command {
         #[arg(long)]
         init: Option<PathBuf>,
     },
+    /// Scores dense matching against simulator ground truth on held-out instances: the share of
+    /// demo→scene anchor matches within 2 cm, per level, same/cross instance and method.
+    EvalDescriptor {
+        /// A built-in descriptor checkpoint (default: the embedded one).
+        #[arg(long)]
+        model: Option<PathBuf>,
+        /// Scene pairs per cell.
+        #[arg(long, default_value_t = 20)]
+        trials: usize,
+        /// Seed of the scenes.
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+    },
     /// Occupancy pre-training of the local geometry encoder on simulator meshes; writes a policy
     /// checkpoint whose encoder is trained (the rest freshly initialised) for `train --init`.
     PretrainEncoder {
@@ -81,6 +97,32 @@ enum Command {
         /// Blocks of that network.
         #[arg(long, default_value_t = 4)]
         blocks: usize,
+        /// Seed.
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+    },
+    /// Trains the built-in dense descriptor on simulator renders of instance pairs (contrastive
+    /// over their corresponding semantic anchors); writes its checkpoint (ship it as
+    /// `models/descriptor/builtin.safetensors`).
+    TrainDescriptor {
+        /// The checkpoint to write.
+        #[arg(long)]
+        out: PathBuf,
+        /// Optimiser steps.
+        #[arg(long, default_value_t = 1500)]
+        steps: u64,
+        /// Instance pairs per step.
+        #[arg(long, default_value_t = 4)]
+        pairs: usize,
+        /// Descriptor length.
+        #[arg(long, default_value_t = 32)]
+        dim: usize,
+        /// Peak learning rate.
+        #[arg(long, default_value_t = 2e-3)]
+        lr: f32,
+        /// Largest yaw difference between the two instances of a pair, degrees.
+        #[arg(long, default_value_t = 60.0)]
+        max_yaw_deg: f32,
         /// Seed.
         #[arg(long, default_value_t = 0)]
         seed: u64,
@@ -155,6 +197,93 @@ fn main() -> anyhow::Result<()> {
                         .unwrap_or_default(),
                     out.join("policy.safetensors").display()
                 );
+            }
+            Ok(())
+        }
+        Command::TrainDescriptor {
+            out,
+            steps,
+            pairs,
+            dim,
+            lr,
+            max_yaw_deg,
+            seed,
+        } => {
+            let config = DescriptorTrainConfig {
+                steps,
+                pairs,
+                dim,
+                lr,
+                max_yaw_difference_rad: max_yaw_deg.to_radians(),
+                seed,
+                ..DescriptorTrainConfig::default()
+            };
+            let bar = indicatif::ProgressBar::new(steps);
+            let (mlp, log) = train_descriptor(&config, |s| {
+                bar.set_position(s.step);
+                bar.set_message(format!("InfoNCE {:.3}, top-1 {:.2}", s.loss, s.top1));
+            })?;
+            bar.finish();
+            let tail = &log[log.len().saturating_sub(100)..];
+            let n = tail.len().max(1) as f32;
+            let loss = tail.iter().map(|s| s.loss).sum::<f32>() / n;
+            let top1 = tail.iter().map(|s| s.top1).sum::<f32>() / n;
+            let info = std::collections::HashMap::from([
+                ("steps".to_owned(), steps.to_string()),
+                ("pairs-per-step".to_owned(), pairs.to_string()),
+                ("seed".to_owned(), seed.to_string()),
+                ("max-yaw-deg".to_owned(), max_yaw_deg.to_string()),
+                ("info-nce".to_owned(), format!("{loss:.4}")),
+                ("top1".to_owned(), format!("{top1:.3}")),
+            ]);
+            if let Some(dir) = out.parent() {
+                std::fs::create_dir_all(dir)
+                    .with_context(|| format!("creating {}", dir.display()))?;
+            }
+            std::fs::write(&out, mlp.to_safetensors(&info)?)
+                .with_context(|| format!("writing {}", out.display()))?;
+            eprintln!(
+                "InfoNCE {loss:.4}, in-pair top-1 {top1:.3} (last 100 steps); descriptor: {}",
+                out.display()
+            );
+            Ok(())
+        }
+        Command::EvalDescriptor {
+            model,
+            trials,
+            seed,
+        } => {
+            let descriptor = match &model {
+                Some(path) => BuiltinDescriptor::load(path)?,
+                None => BuiltinDescriptor::embedded()?,
+            };
+            println!("| level | pair | two-stage | naive |");
+            println!("|---|---|---|---|");
+            for level in [Level::LayoutEasy, Level::LayoutHard] {
+                for cross_instance in [false, true] {
+                    let config = MatchEvalConfig {
+                        trials,
+                        level,
+                        cross_instance,
+                        image: (160, 120),
+                        seed,
+                    };
+                    let [two, naive] = [MatchingMethod::TwoStage, MatchingMethod::Naive]
+                        .map(|m| score_matching(&descriptor, m, &config));
+                    let (two, naive) = (two?, naive?);
+                    println!(
+                        "| {level:?} | {} | {:.3} ({} matches) | {:.3} ({} matches) |",
+                        if cross_instance {
+                            "cross-instance"
+                        } else {
+                            "same instance"
+                        },
+                        two.share(),
+                        two.matched,
+                        naive.share(),
+                        naive.matched
+                    );
+                }
             }
             Ok(())
         }

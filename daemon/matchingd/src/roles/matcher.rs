@@ -1,6 +1,7 @@
 //! The matcher role: persists pushed demos before acknowledging them, keeps their L = 10 demo
 //! frames, runs episode control, and turns every scene frame of an active episode into a keypoint
-//! graph (correspondences from the simulator's ground truth until real matching lands).
+//! graph. Correspondences come from the simulator's ground truth (`matching = "gt"`) or from
+//! RGB-D alone (`two-stage`, `naive`): matched at the first frame of each episode, then tracked.
 
 use std::collections::BTreeMap;
 
@@ -11,7 +12,11 @@ use matching_client::{
     services::{SLICE_ALLOCATION, Services, Svc, ipc},
 };
 use matching_correspond::{
-    GraphConfig, GraphFrame, ObservedFrame, PreparedDemos, build_graph_prepared, demo_keyframes,
+    CorrespondError, GraphConfig, GraphFrame, ObservedFrame, PreparedDemos, build_graph_prepared,
+    demo_keyframes,
+    real::{DemoRecording, RealConfig, RealCorrespondence, lucas_kanade_factory},
+    rgbd::RgbdFrame,
+    track::LucasKanadeConfig,
 };
 use matching_geometry::{gripper::GRIPPER_KEYPOINTS_IN_GRIPPER, pose::pose_to_array};
 use matching_ipc_schema::{
@@ -25,24 +30,96 @@ use crate::{
     demo_store::{DemoWriter, list_demos, read_demo},
     heartbeat::{HEARTBEAT_PERIOD, Heart},
     roles::event_loop,
-    scene::observe,
+    scene::{FrameProblem, observe, rgbd_frame},
 };
 
-/// A demo reduced to its demo frames.
-fn demo_frames(frames: &[DemoFrame]) -> anyhow::Result<Vec<ObservedFrame>> {
-    let observed = frames
+/// `read` applied to each frame of a demo as a scene frame.
+fn each_frame<T>(
+    frames: &[DemoFrame],
+    read: impl Fn(&SceneFrameHeader, &[CloudPoint]) -> Result<T, FrameProblem>,
+) -> anyhow::Result<Vec<T>> {
+    frames
         .iter()
         .enumerate()
         .map(|(i, f)| {
-            observe(
+            read(
                 &matching_client::scene_header(MessageHeader::new(i as u64, f.stamp_nanos), f),
                 &f.points,
             )
             .map_err(|p| anyhow::anyhow!("demo frame {i}: {p}"))
         })
-        .collect::<anyhow::Result<Vec<_>>>()?;
+        .collect()
+}
+
+/// A demo reduced to its demo frames, with their indices.
+pub(crate) fn demo_frames(
+    frames: &[DemoFrame],
+) -> anyhow::Result<(Vec<ObservedFrame>, Vec<usize>)> {
+    let observed = each_frame(frames, observe)?;
     let keep = demo_keyframes(&observed, DEMO_FRAMES)?;
-    Ok(keep.into_iter().map(|k| observed[k].clone()).collect())
+    Ok((keep.iter().map(|k| observed[*k].clone()).collect(), keep))
+}
+
+/// The RGB-D recording of a demo, for real matching.
+pub(crate) fn demo_recording(
+    frames: &[DemoFrame],
+    keyframes: Vec<usize>,
+) -> anyhow::Result<DemoRecording> {
+    Ok(DemoRecording {
+        frames: each_frame(frames, rgbd_frame)?,
+        keyframes,
+    })
+}
+
+/// The matcher's demos: their demo frames (ground-truth identities) and, for real matching,
+/// their RGB-D recordings.
+#[derive(Default)]
+struct Demos {
+    keyframes: BTreeMap<u64, Vec<ObservedFrame>>,
+    recordings: BTreeMap<u64, DemoRecording>,
+}
+
+impl Demos {
+    fn insert(&mut self, id: u64, frames: &[DemoFrame], real: bool) -> anyhow::Result<()> {
+        let (kept, indices) = demo_frames(frames)?;
+        if real {
+            self.recordings.insert(id, demo_recording(frames, indices)?);
+        }
+        self.keyframes.insert(id, kept);
+        Ok(())
+    }
+}
+
+/// RGB-D correspondences of the active episode.
+struct RealEpisode {
+    correspondence: RealCorrespondence,
+    demos: Vec<DemoRecording>,
+    /// Matching has run (on the episode's first usable frame).
+    started: bool,
+}
+
+impl RealEpisode {
+    /// The observation of `frame`: matching on the episode's first frame (the demos' frames
+    /// come back in `prepared`), tracking after it.
+    fn observe(
+        &mut self,
+        frame: &RgbdFrame,
+        prepared: &mut Option<PreparedDemos>,
+    ) -> Result<ObservedFrame, CorrespondError> {
+        if self.started {
+            return self.correspondence.observe(frame);
+        }
+        let began = std::time::Instant::now();
+        let start = self.correspondence.start(&self.demos, frame)?;
+        tracing::info!(
+            matches = ?start.matches,
+            millis = began.elapsed().as_millis() as u64,
+            "matcher: episode matched"
+        );
+        *prepared = Some(PreparedDemos::new(start.demos));
+        self.started = true;
+        Ok(start.current)
+    }
 }
 
 fn keypoint_frame(frame: &GraphFrame) -> KeypointFrame {
@@ -74,16 +151,29 @@ fn keypoint_frame(frame: &GraphFrame) -> KeypointFrame {
 /// Runs the matcher role until SIGTERM.
 pub fn run(config: &Config) -> anyhow::Result<()> {
     let demo_dir = config.data_dir.join("demos");
-    let mut demos: BTreeMap<u64, Vec<ObservedFrame>> = BTreeMap::new();
+    let method = config.matcher.method();
+    let descriptor: Option<std::sync::Arc<dyn matching_correspond::descriptor::DenseDescriptor>> =
+        match method {
+            Some(_) => Some(std::sync::Arc::new(
+                config
+                    .matcher
+                    .load_descriptor()
+                    .context("matcher.descriptor")?,
+            )),
+            None => None,
+        };
+    let mut demos = Demos::default();
     for (id, path) in list_demos(&demo_dir)? {
-        match read_demo(&path).and_then(|f| demo_frames(&f)) {
-            Ok(frames) => {
-                demos.insert(id, frames);
-            }
-            Err(e) => tracing::error!("matcher: skipping demo {}: {e:#}", path.display()),
+        if let Err(e) = read_demo(&path).and_then(|f| demos.insert(id, &f, method.is_some())) {
+            tracing::error!("matcher: skipping demo {}: {e:#}", path.display());
         }
     }
-    tracing::info!(demos = demos.len(), dir = %demo_dir.display(), "matcher: demos loaded");
+    tracing::info!(
+        demos = demos.keyframes.len(),
+        dir = %demo_dir.display(),
+        matching = %config.matcher.matching,
+        "matcher: demos loaded"
+    );
 
     let services = Services::new(&config.instance, "matchingd-matcher")?;
     let demo_server = services
@@ -136,6 +226,8 @@ pub fn run(config: &Config) -> anyhow::Result<()> {
     let mut active: Option<EpisodeControl> = None;
     // The active episode's demos, indexed once at its start.
     let mut prepared: Option<PreparedDemos> = None;
+    // The active episode's RGB-D correspondences (real matching only).
+    let mut real: Option<RealEpisode> = None;
     let mut sequence = 0u64;
 
     event_loop(&waitset, |id| {
@@ -170,22 +262,23 @@ pub fn run(config: &Config) -> anyhow::Result<()> {
                     status::BAD_MESSAGE
                 } else {
                     match store_frame(&demo_dir, &mut uploads, &mut pending, h, frame) {
-                        Ok(Some(frames)) => match demo_frames(&frames) {
-                            Ok(kept) => {
-                                ack.persisted = 1;
-                                demos.insert(h.demo_id, kept);
-                                tracing::info!(
-                                    demo = h.demo_id,
-                                    frames = frames.len(),
-                                    "matcher: demo persisted"
-                                );
-                                status::OK
+                        Ok(Some(frames)) => {
+                            match demos.insert(h.demo_id, &frames, method.is_some()) {
+                                Ok(()) => {
+                                    ack.persisted = 1;
+                                    tracing::info!(
+                                        demo = h.demo_id,
+                                        frames = frames.len(),
+                                        "matcher: demo persisted"
+                                    );
+                                    status::OK
+                                }
+                                Err(e) => {
+                                    tracing::error!("matcher: demo {}: {e:#}", h.demo_id);
+                                    status::BAD_MESSAGE
+                                }
                             }
-                            Err(e) => {
-                                tracing::error!("matcher: demo {}: {e:#}", h.demo_id);
-                                status::BAD_MESSAGE
-                            }
-                        },
+                        }
                         Ok(None) => status::OK,
                         Err(e) => {
                             tracing::error!("matcher: storing demo {}: {e:#}", h.demo_id);
@@ -217,25 +310,46 @@ pub fn run(config: &Config) -> anyhow::Result<()> {
                 .map_err(|e| ipc("receiving an episode command")(&e))?
             {
                 let control = *request.payload();
-                let known = control.demo_ids[..(control.demo_count as usize).min(2)]
-                    .iter()
-                    .all(|d| demos.contains_key(d));
+                let ids = &control.demo_ids[..(control.demo_count as usize).min(2)];
+                let known = ids.iter().all(|d| demos.keyframes.contains_key(d));
                 let code = match control.command {
                     _ if control.header.schema_version != SCHEMA_VERSION => status::BAD_SCHEMA,
                     episode::START if control.demo_count >= 1 && known => {
                         active = Some(control);
-                        prepared = Some(PreparedDemos::new(
-                            control.demo_ids[..control.demo_count as usize]
-                                .iter()
-                                .filter_map(|d| demos.get(d).cloned())
-                                .collect(),
-                        ));
+                        match (method, &descriptor) {
+                            (Some(method), Some(descriptor)) => {
+                                prepared = None;
+                                real = Some(RealEpisode {
+                                    correspondence: RealCorrespondence::new(
+                                        RealConfig {
+                                            method,
+                                            ..RealConfig::default()
+                                        },
+                                        descriptor.clone(),
+                                        lucas_kanade_factory(LucasKanadeConfig::default()),
+                                    ),
+                                    demos: ids
+                                        .iter()
+                                        .filter_map(|d| demos.recordings.get(d).cloned())
+                                        .collect(),
+                                    started: false,
+                                });
+                            }
+                            _ => {
+                                prepared = Some(PreparedDemos::new(
+                                    ids.iter()
+                                        .filter_map(|d| demos.keyframes.get(d).cloned())
+                                        .collect(),
+                                ));
+                            }
+                        }
                         status::OK
                     }
                     episode::START => status::UNKNOWN,
                     episode::STOP => {
                         active = None;
                         prepared = None;
+                        real = None;
                         status::OK
                     }
                     _ => status::BAD_MESSAGE,
@@ -275,13 +389,24 @@ pub fn run(config: &Config) -> anyhow::Result<()> {
                 .receive()
                 .map_err(|e| ipc("receiving a scene frame")(&e))?
             {
-                let observed = match observe(sample.user_header(), sample.payload()) {
+                let header = sample.user_header();
+                let observed = match &mut real {
+                    None => observe(header, sample.payload()).map_err(|p| p.to_string()),
+                    Some(episode) => rgbd_frame(header, sample.payload())
+                        .map_err(|p| p.to_string())
+                        .and_then(|frame| {
+                            episode
+                                .observe(&frame, &mut prepared)
+                                .map_err(|e| format!("correspondences: {e}"))
+                        }),
+                };
+                let observed = match observed {
                     Ok(o) => o,
                     Err(problem) => {
                         heart.dropped();
                         tracing::warn!(
                             "matcher: scene frame {} dropped: {problem}",
-                            sample.user_header().header.sequence
+                            header.header.sequence
                         );
                         continue;
                     }
@@ -326,7 +451,7 @@ pub fn run(config: &Config) -> anyhow::Result<()> {
         if id.has_event_from(&heart_guard) {
             heart.set(
                 active.map(|a| a.episode_id).unwrap_or(0),
-                demos.len() as u32,
+                demos.keyframes.len() as u32,
             );
             heart.beat()?;
         }
@@ -364,4 +489,131 @@ fn store_frame(
         .context("demo writer vanished")?;
     writer.finish()?;
     Ok(pending.remove(&header.demo_id))
+}
+
+#[cfg(test)]
+mod tests {
+    use std::collections::HashMap;
+
+    use matching_correspond::{
+        Identity, dense_match::MatchingMethod, descriptor::BuiltinDescriptor,
+    };
+    use matching_geometry::pose::Vec3;
+    use matching_ipc_schema::NO_ANCHOR;
+
+    use super::*;
+    use crate::scene::{SimScene, record_demo, sim_renderer, sim_scene};
+
+    /// The ground-truth anchors a frame carries: (object, anchor) → observed position.
+    fn anchors(frame: &DemoFrame) -> HashMap<(u8, u32), Vec3> {
+        frame.points[frame.points.len() - frame.anchor_points as usize..]
+            .iter()
+            .filter(|p| p.valid == 1 && p.anchor != NO_ANCHOR)
+            .map(|p| ((p.object_id, p.anchor), Vec3::from(p.position_in_world)))
+            .collect()
+    }
+
+    /// The ground-truth anchor nearest each identified point of `observed` (within 1 cm).
+    fn nearest_anchor(
+        observed: &ObservedFrame,
+        truth: &HashMap<(u8, u32), Vec3>,
+    ) -> HashMap<Identity, (u8, u32)> {
+        observed
+            .points
+            .iter()
+            .filter_map(|p| {
+                let id = p.identity?;
+                let (key, d) = truth
+                    .iter()
+                    .map(|(k, q)| (*k, (*q - p.p_in_world).length()))
+                    .min_by(|a, b| a.1.total_cmp(&b.1))?;
+                (d < 0.01).then_some((id, key))
+            })
+            .collect()
+    }
+
+    /// Share of `observed`'s identified points within 2 cm of the ground-truth anchor their
+    /// identity stands for (`stands_for`), among those whose anchor `truth` sees.
+    fn share_right(
+        observed: &ObservedFrame,
+        stands_for: &HashMap<Identity, (u8, u32)>,
+        truth: &HashMap<(u8, u32), Vec3>,
+    ) -> (f32, usize) {
+        let (mut right, mut scored) = (0usize, 0usize);
+        for p in &observed.points {
+            let Some(anchor) = p.identity.and_then(|id| stands_for.get(&id)) else {
+                continue;
+            };
+            let Some(q) = truth.get(anchor) else { continue };
+            scored += 1;
+            right += usize::from((*q - p.p_in_world).length() < 0.02);
+        }
+        (right as f32 / scored.max(1) as f32, scored)
+    }
+
+    #[test]
+    fn rgbd_matching_and_tracking_follow_the_ground_truth_anchors() {
+        let config = Config::default();
+        let scene = sim_scene(&config.sim).unwrap();
+        let renderer = sim_renderer(&config.sim).unwrap();
+        let demo = record_demo(&scene, &renderer, 3).unwrap();
+        let live_scene = SimScene {
+            spec: scene.spec.clone(),
+            reference: scene.live.clone(),
+            live: scene.live.clone(),
+        };
+        let live: Vec<DemoFrame> = record_demo(&live_scene, &renderer, 1)
+            .unwrap()
+            .into_iter()
+            .collect();
+        let (_, keyframes) = demo_frames(&demo).unwrap();
+        let recording = demo_recording(&demo, keyframes.clone()).unwrap();
+        let live_rgbd = demo_recording(&live, vec![0]).unwrap().frames;
+        let mut real = RealCorrespondence::new(
+            RealConfig {
+                method: MatchingMethod::TwoStage,
+                ..RealConfig::default()
+            },
+            std::sync::Arc::new(BuiltinDescriptor::embedded().unwrap()),
+            lucas_kanade_factory(LucasKanadeConfig::default()),
+        );
+        let start = real.start(&[recording], &live_rgbd[0]).unwrap();
+        assert!(start.matches[0] > 200, "matches {:?}", start.matches);
+        // Each identity stands for the anchor nearest its scene point at the start.
+        let stands_for = nearest_anchor(&start.current, &anchors(&live[0]));
+        assert!(
+            stands_for.len() > 100,
+            "{} identities near anchors",
+            stands_for.len()
+        );
+        // Inter-scene: the demo's first frame against the scene.
+        let (matched, scored) = share_right(&start.demos[0][0], &stands_for, &anchors(&demo[0]));
+        eprintln!("episode start: {matched:.3} of {scored} matches within 2 cm");
+        assert!(scored > 100 && matched > 0.4, "{matched} of {scored}");
+        // Intra-scene, demo side: each tracked point against the demo anchor it started on.
+        let demo_stands_for = nearest_anchor(&start.demos[0][0], &anchors(&demo[0]));
+        for (k, observed) in start.demos[0].iter().enumerate().skip(1) {
+            let (share, scored) =
+                share_right(observed, &demo_stands_for, &anchors(&demo[keyframes[k]]));
+            eprintln!(
+                "demo frame {k} (recorded frame {}): {share:.3} of {scored} tracked points within 2 cm",
+                keyframes[k]
+            );
+            assert!(
+                scored < 100 || share > 0.75,
+                "demo frame {k}: {share} of {scored}"
+            );
+        }
+        // Intra-scene, scene side: tracked through the live frames.
+        let mut last = start.current;
+        for frame in &live_rgbd[1..] {
+            last = real.observe(frame).unwrap();
+        }
+        let (tracked, scored) = share_right(&last, &stands_for, &anchors(&live[live.len() - 1]));
+        eprintln!(
+            "after {} live frames: {tracked:.3} of {scored} tracked points within 2 cm",
+            live.len() - 1
+        );
+        assert!(scored > 100 && tracked > 0.7, "{tracked} of {scored}");
+    }
 }

@@ -671,14 +671,9 @@ impl TaskSetFile {
             .iter()
             .map(|c| Camera {
                 name: c.name.clone(),
-                intrinsics: matching_geometry::camera::PinholeIntrinsics {
-                    width: c.width,
-                    height: c.height,
-                    fx: c.k[0],
-                    fy: c.k[1],
-                    cx: c.k[2],
-                    cy: c.k[3],
-                },
+                intrinsics: matching_geometry::camera::PinholeIntrinsics::from_k(
+                    c.width, c.height, c.k,
+                ),
                 world_from_camera: pose_from_array(&c.world_from_camera),
             })
             .collect()
