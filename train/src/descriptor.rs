@@ -48,6 +48,9 @@ pub struct DescriptorTrainConfig {
     pub max_yaw_difference_rad: f32,
     /// Share of pairs that are the same instance.
     pub same_instance_share: f32,
+    /// Weight of the view-alignment term (the pooled descriptor of a view must pick the
+    /// aligned view of the other instance over the same instance turned by 90°, 180°, 270°).
+    pub view_weight: f32,
     /// Image size of the cameras.
     pub image: (u32, u32),
     /// Seed of initialisation and sampling.
@@ -66,6 +69,7 @@ impl Default for DescriptorTrainConfig {
             temperature: 0.1,
             max_yaw_difference_rad: 60f32.to_radians(),
             same_instance_share: 0.25,
+            view_weight: 0.5,
             image: (160, 120),
             seed: 0,
         }
@@ -92,7 +96,16 @@ pub fn rgbd_of(camera: &Camera, view: &RenderedView) -> RgbdView {
 struct Rendered {
     /// Anchor index → (feature row, world position).
     anchors: Vec<(usize, [f32; FEATURE_DIM], Vec3)>,
+    /// Up to [`POOLED_PIXELS`] of the mask's feature rows, spread over it (for the pooled
+    /// descriptor).
+    pooled: Vec<[f32; FEATURE_DIM]>,
 }
+
+/// Mask pixels the pooled descriptor of a training view is taken over.
+const POOLED_PIXELS: usize = 384;
+/// Extra yaws the second instance is rendered at for the view-alignment term: the pooled
+/// descriptor of the first view must pick the aligned one among them.
+const MISALIGNED_YAWS_DEG: [f32; 3] = [90.0, 180.0, 270.0];
 
 fn render_instance(
     object: Arc<ObjectInstance>,
@@ -132,7 +145,9 @@ fn render_instance(
             Some((a, features[k], gt.anchor_in_world[a]))
         })
         .collect();
-    Ok(Rendered { anchors })
+    let stride = features.len().div_ceil(POOLED_PIXELS).max(1);
+    let pooled = features.iter().step_by(stride).copied().collect();
+    Ok(Rendered { anchors, pooled })
 }
 
 /// A training pair: features of corresponding anchors on two instances, and which negatives to
@@ -140,6 +155,9 @@ fn render_instance(
 struct Pair {
     first: Vec<[f32; FEATURE_DIM]>,
     second: Vec<[f32; FEATURE_DIM]>,
+    /// Pooling rows of the first view, of the aligned second view, then of the second instance
+    /// turned by each of [`MISALIGNED_YAWS_DEG`].
+    views: Vec<Vec<[f32; FEATURE_DIM]>>,
     /// `excluded[i * n + j]`: anchor j is too close to anchor i to be its negative.
     excluded: Vec<bool>,
 }
@@ -178,7 +196,15 @@ fn sample_pair(
         return Ok(None);
     };
     let first = render_instance(object_a, yaw, s1, q1, renderer, &mut rng)?;
-    let second = render_instance(object_b, yaw + d_yaw, s2, q2, renderer, &mut rng)?;
+    let second = render_instance(object_b.clone(), yaw + d_yaw, s2, q2, renderer, &mut rng)?;
+    let mut views = vec![first.pooled.clone(), second.pooled.clone()];
+    for turn in MISALIGNED_YAWS_DEG {
+        let turned = yaw + d_yaw + turn.to_radians();
+        views.push(render_instance(object_b.clone(), turned, s2, q2, renderer, &mut rng)?.pooled);
+    }
+    if views.iter().any(Vec::is_empty) {
+        return Ok(None);
+    }
     let mut common: Vec<(usize, usize)> = Vec::new();
     let mut j = 0;
     for (i, (anchor, _, _)) in first.anchors.iter().enumerate() {
@@ -211,6 +237,7 @@ fn sample_pair(
     Ok(Some(Pair {
         first: chosen.iter().map(|(i, _)| first.anchors[*i].1).collect(),
         second: chosen.iter().map(|(_, j)| second.anchors[*j].1).collect(),
+        views,
         excluded,
     }))
 }
@@ -409,6 +436,69 @@ fn normalise_backward(y: &[f32], z: &[f32], dz: &[f32], dim: usize) -> Vec<f32> 
     dy
 }
 
+/// One view's forward pass for its pooled descriptor: the layer inputs, the raw outputs, their
+/// unit rows and the mean of those.
+type PooledPass = (Vec<Vec<f32>>, Vec<f32>, Vec<f32>, Vec<f32>);
+
+/// The view-alignment term of one pair: pooled descriptors (mean of unit descriptors,
+/// normalised) of `views[0]` against `views[1..]`, cross-entropy towards `views[1]` (the aligned
+/// one); returns the loss and the parameter gradient.
+fn view_alignment_loss(
+    net: &FlatMlp,
+    views: &[Vec<[f32; FEATURE_DIM]>],
+    dim: usize,
+    temperature: f32,
+) -> (f32, Vec<f32>) {
+    let passes: Vec<PooledPass> = views
+        .iter()
+        .map(|rows| {
+            let activations = net.forward(rows.as_flattened());
+            let y = activations[activations.len() - 1].clone();
+            let z = normalise_rows(&y, dim);
+            let mut mean = vec![0.0; dim];
+            for row in z.chunks_exact(dim) {
+                mean.iter_mut()
+                    .zip(row)
+                    .for_each(|(m, v)| *m += v / rows.len() as f32);
+            }
+            (activations, y, z, mean)
+        })
+        .collect();
+    let pooled: Vec<Vec<f32>> = passes.iter().map(|p| normalise_rows(&p.3, dim)).collect();
+    let dot = |a: &[f32], b: &[f32]| a.iter().zip(b).map(|(x, y)| x * y).sum::<f32>();
+    let logits: Vec<f32> = pooled[1..]
+        .iter()
+        .map(|p| dot(&pooled[0], p) / temperature)
+        .collect();
+    let max = logits.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+    let e: Vec<f32> = logits.iter().map(|l| (l - max).exp()).collect();
+    let sum: f32 = e.iter().sum();
+    let probs: Vec<f32> = e.iter().map(|v| v / sum).collect();
+    let loss = -probs[0].max(1e-12).ln();
+    // d loss / d pooled.
+    let mut dpooled = vec![vec![0.0f32; dim]; views.len()];
+    for (k, p) in probs.iter().enumerate() {
+        let g = (p - f32::from(u8::from(k == 0))) / temperature;
+        for d in 0..dim {
+            dpooled[0][d] += g * pooled[k + 1][d];
+            dpooled[k + 1][d] += g * pooled[0][d];
+        }
+    }
+    let mut grads = vec![0.0; net.params.len()];
+    for ((activations, y, z, mean), dp) in passes.iter().zip(dpooled) {
+        let dmean = normalise_backward(mean, &normalise_rows(mean, dim), &dp, dim);
+        let rows = z.len() / dim;
+        let dz: Vec<f32> = (0..rows)
+            .flat_map(|_| dmean.iter().map(move |v| v / rows as f32))
+            .collect();
+        let dy = normalise_backward(y, z, &dz, dim);
+        for (a, b) in grads.iter_mut().zip(net.backward(activations, dy)) {
+            *a += b;
+        }
+    }
+    (loss, grads)
+}
+
 /// One step's figures.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct DescriptorStep {
@@ -418,6 +508,9 @@ pub struct DescriptorStep {
     pub loss: f32,
     /// Share of anchors whose nearest descriptor on the other instance is their own.
     pub top1: f32,
+    /// The view-alignment term: cross-entropy of picking the aligned view by pooled
+    /// descriptors.
+    pub view_loss: f32,
 }
 
 /// Trains the built-in descriptor; `progress` sees every step. Returns the network and the
@@ -465,7 +558,7 @@ pub fn train_descriptor(
             pairs.extend(drawn.into_iter().flatten());
         }
         let mut grads = vec![0.0; net.params.len()];
-        let (mut loss, mut top1) = (0.0, 0.0);
+        let (mut loss, mut top1, mut view_loss) = (0.0, 0.0, 0.0);
         for pair in &pairs {
             let n = pair.first.len();
             let x: Vec<f32> = pair
@@ -495,12 +588,23 @@ pub fn train_descriptor(
                 .iter_mut()
                 .zip(g)
                 .for_each(|(a, b)| *a += b / pairs.len() as f32);
+            let (l, g) = view_alignment_loss(&net, &pair.views, dim, config.temperature);
+            view_loss += l / pairs.len() as f32;
+            grads
+                .iter_mut()
+                .zip(g)
+                .for_each(|(a, b)| *a += config.view_weight * b / pairs.len() as f32);
         }
         clip_global_norm(&mut grads, 1.0);
         let progress_share = step as f32 / config.steps as f32;
         let lr = config.lr * 0.5 * (1.0 + (std::f32::consts::PI * progress_share).cos());
         optimiser.update(&mut net.params, &grads, lr.max(config.lr * 0.02));
-        let figures = DescriptorStep { step, loss, top1 };
+        let figures = DescriptorStep {
+            step,
+            loss,
+            top1,
+            view_loss,
+        };
         progress(&figures);
         log.push(figures);
     }
@@ -542,6 +646,36 @@ mod tests {
             };
             minus.params[k] -= 1e-3;
             let numeric = (loss(&plus) - loss(&minus)) / 2e-3;
+            assert!(
+                (numeric - grads[k]).abs() < 2e-2,
+                "param {k}: {numeric} vs {}",
+                grads[k]
+            );
+        }
+    }
+
+    #[test]
+    fn the_view_alignment_gradient_matches_finite_differences() {
+        let mut rng = Rng::new(5);
+        let net = FlatMlp::new(vec![FEATURE_DIM, 6, 4], &mut rng);
+        let views: Vec<Vec<[f32; FEATURE_DIM]>> = (0..4)
+            .map(|v| {
+                (0..3)
+                    .map(|r| std::array::from_fn(|k| ((v * 31 + r * 7 + k) as f32 * 0.41).sin()))
+                    .collect()
+            })
+            .collect();
+        let (_, grads) = view_alignment_loss(&net, &views, 4, 0.2);
+        for k in [0, 9, 60, net.params.len() - 2] {
+            let shifted = |delta: f32| {
+                let mut n = FlatMlp {
+                    widths: net.widths.clone(),
+                    params: net.params.clone(),
+                };
+                n.params[k] += delta;
+                view_alignment_loss(&n, &views, 4, 0.2).0
+            };
+            let numeric = (shifted(1e-3) - shifted(-1e-3)) / 2e-3;
             assert!(
                 (numeric - grads[k]).abs() < 2e-2,
                 "param {k}: {numeric} vs {}",

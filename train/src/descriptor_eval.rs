@@ -230,3 +230,46 @@ fn score_pair(
     }
     Ok(score)
 }
+
+#[cfg(test)]
+mod tests {
+    use matching_correspond::descriptor::BuiltinDescriptor;
+
+    use super::*;
+
+    fn pooled(method: MatchingMethod, level: Level) -> MatchScore {
+        let descriptor = BuiltinDescriptor::embedded().unwrap();
+        [false, true]
+            .into_iter()
+            .map(|cross_instance| {
+                let config = MatchEvalConfig {
+                    trials: 12,
+                    level,
+                    cross_instance,
+                    image: (160, 120),
+                    seed: 7,
+                };
+                score_matching(&descriptor, method, &config).unwrap()
+            })
+            .fold(MatchScore::default(), add)
+    }
+
+    #[test]
+    fn two_stage_beats_naive_on_layout_hard_and_matches_most_points_on_layout_easy() {
+        let hard_two = pooled(MatchingMethod::TwoStage, Level::LayoutHard);
+        let hard_naive = pooled(MatchingMethod::Naive, Level::LayoutHard);
+        let easy_two = pooled(MatchingMethod::TwoStage, Level::LayoutEasy);
+        eprintln!(
+            "within 2 cm: Layout-Hard two-stage {:.3} naive {:.3}; Layout-Easy two-stage {:.3}",
+            hard_two.share(),
+            hard_naive.share(),
+            easy_two.share()
+        );
+        assert!(hard_two.matched > 1000 && hard_naive.matched > 1000);
+        assert!(
+            hard_two.share() > hard_naive.share(),
+            "{hard_two:?} vs {hard_naive:?}"
+        );
+        assert!(easy_two.share() > 0.6, "{easy_two:?}");
+    }
+}

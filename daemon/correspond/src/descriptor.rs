@@ -78,13 +78,7 @@ const BOUNDARY_WINDOW_PX: i32 = 2;
 /// mask (1), and the colour (3).
 pub fn pixel_features(view: &RgbdView, mask: &[u32]) -> (Vec<u32>, Vec<[f32; FEATURE_DIM]>) {
     let (w, h) = (view.width() as i32, view.height() as i32);
-    let mut pixels: Vec<u32> = mask
-        .iter()
-        .copied()
-        .filter(|&i| view.depth_m.get(i as usize).is_some_and(|d| *d > 0.0))
-        .collect();
-    pixels.sort_unstable();
-    pixels.dedup();
+    let pixels = view.pixels_with_depth(mask);
     if pixels.is_empty() {
         return (pixels, Vec::new());
     }

@@ -242,6 +242,11 @@ impl RealCorrespondence {
             match_counts.push(count);
             observed_demos.push(self.track_demo(demo, &per_view)?);
         }
+        if match_counts.iter().all(|c| *c == 0) {
+            return Err(CorrespondError::NoCorrespondence {
+                current_points: queries.iter().map(|(_, q)| q.len()).sum(),
+            });
+        }
         // Scene streams: per view, the queries some demo matched.
         let mut first_tracks = Vec::with_capacity(scene.views.len());
         self.scene = (0..scene.views.len())

@@ -86,6 +86,18 @@ impl RgbdView {
         self.depth_m.iter().filter(|d| **d > 0.0).count()
     }
 
+    /// The pixels of `mask` that have depth, ascending and without repeats.
+    pub fn pixels_with_depth(&self, mask: &[u32]) -> Vec<u32> {
+        let mut pixels: Vec<u32> = mask
+            .iter()
+            .copied()
+            .filter(|&i| self.depth_m.get(i as usize).is_some_and(|d| *d > 0.0))
+            .collect();
+        pixels.sort_unstable();
+        pixels.dedup();
+        pixels
+    }
+
     /// The camera-frame point of pixel `index`, or `None` without depth.
     pub fn point_in_camera(&self, index: usize) -> Option<Vec3> {
         let d = *self.depth_m.get(index)?;

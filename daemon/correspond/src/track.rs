@@ -60,25 +60,59 @@ impl Default for LucasKanadeConfig {
     }
 }
 
-/// One level of an image pyramid.
+/// One level of an image pyramid: grey levels and their central-difference gradients.
 #[derive(Debug, Clone)]
 struct Level {
     width: usize,
     height: usize,
     grey: Vec<f32>,
+    gradient_x: Vec<f32>,
+    gradient_y: Vec<f32>,
+}
+
+/// Bilinear sample of a `width × height` image, clamped at the border.
+fn bilinear(image: &[f32], width: usize, height: usize, x: f32, y: f32) -> f32 {
+    let x = x.clamp(0.0, (width - 1) as f32);
+    let y = y.clamp(0.0, (height - 1) as f32);
+    let (x0, y0) = (x as usize, y as usize);
+    let (x1, y1) = ((x0 + 1).min(width - 1), (y0 + 1).min(height - 1));
+    let (fx, fy) = (x - x0 as f32, y - y0 as f32);
+    let at = |x: usize, y: usize| image[y * width + x];
+    (at(x0, y0) * (1.0 - fx) + at(x1, y0) * fx) * (1.0 - fy)
+        + (at(x0, y1) * (1.0 - fx) + at(x1, y1) * fx) * fy
 }
 
 impl Level {
-    /// Bilinear sample, clamped at the border.
+    fn new(width: usize, height: usize, grey: Vec<f32>) -> Self {
+        let at = |x: usize, y: usize| grey[y * width + x];
+        let mut gradient_x = vec![0.0; grey.len()];
+        let mut gradient_y = vec![0.0; grey.len()];
+        for y in 0..height {
+            for x in 0..width {
+                let (l, r) = (x.saturating_sub(1), (x + 1).min(width - 1));
+                let (u, d) = (y.saturating_sub(1), (y + 1).min(height - 1));
+                gradient_x[y * width + x] = (at(r, y) - at(l, y)) / (r - l).max(1) as f32;
+                gradient_y[y * width + x] = (at(x, d) - at(x, u)) / (d - u).max(1) as f32;
+            }
+        }
+        Self {
+            width,
+            height,
+            grey,
+            gradient_x,
+            gradient_y,
+        }
+    }
+
     fn sample(&self, x: f32, y: f32) -> f32 {
-        let x = x.clamp(0.0, (self.width - 1) as f32);
-        let y = y.clamp(0.0, (self.height - 1) as f32);
-        let (x0, y0) = (x as usize, y as usize);
-        let (x1, y1) = ((x0 + 1).min(self.width - 1), (y0 + 1).min(self.height - 1));
-        let (fx, fy) = (x - x0 as f32, y - y0 as f32);
-        let at = |x: usize, y: usize| self.grey[y * self.width + x];
-        (at(x0, y0) * (1.0 - fx) + at(x1, y0) * fx) * (1.0 - fy)
-            + (at(x0, y1) * (1.0 - fx) + at(x1, y1) * fx) * fy
+        bilinear(&self.grey, self.width, self.height, x, y)
+    }
+
+    fn sample_gradient(&self, x: f32, y: f32) -> [f32; 2] {
+        [
+            bilinear(&self.gradient_x, self.width, self.height, x, y),
+            bilinear(&self.gradient_y, self.width, self.height, x, y),
+        ]
     }
 
     fn half(&self) -> Level {
@@ -92,20 +126,12 @@ impl Level {
                 0.25 * (at(x, y) + at(x + 1, y) + at(x, y + 1) + at(x + 1, y + 1))
             })
             .collect();
-        Level {
-            width,
-            height,
-            grey,
-        }
+        Level::new(width, height, grey)
     }
 }
 
 fn pyramid(view: &RgbdView, levels: usize) -> Vec<Level> {
-    let mut out = vec![Level {
-        width: view.width(),
-        height: view.height(),
-        grey: view.grey(),
-    }];
+    let mut out = vec![Level::new(view.width(), view.height(), view.grey())];
     while out.len() < levels.max(1) {
         let next = out[out.len() - 1].half();
         out.push(next);
@@ -135,9 +161,8 @@ fn lucas_kanade(
             let dy = (k / side) as f32 - c.half_window as f32;
             let (x, y) = (px + dx, py + dy);
             *t = a.sample(x, y);
-            let ix = 0.5 * (a.sample(x + 1.0, y) - a.sample(x - 1.0, y));
-            let iy = 0.5 * (a.sample(x, y + 1.0) - a.sample(x, y - 1.0));
-            *g = [ix, iy];
+            *g = a.sample_gradient(x, y);
+            let [ix, iy] = *g;
             gxx += ix * ix;
             gxy += ix * iy;
             gyy += iy * iy;

@@ -121,6 +121,22 @@ pub struct MatcherConfig {
     /// The built-in descriptor's checkpoint for `two-stage` and `naive` (from `matching-train
     /// train-descriptor`); the one shipped in the build when unset.
     pub descriptor: Option<PathBuf>,
+    /// A user-supplied ONNX feature network (DINOv2 / RADIO export, `[1, 3, H, W]` →
+    /// `[1, C, h, w]`) to use instead of the built-in descriptor.
+    pub onnx_model: Option<PathBuf>,
+    /// The ONNX network's input width and height, pixels.
+    pub onnx_input_size: [usize; 2],
+}
+
+impl Default for MatcherConfig {
+    fn default() -> Self {
+        Self {
+            matching: "gt".into(),
+            descriptor: None,
+            onnx_model: None,
+            onnx_input_size: [224, 224],
+        }
+    }
 }
 
 impl MatcherConfig {
@@ -134,18 +150,26 @@ impl MatcherConfig {
         }
     }
 
-    /// The configured built-in descriptor.
+    /// The configured descriptor: the ONNX network when one is set, else the built-in one.
     pub fn load_descriptor(
         &self,
     ) -> Result<
-        matching_correspond::descriptor::BuiltinDescriptor,
+        std::sync::Arc<dyn matching_correspond::descriptor::DenseDescriptor>,
         matching_correspond::CorrespondError,
     > {
         use matching_correspond::descriptor::BuiltinDescriptor;
-        match &self.descriptor {
-            Some(path) => BuiltinDescriptor::load(path),
-            None => BuiltinDescriptor::embedded(),
-        }
+        use matching_descriptor_onnx::{OnnxDescriptor, OnnxDescriptorConfig};
+        Ok(match (&self.onnx_model, &self.descriptor) {
+            (Some(onnx), _) => std::sync::Arc::new(OnnxDescriptor::load(
+                onnx,
+                OnnxDescriptorConfig {
+                    input_size: (self.onnx_input_size[0], self.onnx_input_size[1]),
+                    ..OnnxDescriptorConfig::default()
+                },
+            )?),
+            (None, Some(path)) => std::sync::Arc::new(BuiltinDescriptor::load(path)?),
+            (None, None) => std::sync::Arc::new(BuiltinDescriptor::embedded()?),
+        })
     }
 }
 
@@ -256,15 +280,6 @@ impl Default for SimConfig {
             cameras: 3,
             width: 160,
             height: 120,
-        }
-    }
-}
-
-impl Default for MatcherConfig {
-    fn default() -> Self {
-        Self {
-            matching: "gt".into(),
-            descriptor: None,
         }
     }
 }
@@ -447,7 +462,7 @@ impl Config {
         if self.matcher.method().is_some()
             && let Err(e) = self.matcher.load_descriptor()
         {
-            bail!("config: matcher.descriptor: {e}");
+            bail!("config: matcher descriptor (matcher.descriptor or matcher.onnx-model): {e}");
         }
         check(
             (1..=matching_policy::diffusion::TRAIN_STEPS).contains(&self.policy.denoising_steps),

@@ -68,6 +68,9 @@ pub struct EvalOptions {
     /// Planner schedule: overlap, half or whole (default: the base config's).
     #[arg(long)]
     pub planner: Option<String>,
+    /// Correspondences: gt, two-stage or naive (default: the base config's `matcher.matching`).
+    #[arg(long)]
+    pub matching: Option<String>,
     /// Only this task family (all families by default).
     #[arg(long)]
     pub family: Option<String>,
@@ -170,6 +173,9 @@ fn episode_config(base: &Config, options: &EvalOptions, i: usize) -> Config {
     }
     if let Some(p) = &options.planner {
         c.planner.schedule.clone_from(p);
+    }
+    if let Some(m) = &options.matching {
+        c.matcher.matching.clone_from(m);
     }
     c
 }
@@ -308,6 +314,7 @@ fn write_outputs(
         "timeout_s": options.timeout_s,
         "demos": options.demos,
         "planner": options.planner,
+        "matching": options.matching,
         "episodes": results,
     });
     std::fs::write(&json_path, serde_json::to_string_pretty(&json)?)

@@ -4,7 +4,11 @@ use std::{path::PathBuf, sync::Arc};
 
 use anyhow::Context;
 use clap::{Parser, Subcommand};
-use matching_correspond::{dense_match::MatchingMethod, descriptor::BuiltinDescriptor};
+use matching_correspond::{
+    dense_match::MatchingMethod,
+    descriptor::{BuiltinDescriptor, DenseDescriptor},
+};
+use matching_descriptor_onnx::{OnnxDescriptor, OnnxDescriptorConfig};
 use matching_train::{
     data,
     descriptor::{DescriptorTrainConfig, train_descriptor},
@@ -75,6 +79,9 @@ enum Command {
         /// A built-in descriptor checkpoint (default: the embedded one).
         #[arg(long)]
         model: Option<PathBuf>,
+        /// Also score this ONNX feature network (`[1, 3, 224, 224]` → `[1, C, h, w]`).
+        #[arg(long)]
+        onnx: Option<PathBuf>,
         /// Scene pairs per cell.
         #[arg(long, default_value_t = 20)]
         trials: usize,
@@ -221,13 +228,17 @@ fn main() -> anyhow::Result<()> {
             let bar = indicatif::ProgressBar::new(steps);
             let (mlp, log) = train_descriptor(&config, |s| {
                 bar.set_position(s.step);
-                bar.set_message(format!("InfoNCE {:.3}, top-1 {:.2}", s.loss, s.top1));
+                bar.set_message(format!(
+                    "InfoNCE {:.3}, top-1 {:.2}, view {:.3}",
+                    s.loss, s.top1, s.view_loss
+                ));
             })?;
             bar.finish();
             let tail = &log[log.len().saturating_sub(100)..];
             let n = tail.len().max(1) as f32;
             let loss = tail.iter().map(|s| s.loss).sum::<f32>() / n;
             let top1 = tail.iter().map(|s| s.top1).sum::<f32>() / n;
+            let view = tail.iter().map(|s| s.view_loss).sum::<f32>() / n;
             let info = std::collections::HashMap::from([
                 ("steps".to_owned(), steps.to_string()),
                 ("pairs-per-step".to_owned(), pairs.to_string()),
@@ -235,6 +246,7 @@ fn main() -> anyhow::Result<()> {
                 ("max-yaw-deg".to_owned(), max_yaw_deg.to_string()),
                 ("info-nce".to_owned(), format!("{loss:.4}")),
                 ("top1".to_owned(), format!("{top1:.3}")),
+                ("view-alignment-loss".to_owned(), format!("{view:.4}")),
             ]);
             if let Some(dir) = out.parent() {
                 std::fs::create_dir_all(dir)
@@ -243,46 +255,56 @@ fn main() -> anyhow::Result<()> {
             std::fs::write(&out, mlp.to_safetensors(&info)?)
                 .with_context(|| format!("writing {}", out.display()))?;
             eprintln!(
-                "InfoNCE {loss:.4}, in-pair top-1 {top1:.3} (last 100 steps); descriptor: {}",
+                "InfoNCE {loss:.4}, in-pair top-1 {top1:.3}, view alignment {view:.4} (last 100 steps); descriptor: {}",
                 out.display()
             );
             Ok(())
         }
         Command::EvalDescriptor {
             model,
+            onnx,
             trials,
             seed,
         } => {
-            let descriptor = match &model {
+            let mut descriptors: Vec<Box<dyn DenseDescriptor>> = vec![Box::new(match &model {
                 Some(path) => BuiltinDescriptor::load(path)?,
                 None => BuiltinDescriptor::embedded()?,
-            };
-            println!("| level | pair | two-stage | naive |");
-            println!("|---|---|---|---|");
-            for level in [Level::LayoutEasy, Level::LayoutHard] {
-                for cross_instance in [false, true] {
-                    let config = MatchEvalConfig {
-                        trials,
-                        level,
-                        cross_instance,
-                        image: (160, 120),
-                        seed,
-                    };
-                    let [two, naive] = [MatchingMethod::TwoStage, MatchingMethod::Naive]
-                        .map(|m| score_matching(&descriptor, m, &config));
-                    let (two, naive) = (two?, naive?);
-                    println!(
-                        "| {level:?} | {} | {:.3} ({} matches) | {:.3} ({} matches) |",
-                        if cross_instance {
-                            "cross-instance"
-                        } else {
-                            "same instance"
-                        },
-                        two.share(),
-                        two.matched,
-                        naive.share(),
-                        naive.matched
-                    );
+            })];
+            if let Some(path) = &onnx {
+                descriptors.push(Box::new(OnnxDescriptor::load(
+                    path,
+                    OnnxDescriptorConfig::default(),
+                )?));
+            }
+            println!("| descriptor | level | pair | two-stage | naive |");
+            println!("|---|---|---|---|---|");
+            for descriptor in &descriptors {
+                for level in [Level::LayoutEasy, Level::LayoutHard] {
+                    for cross_instance in [false, true] {
+                        let config = MatchEvalConfig {
+                            trials,
+                            level,
+                            cross_instance,
+                            image: (160, 120),
+                            seed,
+                        };
+                        let [two, naive] = [MatchingMethod::TwoStage, MatchingMethod::Naive]
+                            .map(|m| score_matching(descriptor.as_ref(), m, &config));
+                        let (two, naive) = (two?, naive?);
+                        println!(
+                            "| {} | {level:?} | {} | {:.3} ({} matches) | {:.3} ({} matches) |",
+                            descriptor.name(),
+                            if cross_instance {
+                                "cross-instance"
+                            } else {
+                                "same instance"
+                            },
+                            two.share(),
+                            two.matched,
+                            naive.share(),
+                            naive.matched
+                        );
+                    }
                 }
             }
             Ok(())

@@ -152,16 +152,15 @@ fn keypoint_frame(frame: &GraphFrame) -> KeypointFrame {
 pub fn run(config: &Config) -> anyhow::Result<()> {
     let demo_dir = config.data_dir.join("demos");
     let method = config.matcher.method();
-    let descriptor: Option<std::sync::Arc<dyn matching_correspond::descriptor::DenseDescriptor>> =
-        match method {
-            Some(_) => Some(std::sync::Arc::new(
-                config
-                    .matcher
-                    .load_descriptor()
-                    .context("matcher.descriptor")?,
-            )),
-            None => None,
-        };
+    let descriptor = match method {
+        Some(_) => Some(
+            config
+                .matcher
+                .load_descriptor()
+                .context("matcher descriptor")?,
+        ),
+        None => None,
+    };
     let mut demos = Demos::default();
     for (id, path) in list_demos(&demo_dir)? {
         if let Err(e) = read_demo(&path).and_then(|f| demos.insert(id, &f, method.is_some())) {
