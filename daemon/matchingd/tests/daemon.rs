@@ -109,6 +109,20 @@ fn a_demo_is_persisted_before_its_ack_and_the_baseline_succeeds_in_a_new_layout(
     }
 }
 
+#[test]
+fn with_rgbd_matching_alone_the_baseline_succeeds_in_a_new_layout() {
+    // No ground-truth correspondences: the matcher segments, describes, matches and tracks.
+    let mut s = start_with("rgbd", |config, _| {
+        config.matcher.matching = "two-stage".into();
+    });
+    let outcome = run_episode(&mut s.client, &s.config, 3, Duration::from_secs(120)).unwrap();
+    assert!(
+        outcome.success,
+        "the task did not succeed within {:.0} s on two-stage matching",
+        outcome.seconds
+    );
+}
+
 fn beats_of(client: &Client, role: u32, wait: Duration) -> Vec<matching_ipc_schema::Heartbeat> {
     let started = Instant::now();
     let mut beats = Vec::new();
