@@ -90,8 +90,8 @@ pub struct EvalOptions {
     #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u8).range(1..=2))]
     pub demos: u8,
     /// Run the paper's ablation grid at this level instead: planner overlap / half / whole ×
-    /// 1 / 2 demos × learned (with --checkpoint) / retargeting policy, one folder per cell and
-    /// `grid.md` over all.
+    /// 1 / 2 demos × learned (with --checkpoint) / retargeting policy, plus two-stage and naive
+    /// matching (overlap, 1 demo) for each policy; one folder per cell and `grid.md` over all.
     #[arg(long)]
     pub grid: bool,
 }
@@ -180,48 +180,72 @@ fn episode_config(base: &Config, options: &EvalOptions, i: usize) -> Config {
     c
 }
 
-/// Runs the ablation grid (see [`EvalOptions::grid`]): every cell's folder and `grid.md`.
-pub fn run_grid(options: &EvalOptions) -> anyhow::Result<()> {
+/// The cells of the ablation grid: planner × demos × policy on the options' correspondences,
+/// then, for each policy with the overlap planner and one demo, two-stage and naive matching.
+fn grid_cells(options: &EvalOptions) -> Vec<(String, EvalOptions)> {
     let mut policies: Vec<Option<PathBuf>> = vec![None];
     if options.checkpoint.is_some() {
         policies.insert(0, options.checkpoint.clone());
     }
-    let mut grid = String::new();
+    let matching = options.matching.clone().unwrap_or_else(|| "config".into());
+    let mut cells = Vec::new();
     for checkpoint in &policies {
-        for planner in ["overlap", "half", "whole"] {
-            for demos in [1u8, 2] {
-                let policy = if checkpoint.is_some() {
-                    "learned"
-                } else {
-                    "retarget"
-                };
-                let cell = EvalOptions {
+        let policy = if checkpoint.is_some() {
+            "learned"
+        } else {
+            "retarget"
+        };
+        let cell = |planner: &str, demos: u8, matching: Option<String>| {
+            let name = matching.as_deref().unwrap_or("config").to_owned();
+            (
+                format!("{policy}, {planner}, {demos} demo(s), {name} matching"),
+                EvalOptions {
                     checkpoint: checkpoint.clone(),
                     planner: Some(planner.into()),
                     demos,
                     grid: false,
-                    out: options.out.join(format!("{policy}-{planner}-{demos}demo")),
+                    out: options
+                        .out
+                        .join(format!("{policy}-{planner}-{demos}demo-{name}")),
+                    matching,
                     ..options.clone()
-                };
-                let results = run(&cell)?;
-                let label = format!("{policy}, {planner}, {demos} demo(s)");
-                let table = table(options.level, &label, &results);
-                if grid.is_empty() {
-                    grid.push_str(
-                        table
-                            .lines()
-                            .take(2)
-                            .collect::<Vec<_>>()
-                            .join("\n")
-                            .as_str(),
-                    );
-                    grid.push('\n');
-                }
-                if let Some(all) = table.lines().find(|l| l.contains("| all |")) {
-                    grid.push_str(all);
-                    grid.push('\n');
-                }
+                },
+            )
+        };
+        for planner in ["overlap", "half", "whole"] {
+            for demos in [1u8, 2] {
+                cells.push(cell(planner, demos, options.matching.clone()));
             }
+        }
+        for real in ["two-stage", "naive"] {
+            if real != matching {
+                cells.push(cell("overlap", 1, Some(real.into())));
+            }
+        }
+    }
+    cells
+}
+
+/// Runs the ablation grid (see [`EvalOptions::grid`]): every cell's folder and `grid.md`.
+pub fn run_grid(options: &EvalOptions) -> anyhow::Result<()> {
+    let mut grid = String::new();
+    for (label, cell) in grid_cells(options) {
+        let results = run(&cell)?;
+        let table = table(options.level, &label, &results);
+        if grid.is_empty() {
+            grid.push_str(
+                table
+                    .lines()
+                    .take(2)
+                    .collect::<Vec<_>>()
+                    .join("\n")
+                    .as_str(),
+            );
+            grid.push('\n');
+        }
+        if let Some(all) = table.lines().find(|l| l.contains("| all |")) {
+            grid.push_str(all);
+            grid.push('\n');
         }
     }
     let path = options.out.join("grid.md");
@@ -352,4 +376,44 @@ fn bar_chart(rows: &BTreeMap<String, (usize, usize, f64)>, path: &Path) -> anyho
     writer.write_image_data(&rgb)?;
     writer.finish()?;
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use clap::Parser;
+
+    use super::*;
+
+    #[derive(Parser)]
+    struct Cli {
+        #[command(flatten)]
+        options: EvalOptions,
+    }
+
+    #[test]
+    fn the_grid_varies_planner_demos_policy_and_matching_in_distinct_folders() {
+        let options = Cli::parse_from(["eval", "--grid", "--checkpoint", "p.safetensors"]).options;
+        let cells = grid_cells(&options);
+        // (3 planners × 2 demo counts + two-stage + naive) × (learned, retarget).
+        assert_eq!(cells.len(), 16);
+        let folders: std::collections::BTreeSet<_> =
+            cells.iter().map(|c| c.1.out.clone()).collect();
+        assert_eq!(folders.len(), cells.len());
+        let naive: Vec<_> = cells
+            .iter()
+            .filter(|c| c.1.matching.as_deref() == Some("naive"))
+            .collect();
+        assert_eq!(naive.len(), 2);
+        assert!(
+            naive
+                .iter()
+                .all(|c| c.1.planner.as_deref() == Some("overlap") && c.1.demos == 1)
+        );
+        assert!(cells.iter().all(|c| !c.1.grid));
+        // Asked for two-stage, the main grid runs on it and only naive is added.
+        let options = Cli::parse_from(["eval", "--grid", "--matching", "two-stage"]).options;
+        let cells = grid_cells(&options);
+        assert_eq!(cells.len(), 7);
+        assert_eq!(cells[6].1.matching.as_deref(), Some("naive"));
+    }
 }
