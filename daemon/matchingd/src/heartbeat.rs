@@ -9,10 +9,11 @@ use matching_ipc_schema::{Heartbeat, MessageHeader, services as names};
 /// How often roles send a heartbeat.
 pub const HEARTBEAT_PERIOD: std::time::Duration = std::time::Duration::from_millis(100);
 
-/// A role's heartbeat sender and counters.
+/// A role's heartbeat sender and counters, and the process that started the role.
 pub struct Heart {
     sender: Sender<Heartbeat>,
     beat: Heartbeat,
+    parent: Option<rustix::process::Pid>,
 }
 
 impl Heart {
@@ -25,6 +26,7 @@ impl Heart {
                 pid: std::process::id(),
                 ..Heartbeat::default()
             },
+            parent: rustix::process::getppid(),
         })
     }
 
@@ -44,9 +46,18 @@ impl Heart {
         self.beat.flag = flag;
     }
 
-    /// Sends a heartbeat now.
-    pub fn beat(&mut self) -> Result<(), ClientError> {
+    /// Sends a heartbeat now; fails once the process that started the role (the supervisor)
+    /// is gone, so a role never outlives a supervisor that died without stopping it.
+    pub fn beat(&mut self) -> anyhow::Result<()> {
+        if let Some(parent) = self.parent
+            && rustix::process::getppid() != Some(parent)
+        {
+            anyhow::bail!(
+                "the supervisor (pid {}) is gone: stopping",
+                parent.as_raw_nonzero()
+            );
+        }
         self.beat.header = MessageHeader::new(self.beat.header.sequence + 1, monotonic_nanos());
-        self.sender.send(self.beat)
+        Ok(self.sender.send(self.beat)?)
     }
 }

@@ -123,6 +123,36 @@ fn with_rgbd_matching_alone_the_baseline_succeeds_in_a_new_layout() {
     );
 }
 
+/// Whether process `pid` has ended (gone, or a zombie nobody reaped yet).
+fn ended(pid: u32) -> bool {
+    match std::fs::read_to_string(format!("/proc/{pid}/stat")) {
+        // The state follows the parenthesised command name.
+        Ok(stat) => stat
+            .rsplit_once(") ")
+            .is_some_and(|(_, rest)| rest.starts_with('Z') || rest.starts_with('X')),
+        Err(_) => true,
+    }
+}
+
+#[test]
+fn roles_stop_when_the_supervisor_is_killed_without_stopping_them() {
+    let s = start("orphans");
+    let pids: std::collections::BTreeSet<u32> = ROLES
+        .iter()
+        .flat_map(|r| beats_of(&s.client, *r, Duration::from_millis(300)))
+        .map(|b| b.pid)
+        .collect();
+    assert_eq!(pids.len(), ROLES.len(), "{pids:?}");
+    let supervisor = rustix::process::Pid::from_raw(s.daemon.pid() as i32).unwrap();
+    rustix::process::kill_process(supervisor, rustix::process::Signal::KILL).unwrap();
+    let until = Instant::now() + Duration::from_secs(5);
+    while Instant::now() < until && !pids.iter().all(|p| ended(*p)) {
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    let left: Vec<u32> = pids.iter().copied().filter(|p| !ended(*p)).collect();
+    assert!(left.is_empty(), "roles {left:?} outlived their supervisor");
+}
+
 fn beats_of(client: &Client, role: u32, wait: Duration) -> Vec<matching_ipc_schema::Heartbeat> {
     let started = Instant::now();
     let mut beats = Vec::new();

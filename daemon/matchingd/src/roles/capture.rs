@@ -65,7 +65,7 @@ pub fn run(config: &Config) -> anyhow::Result<()> {
                 if id.has_event_from(&heart_guard)
                     && let Err(e) = heart.beat()
                 {
-                    failure = Some(e.into());
+                    failure = Some(e);
                     return CallbackProgression::Stop;
                 }
                 CallbackProgression::Continue
