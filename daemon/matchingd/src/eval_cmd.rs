@@ -89,6 +89,10 @@ pub struct EvalOptions {
     /// Demonstrations per episode (1 or 2).
     #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u8).range(1..=2))]
     pub demos: u8,
+    /// Episodes run at a time, each through its own daemon; 0: one per 4 cores (at least 1),
+    /// since an episode keeps about two cores busy in real time.
+    #[arg(long, default_value_t = 0)]
+    pub jobs: usize,
     /// Run the paper's ablation grid at this level instead: planner overlap / half / whole ×
     /// 1 / 2 demos × learned (with --checkpoint) / retargeting policy, plus two-stage and naive
     /// matching (overlap, 1 demo) for each policy; one folder per cell and `grid.md` over all.
@@ -254,6 +258,52 @@ pub fn run_grid(options: &EvalOptions) -> anyhow::Result<()> {
     Ok(())
 }
 
+impl EvalOptions {
+    /// Episodes to run at a time (see [`EvalOptions::jobs`]).
+    pub fn parallel_episodes(&self) -> usize {
+        if self.jobs > 0 {
+            return self.jobs;
+        }
+        std::thread::available_parallelism()
+            .map(|n| n.get() / 4)
+            .unwrap_or(1)
+            .max(1)
+    }
+}
+
+/// Runs episode `i` through its own daemon (its own iceoryx2 instance and data folder).
+fn run_one(base: &Config, options: &EvalOptions, i: usize) -> anyhow::Result<EpisodeResult> {
+    let config = episode_config(base, options, i);
+    config.validate()?;
+    let scene = sim_scene(&config.sim)?;
+    let record = options
+        .replay
+        .map(|_| options.out.join(format!("episode-{i:04}.mcap")));
+    let (daemon, mut client) = start_on_sim(&config, record.as_deref())?;
+    let outcome = run_episode_with_demos(
+        &mut client,
+        &config,
+        1,
+        Duration::from_secs(options.timeout_s),
+        options.demos as usize,
+    )?;
+    drop(daemon);
+    Ok(EpisodeResult {
+        episode: i,
+        task_seed: config.sim.task_seed,
+        layout_seed: config.sim.layout_seed,
+        family: scene.spec.family.name().to_owned(),
+        objects: scene
+            .spec
+            .objects
+            .iter()
+            .map(|o| o.category.name().to_owned())
+            .collect(),
+        success: outcome.success,
+        seconds: outcome.seconds,
+    })
+}
+
 /// Runs the evaluation; returns every episode's result.
 pub fn run(options: &EvalOptions) -> anyhow::Result<Vec<EpisodeResult>> {
     if options.grid {
@@ -282,41 +332,39 @@ pub fn run(options: &EvalOptions) -> anyhow::Result<Vec<EpisodeResult>> {
         )
         .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
     );
-    let mut results = Vec::with_capacity(episodes.len());
-    for &i in &episodes {
-        let config = episode_config(&base, options, i);
-        config.validate()?;
-        let scene = sim_scene(&config.sim)?;
-        let record = options
-            .replay
-            .map(|_| options.out.join(format!("episode-{i:04}.mcap")));
-        let (daemon, mut client) = start_on_sim(&config, record.as_deref())?;
-        let outcome = run_episode_with_demos(
-            &mut client,
-            &config,
-            1,
-            Duration::from_secs(options.timeout_s),
-            options.demos as usize,
-        )?;
-        drop(daemon);
-        results.push(EpisodeResult {
-            episode: i,
-            task_seed: config.sim.task_seed,
-            layout_seed: config.sim.layout_seed,
-            family: scene.spec.family.name().to_owned(),
-            objects: scene
-                .spec
-                .objects
-                .iter()
-                .map(|o| o.category.name().to_owned())
-                .collect(),
-            success: outcome.success,
-            seconds: outcome.seconds,
-        });
-        let ok = results.iter().filter(|r| r.success).count();
-        bar.set_message(format!("{ok}/{} succeeded", results.len()));
-        bar.inc(1);
-    }
+    let jobs = options.parallel_episodes().min(episodes.len().max(1));
+    let next = std::sync::atomic::AtomicUsize::new(0);
+    let done = std::sync::Mutex::new(Vec::with_capacity(episodes.len()));
+    let worker = || -> anyhow::Result<()> {
+        loop {
+            let k = next.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+            let Some(&i) = episodes.get(k) else {
+                return Ok(());
+            };
+            let result = run_one(&base, options, i)?;
+            let mut done = done
+                .lock()
+                .map_err(|_| anyhow::anyhow!("a worker panicked"))?;
+            done.push(result);
+            let ok = done.iter().filter(|r| r.success).count();
+            bar.set_message(format!("{ok}/{} succeeded, {jobs} at a time", done.len()));
+            bar.inc(1);
+        }
+    };
+    std::thread::scope(|scope| {
+        let workers: Vec<_> = (0..jobs).map(|_| scope.spawn(worker)).collect();
+        workers
+            .into_iter()
+            .map(|w| {
+                w.join()
+                    .map_err(|_| anyhow::anyhow!("an episode worker panicked"))?
+            })
+            .collect::<anyhow::Result<Vec<()>>>()
+    })?;
+    let mut results = done
+        .into_inner()
+        .map_err(|_| anyhow::anyhow!("a worker panicked"))?;
+    results.sort_by_key(|r| r.episode);
     bar.finish();
     write_outputs(options, policy, &results)?;
     Ok(results)

@@ -425,6 +425,9 @@ fn a_tiny_evaluation_writes_a_table_and_json_that_agree() {
             "pick-place",
             "--timeout-s",
             "45",
+            // Both at once, each through its own daemon.
+            "--jobs",
+            "2",
         ])
         .arg("--out")
         .arg(&out)
@@ -448,8 +451,10 @@ fn a_tiny_evaluation_writes_a_table_and_json_that_agree() {
         "{table}"
     );
     assert!(out.join("results.png").exists());
-    // Distinct task seeds, each episode replayable from its index.
+    // Distinct task seeds, each episode replayable from its index, in episode order.
     assert_ne!(episodes[0]["task_seed"], episodes[1]["task_seed"]);
+    assert_eq!(episodes[0]["episode"], 0);
+    assert_eq!(episodes[1]["episode"], 1);
 }
 
 #[test]
