@@ -1,5 +1,7 @@
 //! The matcher's logic: demo keyframes, keypoint selection by correspondence, local point groups and
-//! keypoint-graph assembly, independent of IPC.
+//! keypoint-graph assembly, independent of IPC. Correspondences come with the observation (the
+//! simulator's ground truth) or from RGB-D alone: [`segment`], [`descriptor`], [`dense_match`]
+//! (two-stage and naive), [`track`] and [`real`], which ties them into one episode.
 //!
 //! ```
 //! use matching_correspond::{GraphConfig, Identity, ObservedFrame, ObservedPoint, build_graph};
