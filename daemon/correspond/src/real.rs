@@ -72,8 +72,33 @@ struct Stream {
     identities: Vec<Identity>,
 }
 
-/// A demo view's tracker, its points' identities and their latest tracks.
-type DemoStream = (Box<dyn PointTracker>, Vec<Identity>, Vec<Track>);
+impl Stream {
+    /// Starts a tracker from `trackers` on `points` (image point and identity) in `frame`'s
+    /// view `view`; returns it with the points' tracks there (the points themselves, visible).
+    fn start(
+        trackers: &TrackerFactory,
+        frame: &RgbdFrame,
+        view: usize,
+        points: &[([f32; 2], Identity)],
+    ) -> (Self, Vec<Track>) {
+        let uv: Vec<[f32; 2]> = points.iter().map(|p| p.0).collect();
+        let mut tracker = trackers();
+        tracker.start(&frame.views[view], &uv);
+        let tracks = uv
+            .into_iter()
+            .map(|uv| Track { uv, visible: true })
+            .collect();
+        let identities = points.iter().map(|p| p.1).collect();
+        (
+            Self {
+                view,
+                tracker,
+                identities,
+            },
+            tracks,
+        )
+    }
+}
 
 /// The correspondence state of one episode.
 pub struct RealCorrespondence {
@@ -113,6 +138,48 @@ fn lift(view: &RgbdView, labels: &[u8], track: &Track) -> Option<Vec3> {
     view.point_in_world(i)
 }
 
+/// The observation of `frame`: the lifted points of each stream's `tracks` (`tracks[k]` those
+/// of `streams[k]`) and every `object_point_stride`-th other object pixel.
+fn observation(
+    frame: &RgbdFrame,
+    segmentation: &Segmentation,
+    streams: &[Stream],
+    tracks: &[Vec<Track>],
+    object_point_stride: usize,
+) -> ObservedFrame {
+    let mut points = Vec::new();
+    for (stream, tracks) in streams.iter().zip(tracks) {
+        let v = &frame.views[stream.view];
+        for (t, id) in tracks.iter().zip(&stream.identities) {
+            if let Some(p) = lift(v, &segmentation.labels[stream.view], t) {
+                points.push(ObservedPoint {
+                    p_in_world: p,
+                    identity: Some(*id),
+                });
+            }
+        }
+    }
+    for (v, view) in frame.views.iter().enumerate() {
+        let labels = &segmentation.labels[v];
+        points.extend(
+            (0..labels.len())
+                .filter(|&i| labels[i] != NOT_OBJECT)
+                .step_by(object_point_stride.max(1))
+                .filter_map(|i| view.point_in_world(i))
+                .map(|p| ObservedPoint {
+                    p_in_world: p,
+                    identity: None,
+                }),
+        );
+    }
+    ObservedFrame {
+        world_from_gripper: frame.world_from_gripper,
+        gripper_closed: frame.gripper_closed,
+        stamp_nanos: frame.stamp_nanos,
+        points,
+    }
+}
+
 impl RealCorrespondence {
     /// A correspondence path with `descriptor` and trackers from `trackers`.
     pub fn new(
@@ -125,47 +192,6 @@ impl RealCorrespondence {
             descriptor,
             trackers,
             scene: Vec::new(),
-        }
-    }
-
-    /// The observation of `frame`: the lifted tracked points of `streams` (as `(view, tracks,
-    /// identities)`) and every `stride`-th other object pixel.
-    fn observation(
-        &self,
-        frame: &RgbdFrame,
-        segmentation: &Segmentation,
-        tracked: &[(usize, Vec<Track>, &[Identity])],
-    ) -> ObservedFrame {
-        let mut points = Vec::new();
-        for (view, tracks, identities) in tracked {
-            let v = &frame.views[*view];
-            for (t, id) in tracks.iter().zip(identities.iter()) {
-                if let Some(p) = lift(v, &segmentation.labels[*view], t) {
-                    points.push(ObservedPoint {
-                        p_in_world: p,
-                        identity: Some(*id),
-                    });
-                }
-            }
-        }
-        for (v, view) in frame.views.iter().enumerate() {
-            let labels = &segmentation.labels[v];
-            points.extend(
-                (0..labels.len())
-                    .filter(|&i| labels[i] != NOT_OBJECT)
-                    .step_by(self.config.object_point_stride.max(1))
-                    .filter_map(|i| view.point_in_world(i))
-                    .map(|p| ObservedPoint {
-                        p_in_world: p,
-                        identity: None,
-                    }),
-            );
-        }
-        ObservedFrame {
-            world_from_gripper: frame.world_from_gripper,
-            gripper_closed: frame.gripper_closed,
-            stamp_nanos: frame.stamp_nanos,
-            points,
         }
     }
 
@@ -248,47 +274,33 @@ impl RealCorrespondence {
             });
         }
         // Scene streams: per view, the queries some demo matched.
-        let mut first_tracks = Vec::with_capacity(scene.views.len());
-        self.scene = (0..scene.views.len())
+        let (streams, first_tracks): (Vec<Stream>, Vec<Vec<Track>>) = (0..scene.views.len())
             .map(|view| {
-                let mut identities = Vec::new();
                 let mut points = Vec::new();
                 for (q_slot, (object, object_queries)) in queries.iter().enumerate() {
                     for (k, q) in object_queries.iter().enumerate() {
                         if q.view == view && matched_any[q_slot][k] {
-                            points.push(centre(&scene.views[view], q.pixel));
-                            identities.push(Identity {
-                                object: *object,
-                                anchor: k as u32,
-                            });
+                            points.push((
+                                centre(&scene.views[view], q.pixel),
+                                Identity {
+                                    object: *object,
+                                    anchor: k as u32,
+                                },
+                            ));
                         }
                     }
                 }
-                let mut tracker = (self.trackers)();
-                tracker.start(&scene.views[view], &points);
-                first_tracks.push(
-                    points
-                        .iter()
-                        .map(|uv| Track {
-                            uv: *uv,
-                            visible: true,
-                        })
-                        .collect::<Vec<_>>(),
-                );
-                Stream {
-                    view,
-                    tracker,
-                    identities,
-                }
+                Stream::start(&self.trackers, scene, view, &points)
             })
-            .collect();
-        let first_tracks: Vec<(usize, Vec<Track>, &[Identity])> = self
-            .scene
-            .iter()
-            .zip(first_tracks)
-            .map(|(s, tracks)| (s.view, tracks, s.identities.as_slice()))
-            .collect();
-        let current = self.observation(scene, &scene_seg, &first_tracks);
+            .unzip();
+        let current = observation(
+            scene,
+            &scene_seg,
+            &streams,
+            &first_tracks,
+            self.config.object_point_stride,
+        );
+        self.scene = streams;
         Ok(EpisodeStart {
             demos: observed_demos,
             current,
@@ -325,23 +337,11 @@ impl RealCorrespondence {
         demo: &DemoRecording,
         per_view: &[Vec<([f32; 2], Identity)>],
     ) -> Result<Vec<ObservedFrame>, CorrespondError> {
-        let mut streams: Vec<DemoStream> = per_view
+        let (mut streams, mut tracks): (Vec<Stream>, Vec<Vec<Track>>) = per_view
             .iter()
             .enumerate()
-            .map(|(v, pts)| {
-                let mut tracker = (self.trackers)();
-                let points: Vec<[f32; 2]> = pts.iter().map(|p| p.0).collect();
-                tracker.start(&demo.frames[0].views[v], &points);
-                let tracks = points
-                    .iter()
-                    .map(|uv| Track {
-                        uv: *uv,
-                        visible: true,
-                    })
-                    .collect();
-                (tracker, pts.iter().map(|p| p.1).collect(), tracks)
-            })
-            .collect();
+            .map(|(v, points)| Stream::start(&self.trackers, &demo.frames[0], v, points))
+            .unzip();
         let mut observed = Vec::with_capacity(demo.keyframes.len());
         for (t, frame) in demo.frames.iter().enumerate() {
             if frame.views.len() != per_view.len() {
@@ -354,18 +354,19 @@ impl RealCorrespondence {
                 });
             }
             if t > 0 {
-                for (v, (tracker, _, tracks)) in streams.iter_mut().enumerate() {
-                    *tracks = tracker.step(&frame.views[v]);
+                for (stream, tracks) in streams.iter_mut().zip(&mut tracks) {
+                    *tracks = stream.tracker.step(&frame.views[stream.view]);
                 }
             }
             if demo.keyframes.contains(&t) {
                 let seg = segment(frame, &self.config.segment)?;
-                let tracked: Vec<(usize, Vec<Track>, &[Identity])> = streams
-                    .iter()
-                    .enumerate()
-                    .map(|(v, (_, ids, tracks))| (v, tracks.clone(), ids.as_slice()))
-                    .collect();
-                observed.push(self.observation(frame, &seg, &tracked));
+                observed.push(observation(
+                    frame,
+                    &seg,
+                    &streams,
+                    &tracks,
+                    self.config.object_point_stride,
+                ));
             }
         }
         Ok(observed)
@@ -386,20 +387,17 @@ impl RealCorrespondence {
             });
         }
         let seg = segment(scene, &self.config.segment)?;
-        let mut streams = std::mem::take(&mut self.scene);
-        let tracked: Vec<(usize, Vec<Track>, &[Identity])> = streams
+        let tracks: Vec<Vec<Track>> = self
+            .scene
             .iter_mut()
-            .map(|s| {
-                (
-                    s.view,
-                    s.tracker.step(&scene.views[s.view]),
-                    s.identities.as_slice(),
-                )
-            })
+            .map(|s| s.tracker.step(&scene.views[s.view]))
             .collect();
-        let observed = self.observation(scene, &seg, &tracked);
-        drop(tracked);
-        self.scene = streams;
-        Ok(observed)
+        Ok(observation(
+            scene,
+            &seg,
+            &self.scene,
+            &tracks,
+            self.config.object_point_stride,
+        ))
     }
 }
