@@ -222,19 +222,9 @@ pub fn match_two_stage(
     out
 }
 
-/// One object's points fused across views: world point, fused descriptor, and the pixel it came
-/// from.
-struct FusedCloud {
-    points: Vec<Vec3>,
-    descriptors: Vec<Vec<f32>>,
-    sources: Vec<ViewPixel>,
-}
-
-/// The object's pixels lifted to the world, each with the mean descriptor of the views that see
-/// it unoccluded (their pixel at its projection lies within [`FUSION_TOLERANCE_M`]).
-fn fuse(frame: &RgbdFrame, d: &ObjectDescriptors, keep: Option<usize>) -> FusedCloud {
-    let mut sources: Vec<ViewPixel> = d
-        .iter()
+/// Every described pixel of an object, view after view.
+fn described_pixels(d: &ObjectDescriptors) -> Vec<ViewPixel> {
+    d.iter()
         .enumerate()
         .flat_map(|(v, m)| {
             m.iter().flat_map(move |m| {
@@ -243,52 +233,50 @@ fn fuse(frame: &RgbdFrame, d: &ObjectDescriptors, keep: Option<usize>) -> FusedC
                     .map(move |&pixel| ViewPixel { view: v, pixel })
             })
         })
-        .collect();
-    if let Some(keep) = keep {
-        let stride = sources.len().div_ceil(keep).max(1);
-        sources = sources.into_iter().step_by(stride).collect();
-    }
+        .collect()
+}
+
+/// The fused descriptor of each of `pixels` lifted to the world: the mean descriptor of the
+/// views that see its point unoccluded (their pixel at its projection lies within
+/// [`FUSION_TOLERANCE_M`]), normalised.
+fn fuse(frame: &RgbdFrame, d: &ObjectDescriptors, pixels: &[ViewPixel]) -> Vec<Vec<f32>> {
     let camera_from_world: Vec<_> = frame
         .views
         .iter()
         .map(|v| v.world_from_camera.inverse())
         .collect();
     let dim = d.iter().flatten().next().map(|m| m.dim).unwrap_or(0);
-    let mut points = Vec::with_capacity(sources.len());
-    let mut descriptors = Vec::with_capacity(sources.len());
-    for s in &sources {
-        let p = frame.views[s.view]
-            .point_in_world(s.pixel as usize)
-            .unwrap_or(Vec3::ZERO);
-        let mut sum = vec![0.0; dim];
-        for (v, view) in frame.views.iter().enumerate() {
-            let Some(m) = &d[v] else { continue };
-            let Some((u, w)) = view.intrinsics.project(camera_from_world[v] * p) else {
-                continue;
-            };
-            let Some(j) = view.pixel_at(u, w) else {
-                continue;
-            };
-            let seen = view
-                .point_in_world(j)
-                .is_some_and(|q| (q - p).length() < FUSION_TOLERANCE_M);
-            if let (true, Some(row)) = (seen, m.at(j as u32)) {
-                sum.iter_mut().zip(row).for_each(|(a, b)| *a += b);
+    pixels
+        .iter()
+        .map(|s| {
+            let p = frame.views[s.view]
+                .point_in_world(s.pixel as usize)
+                .unwrap_or(Vec3::ZERO);
+            let mut sum = vec![0.0; dim];
+            for (v, view) in frame.views.iter().enumerate() {
+                let Some(m) = &d[v] else { continue };
+                let Some((u, w)) = view.intrinsics.project(camera_from_world[v] * p) else {
+                    continue;
+                };
+                let Some(j) = view.pixel_at(u, w) else {
+                    continue;
+                };
+                let seen = view
+                    .point_in_world(j)
+                    .is_some_and(|q| (q - p).length() < FUSION_TOLERANCE_M);
+                if let (true, Some(row)) = (seen, m.at(j as u32)) {
+                    sum.iter_mut().zip(row).for_each(|(a, b)| *a += b);
+                }
             }
-        }
-        normalise(&mut sum);
-        points.push(p);
-        descriptors.push(sum);
-    }
-    FusedCloud {
-        points,
-        descriptors,
-        sources,
-    }
+            normalise(&mut sum);
+            sum
+        })
+        .collect()
 }
 
 /// The naive baseline: `queries`' fused descriptors matched to the nearest fused descriptor of
-/// `to`'s object cloud (fused over all its views), in 3D.
+/// `to`'s object cloud (fused over all its views, at most [`MAX_FUSED_POINTS`] points), in 3D.
+/// Queries that `from` does not describe get `None`.
 pub fn match_naive(
     from_frame: &RgbdFrame,
     from: &ObjectDescriptors,
@@ -296,23 +284,22 @@ pub fn match_naive(
     to: &ObjectDescriptors,
     queries: &[ViewPixel],
 ) -> Vec<Option<(ViewPixel, f32)>> {
-    let source = fuse(from_frame, from, None);
-    let target = fuse(to_frame, to, Some(MAX_FUSED_POINTS));
-    let index: BTreeMap<ViewPixel, usize> = source
-        .sources
-        .iter()
-        .enumerate()
-        .map(|(k, s)| (*s, k))
-        .collect();
+    let mut targets = described_pixels(to);
+    let stride = targets.len().div_ceil(MAX_FUSED_POINTS).max(1);
+    targets = targets.into_iter().step_by(stride).collect();
+    let target = fuse(to_frame, to, &targets);
+    let source = fuse(from_frame, from, queries);
     queries
         .iter()
-        .map(|q| {
-            let k = *index.get(q)?;
-            let query = &source.descriptors[k];
-            (0..target.points.len())
-                .map(|t| (t, dot(query, &target.descriptors[t])))
+        .zip(&source)
+        .map(|(q, query)| {
+            from.get(q.view)?.as_ref()?.at(q.pixel)?;
+            target
+                .iter()
+                .enumerate()
+                .map(|(t, d)| (t, dot(query, d)))
                 .max_by(|a, b| a.1.total_cmp(&b.1))
-                .map(|(t, score)| (target.sources[t], score))
+                .map(|(t, score)| (targets[t], score))
         })
         .collect()
 }
