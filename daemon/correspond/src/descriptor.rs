@@ -110,7 +110,8 @@ pub fn pixel_features(view: &RgbdView, mask: &[u32]) -> (Vec<u32>, Vec<[f32; FEA
     let radial = |p: Vec3| ((p.x - axis.x).powi(2) + (p.y - axis.y).powi(2)).sqrt();
     let r_max = world.iter().map(|p| radial(*p)).fold(1e-3f32, f32::max);
 
-    let mut normals: HashMap<u32, Vec3> = HashMap::with_capacity(pixels.len());
+    // Per pixel of the view; zero where the mask has no normal.
+    let mut normals = vec![Vec3::ZERO; view.depth_m.len()];
     for &i in &pixels {
         let (x, y) = (i as i32 % w, i as i32 / w);
         let pick = |dx: i32, dy: i32| {
@@ -129,7 +130,7 @@ pub fn pixel_features(view: &RgbdView, mask: &[u32]) -> (Vec<u32>, Vec<[f32; FEA
         if point(x, y).is_some_and(|p| normal.dot(p) > 0.0) {
             normal = -normal;
         }
-        normals.insert(i, normal);
+        normals[i as usize] = normal;
     }
     let features = pixels
         .iter()
@@ -140,8 +141,7 @@ pub fn pixel_features(view: &RgbdView, mask: &[u32]) -> (Vec<u32>, Vec<[f32; FEA
             for dy in -NORMAL_WINDOW_PX..=NORMAL_WINDOW_PX {
                 for dx in -NORMAL_WINDOW_PX..=NORMAL_WINDOW_PX {
                     if inside(x + dx, y + dy) {
-                        let j = ((y + dy) * w + x + dx) as u32;
-                        mean_normal += normals.get(&j).copied().unwrap_or(Vec3::ZERO);
+                        mean_normal += normals[((y + dy) * w + x + dx) as usize];
                     }
                 }
             }
@@ -168,7 +168,7 @@ pub fn pixel_features(view: &RgbdView, mask: &[u32]) -> (Vec<u32>, Vec<[f32; FEA
                 })
                 .fold(0.0f32, f32::max);
             let rel = (*p - centroid) / radius;
-            let normal = normals.get(&i).copied().unwrap_or(Vec3::ZERO);
+            let normal = normals[i as usize];
             [
                 rel.x,
                 rel.y,
