@@ -191,7 +191,6 @@ fn grid_cells(options: &EvalOptions) -> Vec<(String, EvalOptions)> {
     if options.checkpoint.is_some() {
         policies.insert(0, options.checkpoint.clone());
     }
-    let matching = options.matching.clone().unwrap_or_else(|| "config".into());
     let mut cells = Vec::new();
     for checkpoint in &policies {
         let policy = if checkpoint.is_some() {
@@ -222,7 +221,7 @@ fn grid_cells(options: &EvalOptions) -> Vec<(String, EvalOptions)> {
             }
         }
         for real in ["two-stage", "naive"] {
-            if real != matching {
+            if options.matching.as_deref() != Some(real) {
                 cells.push(cell("overlap", 1, Some(real.into())));
             }
         }

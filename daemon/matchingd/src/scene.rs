@@ -7,8 +7,10 @@ use matching_correspond::{
     Identity, ObservedFrame, ObservedPoint,
     rgbd::{RgbdFrame, RgbdView},
 };
-use matching_geometry::pose::{pose_from_array, pose_to_array};
-use matching_geometry::{camera::PinholeIntrinsics, pose::Vec3};
+use matching_geometry::{
+    camera::PinholeIntrinsics,
+    pose::{Vec3, pose_from_array, pose_to_array},
+};
 use matching_ipc_schema::{CameraInfo, CloudPoint, NO_ANCHOR, SCHEMA_VERSION, SceneFrameHeader};
 use matching_sim::{
     dataset::{execute_realisation, world_at_step},

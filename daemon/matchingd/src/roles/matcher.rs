@@ -151,19 +151,16 @@ fn keypoint_frame(frame: &GraphFrame) -> KeypointFrame {
 /// Runs the matcher role until SIGTERM.
 pub fn run(config: &Config) -> anyhow::Result<()> {
     let demo_dir = config.data_dir.join("demos");
-    let method = config.matcher.method();
-    let descriptor = match method {
-        Some(_) => Some(
-            config
-                .matcher
-                .load_descriptor()
-                .context("matcher descriptor")?,
-        ),
-        None => None,
-    };
+    // RGB-D matching's method and descriptor; `None` for ground-truth correspondences.
+    let rgbd = config
+        .matcher
+        .method()
+        .map(|m| anyhow::Ok((m, config.matcher.load_descriptor()?)))
+        .transpose()
+        .context("matcher descriptor")?;
     let mut demos = Demos::default();
     for (id, path) in list_demos(&demo_dir)? {
-        if let Err(e) = read_demo(&path).and_then(|f| demos.insert(id, &f, method.is_some())) {
+        if let Err(e) = read_demo(&path).and_then(|f| demos.insert(id, &f, rgbd.is_some())) {
             tracing::error!("matcher: skipping demo {}: {e:#}", path.display());
         }
     }
@@ -262,7 +259,7 @@ pub fn run(config: &Config) -> anyhow::Result<()> {
                 } else {
                     match store_frame(&demo_dir, &mut uploads, &mut pending, h, frame) {
                         Ok(Some(frames)) => {
-                            match demos.insert(h.demo_id, &frames, method.is_some()) {
+                            match demos.insert(h.demo_id, &frames, rgbd.is_some()) {
                                 Ok(()) => {
                                     ack.persisted = 1;
                                     tracing::info!(
@@ -315,13 +312,13 @@ pub fn run(config: &Config) -> anyhow::Result<()> {
                     _ if control.header.schema_version != SCHEMA_VERSION => status::BAD_SCHEMA,
                     episode::START if control.demo_count >= 1 && known => {
                         active = Some(control);
-                        match (method, &descriptor) {
-                            (Some(method), Some(descriptor)) => {
+                        match &rgbd {
+                            Some((method, descriptor)) => {
                                 prepared = None;
                                 real = Some(RealEpisode {
                                     correspondence: RealCorrespondence::new(
                                         RealConfig {
-                                            method,
+                                            method: *method,
                                             ..RealConfig::default()
                                         },
                                         descriptor.clone(),
@@ -334,7 +331,7 @@ pub fn run(config: &Config) -> anyhow::Result<()> {
                                     started: false,
                                 });
                             }
-                            _ => {
+                            None => {
                                 prepared = Some(PreparedDemos::new(
                                     ids.iter()
                                         .filter_map(|d| demos.keyframes.get(d).cloned())
