@@ -243,6 +243,7 @@ fn sample_pair(
 }
 
 /// The MLP's parameters as one flat vector, with each layer's weight and bias ranges.
+#[derive(Clone)]
 struct FlatMlp {
     widths: Vec<usize>,
     params: Vec<f32>,
@@ -634,18 +635,24 @@ mod tests {
         let z = normalise_rows(&a[2], 4);
         let dz: Vec<f32> = (0..z.len()).map(|i| (i as f32 * 0.7).cos()).collect();
         let grads = net.backward(&a, normalise_backward(&a[2], &z, &dz, 4));
-        for k in [0, 7, 40, net.params.len() - 1] {
-            let mut plus = FlatMlp {
-                widths: net.widths.clone(),
-                params: net.params.clone(),
+        assert_gradient(&net, &grads, &[0, 7, 40, net.params.len() - 1], loss);
+    }
+
+    /// Asserts that `grads[k]` matches the central difference of `loss` in parameter `k`, for
+    /// each `k` of `params`.
+    fn assert_gradient(
+        net: &FlatMlp,
+        grads: &[f32],
+        params: &[usize],
+        loss: impl Fn(&FlatMlp) -> f32,
+    ) {
+        for &k in params {
+            let shifted = |delta: f32| {
+                let mut n = net.clone();
+                n.params[k] += delta;
+                loss(&n)
             };
-            plus.params[k] += 1e-3;
-            let mut minus = FlatMlp {
-                widths: net.widths.clone(),
-                params: net.params.clone(),
-            };
-            minus.params[k] -= 1e-3;
-            let numeric = (loss(&plus) - loss(&minus)) / 2e-3;
+            let numeric = (shifted(1e-3) - shifted(-1e-3)) / 2e-3;
             assert!(
                 (numeric - grads[k]).abs() < 2e-2,
                 "param {k}: {numeric} vs {}",
@@ -666,22 +673,9 @@ mod tests {
             })
             .collect();
         let (_, grads) = view_alignment_loss(&net, &views, 4, 0.2);
-        for k in [0, 9, 60, net.params.len() - 2] {
-            let shifted = |delta: f32| {
-                let mut n = FlatMlp {
-                    widths: net.widths.clone(),
-                    params: net.params.clone(),
-                };
-                n.params[k] += delta;
-                view_alignment_loss(&n, &views, 4, 0.2).0
-            };
-            let numeric = (shifted(1e-3) - shifted(-1e-3)) / 2e-3;
-            assert!(
-                (numeric - grads[k]).abs() < 2e-2,
-                "param {k}: {numeric} vs {}",
-                grads[k]
-            );
-        }
+        assert_gradient(&net, &grads, &[0, 9, 60, net.params.len() - 2], |n| {
+            view_alignment_loss(n, &views, 4, 0.2).0
+        });
     }
 
     #[test]

@@ -44,8 +44,9 @@ fn episode(config: &Config) -> anyhow::Result<Episode> {
     })
 }
 
-fn micros(h: &Histogram<u64>, q: f64) -> f64 {
-    h.value_at_quantile(q) as f64 / 1000.0
+/// Nanoseconds as milliseconds.
+fn millis(nanos: u64) -> f64 {
+    nanos as f64 / 1e6
 }
 
 /// Runs the benchmark over `tasks` task seeds of the default config; prints a table and writes
@@ -95,14 +96,14 @@ pub fn run(tasks: u64, out: &Path) -> anyhow::Result<()> {
         rows.push(serde_json::json!({
             "method": format!("{method:?}"),
             "episodes": episodes.len(),
-            "matching_ms_p50": micros(&matching, 0.5) / 1000.0,
-            "matching_ms_max": matching.max() as f64 / 1e6,
-            "episode_start_ms_p50": micros(&start, 0.5) / 1000.0,
-            "episode_start_ms_max": start.max() as f64 / 1e6,
+            "matching_ms_p50": millis(matching.value_at_quantile(0.5)),
+            "matching_ms_max": millis(matching.max()),
+            "episode_start_ms_p50": millis(start.value_at_quantile(0.5)),
+            "episode_start_ms_max": millis(start.max()),
             "tracking_frames": tracking.len(),
-            "tracking_ms_p50": micros(&tracking, 0.5) / 1000.0,
-            "tracking_ms_p99": micros(&tracking, 0.99) / 1000.0,
-            "tracking_ms_max": tracking.max() as f64 / 1e6,
+            "tracking_ms_p50": millis(tracking.value_at_quantile(0.5)),
+            "tracking_ms_p99": millis(tracking.value_at_quantile(0.99)),
+            "tracking_ms_max": millis(tracking.max()),
         }));
     }
     println!(
