@@ -275,7 +275,7 @@ fn fuse(frame: &RgbdFrame, d: &ObjectDescriptors, pixels: &[ViewPixel]) -> Vec<V
 }
 
 /// The naive baseline: `queries`' fused descriptors matched to the nearest fused descriptor of
-/// `to`'s object cloud (fused over all its views, at most [`MAX_FUSED_POINTS`] points), in 3D.
+/// `to`'s object cloud (fused over all its views, subsampled to at most 2048 points), in 3D.
 /// Queries that `from` does not describe get `None`.
 pub fn match_naive(
     from_frame: &RgbdFrame,
