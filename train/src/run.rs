@@ -10,6 +10,8 @@ use std::{
     time::Instant,
 };
 
+use matching_plot::{Axis, LineChart, PALETTE, Series};
+
 use crate::{
     data::{Sample, TaskSet},
     trainer::{TrainConfig, TrainError, Trainer, batch_samples},
@@ -218,64 +220,26 @@ fn read_log(path: &Path, step: u64) -> Vec<LogLine> {
 
 /// Draws the training (blue) and validation (red) loss on a log scale against the step.
 pub fn loss_png(log: &[LogLine], path: &Path) -> Result<(), TrainError> {
-    let (w, h) = (640u32, 360u32);
-    let mut rgb = vec![255u8; (w * h * 3) as usize];
-    let values: Vec<f32> = log
-        .iter()
-        .flat_map(|l| std::iter::once(l.loss).chain(l.validation))
-        .filter(|v| *v > 0.0 && v.is_finite())
-        .collect();
-    if let (Some(last), false) = (log.last(), values.is_empty()) {
-        let lo = values.iter().copied().fold(f32::INFINITY, f32::min).ln();
-        let hi = values
-            .iter()
-            .copied()
-            .fold(f32::NEG_INFINITY, f32::max)
-            .ln();
-        let span = (hi - lo).max(1e-3);
-        let (x0, y0, x1, y1) = (40.0, 20.0, w as f32 - 20.0, h as f32 - 30.0);
-        let mut plot = |series: &dyn Fn(&LogLine) -> Option<f32>, color: [u8; 3]| {
-            let mut previous: Option<(f32, f32)> = None;
-            for l in log {
-                let Some(v) = series(l).filter(|v| *v > 0.0) else {
-                    continue;
-                };
-                let x = x0 + (x1 - x0) * l.step as f32 / last.step.max(1) as f32;
-                let y = y1 - (y1 - y0) * (v.ln() - lo) / span;
-                let (px, py) = previous.unwrap_or((x, y));
-                let n = ((x - px).abs().max((y - py).abs()) as usize).max(1);
-                for i in 0..=n {
-                    let t = i as f32 / n as f32;
-                    let (cx, cy) = (px + (x - px) * t, py + (y - py) * t);
-                    for (dx, dy) in [(0, 0), (1, 0), (0, 1), (1, 1)] {
-                        let (ix, iy) = (cx as u32 + dx, cy as u32 + dy);
-                        if ix < w && iy < h {
-                            let at = ((iy * w + ix) * 3) as usize;
-                            rgb[at..at + 3].copy_from_slice(&color);
-                        }
-                    }
-                }
-                previous = Some((x, y));
-            }
-        };
-        plot(&|l| Some(l.loss), [30, 90, 200]);
-        plot(&|l| l.validation, [210, 40, 40]);
-        // Axes.
-        for x in x0 as u32..x1 as u32 {
-            let at = ((y1 as u32 * w + x) * 3) as usize;
-            rgb[at..at + 3].copy_from_slice(&[0, 0, 0]);
-        }
-        for y in y0 as u32..y1 as u32 {
-            let at = ((y * w + x0 as u32) * 3) as usize;
-            rgb[at..at + 3].copy_from_slice(&[0, 0, 0]);
-        }
-    }
-    let file = std::fs::File::create(path).map_err(io_err(path))?;
-    let mut encoder = png::Encoder::new(std::io::BufWriter::new(file), w, h);
-    encoder.set_color(png::ColorType::Rgb);
-    encoder.set_depth(png::BitDepth::Eight);
-    let png_err = |e: png::EncodingError| io_err(path)(std::io::Error::other(e));
-    let mut writer = encoder.write_header().map_err(png_err)?;
-    writer.write_image_data(&rgb).map_err(png_err)?;
-    writer.finish().map_err(png_err)
+    let chart = LineChart {
+        title: "training loss".into(),
+        x: Axis::linear("step"),
+        y: Axis::log("loss (mse)"),
+        series: vec![
+            Series::new(
+                "training",
+                PALETTE[0],
+                log.iter()
+                    .map(|l| (l.step as f64, f64::from(l.loss)))
+                    .collect(),
+            ),
+            Series::new(
+                "validation (ema)",
+                PALETTE[1],
+                log.iter()
+                    .filter_map(|l| Some((l.step as f64, f64::from(l.validation?))))
+                    .collect(),
+            ),
+        ],
+    };
+    chart.draw(640, 360).write_png(path).map_err(io_err(path))
 }

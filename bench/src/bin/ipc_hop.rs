@@ -3,12 +3,16 @@
 //! domain socket and TCP over loopback, in one run. Ping-pong (the consumer acknowledges each
 //! message), so the figures are unloaded per-hop latencies. Both processes read CLOCK_MONOTONIC.
 //!
-//! `cargo run --release -p matching-bench --bin ipc-hop [-- --quick]`
+//! Writes `ipc-hop.json` (summaries and CDFs) and a latency CDF plot per payload to `--out`
+//! (default `out/bench`).
+//!
+//! `cargo run --release -p matching-bench --bin ipc-hop [-- --quick] [--out DIR]`
 
 use std::{
     io::{Read, Write},
     net::{TcpListener, TcpStream},
     os::unix::net::{UnixListener, UnixStream},
+    path::PathBuf,
     process::{Command, Stdio},
     time::Duration,
 };
@@ -17,6 +21,7 @@ use anyhow::{Context, bail};
 use hdrhistogram::Histogram;
 use matching_client::{monotonic_nanos, services::Services};
 use matching_ipc_schema::MessageHeader;
+use matching_plot::{Axis, LineChart, PALETTE, Series};
 
 const TRANSPORTS: [&str; 3] = ["iceoryx2", "unix-socket", "tcp-loopback"];
 
@@ -59,15 +64,16 @@ fn record(
     Ok(())
 }
 
-fn report(histogram: &Histogram<u64>) -> String {
-    format!(
-        "{{\"n\":{},\"p50_ns\":{},\"p99_ns\":{},\"p999_ns\":{},\"max_ns\":{}}}",
-        histogram.len(),
-        histogram.value_at_quantile(0.5),
-        histogram.value_at_quantile(0.99),
-        histogram.value_at_quantile(0.999),
-        histogram.max()
-    )
+/// The consumer's report: the summary and the CDF (ns, fraction at or below).
+fn report(histogram: &Histogram<u64>) -> serde_json::Value {
+    serde_json::json!({
+        "n": histogram.len(),
+        "p50_ns": histogram.value_at_quantile(0.5),
+        "p99_ns": histogram.value_at_quantile(0.99),
+        "p999_ns": histogram.value_at_quantile(0.999),
+        "max_ns": histogram.max(),
+        "cdf_ns": matching_plot::cdf(histogram, 1.0),
+    })
 }
 
 /// The consumer process: receives `messages` payloads of `bytes`, acknowledges each, prints the
@@ -222,6 +228,31 @@ fn measure(transport: &str, bytes: usize, messages: usize, run: usize) -> anyhow
     Ok(String::from_utf8(output.stdout)?.trim().to_string())
 }
 
+/// The hop latency CDFs of the three transports for one payload (µs, log scale).
+fn cdf_chart(name: &str, line: &serde_json::Map<String, serde_json::Value>) -> LineChart {
+    let series = TRANSPORTS
+        .iter()
+        .zip(PALETTE)
+        .map(|(t, colour)| {
+            let points = line[*t]["cdf_ns"]
+                .as_array()
+                .map(|a| {
+                    a.iter()
+                        .filter_map(|p| Some((p[0].as_f64()? / 1e3, p[1].as_f64()?)))
+                        .collect()
+                })
+                .unwrap_or_default();
+            Series::new(t, colour, points)
+        })
+        .collect();
+    LineChart {
+        title: format!("one hop: {name}"),
+        x: Axis::log("latency (us)"),
+        y: Axis::linear("fraction").range(0.0, 1.0),
+        series,
+    }
+}
+
 fn main() -> anyhow::Result<()> {
     iceoryx2::prelude::set_log_level(iceoryx2::prelude::LogLevel::Error);
     let args: Vec<String> = std::env::args().collect();
@@ -231,6 +262,12 @@ fn main() -> anyhow::Result<()> {
         return consumer(transport, bytes, messages, endpoint);
     }
     let quick = args.iter().any(|a| a == "--quick");
+    let out = args
+        .iter()
+        .position(|a| a == "--out")
+        .and_then(|i| args.get(i + 1))
+        .map_or_else(|| PathBuf::from("out/bench"), PathBuf::from);
+    std::fs::create_dir_all(&out).with_context(|| format!("creating {}", out.display()))?;
     let mut rows = Vec::new();
     let mut run = 0;
     for (name, bytes, messages) in payloads(quick) {
@@ -260,13 +297,22 @@ fn main() -> anyhow::Result<()> {
             line["unix-socket"]["p99_ns"],
             line["tcp-loopback"]["p99_ns"]
         );
+        let plot = out.join(format!(
+            "ipc-hop-{}.png",
+            name.to_lowercase().replace([' ', '.'], "-")
+        ));
+        cdf_chart(name, &line)
+            .draw(480, 300)
+            .write_png(&plot)
+            .with_context(|| format!("writing {}", plot.display()))?;
+        line.insert("plot".into(), plot.display().to_string().into());
         rows.push(serde_json::Value::Object(line));
     }
-    println!(
-        "{}",
-        serde_json::to_string_pretty(
-            &serde_json::json!({"benchmark": "ipc-hop", "results": rows})
-        )?
-    );
+    let json = serde_json::to_string_pretty(
+        &serde_json::json!({"benchmark": "ipc-hop", "results": rows}),
+    )?;
+    let file = out.join("ipc-hop.json");
+    std::fs::write(&file, &json).with_context(|| format!("writing {}", file.display()))?;
+    eprintln!("wrote {} and a CDF plot per payload", file.display());
     Ok(())
 }

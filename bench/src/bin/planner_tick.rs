@@ -9,7 +9,7 @@ use std::time::Instant;
 
 use anyhow::Context;
 use hdrhistogram::Histogram;
-use matching_geometry::pose::{Pose3, Quat, Vec3};
+use matching_bench::{circle_chunk, start_pose};
 use matching_planner::{
     ChunkStream, Limits, Schedule, Setpoint,
     controller::{Controller, ControllerSettings, RobotObservation},
@@ -17,19 +17,6 @@ use matching_planner::{
 };
 
 const PERIOD_NANOS: u64 = 2_000_000;
-
-/// A chunk going round a 0.15 m circle at 1 cm per action from `index` on, relative to `frame`.
-fn circle_chunk(frame: Pose3, index: usize) -> Vec<(Pose3, bool)> {
-    let centre = Vec3::new(0.45, 0.0, 0.25);
-    (1..=8)
-        .map(|k| {
-            let angle = (index + k) as f32 * 0.01 / 0.15;
-            let at = centre + Vec3::new(angle.cos(), angle.sin(), 0.0) * 0.15;
-            let world = Pose3::from_parts(at, Quat::from_rotation_x(std::f32::consts::PI));
-            (frame.inverse() * world, false)
-        })
-        .collect()
-}
 
 fn summary(name: &str, h: &Histogram<u64>) -> serde_json::Value {
     let us = |q: f64| h.value_at_quantile(q) as f64 / 1e3;
@@ -51,10 +38,7 @@ fn run_controller(arm: Option<Robot>, ticks: u64) -> anyhow::Result<Histogram<u6
         ..ControllerSettings::default()
     };
     let mut c = Controller::new(settings, arm);
-    let mut pose = Pose3::from_parts(
-        Vec3::new(0.6, 0.0, 0.25),
-        Quat::from_rotation_x(std::f32::consts::PI),
-    );
+    let mut pose = start_pose();
     let mut index = 0;
     let mut h = Histogram::<u64>::new(3)?;
     for t in 0..ticks {
@@ -88,10 +72,7 @@ fn main() -> anyhow::Result<()> {
 
     // Baseline: the bare reference stream through the same circle.
     let start = Setpoint {
-        world_from_gripper: Pose3::from_parts(
-            Vec3::new(0.6, 0.0, 0.25),
-            Quat::from_rotation_x(std::f32::consts::PI),
-        ),
+        world_from_gripper: start_pose(),
         gripper_closed: false,
     };
     let mut stream = ChunkStream::new(start, Limits::default(), 500.0);

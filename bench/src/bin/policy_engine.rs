@@ -10,7 +10,8 @@
 use std::time::Instant;
 
 use hdrhistogram::Histogram;
-use matching_correspond::{GROUP_POINTS, KeypointGraph};
+use matching_bench::full_graph;
+use matching_correspond::KeypointGraph;
 use matching_policy::{
     DiffusionPolicy, Policy,
     diffusion::{self, SamplerConfig, Schedule, TRAIN_STEPS},
@@ -21,21 +22,7 @@ use matching_policy::{
     },
     input::{Batch, Context, Segment},
     network::{NetConfig, Network, Workspace},
-    synthetic::{self, GraphShape},
 };
-
-/// A graph of the full size: N demos × 10 frames, 16 valid nodes, full point groups.
-fn graph(rng: &mut Rng, demos: usize) -> KeypointGraph {
-    synthetic::graph(
-        rng,
-        &GraphShape {
-            demos,
-            frames: 10,
-            group_points: GROUP_POINTS,
-            missing: 0.0,
-        },
-    )
-}
 
 /// GFLOP/s of faer on a large square matmul (the machine's matmul peak).
 fn matmul_peak() -> f64 {
@@ -107,7 +94,7 @@ fn main() -> anyhow::Result<()> {
     let params = net.params.len();
 
     // One chunk, cold and warm.
-    let g = graph(&mut rng, 2);
+    let g = full_graph(&mut rng, 2);
     let mut policy = DiffusionPolicy::new(net.clone(), SamplerConfig::default());
     let chunks = if quick { 30 } else { 300 };
     let mut cold = Histogram::<u64>::new(3)?;
@@ -149,7 +136,7 @@ fn main() -> anyhow::Result<()> {
     // Training: batch 32 (demos 1 or 2), forward + backward + clip + AdamW.
     let batch_size = 32;
     let graphs: Vec<KeypointGraph> = (0..batch_size)
-        .map(|i| graph(&mut rng, 1 + i % 2))
+        .map(|i| full_graph(&mut rng, 1 + i % 2))
         .collect();
     let contexts: Vec<Context<'_>> = graphs.iter().map(Context::from).collect();
     let mut train_batch = Batch::new(&config, &contexts, 8);

@@ -1,7 +1,13 @@
-//! `matchingd bench pipeline`: per-stage and end-to-end latency with every process running, from
+//! `matchingd bench-pipeline`: per-stage and end-to-end latency with every process running, from
 //! each message's capture time: scene frame → keypoint graph (matcher) → action chunk (policy) →
 //! first arm command that uses it (planner), at several camera rates, with 1 and 3 cameras, with
-//! the second core idle and loaded.
+//! the second core idle and loaded; a latency CDF plot per case.
+//!
+//! The policy answers the planner's requests from the newest graph, so "frame → chunk" includes
+//! the time that graph waited for a request (up to a camera period) and "frame → first command"
+//! the overlap schedule's wait for the previous chunk's executed half. "Without the request wait"
+//! is the chain's processing alone: the matcher's capture → graph plus the policy's request →
+//! chunk, for the graph each chunk was predicted from.
 
 use std::{
     path::PathBuf,
@@ -19,8 +25,8 @@ use matching_client::{
     services::{Services, ipc},
 };
 use matching_ipc_schema::{
-    ActionChunk, ArmCommand, CloudPoint, KeypointFrame, KeypointGraphHeader, SceneFrameHeader,
-    services as names,
+    ActionChunk, ArmCommand, ChunkRequest, CloudPoint, KeypointFrame, KeypointGraphHeader,
+    SceneFrameHeader, services as names,
 };
 
 use crate::{
@@ -116,6 +122,7 @@ pub fn measure(
         .subscriber_builder()
         .create()
         .map_err(|e| ipc("graphs")(&e))?;
+    let requests = services.subscriber::<ChunkRequest>(names::CHUNK_REQUEST, 8)?;
     let chunks = client.action_chunks()?;
     let commands = client.arm_commands()?;
     let mut episodes = EpisodeCycle::new(&mut client, &config)?;
@@ -130,51 +137,62 @@ pub fn measure(
             }
         })
     });
-    let mut hist = [
-        Histogram::<u64>::new(3)?,
-        Histogram::new(3)?,
-        Histogram::new(3)?,
-        Histogram::new(3)?,
-    ];
+    let mut hist = STAGES
+        .iter()
+        .map(|_| Histogram::<u64>::new(3))
+        .collect::<Result<Vec<_>, _>>()?;
+    let since = |stamp: u64| monotonic_nanos().saturating_sub(stamp).max(1);
+    // When each recent graph (by capture time) and each recent request (by sequence) arrived.
+    let mut graph_ready = std::collections::VecDeque::<(u64, u64)>::new();
+    let mut requested = std::collections::VecDeque::<(u64, u64)>::new();
+    let remember = |log: &mut std::collections::VecDeque<(u64, u64)>, key: u64, at: u64| {
+        if log.len() == 256 {
+            log.pop_front();
+        }
+        log.push_back((key, at));
+    };
+    let find = |log: &std::collections::VecDeque<(u64, u64)>, key: u64| {
+        log.iter().rev().find(|(k, _)| *k == key).map(|(_, at)| *at)
+    };
     let mut last_command_stamp = 0u64;
     let started = Instant::now();
     while started.elapsed() < Duration::from_secs(seconds) {
         episodes.poll(&mut client)?;
         let mut idle = true;
         while let Some(s) = frames.receive().map_err(|e| ipc("frame")(&e))? {
-            hist[0].record(
-                monotonic_nanos()
-                    .saturating_sub(s.user_header().header.capture_stamp_nanos)
-                    .max(1),
-            )?;
+            hist[0].record(since(s.user_header().header.capture_stamp_nanos))?;
             idle = false;
         }
         while let Some(s) = graphs.receive().map_err(|e| ipc("graph")(&e))? {
-            hist[1].record(
-                monotonic_nanos()
-                    .saturating_sub(s.user_header().header.capture_stamp_nanos)
-                    .max(1),
-            )?;
+            let stamp = s.user_header().header.capture_stamp_nanos;
+            hist[1].record(since(stamp))?;
+            remember(&mut graph_ready, stamp, monotonic_nanos());
+            idle = false;
+        }
+        while let Some(s) = requests.receive().map_err(|e| ipc("request")(&e))? {
+            let h = s.payload().header;
+            remember(&mut requested, h.sequence, h.capture_stamp_nanos);
             idle = false;
         }
         while let Some(s) = chunks.receive().map_err(|e| ipc("chunk")(&e))? {
             let c: &ActionChunk = s.payload();
-            hist[2].record(
-                monotonic_nanos()
-                    .saturating_sub(c.header.capture_stamp_nanos)
-                    .max(1),
-            )?;
+            let now = monotonic_nanos();
+            hist[2].record(since(c.header.capture_stamp_nanos))?;
+            if let (Some(ready), Some(asked)) = (
+                find(&graph_ready, c.header.capture_stamp_nanos),
+                find(&requested, c.request_sequence),
+            ) {
+                // The matcher's part up to the graph, then the policy's answer from the request.
+                let matcher = ready.saturating_sub(c.header.capture_stamp_nanos);
+                hist[3].record((matcher + now.saturating_sub(asked)).max(1))?;
+            }
             idle = false;
         }
         while let Some(s) = commands.receive().map_err(|e| ipc("command")(&e))? {
             let c: &ArmCommand = s.payload();
             if c.hold == 0 && c.header.capture_stamp_nanos != last_command_stamp {
                 last_command_stamp = c.header.capture_stamp_nanos;
-                hist[3].record(
-                    monotonic_nanos()
-                        .saturating_sub(c.header.capture_stamp_nanos)
-                        .max(1),
-                )?;
+                hist[4].record(since(c.header.capture_stamp_nanos))?;
             }
             idle = false;
         }
@@ -186,15 +204,54 @@ pub fn measure(
     if let Some(t) = load {
         let _ = t.join();
     }
-    Ok(serde_json::json!({
+    let name = format!(
+        "pipeline-{}hz-{}cam-{}",
+        case.camera_hz as u32,
+        case.cameras,
+        if case.loaded { "loaded" } else { "idle" }
+    );
+    cdf_chart(&name, &hist)
+        .draw(560, 320)
+        .write_png(&out.join(format!("{name}.png")))
+        .with_context(|| format!("writing {name}.png in {}", out.display()))?;
+    let mut result = serde_json::json!({
         "camera_hz": case.camera_hz,
         "cameras": case.cameras,
         "second_core": if case.loaded { "loaded" } else { "idle" },
-        "capture_to_scene_frame_received": summary(&hist[0]),
-        "capture_to_keypoint_graph": summary(&hist[1]),
-        "capture_to_action_chunk": summary(&hist[2]),
-        "capture_to_first_arm_command": summary(&hist[3]),
-    }))
+        "plot": format!("{name}.png"),
+    });
+    for ((key, _), h) in STAGES.iter().zip(&hist) {
+        result[*key] = summary(h);
+    }
+    Ok(result)
+}
+
+/// The stages measured, with their labels in the plots: JSON key, label.
+const STAGES: [(&str, &str); 5] = [
+    ("capture_to_scene_frame_received", "frame"),
+    ("capture_to_keypoint_graph", "graph"),
+    ("capture_to_action_chunk", "chunk"),
+    (
+        "capture_to_action_chunk_without_request_wait",
+        "chunk, no wait",
+    ),
+    ("capture_to_first_arm_command", "first command"),
+];
+
+/// The latency CDFs of every stage of one case (ms, log scale).
+fn cdf_chart(name: &str, hist: &[Histogram<u64>]) -> matching_plot::LineChart {
+    use matching_plot::{Axis, LineChart, PALETTE, Series, cdf};
+    LineChart {
+        title: name.into(),
+        x: Axis::log("latency from capture (ms)"),
+        y: Axis::linear("fraction").range(0.0, 1.0),
+        series: STAGES
+            .iter()
+            .zip(hist)
+            .zip(PALETTE)
+            .map(|(((_, label), h), colour)| Series::new(label, colour, cdf(h, 1e6)))
+            .collect(),
+    }
 }
 
 /// Runs the grid and prints a table; writes the JSON to `out/pipeline.json`.
@@ -218,9 +275,9 @@ pub fn run(seconds: u64, out: PathBuf, quick: bool) -> anyhow::Result<()> {
     }
     let mut results = Vec::new();
     println!(
-        "| camera Hz | cameras | 2nd core | frame→graph p50/p99 ms | frame→chunk p50/p99 ms | frame→first command p50/p99 ms |"
+        "| camera Hz | cameras | 2nd core | frame→graph p50/p99 ms | frame→chunk p50/p99 ms | frame→chunk without the request wait p50/p99 ms | frame→first command p50/p99 ms |"
     );
-    println!("|---|---|---|---|---|---|");
+    println!("|---|---|---|---|---|---|---|");
     for case in cases {
         let r = measure(case, seconds, &out)?;
         let cell = |k: &str| {
@@ -231,12 +288,13 @@ pub fn run(seconds: u64, out: PathBuf, quick: bool) -> anyhow::Result<()> {
             )
         };
         println!(
-            "| {} | {} | {} | {} | {} | {} |",
+            "| {} | {} | {} | {} | {} | {} | {} |",
             case.camera_hz,
             case.cameras,
             r["second_core"].as_str().unwrap_or(""),
             cell("capture_to_keypoint_graph"),
             cell("capture_to_action_chunk"),
+            cell("capture_to_action_chunk_without_request_wait"),
             cell("capture_to_first_arm_command")
         );
         results.push(r);

@@ -11,6 +11,7 @@ use std::{
 };
 
 use anyhow::Context;
+use matching_plot::Bar;
 use matching_sim::split::Split;
 
 use crate::{
@@ -396,128 +397,26 @@ fn write_outputs(
     Ok(())
 }
 
-/// One bar per family, its height the success rate.
-/// A 3×5 pixel font: each glyph's rows top to bottom, bit 2 the left column.
-fn glyph(c: char) -> [u8; 5] {
-    match c.to_ascii_uppercase() {
-        '0' => [7, 5, 5, 5, 7],
-        '1' => [2, 6, 2, 2, 7],
-        '2' => [7, 1, 7, 4, 7],
-        '3' => [7, 1, 7, 1, 7],
-        '4' => [5, 5, 7, 1, 1],
-        '5' => [7, 4, 7, 1, 7],
-        '6' => [7, 4, 7, 5, 7],
-        '7' => [7, 1, 1, 1, 1],
-        '8' => [7, 5, 7, 5, 7],
-        '9' => [7, 5, 7, 1, 7],
-        '%' => [5, 1, 2, 4, 5],
-        '-' => [0, 0, 7, 0, 0],
-        '/' => [1, 1, 2, 4, 4],
-        '(' => [2, 4, 4, 4, 2],
-        ')' => [2, 1, 1, 1, 2],
-        'A' => [2, 5, 7, 5, 5],
-        'B' => [6, 5, 6, 5, 6],
-        'C' => [3, 4, 4, 4, 3],
-        'D' => [6, 5, 5, 5, 6],
-        'E' => [7, 4, 6, 4, 7],
-        'F' => [7, 4, 6, 4, 4],
-        'G' => [3, 4, 5, 5, 3],
-        'H' => [5, 5, 7, 5, 5],
-        'I' => [7, 2, 2, 2, 7],
-        'J' => [1, 1, 1, 5, 2],
-        'K' => [5, 5, 6, 5, 5],
-        'L' => [4, 4, 4, 4, 7],
-        'M' => [5, 7, 7, 5, 5],
-        'N' => [6, 5, 5, 5, 5],
-        'O' => [2, 5, 5, 5, 2],
-        'P' => [6, 5, 6, 4, 4],
-        'Q' => [2, 5, 5, 6, 3],
-        'R' => [6, 5, 6, 5, 5],
-        'S' => [3, 4, 2, 1, 6],
-        'T' => [7, 2, 2, 2, 2],
-        'U' => [5, 5, 5, 5, 7],
-        'V' => [5, 5, 5, 5, 2],
-        'W' => [5, 5, 7, 7, 5],
-        'X' => [5, 5, 2, 5, 5],
-        'Y' => [5, 5, 2, 2, 2],
-        'Z' => [7, 1, 2, 4, 7],
-        _ => [0; 5],
-    }
-}
-
-/// An RGB image being drawn.
-struct Canvas {
-    width: u32,
-    height: u32,
-    rgb: Vec<u8>,
-}
-
-impl Canvas {
-    fn new(width: u32, height: u32) -> Self {
-        Self {
-            width,
-            height,
-            rgb: vec![255; (width * height * 3) as usize],
-        }
-    }
-
-    fn fill(&mut self, x0: u32, y0: u32, x1: u32, y1: u32, colour: [u8; 3]) {
-        for y in y0..y1.min(self.height) {
-            for x in x0..x1.min(self.width) {
-                let at = ((y * self.width + x) * 3) as usize;
-                self.rgb[at..at + 3].copy_from_slice(&colour);
-            }
-        }
-    }
-
-    /// `text` in the 3×5 font, `scale` pixels per font pixel, centred on `centre_x`.
-    fn text(&mut self, text: &str, centre_x: u32, top: u32, scale: u32) {
-        let width = text.chars().count() as u32 * 4 * scale;
-        let mut x = centre_x.saturating_sub(width / 2);
-        for c in text.chars() {
-            for (row, bits) in glyph(c).iter().enumerate() {
-                for col in 0..3 {
-                    if bits & (4 >> col) != 0 {
-                        let (px, py) = (x + col * scale, top + row as u32 * scale);
-                        self.fill(px, py, px + scale, py + scale, [0, 0, 0]);
-                    }
-                }
-            }
-            x += 4 * scale;
-        }
-    }
-}
-
-/// Pixels per bar (a 13-character family name fits under it).
-const BAR_PITCH: u32 = 56;
-
-/// The success rate per family as a bar chart: the rate above each bar, the family and its
+/// One bar per family, in the table's order: the success rate above it, the family and its
 /// successes / episodes under it.
+fn family_bars(rows: &BTreeMap<String, (usize, usize, f64)>) -> Vec<Bar> {
+    rows.iter()
+        .map(|(family, (s, n, _))| {
+            let rate = *s as f64 / (*n).max(1) as f64;
+            Bar {
+                fraction: rate,
+                above: format!("{:.0}%", 100.0 * rate),
+                below: vec![family.clone(), format!("({s}/{n})")],
+            }
+        })
+        .collect()
+}
+
+/// The success rate per family as a bar chart (see [`family_bars`]).
 fn bar_chart(rows: &BTreeMap<String, (usize, usize, f64)>, path: &Path) -> anyhow::Result<()> {
-    let (w, h) = (20 + BAR_PITCH * rows.len().max(1) as u32, 260u32);
-    let (top, base) = (24u32, h - 36);
-    let mut canvas = Canvas::new(w, h);
-    for (b, (family, (s, n, _))) in rows.iter().enumerate() {
-        let rate = *s as f32 / (*n).max(1) as f32;
-        let x0 = 20 + BAR_PITCH * b as u32 + 8;
-        let bar_top = base - ((base - top) as f32 * rate) as u32;
-        canvas.fill(x0, bar_top, x0 + BAR_PITCH - 16, base, [40, 120, 200]);
-        let centre = x0 + (BAR_PITCH - 16) / 2;
-        canvas.text(&format!("{:.0}%", 100.0 * rate), centre, bar_top - 13, 2);
-        let name: String = family.chars().take(13).collect();
-        canvas.text(&name, centre, base + 6, 1);
-        canvas.text(&format!("({s}/{n})"), centre, base + 16, 1);
-    }
-    canvas.fill(16, base, w, base + 1, [0, 0, 0]);
-    let file =
-        std::fs::File::create(path).with_context(|| format!("writing {}", path.display()))?;
-    let mut encoder = png::Encoder::new(std::io::BufWriter::new(file), w, h);
-    encoder.set_color(png::ColorType::Rgb);
-    encoder.set_depth(png::BitDepth::Eight);
-    let mut writer = encoder.write_header()?;
-    writer.write_image_data(&canvas.rgb)?;
-    writer.finish()?;
-    Ok(())
+    matching_plot::bar_chart(&family_bars(rows))
+        .write_png(path)
+        .with_context(|| format!("writing {}", path.display()))
 }
 
 #[cfg(test)]
@@ -560,36 +459,23 @@ mod tests {
     }
 
     #[test]
-    fn the_chart_labels_each_bar_with_its_rate_and_family() {
-        let dir = tempfile::tempdir().unwrap();
-        let path = dir.path().join("chart.png");
+    fn the_chart_has_a_bar_per_family_with_its_rate_and_counts() {
         let rows = BTreeMap::from([
             ("push".to_owned(), (0usize, 2usize, 0.0)),
-            ("open-hinge".to_owned(), (3, 3, 4.8)),
+            ("open-hinge".to_owned(), (3, 4, 4.8)),
         ]);
+        let bars = family_bars(&rows);
+        assert_eq!(bars.len(), 2);
+        assert_eq!(bars[0].above, "75%");
+        assert_eq!(bars[0].below, ["open-hinge", "(3/4)"]);
+        assert!((bars[0].fraction - 0.75).abs() < 1e-9);
+        assert_eq!((bars[1].above.as_str(), bars[1].fraction), ("0%", 0.0));
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("chart.png");
         bar_chart(&rows, &path).unwrap();
         let decoder =
             png::Decoder::new(std::io::BufReader::new(std::fs::File::open(&path).unwrap()));
-        let mut reader = decoder.read_info().unwrap();
-        let mut rgb = vec![0; reader.output_buffer_size().unwrap()];
-        reader.next_frame(&mut rgb).unwrap();
-        let (w, h) = (20 + 2 * BAR_PITCH, 260);
-        let black_in = |x0: u32, x1: u32, y0: u32, y1: u32| {
-            (y0..y1)
-                .flat_map(|y| (x0..x1).map(move |x| ((y * w + x) * 3) as usize))
-                .filter(|&at| rgb[at..at + 3] == [0, 0, 0])
-                .count()
-        };
-        // Labels under both bars, a rate above each (the empty bar's "0%" sits on the axis).
-        for b in 0..2 {
-            let x0 = 20 + BAR_PITCH * b;
-            assert!(
-                black_in(x0, x0 + BAR_PITCH, h - 30, h) > 20,
-                "bar {b} label"
-            );
-        }
-        // open-hinge (first, alphabetically) is full: its "100%" is at the top.
-        assert!(black_in(20, 20 + BAR_PITCH, 0, 24) > 20);
-        assert_eq!(glyph('?'), [0; 5]);
+        let info = decoder.read_info().unwrap();
+        assert_eq!(info.info().width, 20 + 2 * matching_plot::BAR_PITCH);
     }
 }
