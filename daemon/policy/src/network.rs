@@ -89,6 +89,13 @@ impl NetConfig {
                 return Err(ConfigError(format!("{name} must be positive")));
             }
         }
+        if self.heads > ops::MAX_HEADS {
+            return Err(ConfigError(format!(
+                "heads = {} is above {}",
+                self.heads,
+                ops::MAX_HEADS
+            )));
+        }
         if !self.width.is_multiple_of(self.heads) {
             return Err(ConfigError(format!(
                 "heads ({}) must divide width ({})",

@@ -434,6 +434,9 @@ fn sum_slots(x: &[f32; MAX_FRAME_SLOTS]) -> f32 {
     quarter.iter().sum()
 }
 
+/// The most heads an attention call may have.
+pub const MAX_HEADS: usize = 16;
+
 /// Shapes of one attention call.
 #[derive(Debug, Clone, Copy)]
 pub struct AttentionShape {
@@ -469,45 +472,59 @@ pub fn attention_forward(
     let slots = edges.slots;
     let dh = width / heads;
     let scale = 1.0 / (dh as f32).sqrt();
+    // One query, slot-major: each key row is read once for all heads, the exponentials run
+    // branch-free over the whole `[slots, heads]` row (an unused slot's score is −∞ and its
+    // probability is set to 0 afterwards, so it never counts).
     let one = |i: usize, out_row: &mut [f32], p_row: &mut [f32]| {
         let qi = &q[i * width..(i + 1) * width];
+        let keys = &edges.keys[i * slots..(i + 1) * slots];
+        let mut max = [f32::NEG_INFINITY; MAX_HEADS];
+        for (s, (&key, p)) in keys.iter().zip(p_row.chunks_exact_mut(heads)).enumerate() {
+            if key == NO_KEY {
+                p.fill(f32::NEG_INFINITY);
+                continue;
+            }
+            let kr = &k[key as usize * width..(key as usize + 1) * width];
+            let b = &bias[(i * slots + s) * bias_stride + bias_col..][..heads];
+            for (h, ((p, b), m)) in p.iter_mut().zip(b).zip(&mut max).enumerate() {
+                let cols = h * dh..(h + 1) * dh;
+                *p = dot(&qi[cols.clone()], &kr[cols]) * scale + b;
+                *m = m.max(*p);
+            }
+        }
+        // A head with no key at all gets zeros, not NaN.
+        for m in &mut max[..heads] {
+            if *m == f32::NEG_INFINITY {
+                *m = 0.0;
+            }
+        }
+        for p in p_row.chunks_exact_mut(heads) {
+            for (p, m) in p.iter_mut().zip(&max) {
+                *p = math::exp(*p - m);
+            }
+        }
+        let mut sum = [0.0f32; MAX_HEADS];
+        for (&key, p) in keys.iter().zip(p_row.chunks_exact_mut(heads)) {
+            if key == NO_KEY {
+                p.fill(0.0);
+            } else {
+                for (sum, p) in sum.iter_mut().zip(p.iter()) {
+                    *sum += p;
+                }
+            }
+        }
+        let inv = sum.map(|s| if s > 0.0 { 1.0 / s } else { 0.0 });
         out_row.fill(0.0);
-        for h in 0..heads {
-            let cols = h * dh..(h + 1) * dh;
-            let mut max = f32::NEG_INFINITY;
-            for s in 0..slots {
-                let key = edges.keys[i * slots + s];
-                let score = if key == NO_KEY {
-                    f32::NEG_INFINITY
-                } else {
-                    let kr = &k[key as usize * width..][cols.clone()];
-                    dot(&qi[cols.clone()], kr) * scale
-                        + bias[(i * slots + s) * bias_stride + bias_col + h]
-                };
-                p_row[s * heads + h] = score;
-                max = max.max(score);
+        for (&key, p) in keys.iter().zip(p_row.chunks_exact_mut(heads)) {
+            if key == NO_KEY {
+                continue;
             }
-            let mut sum = 0.0;
-            for s in 0..slots {
-                let e = if max == f32::NEG_INFINITY || p_row[s * heads + h] == f32::NEG_INFINITY {
-                    0.0
-                } else {
-                    math::exp(p_row[s * heads + h] - max)
-                };
-                p_row[s * heads + h] = e;
-                sum += e;
-            }
-            let inv = if sum > 0.0 { 1.0 / sum } else { 0.0 };
-            for s in 0..slots {
-                let p = p_row[s * heads + h] * inv;
-                p_row[s * heads + h] = p;
-                let key = edges.keys[i * slots + s];
-                if key != NO_KEY && p != 0.0 {
-                    axpy(
-                        &mut out_row[cols.clone()],
-                        p,
-                        &v[key as usize * width..][cols.clone()],
-                    );
+            let vr = &v[key as usize * width..(key as usize + 1) * width];
+            for (h, (p, inv)) in p.iter_mut().zip(&inv).enumerate() {
+                *p *= inv;
+                if *p != 0.0 {
+                    let cols = h * dh..(h + 1) * dh;
+                    axpy(&mut out_row[cols.clone()], *p, &vr[cols]);
                 }
             }
         }
