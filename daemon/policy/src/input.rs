@@ -12,7 +12,9 @@ use matching_geometry::{
     pose::Vec3,
 };
 
-use crate::engine::ops::{Edges, NO_KEY, encoding_width, positional_encoding};
+use crate::engine::ops::{
+    Edges, NO_KEY, encoding_width, positional_encoding, positional_encodings,
+};
 use crate::network::NetConfig;
 
 /// Nodes per demo or current frame.
@@ -132,8 +134,8 @@ pub struct Batch {
     pub actions_per_sample: usize,
     samples: Vec<SampleNodes>,
     config: NetConfig,
-    /// The action segment's key buffers, kept between rebuilds.
-    action_keys: [Vec<(Segment, usize)>; 2],
+    /// The action segment's edge buffers, kept between rebuilds.
+    action_keys: [EdgeBuffers; 2],
 }
 
 /// A frame's nodes: positions (gripper frame) and validity, gripper nodes first.
@@ -193,32 +195,42 @@ fn push_token(out: &mut Vec<f32>, frequencies: usize, t: &Token) {
 /// One edge under construction: (key segment, key row within it, displacement key − query, type).
 type Edge = (Segment, usize, Vec3, usize);
 
+/// The buffers an [`EdgeBuilder`] fills: keys as (segment, row within it), and the displacements
+/// still to encode with where their features go.
+#[derive(Debug, Clone, Default, PartialEq)]
+struct EdgeBuffers {
+    keys: Vec<(Segment, usize)>,
+    pending: Vec<(usize, [f32; 3])>,
+}
+
 /// Edge lists under construction: slots per query, keys as (segment, row within it). Built in
-/// buffers that the caller hands over and gets back, so a rebuild allocates nothing.
+/// buffers that the caller hands over and gets back, so a rebuild allocates nothing; the
+/// displacements' positional encodings are computed together at the end.
 struct EdgeBuilder {
     slots: usize,
-    keys: Vec<(Segment, usize)>,
+    buffers: EdgeBuffers,
     features: Vec<f32>,
     frequencies: usize,
 }
 
 impl EdgeBuilder {
     fn new(slots: usize, frequencies: usize) -> Self {
-        Self::reusing(slots, frequencies, Vec::new(), Vec::new())
+        Self::reusing(slots, frequencies, EdgeBuffers::default(), Vec::new())
     }
 
-    /// A builder writing into `keys` and `features` (cleared).
+    /// A builder writing into `buffers` and `features` (cleared).
     fn reusing(
         slots: usize,
         frequencies: usize,
-        mut keys: Vec<(Segment, usize)>,
+        mut buffers: EdgeBuffers,
         mut features: Vec<f32>,
     ) -> Self {
-        keys.clear();
+        buffers.keys.clear();
+        buffers.pending.clear();
         features.clear();
         Self {
             slots,
-            keys,
+            buffers,
             features,
             frequencies,
         }
@@ -240,44 +252,48 @@ impl EdgeBuilder {
         for s in 0..self.slots {
             match edges.next().flatten() {
                 Some((segment, row, delta, kind)) => {
-                    self.keys.push((segment, row));
-                    let f = &mut self.features[start + s * width..start + (s + 1) * width];
-                    positional_encoding(&mut f[..pe], delta.to_array(), self.frequencies);
-                    f[pe + kind] = 1.0;
+                    self.buffers.keys.push((segment, row));
+                    let at = start + s * width;
+                    self.buffers.pending.push((at, delta.to_array()));
+                    self.features[at + pe + kind] = 1.0;
                 }
-                None => self.keys.push((Segment::Action, usize::MAX)),
+                None => self.buffers.keys.push((Segment::Action, usize::MAX)),
             }
         }
         debug_assert!(edges.next().is_none(), "more edges than slots");
     }
 
     /// Writes the edges into `edges` and `features` (global rows from the segments' offsets);
-    /// returns the key buffer for reuse.
+    /// returns the buffers for reuse.
     fn finish_into(
-        self,
+        mut self,
         segment: Segment,
         offsets: [usize; 3],
         total_rows: usize,
         edges: &mut Edges,
         features: &mut Vec<f32>,
-    ) -> Vec<(Segment, usize)> {
+    ) -> EdgeBuffers {
+        positional_encodings(&mut self.features, &self.buffers.pending, self.frequencies);
         edges.keys.clear();
-        edges.keys.extend(self.keys.iter().map(|&(segment, row)| {
-            if row == usize::MAX {
-                NO_KEY
-            } else {
-                (offsets[segment as usize] + row) as u32
-            }
-        }));
+        edges
+            .keys
+            .extend(self.buffers.keys.iter().map(|&(segment, row)| {
+                if row == usize::MAX {
+                    NO_KEY
+                } else {
+                    (offsets[segment as usize] + row) as u32
+                }
+            }));
         edges.index(self.slots, total_rows, offsets[segment as usize]);
         *features = self.features;
-        self.keys
+        self.buffers
     }
 }
 
 /// Appends the encoded points of `frame`'s groups to `seg`, one group per token.
 fn push_groups(seg: &mut SegmentInput, frame: &GraphFrame, frequencies: usize) {
     let pw = encoding_width(frequencies);
+    let mut pending = Vec::new();
     for node in 0..FRAME_NODES {
         if node >= GRIPPER_KEYPOINT_COUNT {
             let n = node - GRIPPER_KEYPOINT_COUNT;
@@ -285,17 +301,14 @@ fn push_groups(seg: &mut SegmentInput, frame: &GraphFrame, frequencies: usize) {
                 for p in &frame.groups[n] {
                     let start = seg.point_features.len();
                     seg.point_features.resize(start + pw, 0.0);
-                    positional_encoding(
-                        &mut seg.point_features[start..],
-                        p.to_array(),
-                        frequencies,
-                    );
+                    pending.push((start, p.to_array()));
                 }
             }
         }
         seg.group_offsets
             .push((seg.point_features.len() / pw) as u32);
     }
+    positional_encodings(&mut seg.point_features, &pending, frequencies);
 }
 
 /// The spatial edges of query `q` of a frame whose tokens start at `base` of `segment`: slot `k`

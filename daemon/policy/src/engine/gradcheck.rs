@@ -335,6 +335,30 @@ fn positional_encoding_backward_matches_finite_differences() {
 }
 
 #[test]
+fn encodings_in_lanes_equal_the_one_at_a_time_encoding() {
+    let mut rng = Rng::new(9);
+    for freqs in [0, 1, 6, 10] {
+        let w = encoding_width(freqs);
+        // 37 vectors: two full lanes and a partial one; rows spaced apart with gaps between.
+        let xs: Vec<(usize, [f32; 3])> = (0..37)
+            .map(|i| {
+                (
+                    i * (w + 2) + 1,
+                    [rng.normal(), rng.normal(), 3.0 * rng.normal()],
+                )
+            })
+            .collect();
+        let mut batched = vec![-7.0f32; 37 * (w + 2) + 1];
+        let mut single = batched.clone();
+        positional_encodings(&mut batched, &xs, freqs);
+        for &(at, x) in &xs {
+            positional_encoding(&mut single[at..at + w], x, freqs);
+        }
+        assert_eq!(batched, single, "{freqs} frequencies");
+    }
+}
+
+#[test]
 fn max_pool_backward_matches_finite_differences() {
     let mut rng = Rng::new(6);
     let width = 5;

@@ -853,6 +853,40 @@ pub fn positional_encoding(out: &mut [f32], x: [f32; 3], frequencies: usize) {
     }
 }
 
+/// [`positional_encoding`] of many vectors at once: `xs[i].1` is encoded into
+/// `out[xs[i].0..][..encoding_width(frequencies)]`. Runs over lanes of 16 vectors, so the sines
+/// and cosines vectorise; the values equal the one-at-a-time encoding's.
+pub fn positional_encodings(out: &mut [f32], xs: &[(usize, [f32; 3])], frequencies: usize) {
+    const LANES: usize = 16;
+    for lane in xs.chunks(LANES) {
+        for (d, row) in (0..3).map(|d| (d, 3 + 2 * frequencies * d)) {
+            let mut x = [0.0f32; LANES];
+            for (x, (at, v)) in x.iter_mut().zip(lane) {
+                *x = v[d];
+                out[at + d] = v[d];
+            }
+            let (mut s, mut c) = ([0.0f32; LANES], [1.0f32; LANES]);
+            let mut a = std::f32::consts::PI;
+            for f in 0..frequencies {
+                if f % 4 == 0 {
+                    for i in 0..LANES {
+                        (s[i], c[i]) = math::sin_cos(a * x[i]);
+                    }
+                } else {
+                    for i in 0..LANES {
+                        (s[i], c[i]) = (2.0 * s[i] * c[i], (c[i] - s[i]) * (c[i] + s[i]));
+                    }
+                }
+                for (i, (at, _)) in lane.iter().enumerate() {
+                    out[at + row + 2 * f] = s[i];
+                    out[at + row + 2 * f + 1] = c[i];
+                }
+                a *= 2.0;
+            }
+        }
+    }
+}
+
 /// The backward of [`positional_encoding`]: the gradient with respect to `x`.
 pub fn positional_encoding_backward(dout: &[f32], x: [f32; 3], frequencies: usize) -> [f32; 3] {
     let mut encoded = vec![0.0; encoding_width(frequencies)];
