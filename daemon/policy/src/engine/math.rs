@@ -60,13 +60,18 @@ pub fn sin_cos(x: f32) -> (f32, f32) {
     let c = 1.0
         + r2 * (-0.5
             + r2 * (1.0 / 24.0 + r2 * (-1.0 / 720.0 + r2 * (1.0 / 40_320.0 - r2 / 3_628_800.0))));
-    let quadrant = (q as i32) & 3;
-    match quadrant {
-        0 => (s, c),
-        1 => (c, -s),
-        2 => (-s, -c),
-        _ => (-c, s),
-    }
+    // The quadrant q mod 4 in float arithmetic and selects (no integer conversion), so loops
+    // over lanes vectorise: 0 → (s, c), 1 → (c, −s), 2 → (−s, −c), 3 → (−c, s).
+    let quadrant = q - 4.0 * (q * 0.25).floor();
+    let odd = quadrant == 1.0 || quadrant == 3.0;
+    let (sin, cos) = if odd { (c, s) } else { (s, c) };
+    let sin_sign = if quadrant >= 2.0 { -1.0 } else { 1.0 };
+    let cos_sign = if quadrant == 1.0 || quadrant == 2.0 {
+        -1.0
+    } else {
+        1.0
+    };
+    (sin * sin_sign, cos * cos_sign)
 }
 
 #[cfg(test)]
