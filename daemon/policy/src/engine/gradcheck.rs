@@ -307,6 +307,30 @@ fn dense_frame_attention_backward_matches_finite_differences() {
 }
 
 #[test]
+fn attention_over_queries_sharing_keys_matches_finite_differences() {
+    // 7 queries (rows 5..12 of 12) of 4 slots in two runs of shared keys, as action gripper nodes
+    // over their frame's and the current frame's nodes: some slots unused by some queries, slot
+    // 3 by the whole first run (so one head may see no key at all).
+    let run = |shared: [u32; 4], queries: usize, unused: usize| -> Vec<u32> {
+        (0..queries)
+            .flat_map(|q| {
+                shared.into_iter().enumerate().map(move |(s, k)| {
+                    if (q + s) % unused == 0 && s != q % 4 {
+                        NO_KEY
+                    } else {
+                        k
+                    }
+                })
+            })
+            .collect()
+    };
+    let keys = [run([0, 1, 5, NO_KEY], 3, 2), run([2, 3, 4, 11], 4, 3)].concat();
+    let edges = Edges::new(4, keys, 12, 5);
+    assert!(!edges.frames);
+    check_attention(&edges, 12, 6);
+}
+
+#[test]
 fn positional_encoding_backward_matches_finite_differences() {
     let x = [0.031f32, -0.12, 0.27];
     let mut rng = Rng::new(5);

@@ -62,7 +62,8 @@ pub fn sin_cos(x: f32) -> (f32, f32) {
             + r2 * (1.0 / 24.0 + r2 * (-1.0 / 720.0 + r2 * (1.0 / 40_320.0 - r2 / 3_628_800.0))));
     // The quadrant q mod 4 in float arithmetic and selects (no integer conversion), so loops
     // over lanes vectorise: 0 → (s, c), 1 → (c, −s), 2 → (−s, −c), 3 → (−c, s).
-    let quadrant = q - 4.0 * (q * 0.25).floor();
+    // ⌊q/4⌋ by rounding q/4 − 3/8 to nearest (q is whole: q/4's fraction is 0, ¼, ½ or ¾).
+    let quadrant = q - 4.0 * (((q * 0.25 - 0.375) + ROUND) - ROUND);
     let odd = quadrant == 1.0 || quadrant == 3.0;
     let (sin, cos) = if odd { (c, s) } else { (s, c) };
     let sin_sign = if quadrant >= 2.0 { -1.0 } else { 1.0 };
