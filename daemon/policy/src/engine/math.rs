@@ -19,7 +19,9 @@ pub fn exp(x: f32) -> f32 {
             + y * (0.5
                 + y * (1.0 / 6.0
                     + y * (1.0 / 24.0 + y * (1.0 / 120.0 + y * (1.0 / 720.0 + y / 5040.0))))));
-    let scale = f32::from_bits(((r as i32 + 127) as u32) << 23);
+    // 2^r from the bits of r + 127 + ROUND (whole, so its low mantissa bits are r + 127 and
+    // the rest shifts out): no integer conversion, so loops over this vectorise.
+    let scale = f32::from_bits(((r + 127.0) + ROUND).to_bits() << 23);
     p * scale
 }
 
