@@ -97,6 +97,7 @@ pub struct EvalOptions {
     /// Run the paper's ablation grid at this level instead: planner overlap / half / whole ×
     /// 1 / 2 demos × learned (with --checkpoint) / retargeting policy, plus two-stage and naive
     /// matching (overlap, 1 demo) for each policy; one folder per cell and `grid.md` over all.
+    /// Started again after an interruption, it reuses the cells already finished.
     #[arg(long)]
     pub grid: bool,
 }
@@ -230,11 +231,42 @@ fn grid_cells(options: &EvalOptions) -> Vec<(String, EvalOptions)> {
     cells
 }
 
+/// The episodes of a cell that an earlier (interrupted) grid run finished: its `results.json`
+/// when that has every episode of the same settings, so a grid started again resumes.
+fn finished_cell(cell: &EvalOptions) -> Option<Vec<EpisodeResult>> {
+    let text = std::fs::read_to_string(cell.out.join("results.json")).ok()?;
+    let json: serde_json::Value = serde_json::from_str(&text).ok()?;
+    let same = |key: &str, value: serde_json::Value| json.get(key) == Some(&value);
+    let settings = same("level", serde_json::json!(cell.level))
+        && same("checkpoint", serde_json::json!(cell.checkpoint))
+        && same("timeout_s", serde_json::json!(cell.timeout_s))
+        && same("demos", serde_json::json!(cell.demos))
+        && same("planner", serde_json::json!(cell.planner))
+        && same("matching", serde_json::json!(cell.matching));
+    let episodes: Vec<EpisodeResult> =
+        serde_json::from_value(json.get("episodes")?.clone()).ok()?;
+    let complete = episodes.len() == cell.episodes
+        && episodes
+            .iter()
+            .enumerate()
+            .all(|(i, e)| e.episode == i && e.task_seed == cell.seed + i as u64);
+    (settings && complete).then_some(episodes)
+}
+
 /// Runs the ablation grid (see [`EvalOptions::grid`]): every cell's folder and `grid.md`.
 pub fn run_grid(options: &EvalOptions) -> anyhow::Result<()> {
     let mut grid = String::new();
     for (label, cell) in grid_cells(options) {
-        let results = run(&cell)?;
+        let results = match finished_cell(&cell) {
+            Some(results) => {
+                eprintln!(
+                    "grid: {label}: reusing the finished cell in {}",
+                    cell.out.display()
+                );
+                results
+            }
+            None => run(&cell)?,
+        };
         let table = table(options.level, &label, &results);
         if grid.is_empty() {
             grid.push_str(
@@ -456,6 +488,39 @@ mod tests {
         let cells = grid_cells(&options);
         assert_eq!(cells.len(), 7);
         assert_eq!(cells[6].1.matching.as_deref(), Some("naive"));
+    }
+
+    #[test]
+    fn a_finished_grid_cell_is_reused_only_with_the_same_settings_and_every_episode() {
+        let dir = tempfile::tempdir().unwrap();
+        let mut cell = Cli::parse_from(["eval", "--episodes", "2", "--timeout-s", "30"]).options;
+        cell.out = dir.path().to_path_buf();
+        assert_eq!(finished_cell(&cell), None, "nothing run yet");
+        let results: Vec<EpisodeResult> = (0..2)
+            .map(|i| EpisodeResult {
+                episode: i,
+                task_seed: cell.seed + i as u64,
+                layout_seed: cell.seed + i as u64,
+                family: "push".into(),
+                objects: vec!["block".into()],
+                success: i == 0,
+                seconds: 4.0,
+            })
+            .collect();
+        write_outputs(&cell, "retarget", &results).unwrap();
+        assert_eq!(finished_cell(&cell), Some(results.clone()));
+        let longer = EvalOptions {
+            timeout_s: 60,
+            ..cell.clone()
+        };
+        assert_eq!(finished_cell(&longer), None, "another timeout");
+        let more = EvalOptions {
+            episodes: 3,
+            ..cell.clone()
+        };
+        assert_eq!(finished_cell(&more), None, "an episode missing");
+        write_outputs(&cell, "retarget", &results[..1]).unwrap();
+        assert_eq!(finished_cell(&cell), None, "an interrupted cell");
     }
 
     #[test]
