@@ -36,6 +36,14 @@ pub enum DataError {
     /// A set with fewer than two usable realisations (a demo and a current state).
     #[error("task set {0}: fewer than two realisations with rendered frames")]
     TooFewRealisations(PathBuf),
+    /// Training data generated on the fly could not be made.
+    #[error("generated training set {index}: {reason}")]
+    Generate {
+        /// The generated set.
+        index: u64,
+        /// What went wrong.
+        reason: String,
+    },
 }
 
 /// Unidentified points kept per frame (for the local groups); identified points are all kept.
@@ -106,7 +114,11 @@ pub fn observe_record(record: &FrameRecord, cameras: &[Camera]) -> ObservedFrame
 impl TaskSet {
     /// Reads a task-set file.
     pub fn read(path: &Path) -> Result<Self, DataError> {
-        let file = TaskSetFile::read(path)?;
+        Self::from_file(TaskSetFile::read(path)?, path)
+    }
+
+    /// The task set of a file's contents (read, or generated in memory), named `path` in errors.
+    pub fn from_file(file: TaskSetFile, path: &Path) -> Result<Self, DataError> {
         let cameras = file.cameras();
         let mut realisations: Vec<Realisation> = file
             .trajectories

@@ -14,6 +14,7 @@ use matching_plot::{Axis, LineChart, PALETTE, Series};
 
 use crate::{
     data::{Sample, TaskSet},
+    generated::Pool,
     trainer::{TrainConfig, TrainError, Trainer, batch_samples},
 };
 
@@ -48,14 +49,12 @@ pub struct LogLine {
 }
 
 fn io_err(path: &Path) -> impl Fn(std::io::Error) -> TrainError + '_ {
-    move |source| TrainError::Io {
-        path: path.display().to_string(),
-        source,
-    }
+    move |source| TrainError::io(path, source)
 }
 
 /// Runs (or resumes) training to `config.steps`, from `init`'s weights when given (a fresh
-/// initialisation otherwise); returns the log.
+/// initialisation otherwise), on `train`'s sets or, with `config.generate`, on sets generated
+/// while it runs; returns the log.
 pub fn run(
     config: TrainConfig,
     init: Option<matching_policy::network::Network>,
@@ -63,6 +62,9 @@ pub fn run(
     validation: &[TaskSet],
     options: &RunOptions,
 ) -> Result<Vec<LogLine>, TrainError> {
+    if config.generate.is_none() && train.is_empty() {
+        return Err(TrainError::NoSamples(0));
+    }
     let dir = &options.dir;
     std::fs::create_dir_all(dir).map_err(io_err(dir))?;
     let state_path = dir.join("state.safetensors");
@@ -93,14 +95,33 @@ pub fn run(
         batch_samples(validation, &config, 0, 0x5A11_DA7E)?
     };
 
-    // Batches are drawn on a second thread, in step order.
+    // Batches are drawn on a second thread, in step order (from generated sets, built on a
+    // third, when the config asks for them).
     let (tx, rx) = mpsc::sync_channel::<Result<Vec<Sample>, TrainError>>(2);
     let first = trainer.step;
     let producer = {
         let train = Arc::clone(&train);
         std::thread::spawn(move || {
+            let mut pool = match config
+                .generate
+                .map(|g| Pool::starting_at(g, first))
+                .transpose()
+            {
+                Ok(pool) => pool,
+                Err(e) => {
+                    let _ = tx.send(Err(e.into()));
+                    return;
+                }
+            };
             for step in first..config.steps {
-                if tx.send(batch_samples(&train, &config, step, 0)).is_err() {
+                let batch = match &mut pool {
+                    Some(pool) => pool
+                        .at(step)
+                        .map_err(TrainError::from)
+                        .and_then(|sets| batch_samples(sets, &config, step, 0)),
+                    None => batch_samples(&train, &config, step, 0),
+                };
+                if tx.send(batch).is_err() {
                     return;
                 }
             }

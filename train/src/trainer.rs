@@ -17,7 +17,10 @@ use matching_policy::{
 };
 use safetensors::{Dtype, SafeTensors, tensor::TensorView};
 
-use crate::data::{Sample, SampleConfig, TaskSet, sample};
+use crate::{
+    data::{Sample, SampleConfig, TaskSet, sample},
+    generated::GenerateConfig,
+};
 
 /// The trainer's settings.
 #[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
@@ -45,6 +48,9 @@ pub struct TrainConfig {
     pub samples: SampleConfig,
     /// Seed of initialisation and sampling.
     pub seed: u64,
+    /// Task sets generated on the fly instead of read from files.
+    #[serde(default)]
+    pub generate: Option<GenerateConfig>,
 }
 
 impl Default for TrainConfig {
@@ -61,6 +67,7 @@ impl Default for TrainConfig {
             train_encoder: false,
             samples: SampleConfig::default(),
             seed: 0,
+            generate: None,
         }
     }
 }
@@ -102,6 +109,33 @@ pub enum TrainError {
         /// The cause.
         source: std::io::Error,
     },
+    /// Writing a file failed because its disk (or quota) is full.
+    #[error(
+        "{path}: the disk is full (or the quota spent); free some space or give the run another folder (--out), then continue it with --resume"
+    )]
+    DiskFull {
+        /// The file.
+        path: String,
+    },
+    /// Training data generated on the fly.
+    #[error(transparent)]
+    Data(#[from] crate::data::DataError),
+}
+
+impl TrainError {
+    /// The error of an I/O failure on `path`: [`TrainError::DiskFull`] when the disk or quota is
+    /// full, [`TrainError::Io`] otherwise.
+    pub fn io(path: &Path, source: std::io::Error) -> Self {
+        match source.kind() {
+            std::io::ErrorKind::StorageFull | std::io::ErrorKind::QuotaExceeded => Self::DiskFull {
+                path: path.display().to_string(),
+            },
+            _ => Self::Io {
+                path: path.display().to_string(),
+                source,
+            },
+        }
+    }
 }
 
 /// The samples of step `step` (a pure function of the seed and the step, so a resumed run sees
@@ -277,10 +311,7 @@ impl Trainer {
 
     /// Writes the whole state (weights, EMA, moments, step, config) for resuming.
     pub fn save_state(&self, path: &Path) -> Result<(), TrainError> {
-        let io = |source| TrainError::Io {
-            path: path.display().to_string(),
-            source,
-        };
+        let io = |source| TrainError::io(path, source);
         let bytes = |v: &[f32]| v.iter().flat_map(|x| x.to_le_bytes()).collect::<Vec<u8>>();
         let buffers = [
             ("params", bytes(&self.network.params.values)),
@@ -319,10 +350,7 @@ impl Trainer {
             path: p.clone(),
             reason,
         };
-        let data = std::fs::read(path).map_err(|source| TrainError::Io {
-            path: p.clone(),
-            source,
-        })?;
+        let data = std::fs::read(path).map_err(|source| TrainError::io(path, source))?;
         let (_, header) = SafeTensors::read_metadata(&data).map_err(|e| bad(e.to_string()))?;
         let tensors = SafeTensors::deserialize(&data).map_err(|e| bad(e.to_string()))?;
         let meta = header.metadata().clone().unwrap_or_default();

@@ -9,8 +9,9 @@ use matching_policy::network::{EncoderConfig, NetConfig};
 use matching_sim::dataset::{DatasetConfig, generate};
 use matching_train::{
     data::{self, TaskSet},
+    generated::{GenerateConfig, Pool},
     run::{RunOptions, run},
-    trainer::{TrainConfig, Trainer, batch_samples},
+    trainer::{TrainConfig, TrainError, Trainer, batch_samples},
 };
 
 fn tiny_dataset(dir: &Path) -> Vec<TaskSet> {
@@ -128,6 +129,83 @@ fn a_resumed_run_continues_exactly() {
 }
 
 #[test]
+fn a_run_on_generated_sets_meets_new_sets_and_resumes_exactly() {
+    let dir = tempfile::tempdir().unwrap();
+    let generate = GenerateConfig {
+        seed: 5,
+        pool: 2,
+        steps_per_set: 3,
+        realisations: 2,
+        width: 64,
+        height: 48,
+    };
+    let config = TrainConfig {
+        steps: 8,
+        generate: Some(generate),
+        ..tiny_config()
+    };
+    // The pool slides: step 3 no longer draws from set 0 and meets set 2.
+    let mut pool = Pool::starting_at(generate, 0).unwrap();
+    let names = |sets: &[TaskSet]| -> Vec<String> {
+        sets.iter().map(|s| s.path.display().to_string()).collect()
+    };
+    assert_eq!(
+        names(pool.at(0).unwrap()),
+        ["generated set 0", "generated set 1"]
+    );
+    let mut partial = Trainer::new(config).unwrap();
+    for step in 0..4 {
+        partial.train_step(&batch_samples(pool.at(step).unwrap(), &config, step, 0).unwrap());
+    }
+    assert_eq!(
+        names(pool.at(3).unwrap()),
+        ["generated set 1", "generated set 2"]
+    );
+    let options = |name: &str, resume| RunOptions {
+        dir: dir.path().join(name),
+        log_every: 4,
+        checkpoint_every: 8,
+        resume,
+        progress: false,
+    };
+    let validation = matching_train::generated::validation_sets(&generate, 1).unwrap();
+    run(
+        config,
+        None,
+        Arc::new(Vec::new()),
+        &validation,
+        &options("a", false),
+    )
+    .unwrap();
+    // Run b stopped after 4 steps (its state on disk) and resumes: its pool starts at step 4.
+    std::fs::create_dir_all(dir.path().join("b")).unwrap();
+    partial
+        .save_state(&dir.path().join("b/state.safetensors"))
+        .unwrap();
+    run(
+        config,
+        None,
+        Arc::new(Vec::new()),
+        &validation,
+        &options("b", true),
+    )
+    .unwrap();
+    let a = Trainer::resume(&dir.path().join("a/state.safetensors"), config).unwrap();
+    let b = Trainer::resume(&dir.path().join("b/state.safetensors"), config).unwrap();
+    assert_eq!(b.step, 8);
+    assert_eq!(b.network.params.values, a.network.params.values);
+    assert_eq!(b.ema, a.ema);
+    // Resuming on files (or another pool) is refused: the data source is part of the config.
+    let on_files = TrainConfig {
+        generate: None,
+        ..config
+    };
+    let sets = Arc::new(tiny_dataset(&dir.path().join("data")));
+    let refused = run(on_files, None, sets, &[], &options("b", true)).unwrap_err();
+    assert!(format!("{refused:#}").contains("generate"), "{refused:#}");
+}
+
+#[test]
 fn bad_inputs_are_refused_clearly() {
     let dir = tempfile::tempdir().unwrap();
     let empty = data::read_dir(dir.path()).unwrap_err().to_string();
@@ -146,6 +224,31 @@ fn bad_inputs_are_refused_clearly() {
         .unwrap_err()
         .to_string();
     assert!(not_state.contains("broken.mcap"), "{not_state}");
+    // A full disk is named as such (Linux's /dev/full answers every write with ENOSPC).
+    let full = Path::new("/dev/full");
+    if full.exists() {
+        let e = TrainError::io(full, std::fs::write(full, b"x").unwrap_err()).to_string();
+        assert!(e.contains("/dev/full") && e.contains("disk is full"), "{e}");
+    }
+    let other = TrainError::io(full, std::io::ErrorKind::PermissionDenied.into()).to_string();
+    assert!(!other.contains("disk is full"), "{other}");
+    // No data at all.
+    let none = run(
+        tiny_config(),
+        None,
+        Arc::new(Vec::new()),
+        &[],
+        &RunOptions {
+            dir: dir.path().join("run"),
+            log_every: 1,
+            checkpoint_every: 1,
+            resume: false,
+            progress: false,
+        },
+    )
+    .unwrap_err()
+    .to_string();
+    assert!(none.contains("0 task sets"), "{none}");
 }
 
 #[test]

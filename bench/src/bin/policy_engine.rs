@@ -97,19 +97,19 @@ fn main() -> anyhow::Result<()> {
     let g = full_graph(&mut rng, 2);
     let mut policy = DiffusionPolicy::new(net.clone(), SamplerConfig::default());
     let chunks = if quick { 30 } else { 300 };
+    // Cold: every chunk a new episode. Warm: the chunks of one episode, one after another.
     let mut cold = Histogram::<u64>::new(3)?;
     let mut warm = Histogram::<u64>::new(3)?;
-    for i in 0..chunks + 5 {
-        policy.reset();
-        let t = Instant::now();
-        policy.predict(&g, &[])?;
-        let cold_ns = t.elapsed().as_nanos() as u64;
-        let t = Instant::now();
-        policy.predict(&g, &[])?;
-        let warm_ns = t.elapsed().as_nanos() as u64;
-        if i >= 5 {
-            cold.record(cold_ns)?;
-            warm.record(warm_ns)?;
+    for (histogram, reset) in [(&mut cold, true), (&mut warm, false)] {
+        for i in 0..chunks + 5 {
+            if reset {
+                policy.reset();
+            }
+            let t = Instant::now();
+            policy.predict(&g, &[])?;
+            if i >= 5 {
+                histogram.record(t.elapsed().as_nanos() as u64)?;
+            }
         }
     }
     // FLOPs of a chunk: demo (cold only) + current + 4 × action segment.

@@ -13,10 +13,14 @@ use matching_train::{
     data,
     descriptor::{DescriptorTrainConfig, train_descriptor},
     descriptor_eval::{Level, MatchEvalConfig, score_matching},
+    generated::{self, GenerateConfig},
     pretrain::{PretrainConfig, pretrain_encoder},
     run::{RunOptions, run},
     trainer::TrainConfig,
 };
+
+/// Validation sets generated for a run on generated data without `--validation`.
+const VALIDATION_SETS: usize = 8;
 
 #[derive(Parser)]
 #[command(version, about = "Trains the MatchingPolicy diffusion policy")]
@@ -27,12 +31,31 @@ struct Cli {
 
 #[derive(Subcommand)]
 enum Command {
-    /// Trains (or resumes) a run on task-set files.
+    /// Trains (or resumes) a run on task-set files or on task sets generated on the fly.
     Train {
         /// Folder of training task sets (`matchingd dataset generate --out DIR`).
+        #[arg(
+            long,
+            required_unless_present = "generate",
+            conflicts_with = "generate"
+        )]
+        data: Option<PathBuf>,
+        /// Generate the task sets on the fly instead (a background thread), so a long run never
+        /// meets the same set twice in the same way and needs no dataset on disk.
         #[arg(long)]
-        data: PathBuf,
-        /// Folder of validation task sets.
+        generate: bool,
+        /// With --generate: task sets the batches of a step draw from.
+        #[arg(long, default_value_t = 32)]
+        pool: usize,
+        /// With --generate: steps after which the oldest set of the pool gives way to a new one.
+        #[arg(long, default_value_t = 20)]
+        steps_per_set: u64,
+        /// With --generate: the generated dataset's seed (its sets are those of `matchingd
+        /// dataset generate --seed S`).
+        #[arg(long, default_value_t = 0)]
+        generate_seed: u64,
+        /// Folder of validation task sets (with --generate and without this: 8 sets generated
+        /// from another seed).
         #[arg(long)]
         validation: Option<PathBuf>,
         /// The run folder (config, log, checkpoints, loss curve).
@@ -140,6 +163,10 @@ fn main() -> anyhow::Result<()> {
     match Cli::parse().command {
         Command::Train {
             data: data_dir,
+            generate,
+            pool,
+            steps_per_set,
+            generate_seed,
             validation,
             out,
             resume,
@@ -160,6 +187,12 @@ fn main() -> anyhow::Result<()> {
                 lr,
                 train_encoder,
                 seed,
+                generate: generate.then_some(GenerateConfig {
+                    seed: generate_seed,
+                    pool,
+                    steps_per_set,
+                    ..GenerateConfig::default()
+                }),
                 ..TrainConfig::default()
             };
             config.network.width = width;
@@ -173,15 +206,36 @@ fn main() -> anyhow::Result<()> {
                 None => None,
             };
             config.network.validate()?;
-            eprintln!("reading task sets from {}", data_dir.display());
-            let train = data::read_dir(&data_dir)?;
-            let validation = match &validation {
-                Some(v) => data::read_dir(v)?,
-                None => Vec::new(),
+            let train = match (&data_dir, config.generate) {
+                (Some(dir), _) => {
+                    eprintln!("reading task sets from {}", dir.display());
+                    data::read_dir(dir)?
+                }
+                (None, Some(g)) => {
+                    g.validate()?;
+                    eprintln!(
+                        "generating task sets on the fly: a pool of {} from seed {}, a new one every {} steps (the first pool takes a while)",
+                        g.pool, g.seed, g.steps_per_set
+                    );
+                    Vec::new()
+                }
+                (None, None) => anyhow::bail!("give --data DIR or --generate"),
+            };
+            let validation = match (&validation, config.generate) {
+                (Some(v), _) => data::read_dir(v)?,
+                (None, Some(g)) => {
+                    eprintln!("generating {VALIDATION_SETS} validation sets");
+                    generated::validation_sets(&g, VALIDATION_SETS)?
+                }
+                (None, None) => Vec::new(),
             };
             eprintln!(
                 "{} training and {} validation task sets; run folder {}",
-                train.len(),
+                if config.generate.is_some() {
+                    "generated".to_owned()
+                } else {
+                    train.len().to_string()
+                },
                 validation.len(),
                 out.display()
             );

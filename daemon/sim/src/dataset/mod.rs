@@ -455,11 +455,34 @@ pub fn generate_set(
     renderer: &Renderer,
     path: &Path,
 ) -> Result<(), SimError> {
+    let set = build_set(config, set_index, renderer)?;
+    let partial = path.with_extension("mcap.partial");
+    let mut writer = SetWriter::create(&partial, &set.set)?;
+    for trajectory in &set.trajectories {
+        writer.trajectory(trajectory)?;
+        for frame in set
+            .frames
+            .iter()
+            .filter(|f| f.realisation == trajectory.realisation)
+        {
+            writer.frame(frame)?;
+        }
+    }
+    writer.finish()?;
+    std::fs::rename(&partial, path).map_err(|e| SimError::io(path, e))
+}
+
+/// Generates set `set_index` of `config` in memory, as [`generate_set`] writes it (the trainer's
+/// on-the-fly data).
+pub fn build_set(
+    config: &DatasetConfig,
+    set_index: u64,
+    renderer: &Renderer,
+) -> Result<TaskSetFile, SimError> {
     let mut rng = SimRng::new(derive_seed(config.seed, set_index));
     let spec = TaskSpec::sample(&mut rng, config.split)?;
-    let record = set_record(config, set_index, &spec, renderer.cameras());
-    let partial = path.with_extension("mcap.partial");
-    let mut writer = SetWriter::create(&partial, &record)?;
+    let set = set_record(config, set_index, &spec, renderer.cameras());
+    let (mut trajectories, mut frames) = (Vec::new(), Vec::new());
     let mut reference: Option<Vec<ObjectState>> = None;
     for realisation in 0..config.realisations {
         let mut attempt = 0;
@@ -488,7 +511,6 @@ pub fn generate_set(
                 });
             }
         };
-        writer.trajectory(&executed.record)?;
         for &k in &executed.record.keyframes {
             let step = &executed.record.steps[k as usize];
             let world = world_at_step(&spec, step)?;
@@ -523,11 +545,15 @@ pub fn generate_set(
                     })
                     .collect(),
             };
-            writer.frame(&frame)?;
+            frames.push(frame);
         }
+        trajectories.push(executed.record);
     }
-    writer.finish()?;
-    std::fs::rename(&partial, path).map_err(|e| SimError::io(path, e))
+    Ok(TaskSetFile {
+        set,
+        trajectories,
+        frames,
+    })
 }
 
 /// What a generation run wrote.
