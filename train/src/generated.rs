@@ -10,7 +10,8 @@
 use std::{collections::VecDeque, ops::Range, path::PathBuf, sync::mpsc};
 
 use matching_sim::{
-    dataset::{DatasetConfig, build_set},
+    dataset::{DatasetConfig, RealisationLayouts, build_set},
+    layout::LayoutPerturbation,
     render::{Renderer, default_cameras},
     split::Split,
 };
@@ -29,6 +30,9 @@ pub struct GenerateConfig {
     pub steps_per_set: u64,
     /// Realisations (expert trajectories) per set.
     pub realisations: u32,
+    /// Realisations after a set's first perturb its layout by this (`None`: each draws a fresh
+    /// layout).
+    pub layouts: Option<LayoutPerturbation>,
     /// Image width, pixels.
     pub width: u32,
     /// Image height, pixels.
@@ -43,6 +47,7 @@ impl Default for GenerateConfig {
             pool: 32,
             steps_per_set: 20,
             realisations: dataset.realisations,
+            layouts: Some(LayoutPerturbation::LAYOUT_EASY),
             width: dataset.width,
             height: dataset.height,
         }
@@ -79,6 +84,9 @@ impl GenerateConfig {
             seed: self.seed,
             split: Split::Train,
             realisations: self.realisations,
+            layouts: self
+                .layouts
+                .map_or(RealisationLayouts::Random, RealisationLayouts::Perturb),
             width: self.width,
             height: self.height,
             ..DatasetConfig::default()

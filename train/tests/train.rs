@@ -138,6 +138,7 @@ fn a_run_on_generated_sets_meets_new_sets_and_resumes_exactly() {
         realisations: 2,
         width: 64,
         height: 48,
+        ..GenerateConfig::default()
     };
     let config = TrainConfig {
         steps: 8,

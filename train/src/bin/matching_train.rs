@@ -9,6 +9,7 @@ use matching_correspond::{
     descriptor::{BuiltinDescriptor, DenseDescriptor},
 };
 use matching_descriptor_onnx::{OnnxDescriptor, OnnxDescriptorConfig};
+use matching_sim::layout::LayoutPerturbation;
 use matching_train::{
     data,
     descriptor::{DescriptorTrainConfig, train_descriptor},
@@ -18,6 +19,27 @@ use matching_train::{
     run::{RunOptions, run},
     trainer::TrainConfig,
 };
+
+/// Layouts of a generated set's realisations after the first.
+#[derive(Debug, Clone, Copy, clap::ValueEnum)]
+enum Layouts {
+    /// Each draws a fresh layout.
+    Random,
+    /// The first one's layout perturbed as at Layout-Easy.
+    LayoutEasy,
+    /// The first one's layout perturbed as at Layout-Hard.
+    LayoutHard,
+}
+
+impl Layouts {
+    fn perturbation(self) -> Option<LayoutPerturbation> {
+        match self {
+            Self::Random => None,
+            Self::LayoutEasy => Some(LayoutPerturbation::LAYOUT_EASY),
+            Self::LayoutHard => Some(LayoutPerturbation::LAYOUT_HARD),
+        }
+    }
+}
 
 /// Validation sets generated for a run on generated data without `--validation`.
 const VALIDATION_SETS: usize = 8;
@@ -50,10 +72,13 @@ enum Command {
         /// With --generate: steps after which the oldest set of the pool gives way to a new one.
         #[arg(long, default_value_t = 20)]
         steps_per_set: u64,
-        /// With --generate: the generated dataset's seed (its sets are those of `matchingd
-        /// dataset generate --seed S`).
+        /// With --generate: the generated dataset's seed.
         #[arg(long, default_value_t = 0)]
         generate_seed: u64,
+        /// With --generate: how a set's realisations after the first are laid out (as
+        /// `matchingd dataset generate --layouts`).
+        #[arg(long, value_enum, default_value_t = Layouts::LayoutEasy)]
+        generate_layouts: Layouts,
         /// Folder of validation task sets (with --generate and without this: 8 sets generated
         /// from another seed).
         #[arg(long)]
@@ -167,6 +192,7 @@ fn main() -> anyhow::Result<()> {
             pool,
             steps_per_set,
             generate_seed,
+            generate_layouts,
             validation,
             out,
             resume,
@@ -191,6 +217,7 @@ fn main() -> anyhow::Result<()> {
                     seed: generate_seed,
                     pool,
                     steps_per_set,
+                    layouts: generate_layouts.perturbation(),
                     ..GenerateConfig::default()
                 }),
                 ..TrainConfig::default()
