@@ -21,7 +21,7 @@
 //! assert_eq!(graph.current.nodes.iter().filter(|n| n.is_some()).count(), 16);
 //! ```
 
-use std::collections::{HashMap, HashSet};
+use std::collections::HashMap;
 
 pub mod dense_match;
 pub mod descriptor;
@@ -211,35 +211,57 @@ fn graph_frame(
     identities: &[Identity],
 ) -> GraphFrame {
     let gripper_from_world = frame.world_from_gripper.inverse();
-    let selected: HashSet<Identity> = identities.iter().copied().collect();
     let mut nodes = [None; SCENE_NODES];
     let mut node_object = [0u8; SCENE_NODES];
-    let mut world_nodes: Vec<(usize, Vec3)> = Vec::new();
+    let mut world = [None; SCENE_NODES];
+    let mut world_nodes = [(0usize, Vec3::ZERO); SCENE_NODES];
+    let mut present = 0;
     for (n, id) in identities.iter().enumerate() {
         node_object[n] = id.object;
         if let Some(p) = index.get(id) {
             nodes[n] = Some(gripper_from_world * *p);
-            world_nodes.push((n, *p));
+            world[n] = Some(*p);
+            world_nodes[present] = (n, *p);
+            present += 1;
         }
     }
-    let mut members: [Vec<Vec3>; SCENE_NODES] = Default::default();
-    for point in &frame.points {
-        if point.identity.is_some_and(|id| selected.contains(&id)) {
+    let world_nodes = &world_nodes[..present];
+    // Each point's nearest node (the first of equals; the nodes' own points belong to none),
+    // then every stride-th member of each node in the points' order, at most GROUP_POINTS.
+    let nearest: Vec<Option<usize>> = frame
+        .points
+        .iter()
+        .map(|point| {
+            if point.identity.is_some_and(|id| identities.contains(&id)) {
+                return None;
+            }
+            let mut best: Option<(usize, f32)> = None;
+            for (n, p) in world_nodes {
+                let d = (*p - point.p_in_world).length_squared();
+                if best.is_none_or(|(_, b)| d < b) {
+                    best = Some((*n, d));
+                }
+            }
+            best.map(|(n, _)| n)
+        })
+        .collect();
+    let mut members = [0usize; SCENE_NODES];
+    for n in nearest.iter().flatten() {
+        members[*n] += 1;
+    }
+    let stride = members.map(|m| m.div_ceil(GROUP_POINTS).max(1));
+    let mut seen = [0usize; SCENE_NODES];
+    let mut groups: [Vec<Vec3>; SCENE_NODES] =
+        std::array::from_fn(|n| Vec::with_capacity(members[n].min(GROUP_POINTS)));
+    for (point, n) in frame.points.iter().zip(&nearest) {
+        let (Some(n), Some(node)) = (*n, n.and_then(|n| world[n])) else {
             continue;
+        };
+        if seen[n].is_multiple_of(stride[n]) && groups[n].len() < GROUP_POINTS {
+            groups[n].push(gripper_from_world.rotation * (point.p_in_world - node));
         }
-        let nearest = world_nodes.iter().min_by(|a, b| {
-            (a.1 - point.p_in_world)
-                .length_squared()
-                .total_cmp(&(b.1 - point.p_in_world).length_squared())
-        });
-        if let Some((n, p)) = nearest {
-            members[*n].push(gripper_from_world.rotation * (point.p_in_world - *p));
-        }
+        seen[n] += 1;
     }
-    let groups = members.map(|m| {
-        let stride = m.len().div_ceil(GROUP_POINTS).max(1);
-        m.into_iter().step_by(stride).take(GROUP_POINTS).collect()
-    });
     GraphFrame {
         world_from_gripper: frame.world_from_gripper,
         gripper_closed: frame.gripper_closed,

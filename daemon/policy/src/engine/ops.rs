@@ -209,8 +209,8 @@ pub fn layer_norm_forward(
         .zip(x.chunks_exact(width))
         .zip(stats.iter_mut())
     {
-        let mean = xr.iter().sum::<f32>() / width as f32;
-        let var = xr.iter().map(|v| (v - mean) * (v - mean)).sum::<f32>() / width as f32;
+        let mean = lanes(xr, |_, v| v) / width as f32;
+        let var = lanes(xr, |_, v| (v - mean) * (v - mean)) / width as f32;
         let rstd = 1.0 / (var + LN_EPS).sqrt();
         for (((o, v), g), b) in yr.iter_mut().zip(xr).zip(gamma).zip(beta) {
             *o = (v - mean) * rstd * g + b;
@@ -238,16 +238,13 @@ pub fn layer_norm_backward(
         .zip(stats)
     {
         let [mean, rstd] = *st;
-        let mut sum_g = 0.0;
-        let mut sum_gx = 0.0;
         for c in 0..width {
             let xhat = (xr[c] - mean) * rstd;
-            let g = dyr[c] * gamma[c];
             dgamma[c] += dyr[c] * xhat;
             dbeta[c] += dyr[c];
-            sum_g += g;
-            sum_gx += g * xhat;
         }
+        let sum_g = lanes(dyr, |c, dy| dy * gamma[c]);
+        let sum_gx = lanes(dyr, |c, dy| dy * gamma[c] * (xr[c] - mean) * rstd);
         for c in 0..width {
             let xhat = (xr[c] - mean) * rstd;
             let g = dyr[c] * gamma[c];
@@ -268,6 +265,26 @@ pub fn gelu_backward(d: &mut [f32], x: &[f32]) {
     for (g, v) in d.iter_mut().zip(x) {
         *g *= math::gelu_derivative(*v);
     }
+}
+
+/// `Σ f(i, x[i])` with eight partial sums in a fixed order, so the compiler vectorises it.
+#[inline(always)]
+fn lanes(x: &[f32], f: impl Fn(usize, f32) -> f32) -> f32 {
+    let mut acc = [0.0f32; 8];
+    let whole = x.len() / 8 * 8;
+    for (block, chunk) in x[..whole].chunks_exact(8).enumerate() {
+        for (lane, (a, v)) in acc.iter_mut().zip(chunk).enumerate() {
+            *a += f(block * 8 + lane, *v);
+        }
+    }
+    let tail: f32 = (whole..x.len()).map(|i| f(i, x[i])).sum();
+    let a4 = [
+        acc[0] + acc[4],
+        acc[1] + acc[5],
+        acc[2] + acc[6],
+        acc[3] + acc[7],
+    ];
+    (a4[0] + a4[2]) + (a4[1] + a4[3]) + tail
 }
 
 /// `a · b` with eight partial sums, so the compiler vectorises it.
