@@ -186,9 +186,10 @@ fn episode_config(base: &Config, options: &EvalOptions, i: usize) -> Config {
     c
 }
 
-/// The cells of the ablation grid: planner × demos × policy on the options' correspondences,
-/// then, for each policy with the overlap planner and one demo, two-stage and naive matching.
-fn grid_cells(options: &EvalOptions) -> Vec<(String, EvalOptions)> {
+/// The cells of the ablation grid: planner × demos × policy on the options' correspondences
+/// (`base_matching`, the base config's, when the options name none), then, for each policy with
+/// the overlap planner and one demo, two-stage and naive matching.
+fn grid_cells(options: &EvalOptions, base_matching: &str) -> Vec<(String, EvalOptions)> {
     let mut policies: Vec<Option<PathBuf>> = vec![None];
     if options.checkpoint.is_some() {
         policies.insert(0, options.checkpoint.clone());
@@ -201,7 +202,7 @@ fn grid_cells(options: &EvalOptions) -> Vec<(String, EvalOptions)> {
             "retarget"
         };
         let cell = |planner: &str, demos: u8, matching: Option<String>| {
-            let name = matching.as_deref().unwrap_or("config").to_owned();
+            let name = matching.as_deref().unwrap_or(base_matching).to_owned();
             (
                 format!("{policy}, {planner}, {demos} demo(s), {name} matching"),
                 EvalOptions {
@@ -223,7 +224,7 @@ fn grid_cells(options: &EvalOptions) -> Vec<(String, EvalOptions)> {
             }
         }
         for real in ["two-stage", "naive"] {
-            if options.matching.as_deref() != Some(real) {
+            if options.matching.as_deref().unwrap_or(base_matching) != real {
                 cells.push(cell("overlap", 1, Some(real.into())));
             }
         }
@@ -255,8 +256,12 @@ fn finished_cell(cell: &EvalOptions) -> Option<Vec<EpisodeResult>> {
 
 /// Runs the ablation grid (see [`EvalOptions::grid`]): every cell's folder and `grid.md`.
 pub fn run_grid(options: &EvalOptions) -> anyhow::Result<()> {
+    let base = match &options.config {
+        Some(p) => Config::load(p)?,
+        None => Config::default(),
+    };
     let mut grid = String::new();
-    for (label, cell) in grid_cells(options) {
+    for (label, cell) in grid_cells(options, &base.matcher.matching) {
         let results = match finished_cell(&cell) {
             Some(results) => {
                 eprintln!(
@@ -466,7 +471,7 @@ mod tests {
     #[test]
     fn the_grid_varies_planner_demos_policy_and_matching_in_distinct_folders() {
         let options = Cli::parse_from(["eval", "--grid", "--checkpoint", "p.safetensors"]).options;
-        let cells = grid_cells(&options);
+        let cells = grid_cells(&options, "gt");
         // (3 planners × 2 demo counts + two-stage + naive) × (learned, retarget).
         assert_eq!(cells.len(), 16);
         let folders: std::collections::BTreeSet<_> =
@@ -485,9 +490,15 @@ mod tests {
         assert!(cells.iter().all(|c| !c.1.grid));
         // Asked for two-stage, the main grid runs on it and only naive is added.
         let options = Cli::parse_from(["eval", "--grid", "--matching", "two-stage"]).options;
-        let cells = grid_cells(&options);
+        let cells = grid_cells(&options, "gt");
         assert_eq!(cells.len(), 7);
         assert_eq!(cells[6].1.matching.as_deref(), Some("naive"));
+        // Without --matching the cells are named after the base config's.
+        let options = Cli::parse_from(["eval", "--grid"]).options;
+        let cells = grid_cells(&options, "two-stage");
+        assert_eq!(cells.len(), 7);
+        assert!(cells[0].0.contains("two-stage matching"), "{}", cells[0].0);
+        assert!(cells[0].1.out.ends_with("retarget-overlap-1demo-two-stage"));
     }
 
     #[test]
