@@ -2,6 +2,7 @@
 //! files or `generated` on the fly), the diffusion objective and optimiser loop on the policy
 //! engine (`trainer`), and the run folder with its log and loss curve (`run`).
 
+pub mod action_eval;
 pub mod data;
 pub mod descriptor;
 pub mod descriptor_eval;

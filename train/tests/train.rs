@@ -206,6 +206,52 @@ fn a_run_on_generated_sets_meets_new_sets_and_resumes_exactly() {
     assert!(format!("{refused:#}").contains("generate"), "{refused:#}");
 }
 
+/// A test double that always holds still (every action the current pose).
+struct HoldStill;
+
+impl matching_policy::Policy for HoldStill {
+    fn name(&self) -> &'static str {
+        "hold-still"
+    }
+
+    fn predict(
+        &mut self,
+        graph: &matching_correspond::KeypointGraph,
+        _seed: &[matching_policy::Action],
+    ) -> Result<Vec<matching_policy::Action>, matching_policy::PolicyError> {
+        Ok(vec![
+            matching_policy::Action {
+                current_from_action: matching_geometry::pose::Pose3::IDENTITY,
+                gripper_closed: graph.current.gripper_closed,
+            };
+            matching_policy::CHUNK_ACTIONS
+        ])
+    }
+
+    fn reset(&mut self) {}
+}
+
+#[test]
+fn the_action_error_of_holding_still_is_the_holding_still_baseline() {
+    let dir = tempfile::tempdir().unwrap();
+    let sets = tiny_dataset(&dir.path().join("data"));
+    let e = matching_train::action_eval::score_actions(&mut HoldStill, &sets, 20, 3).unwrap();
+    assert_eq!(e.samples, 20);
+    for k in 0..e.translation_m.len() {
+        assert!(
+            (e.translation_m[k] - e.hold_translation_m[k]).abs() < 1e-9,
+            "action {k}"
+        );
+        assert!(
+            (e.rotation_rad[k] - e.hold_rotation_rad[k]).abs() < 1e-5,
+            "action {k}"
+        );
+    }
+    assert_eq!(e.gripper_agreement, e.hold_gripper_agreement);
+    // The expert moves: later actions are farther from the current pose.
+    assert!(e.hold_translation_m[7] > e.hold_translation_m[0]);
+}
+
 #[test]
 fn bad_inputs_are_refused_clearly() {
     let dir = tempfile::tempdir().unwrap();

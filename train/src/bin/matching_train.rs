@@ -11,6 +11,7 @@ use matching_correspond::{
 use matching_descriptor_onnx::{OnnxDescriptor, OnnxDescriptorConfig};
 use matching_sim::layout::LayoutPerturbation;
 use matching_train::{
+    action_eval::score_actions,
     data,
     descriptor::{DescriptorTrainConfig, train_descriptor},
     descriptor_eval::{Level, MatchEvalConfig, score_matching},
@@ -120,6 +121,30 @@ enum Command {
         /// config wins over --width and --blocks.
         #[arg(long)]
         init: Option<PathBuf>,
+    },
+    /// Offline action error of a policy checkpoint on task sets it did not train on (no
+    /// augmentation): per predicted action, the distance to the expert's and the error of
+    /// holding still, and the gripper agreement.
+    EvalActions {
+        /// The policy checkpoint.
+        #[arg(long)]
+        checkpoint: PathBuf,
+        /// Folder of task sets to score on (default: sets generated as `train --generate`'s
+        /// validation sets, from `--generate-seed`).
+        #[arg(long)]
+        data: Option<PathBuf>,
+        /// The generated sets' seed (as `train --generate-seed`), without --data.
+        #[arg(long, default_value_t = 0)]
+        generate_seed: u64,
+        /// Generated sets, without --data.
+        #[arg(long, default_value_t = 8)]
+        sets: usize,
+        /// Samples scored.
+        #[arg(long, default_value_t = 200)]
+        samples: usize,
+        /// Seed of the samples.
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
     },
     /// Scores dense matching against simulator ground truth on held-out instances: the share of
     /// demo→scene anchor matches within 2 cm, per level, same/cross instance and method.
@@ -339,6 +364,55 @@ fn main() -> anyhow::Result<()> {
                 "InfoNCE {loss:.4}, in-pair top-1 {top1:.3}, view alignment {view:.4} (last 100 steps); descriptor: {}",
                 out.display()
             );
+            Ok(())
+        }
+        Command::EvalActions {
+            checkpoint,
+            data: data_dir,
+            generate_seed,
+            sets,
+            samples,
+            seed,
+        } => {
+            let mut policy = matching_policy::DiffusionPolicy::from_checkpoint(
+                &checkpoint,
+                matching_policy::diffusion::SamplerConfig::default(),
+            )?;
+            let task_sets = match &data_dir {
+                Some(dir) => data::read_dir(dir)?,
+                None => {
+                    let g = GenerateConfig {
+                        seed: generate_seed,
+                        ..GenerateConfig::default()
+                    };
+                    eprintln!(
+                        "generating {sets} sets (train --generate's validation sets of seed {generate_seed})"
+                    );
+                    generated::validation_sets(&g, sets)?
+                }
+            };
+            let e = score_actions(&mut policy, &task_sets, samples, seed)?;
+            println!(
+                "{} samples of {} task sets; gripper agreement {:.3} (holding: {:.3})",
+                e.samples,
+                task_sets.len(),
+                e.gripper_agreement,
+                e.hold_gripper_agreement
+            );
+            println!(
+                "| action | translation error cm | holding still cm | rotation error deg | holding still deg |"
+            );
+            println!("|---|---|---|---|---|");
+            for k in 0..e.translation_m.len() {
+                println!(
+                    "| {} | {:.2} | {:.2} | {:.1} | {:.1} |",
+                    k + 1,
+                    100.0 * e.translation_m[k],
+                    100.0 * e.hold_translation_m[k],
+                    e.rotation_rad[k].to_degrees(),
+                    e.hold_rotation_rad[k].to_degrees()
+                );
+            }
             Ok(())
         }
         Command::EvalDescriptor {
