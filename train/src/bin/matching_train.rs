@@ -142,6 +142,9 @@ enum Command {
         /// Samples scored.
         #[arg(long, default_value_t = 200)]
         samples: usize,
+        /// DDIM steps per chunk (the daemon's `policy.denoising-steps`).
+        #[arg(long, default_value_t = 4)]
+        steps: usize,
         /// Seed of the samples.
         #[arg(long, default_value_t = 1)]
         seed: u64,
@@ -372,11 +375,15 @@ fn main() -> anyhow::Result<()> {
             generate_seed,
             sets,
             samples,
+            steps,
             seed,
         } => {
             let mut policy = matching_policy::DiffusionPolicy::from_checkpoint(
                 &checkpoint,
-                matching_policy::diffusion::SamplerConfig::default(),
+                matching_policy::diffusion::SamplerConfig {
+                    steps: steps.clamp(1, matching_policy::diffusion::TRAIN_STEPS),
+                    ..Default::default()
+                },
             )?;
             let task_sets = match &data_dir {
                 Some(dir) => data::read_dir(dir)?,
