@@ -22,6 +22,9 @@ use crate::{
     generated::GenerateConfig,
 };
 
+/// The output columns of the rotation-induced flow ∇p_R (after ∇p_t, before ∇a).
+const ROTATION_FLOW: std::ops::Range<usize> = 3..6;
+
 /// The trainer's settings.
 #[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -51,6 +54,14 @@ pub struct TrainConfig {
     /// Task sets generated on the fly instead of read from files.
     #[serde(default)]
     pub generate: Option<GenerateConfig>,
+    /// Weight of the rotation-induced flow ∇p_R in the loss (1: the plain MSE over all 7
+    /// outputs).
+    #[serde(default = "unit_weight")]
+    pub rotation_weight: f32,
+}
+
+fn unit_weight() -> f32 {
+    1.0
 }
 
 impl Default for TrainConfig {
@@ -68,6 +79,7 @@ impl Default for TrainConfig {
             samples: SampleConfig::default(),
             seed: 0,
             generate: None,
+            rotation_weight: 1.0,
         }
     }
 }
@@ -233,10 +245,25 @@ impl Trainer {
             }
         }
         batch.set_actions(&nodes);
-        let out = self.network.forward(&mut self.workspace, &batch).to_vec();
+        let mut out = self.network.forward(&mut self.workspace, &batch).to_vec();
         let rows = out.len() / OUTPUT_WIDTH;
+        // The rotation columns weighted by scaling outputs and targets by √w (and the gradient
+        // back by √w): a column-weighted MSE.
+        let root = self.config.rotation_weight.max(0.0).sqrt();
+        let rotation_columns = |v: &mut [f32]| {
+            for row in v.chunks_exact_mut(OUTPUT_WIDTH) {
+                row[ROTATION_FLOW].iter_mut().for_each(|x| *x *= root);
+            }
+        };
+        if root != 1.0 {
+            rotation_columns(&mut out);
+            rotation_columns(&mut targets);
+        }
         let mut d_out = vec![0.0; out.len()];
         let loss = ops::mse(&mut d_out, &out, &targets, &vec![1.0; rows], OUTPUT_WIDTH);
+        if root != 1.0 {
+            rotation_columns(&mut d_out);
+        }
         if backward {
             self.grads.fill(0.0);
             self.network.backward(

@@ -78,6 +78,30 @@ fn training_overfits_a_handful_of_samples() {
 }
 
 #[test]
+fn the_rotation_weight_scales_the_rotation_part_of_the_loss() {
+    let dir = tempfile::tempdir().unwrap();
+    let sets = tiny_dataset(&dir.path().join("data"));
+    let config = tiny_config();
+    let samples = batch_samples(&sets, &config, 0, 0).unwrap();
+    // Same initial weights and noise: only the loss's weighting differs.
+    let loss = |w: f32| {
+        Trainer::new(TrainConfig {
+            rotation_weight: w,
+            ..config
+        })
+        .unwrap()
+        .validation_loss(&samples)
+    };
+    let (plain, none, heavy) = (loss(1.0), loss(0.0), loss(4.0));
+    assert!(none < plain && plain < heavy, "{none} {plain} {heavy}");
+    // MSE over 7 columns, 3 of them rotation: w = 4 adds three times what w = 0 removes.
+    assert!(
+        ((heavy - plain) - 3.0 * (plain - none)).abs() < 1e-4 * heavy,
+        "{none} {plain} {heavy}"
+    );
+}
+
+#[test]
 fn a_resumed_run_continues_exactly() {
     let dir = tempfile::tempdir().unwrap();
     let sets = Arc::new(tiny_dataset(&dir.path().join("data")));

@@ -108,6 +108,9 @@ enum Command {
         /// Train the local geometry encoder too (it is frozen by default).
         #[arg(long)]
         train_encoder: bool,
+        /// Weight of the rotation-induced flow ∇p_R in the loss.
+        #[arg(long, default_value_t = 1.0)]
+        rotation_weight: f32,
         /// Seed of initialisation and sampling.
         #[arg(long, default_value_t = 0)]
         seed: u64,
@@ -230,6 +233,7 @@ fn main() -> anyhow::Result<()> {
             width,
             blocks,
             train_encoder,
+            rotation_weight,
             seed,
             log_every,
             checkpoint_every,
@@ -240,6 +244,7 @@ fn main() -> anyhow::Result<()> {
                 batch,
                 lr,
                 train_encoder,
+                rotation_weight,
                 seed,
                 generate: generate.then_some(GenerateConfig {
                     seed: generate_seed,
