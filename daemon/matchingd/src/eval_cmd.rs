@@ -237,13 +237,9 @@ fn grid_cells(options: &EvalOptions, base_matching: &str) -> Vec<(String, EvalOp
 fn finished_cell(cell: &EvalOptions) -> Option<Vec<EpisodeResult>> {
     let text = std::fs::read_to_string(cell.out.join("results.json")).ok()?;
     let json: serde_json::Value = serde_json::from_str(&text).ok()?;
-    let same = |key: &str, value: serde_json::Value| json.get(key) == Some(&value);
-    let settings = same("level", serde_json::json!(cell.level))
-        && same("checkpoint", serde_json::json!(cell.checkpoint))
-        && same("timeout_s", serde_json::json!(cell.timeout_s))
-        && same("demos", serde_json::json!(cell.demos))
-        && same("planner", serde_json::json!(cell.planner))
-        && same("matching", serde_json::json!(cell.matching));
+    let settings = run_settings(cell)
+        .iter()
+        .all(|(key, value)| json.get(key) == Some(value));
     let episodes: Vec<EpisodeResult> =
         serde_json::from_value(json.get("episodes")?.clone()).ok()?;
     let complete = episodes.len() == cell.episodes
@@ -407,6 +403,22 @@ pub fn run(options: &EvalOptions) -> anyhow::Result<Vec<EpisodeResult>> {
     Ok(results)
 }
 
+/// The settings an evaluation's outcome depends on (besides its seeds), as results.json records
+/// them and a resumed grid compares them.
+fn run_settings(options: &EvalOptions) -> serde_json::Map<String, serde_json::Value> {
+    [
+        ("level", serde_json::json!(options.level)),
+        ("checkpoint", serde_json::json!(options.checkpoint)),
+        ("timeout_s", serde_json::json!(options.timeout_s)),
+        ("demos", serde_json::json!(options.demos)),
+        ("planner", serde_json::json!(options.planner)),
+        ("matching", serde_json::json!(options.matching)),
+    ]
+    .into_iter()
+    .map(|(key, value)| (key.to_owned(), value))
+    .collect()
+}
+
 fn write_outputs(
     options: &EvalOptions,
     policy: &str,
@@ -416,16 +428,9 @@ fn write_outputs(
     let md_path = options.out.join("results.md");
     std::fs::write(&md_path, &md).with_context(|| format!("writing {}", md_path.display()))?;
     let json_path = options.out.join("results.json");
-    let json = serde_json::json!({
-        "level": options.level,
-        "policy": policy,
-        "checkpoint": options.checkpoint,
-        "timeout_s": options.timeout_s,
-        "demos": options.demos,
-        "planner": options.planner,
-        "matching": options.matching,
-        "episodes": results,
-    });
+    let mut json = run_settings(options);
+    json.insert("policy".into(), policy.into());
+    json.insert("episodes".into(), serde_json::to_value(results)?);
     std::fs::write(&json_path, serde_json::to_string_pretty(&json)?)
         .with_context(|| format!("writing {}", json_path.display()))?;
     bar_chart(&summary(results), &options.out.join("results.png"))?;
