@@ -267,6 +267,18 @@ pub fn gelu_backward(d: &mut [f32], x: &[f32]) {
     }
 }
 
+/// The sum of eight partial sums, pairwise in a fixed order.
+#[inline(always)]
+fn sum_lanes(acc: [f32; 8]) -> f32 {
+    let a4 = [
+        acc[0] + acc[4],
+        acc[1] + acc[5],
+        acc[2] + acc[6],
+        acc[3] + acc[7],
+    ];
+    (a4[0] + a4[2]) + (a4[1] + a4[3])
+}
+
 /// `Σ f(i, x[i])` with eight partial sums in a fixed order, so the compiler vectorises it.
 #[inline(always)]
 fn lanes(x: &[f32], f: impl Fn(usize, f32) -> f32) -> f32 {
@@ -278,13 +290,7 @@ fn lanes(x: &[f32], f: impl Fn(usize, f32) -> f32) -> f32 {
         }
     }
     let tail: f32 = (whole..x.len()).map(|i| f(i, x[i])).sum();
-    let a4 = [
-        acc[0] + acc[4],
-        acc[1] + acc[5],
-        acc[2] + acc[6],
-        acc[3] + acc[7],
-    ];
-    (a4[0] + a4[2]) + (a4[1] + a4[3]) + tail
+    sum_lanes(acc) + tail
 }
 
 /// `a · b` with eight partial sums, so the compiler vectorises it.
@@ -303,13 +309,7 @@ fn dot(a: &[f32], b: &[f32]) -> f32 {
             acc[i] += x[i] * y[i];
         }
     }
-    let a4 = [
-        acc[0] + acc[4],
-        acc[1] + acc[5],
-        acc[2] + acc[6],
-        acc[3] + acc[7],
-    ];
-    (a4[0] + a4[2]) + (a4[1] + a4[3]) + tail
+    sum_lanes(acc) + tail
 }
 
 /// `y += s · x`.
@@ -851,55 +851,45 @@ pub const fn encoding_width(frequencies: usize) -> usize {
 /// octave comes from the one below by the double-angle formulas, re-anchored on an exact
 /// sin/cos every fourth octave (absolute error below 1e-5).
 pub fn positional_encoding(out: &mut [f32], x: [f32; 3], frequencies: usize) {
-    out[..3].copy_from_slice(&x);
-    let mut o = 3;
-    for xd in x {
-        let (mut s, mut c) = (0.0, 1.0);
-        let mut a = std::f32::consts::PI;
-        for f in 0..frequencies {
-            if f % 4 == 0 {
-                (s, c) = math::sin_cos(a * xd);
-            } else {
-                (s, c) = (2.0 * s * c, (c - s) * (c + s));
-            }
-            out[o] = s;
-            out[o + 1] = c;
-            o += 2;
-            a *= 2.0;
-        }
-    }
+    encode_lane::<1>(out, &[(0, x)], frequencies);
 }
 
 /// [`positional_encoding`] of many vectors at once: `xs[i].1` is encoded into
 /// `out[xs[i].0..][..encoding_width(frequencies)]`. Runs over lanes of 16 vectors, so the sines
 /// and cosines vectorise; the values equal the one-at-a-time encoding's.
 pub fn positional_encodings(out: &mut [f32], xs: &[(usize, [f32; 3])], frequencies: usize) {
-    const LANES: usize = 16;
-    for lane in xs.chunks(LANES) {
-        for (d, row) in (0..3).map(|d| (d, 3 + 2 * frequencies * d)) {
-            let mut x = [0.0f32; LANES];
-            for (x, (at, v)) in x.iter_mut().zip(lane) {
-                *x = v[d];
-                out[at + d] = v[d];
-            }
-            let (mut s, mut c) = ([0.0f32; LANES], [1.0f32; LANES]);
-            let mut a = std::f32::consts::PI;
-            for f in 0..frequencies {
-                if f % 4 == 0 {
-                    for i in 0..LANES {
-                        (s[i], c[i]) = math::sin_cos(a * x[i]);
-                    }
-                } else {
-                    for i in 0..LANES {
-                        (s[i], c[i]) = (2.0 * s[i] * c[i], (c[i] - s[i]) * (c[i] + s[i]));
-                    }
+    for lane in xs.chunks(16) {
+        encode_lane::<16>(out, lane, frequencies);
+    }
+}
+
+/// The positional encoding of up to `N` vectors side by side (`lane.len() ≤ N`; see
+/// [`positional_encodings`]): every operation runs over the `N` lanes.
+#[inline(always)]
+fn encode_lane<const N: usize>(out: &mut [f32], lane: &[(usize, [f32; 3])], frequencies: usize) {
+    for (d, row) in (0..3).map(|d| (d, 3 + 2 * frequencies * d)) {
+        let mut x = [0.0f32; N];
+        for (x, (at, v)) in x.iter_mut().zip(lane) {
+            *x = v[d];
+            out[at + d] = v[d];
+        }
+        let (mut s, mut c) = ([0.0f32; N], [1.0f32; N]);
+        let mut a = std::f32::consts::PI;
+        for f in 0..frequencies {
+            if f % 4 == 0 {
+                for i in 0..N {
+                    (s[i], c[i]) = math::sin_cos(a * x[i]);
                 }
-                for (i, (at, _)) in lane.iter().enumerate() {
-                    out[at + row + 2 * f] = s[i];
-                    out[at + row + 2 * f + 1] = c[i];
+            } else {
+                for i in 0..N {
+                    (s[i], c[i]) = (2.0 * s[i] * c[i], (c[i] - s[i]) * (c[i] + s[i]));
                 }
-                a *= 2.0;
             }
+            for (i, (at, _)) in lane.iter().enumerate() {
+                out[at + row + 2 * f] = s[i];
+                out[at + row + 2 * f + 1] = c[i];
+            }
+            a *= 2.0;
         }
     }
 }
