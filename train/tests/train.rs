@@ -194,27 +194,23 @@ fn a_run_on_generated_sets_meets_new_sets_and_resumes_exactly() {
         progress: false,
     };
     let validation = matching_train::generated::validation_sets(&generate, 1).unwrap();
-    run(
-        config,
-        None,
-        Arc::new(Vec::new()),
-        &validation,
-        &options("a", false),
-    )
-    .unwrap();
+    let run_generated = |name: &str, resume| {
+        run(
+            config,
+            None,
+            Arc::new(Vec::new()),
+            &validation,
+            &options(name, resume),
+        )
+        .unwrap()
+    };
+    run_generated("a", false);
     // Run b stopped after 4 steps (its state on disk) and resumes: its pool starts at step 4.
     std::fs::create_dir_all(dir.path().join("b")).unwrap();
     partial
         .save_state(&dir.path().join("b/state.safetensors"))
         .unwrap();
-    run(
-        config,
-        None,
-        Arc::new(Vec::new()),
-        &validation,
-        &options("b", true),
-    )
-    .unwrap();
+    run_generated("b", true);
     let a = Trainer::resume(&dir.path().join("a/state.safetensors"), config).unwrap();
     let b = Trainer::resume(&dir.path().join("b/state.safetensors"), config).unwrap();
     assert_eq!(b.step, 8);
