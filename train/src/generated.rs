@@ -30,9 +30,8 @@ pub struct GenerateConfig {
     pub steps_per_set: u64,
     /// Realisations (expert trajectories) per set.
     pub realisations: u32,
-    /// Realisations after a set's first perturb its layout by this (`None`: each draws a fresh
-    /// layout).
-    pub layouts: Option<LayoutPerturbation>,
+    /// How a set's realisations after the first are laid out.
+    pub layouts: RealisationLayouts,
     /// Image width, pixels.
     pub width: u32,
     /// Image height, pixels.
@@ -47,7 +46,7 @@ impl Default for GenerateConfig {
             pool: 32,
             steps_per_set: 20,
             realisations: dataset.realisations,
-            layouts: Some(LayoutPerturbation::LAYOUT_EASY),
+            layouts: RealisationLayouts::Perturb(LayoutPerturbation::LAYOUT_EASY),
             width: dataset.width,
             height: dataset.height,
         }
@@ -84,9 +83,7 @@ impl GenerateConfig {
             seed: self.seed,
             split: Split::Train,
             realisations: self.realisations,
-            layouts: self
-                .layouts
-                .map_or(RealisationLayouts::Random, RealisationLayouts::Perturb),
+            layouts: self.layouts,
             width: self.width,
             height: self.height,
             ..DatasetConfig::default()

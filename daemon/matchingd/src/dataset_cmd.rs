@@ -7,7 +7,6 @@ use clap::Subcommand;
 use matching_sim::{
     dataset::{DatasetConfig, RealisationLayouts, Shard, TaskSetFile, generate},
     inspect,
-    layout::LayoutPerturbation,
     render::DepthNoise,
     split::Split,
 };
@@ -78,13 +77,11 @@ pub enum DatasetCommand {
 }
 
 fn parse_layouts(text: &str) -> anyhow::Result<RealisationLayouts> {
-    Ok(match text {
-        "random" => RealisationLayouts::Random,
-        "layout-easy" => RealisationLayouts::Perturb(LayoutPerturbation::LAYOUT_EASY),
-        "layout-hard" => RealisationLayouts::Perturb(LayoutPerturbation::LAYOUT_HARD),
-        other => anyhow::bail!(
-            "invalid argument --layouts = {other}: expected random, layout-easy or layout-hard"
-        ),
+    RealisationLayouts::named(text).ok_or_else(|| {
+        anyhow::anyhow!(
+            "invalid argument --layouts = {text}: expected {}",
+            RealisationLayouts::NAMES
+        )
     })
 }
 

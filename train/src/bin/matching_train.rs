@@ -9,7 +9,7 @@ use matching_correspond::{
     descriptor::{BuiltinDescriptor, DenseDescriptor},
 };
 use matching_descriptor_onnx::{OnnxDescriptor, OnnxDescriptorConfig};
-use matching_sim::layout::LayoutPerturbation;
+use matching_sim::dataset::RealisationLayouts;
 use matching_train::{
     action_eval::score_actions,
     data,
@@ -20,27 +20,6 @@ use matching_train::{
     run::{RunOptions, run},
     trainer::TrainConfig,
 };
-
-/// Layouts of a generated set's realisations after the first.
-#[derive(Debug, Clone, Copy, clap::ValueEnum)]
-enum Layouts {
-    /// Each draws a fresh layout.
-    Random,
-    /// The first one's layout perturbed as at Layout-Easy.
-    LayoutEasy,
-    /// The first one's layout perturbed as at Layout-Hard.
-    LayoutHard,
-}
-
-impl Layouts {
-    fn perturbation(self) -> Option<LayoutPerturbation> {
-        match self {
-            Self::Random => None,
-            Self::LayoutEasy => Some(LayoutPerturbation::LAYOUT_EASY),
-            Self::LayoutHard => Some(LayoutPerturbation::LAYOUT_HARD),
-        }
-    }
-}
 
 /// Validation sets generated for a run on generated data without `--validation`.
 const VALIDATION_SETS: usize = 8;
@@ -76,10 +55,10 @@ enum Command {
         /// With --generate: the generated dataset's seed.
         #[arg(long, default_value_t = 0)]
         generate_seed: u64,
-        /// With --generate: how a set's realisations after the first are laid out (as
-        /// `matchingd dataset generate --layouts`).
-        #[arg(long, value_enum, default_value_t = Layouts::LayoutEasy)]
-        generate_layouts: Layouts,
+        /// With --generate: how a set's realisations after the first are laid out, as
+        /// `matchingd dataset generate --layouts`: random, layout-easy or layout-hard.
+        #[arg(long, default_value = "layout-easy")]
+        generate_layouts: String,
         /// Folder of validation task sets (with --generate and without this: 8 sets generated
         /// from another seed).
         #[arg(long)]
@@ -250,7 +229,12 @@ fn main() -> anyhow::Result<()> {
                     seed: generate_seed,
                     pool,
                     steps_per_set,
-                    layouts: generate_layouts.perturbation(),
+                    layouts: RealisationLayouts::named(&generate_layouts).ok_or_else(|| {
+                        anyhow::anyhow!(
+                            "invalid argument --generate-layouts = {generate_layouts}: expected {}",
+                            RealisationLayouts::NAMES
+                        )
+                    })?,
                     ..GenerateConfig::default()
                 }),
                 ..TrainConfig::default()

@@ -72,12 +72,28 @@ impl Shard {
 }
 
 /// How realisations after the first choose their layout.
-#[derive(Debug, Clone, Copy, PartialEq)]
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
 pub enum RealisationLayouts {
     /// Every realisation draws a fresh layout.
     Random,
     /// Realisations perturb the first one's layout.
     Perturb(LayoutPerturbation),
+}
+
+impl RealisationLayouts {
+    /// The names [`RealisationLayouts::named`] knows, for error messages.
+    pub const NAMES: &'static str = "random, layout-easy or layout-hard";
+
+    /// The layouts named `random`, `layout-easy` or `layout-hard` (as the command lines spell
+    /// them).
+    pub fn named(name: &str) -> Option<Self> {
+        match name {
+            "random" => Some(Self::Random),
+            "layout-easy" => Some(Self::Perturb(LayoutPerturbation::LAYOUT_EASY)),
+            "layout-hard" => Some(Self::Perturb(LayoutPerturbation::LAYOUT_HARD)),
+            _ => None,
+        }
+    }
 }
 
 /// What to generate.
