@@ -213,14 +213,12 @@ fn graph_frame(
     let gripper_from_world = frame.world_from_gripper.inverse();
     let mut nodes = [None; SCENE_NODES];
     let mut node_object = [0u8; SCENE_NODES];
-    let mut world = [None; SCENE_NODES];
     let mut world_nodes = [(0usize, Vec3::ZERO); SCENE_NODES];
     let mut present = 0;
     for (n, id) in identities.iter().enumerate() {
         node_object[n] = id.object;
         if let Some(p) = index.get(id) {
             nodes[n] = Some(gripper_from_world * *p);
-            world[n] = Some(*p);
             world_nodes[present] = (n, *p);
             present += 1;
         }
@@ -228,33 +226,33 @@ fn graph_frame(
     let world_nodes = &world_nodes[..present];
     // Each point's nearest node (the first of equals; the nodes' own points belong to none),
     // then every stride-th member of each node in the points' order, at most GROUP_POINTS.
-    let nearest: Vec<Option<usize>> = frame
+    let nearest: Vec<Option<(usize, Vec3)>> = frame
         .points
         .iter()
         .map(|point| {
             if point.identity.is_some_and(|id| identities.contains(&id)) {
                 return None;
             }
-            let mut best: Option<(usize, f32)> = None;
-            for (n, p) in world_nodes {
-                let d = (*p - point.p_in_world).length_squared();
+            let mut best: Option<((usize, Vec3), f32)> = None;
+            for node in world_nodes {
+                let d = (node.1 - point.p_in_world).length_squared();
                 if best.is_none_or(|(_, b)| d < b) {
-                    best = Some((*n, d));
+                    best = Some((*node, d));
                 }
             }
-            best.map(|(n, _)| n)
+            best.map(|(node, _)| node)
         })
         .collect();
     let mut members = [0usize; SCENE_NODES];
-    for n in nearest.iter().flatten() {
+    for (n, _) in nearest.iter().flatten() {
         members[*n] += 1;
     }
     let stride = members.map(|m| m.div_ceil(GROUP_POINTS).max(1));
     let mut seen = [0usize; SCENE_NODES];
     let mut groups: [Vec<Vec3>; SCENE_NODES] =
         std::array::from_fn(|n| Vec::with_capacity(members[n].min(GROUP_POINTS)));
-    for (point, n) in frame.points.iter().zip(&nearest) {
-        let (Some(n), Some(node)) = (*n, n.and_then(|n| world[n])) else {
+    for (point, nearest) in frame.points.iter().zip(&nearest) {
+        let Some((n, node)) = *nearest else {
             continue;
         };
         if seen[n].is_multiple_of(stride[n]) && groups[n].len() < GROUP_POINTS {
