@@ -36,6 +36,9 @@ pub enum DataError {
     /// A set with fewer than two usable realisations (a demo and a current state).
     #[error("task set {0}: fewer than two realisations with rendered frames")]
     TooFewRealisations(PathBuf),
+    /// Settings of generated training data that cannot work.
+    #[error("generated training data (--generate): {0}")]
+    GenerateSettings(String),
     /// Training data generated on the fly could not be made.
     #[error("generated training set {index}: {reason}")]
     Generate {

@@ -59,12 +59,7 @@ const ATTEMPTS: u64 = 8;
 impl GenerateConfig {
     /// Checks the sizes.
     pub fn validate(&self) -> Result<(), DataError> {
-        let bad = |reason: &str| {
-            Err(DataError::Generate {
-                index: 0,
-                reason: reason.into(),
-            })
-        };
+        let bad = |reason: &str| Err(DataError::GenerateSettings(reason.into()));
         if self.pool == 0 {
             return bad("the pool needs at least one set");
         }
