@@ -21,7 +21,7 @@ use anyhow::{Context, bail};
 use hdrhistogram::Histogram;
 use matching_client::{monotonic_nanos, services::Services};
 use matching_ipc_schema::MessageHeader;
-use matching_plot::{Axis, LineChart, PALETTE, Series};
+use matching_plot::{LineChart, PALETTE, Series};
 
 const TRANSPORTS: [&str; 3] = ["iceoryx2", "unix-socket", "tcp-loopback"];
 
@@ -245,12 +245,7 @@ fn cdf_chart(name: &str, line: &serde_json::Map<String, serde_json::Value>) -> L
             Series::new(t, colour, points)
         })
         .collect();
-    LineChart {
-        title: format!("one hop: {name}"),
-        x: Axis::log("latency (us)"),
-        y: Axis::linear("fraction").range(0.0, 1.0),
-        series,
-    }
+    LineChart::latency_cdf(&format!("one hop: {name}"), "latency (us)", series)
 }
 
 fn main() -> anyhow::Result<()> {

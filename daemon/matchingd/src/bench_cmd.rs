@@ -240,18 +240,14 @@ const STAGES: [(&str, &str); 5] = [
 
 /// The latency CDFs of every stage of one case (ms, log scale).
 fn cdf_chart(name: &str, hist: &[Histogram<u64>]) -> matching_plot::LineChart {
-    use matching_plot::{Axis, LineChart, PALETTE, Series, cdf};
-    LineChart {
-        title: name.into(),
-        x: Axis::log("latency from capture (ms)"),
-        y: Axis::linear("fraction").range(0.0, 1.0),
-        series: STAGES
-            .iter()
-            .zip(hist)
-            .zip(PALETTE)
-            .map(|(((_, label), h), colour)| Series::new(label, colour, cdf(h, 1e6)))
-            .collect(),
-    }
+    use matching_plot::{LineChart, PALETTE, Series, cdf};
+    let series = STAGES
+        .iter()
+        .zip(hist)
+        .zip(PALETTE)
+        .map(|(((_, label), h), colour)| Series::new(label, colour, cdf(h, 1e6)))
+        .collect();
+    LineChart::latency_cdf(name, "latency from capture (ms)", series)
 }
 
 /// Runs the grid and prints a table; writes the JSON to `out/pipeline.json`.

@@ -389,6 +389,17 @@ pub struct LineChart {
 const MARGINS: (f64, f64, f64, f64) = (48.0, 44.0, 16.0, 30.0);
 
 impl LineChart {
+    /// A latency CDF chart: `series` of (latency, fraction at or below) points (see [`cdf`]) on a
+    /// log₁₀ latency axis titled `latency_title` and a 0..1 fraction axis.
+    pub fn latency_cdf(title: &str, latency_title: &str, series: Vec<Series>) -> Self {
+        Self {
+            title: title.into(),
+            x: Axis::log(latency_title),
+            y: Axis::linear("fraction").range(0.0, 1.0),
+            series,
+        }
+    }
+
     /// Draws the chart on a `width × height` canvas.
     pub fn draw(&self, width: u32, height: u32) -> Canvas {
         let mut canvas = Canvas::new(width, height);
