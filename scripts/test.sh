@@ -9,6 +9,17 @@ cd "$(dirname "$0")/.."
 . scripts/python-env.sh
 require_toolchain
 export CARGO_TERM_COLOR="${CARGO_TERM_COLOR:-never}"
+# CI builds once from nothing: incremental caches would only take disk (about 5 GB of the
+# 15 GB a clean debug build with them needs; a CI run failed for want of it).
+if [ -n "${CI:-}" ]; then
+  export CARGO_INCREMENTAL="${CARGO_INCREMENTAL:-0}"
+fi
+target_parent="${CARGO_TARGET_DIR:-$PWD}"
+mkdir -p "$target_parent"
+free_gib=$(df -Pk "$target_parent" | awk 'NR == 2 { print int($4 / 1048576) }')
+if [ "${free_gib:-0}" -lt 12 ]; then
+  echo "warning: ${free_gib} GiB free under $target_parent; a clean test build needs about 12 GiB" >&2
+fi
 if ! cargo nextest --version >/dev/null 2>&1; then
   echo "installing cargo-nextest (cargo install --locked cargo-nextest)"
   cargo install --locked cargo-nextest
