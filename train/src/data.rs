@@ -39,6 +39,15 @@ pub enum DataError {
     /// Settings of generated training data that cannot work.
     #[error("generated training data (--generate): {0}")]
     GenerateSettings(String),
+    /// A window of training sets that cannot work.
+    #[error("training set window (--pool, --steps-per-set): {0}")]
+    WindowSettings(String),
+    /// A run given no task-set files.
+    #[error("no training task-set files were given")]
+    NoFiles,
+    /// A thread that reads or generates the training sets stopped.
+    #[error("the thread reading or generating the training sets stopped")]
+    ReaderStopped,
     /// Training data generated on the fly could not be made.
     #[error("generated training set {index}: {reason}")]
     Generate {
@@ -114,10 +123,34 @@ pub fn observe_record(record: &FrameRecord, cameras: &[Camera]) -> ObservedFrame
     }
 }
 
+/// A file's bytes, memory-mapped: pages are read as the MCAP stream reaches them, never copied
+/// whole.
+fn map_file(path: &Path) -> Result<memmap2::Mmap, DataError> {
+    let io = |source| DataError::Io {
+        path: path.to_path_buf(),
+        source,
+    };
+    let file = std::fs::File::open(path).map_err(io)?;
+    // SAFETY: the map is read only and lives while one set is decoded. Task-set files are
+    // written under a temporary name and renamed when complete, never changed in place, so
+    // nothing truncates the file under the map.
+    #[allow(unsafe_code)]
+    let map = unsafe { memmap2::Mmap::map(&file) }.map_err(io)?;
+    Ok(map)
+}
+
+/// Checks that a file is a MatchingEngine task set of this format version, decoding its
+/// task-set record only.
+pub fn check_task_set_file(path: &Path) -> Result<(), DataError> {
+    TaskSetFile::record_from_bytes(&map_file(path)?, path)?;
+    Ok(())
+}
+
 impl TaskSet {
-    /// Reads a task-set file.
+    /// Reads a task-set file (memory-mapped).
     pub fn read(path: &Path) -> Result<Self, DataError> {
-        Self::from_file(TaskSetFile::read(path)?, path)
+        let file = TaskSetFile::from_bytes(&map_file(path)?, path)?;
+        Self::from_file(file, path)
     }
 
     /// The task set of a file's contents (read, or generated in memory), named `path` in errors.

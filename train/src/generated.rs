@@ -1,13 +1,9 @@
 //! Training data generated on the fly, as Instant Policy does: MatchingEngine task sets built in
-//! memory on a background thread while the trainer runs, so a long run keeps meeting new tasks
-//! and needs no dataset on disk.
-//!
-//! The batches of step `s` draw from a pool of `pool` consecutive generated sets, starting at set
-//! `s / steps_per_set`: every `steps_per_set` steps the oldest set gives way to a new one. Set `i`
-//! is a pure function of the seed and `i` (the dataset generator's set `i`, from the training
-//! split only), so the data of every step, and a resumed run, are the same as in a straight run.
+//! memory on a background thread while the trainer runs ([`crate::sets::Pool`]), so a long run
+//! keeps meeting new tasks and needs no dataset on disk. Generated set `i` is the dataset
+//! generator's set `i` (from the training split only), a pure function of the seed and `i`.
 
-use std::{collections::VecDeque, ops::Range, path::PathBuf, sync::mpsc};
+use std::path::PathBuf;
 
 use matching_sim::{
     dataset::{DatasetConfig, RealisationLayouts, build_set},
@@ -24,10 +20,6 @@ use crate::data::{DataError, TaskSet};
 pub struct GenerateConfig {
     /// Seed of the generated dataset.
     pub seed: u64,
-    /// Task sets the batches of a step draw from.
-    pub pool: usize,
-    /// Steps after which the pool's oldest set gives way to a new one.
-    pub steps_per_set: u64,
     /// Realisations (expert trajectories) per set.
     pub realisations: u32,
     /// How a set's realisations after the first are laid out.
@@ -43,8 +35,6 @@ impl Default for GenerateConfig {
         let dataset = DatasetConfig::default();
         Self {
             seed: 0,
-            pool: 32,
-            steps_per_set: 20,
             realisations: dataset.realisations,
             layouts: RealisationLayouts::Perturb(LayoutPerturbation::LAYOUT_EASY),
             width: dataset.width,
@@ -59,15 +49,10 @@ const ATTEMPTS: u64 = 8;
 impl GenerateConfig {
     /// Checks the sizes.
     pub fn validate(&self) -> Result<(), DataError> {
-        let bad = |reason: &str| Err(DataError::GenerateSettings(reason.into()));
-        if self.pool == 0 {
-            return bad("the pool needs at least one set");
-        }
-        if self.steps_per_set == 0 {
-            return bad("steps per set must be positive");
-        }
         if self.realisations < 2 {
-            return bad("a set needs two realisations (a demo and a current state)");
+            return Err(DataError::GenerateSettings(
+                "a set needs two realisations (a demo and a current state)".into(),
+            ));
         }
         self.dataset().validate().map_err(DataError::Sim)
     }
@@ -83,12 +68,6 @@ impl GenerateConfig {
             height: self.height,
             ..DatasetConfig::default()
         }
-    }
-
-    /// The generated sets that step `step` draws from.
-    pub fn window(&self, step: u64) -> Range<u64> {
-        let first = step / self.steps_per_set;
-        first..first + self.pool as u64
     }
 }
 
@@ -133,100 +112,17 @@ pub fn validation_sets(config: &GenerateConfig, count: usize) -> Result<Vec<Task
 /// Mixed into the seed of the validation sets.
 const VALIDATION_SEED: u64 = 0x7A11_DA7E_5E75_0001;
 
-/// The sets of the steps from a given one on: a background thread builds them in order, one ahead
-/// of need, and the pool keeps the window of the current step.
-pub struct Pool {
-    config: GenerateConfig,
-    sets: VecDeque<TaskSet>,
-    first: u64,
-    built: mpsc::Receiver<Result<TaskSet, DataError>>,
-}
-
-impl Pool {
-    /// A pool for the steps from `step` on (building starts at once, in the background).
-    pub fn starting_at(config: GenerateConfig, step: u64) -> Result<Self, DataError> {
-        config.validate()?;
-        let renderer = Renderer::new(default_cameras(config.width, config.height)?)?;
-        let first = config.window(step).start;
-        let (tx, built) = mpsc::sync_channel(1);
-        std::thread::spawn(move || {
-            for index in first.. {
-                if tx.send(build(&config, index, &renderer)).is_err() {
-                    return;
-                }
-            }
-        });
-        Ok(Self {
-            config,
-            sets: VecDeque::new(),
-            first,
-            built,
-        })
-    }
-
-    /// The sets step `step` draws from (steps in increasing order); waits for the ones not built
-    /// yet.
-    pub fn at(&mut self, step: u64) -> Result<&[TaskSet], DataError> {
-        let window = self.config.window(step);
-        while self.first < window.start {
-            self.sets.pop_front();
-            self.first += 1;
-        }
-        while self.first + (self.sets.len() as u64) < window.end {
-            let set = self.built.recv().map_err(|_| DataError::Generate {
-                index: self.first + self.sets.len() as u64,
-                reason: "the generator thread stopped".into(),
-            })??;
-            self.sets.push_back(set);
-        }
-        Ok(self.sets.make_contiguous())
-    }
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
 
     #[test]
-    fn the_window_slides_by_one_set_every_steps_per_set() {
+    fn a_set_of_one_realisation_is_refused_by_name() {
         let config = GenerateConfig {
-            pool: 4,
-            steps_per_set: 10,
+            realisations: 1,
             ..GenerateConfig::default()
         };
-        assert_eq!(config.window(0), 0..4);
-        assert_eq!(config.window(9), 0..4);
-        assert_eq!(config.window(10), 1..5);
-        assert_eq!(config.window(95), 9..13);
-    }
-
-    #[test]
-    fn bad_sizes_are_refused_by_name() {
-        for (config, word) in [
-            (
-                GenerateConfig {
-                    pool: 0,
-                    ..GenerateConfig::default()
-                },
-                "pool",
-            ),
-            (
-                GenerateConfig {
-                    steps_per_set: 0,
-                    ..GenerateConfig::default()
-                },
-                "steps per set",
-            ),
-            (
-                GenerateConfig {
-                    realisations: 1,
-                    ..GenerateConfig::default()
-                },
-                "two realisations",
-            ),
-        ] {
-            let e = config.validate().expect_err("refused").to_string();
-            assert!(e.contains(word), "{e}");
-        }
+        let e = config.validate().expect_err("refused").to_string();
+        assert!(e.contains("two realisations"), "{e}");
     }
 }

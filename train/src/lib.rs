@@ -1,5 +1,5 @@
 //! The trainer of the diffusion policy: samples from MatchingEngine task sets (`data`, read from
-//! files or `generated` on the fly), the diffusion objective and optimiser loop on the policy
+//! files or `generated` on the fly, streamed through a window of `sets`), the diffusion objective and optimiser loop on the policy
 //! engine (`trainer`), and the run folder with its log and loss curve (`run`).
 
 pub mod action_eval;
@@ -9,4 +9,5 @@ pub mod descriptor_eval;
 pub mod generated;
 pub mod pretrain;
 pub mod run;
+pub mod sets;
 pub mod trainer;

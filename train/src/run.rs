@@ -6,15 +6,15 @@ use std::{
     collections::HashMap,
     io::Write,
     path::{Path, PathBuf},
-    sync::{Arc, mpsc},
+    sync::mpsc,
     time::Instant,
 };
 
 use matching_plot::{Axis, LineChart, PALETTE, Series};
 
 use crate::{
-    data::{Sample, TaskSet},
-    generated::Pool,
+    data::{DataError, Sample, TaskSet},
+    sets::{Pool, SetSource},
     trainer::{TrainConfig, TrainError, Trainer, batch_samples},
 };
 
@@ -53,18 +53,29 @@ fn io_err(path: &Path) -> impl Fn(std::io::Error) -> TrainError + '_ {
 }
 
 /// Runs (or resumes) training to `config.steps`, from `init`'s weights when given (a fresh
-/// initialisation otherwise), on `train`'s sets or, with `config.generate`, on sets generated
-/// while it runs; returns the log.
+/// initialisation otherwise), on the task-set files `train` or, with `config.generate` (and no
+/// files), on sets generated while it runs; returns the log.
 pub fn run(
     config: TrainConfig,
     init: Option<matching_policy::network::Network>,
-    train: Arc<Vec<TaskSet>>,
+    train: Vec<PathBuf>,
     validation: &[TaskSet],
     options: &RunOptions,
 ) -> Result<Vec<LogLine>, TrainError> {
-    if config.generate.is_none() && train.is_empty() {
-        return Err(TrainError::NoSamples(0));
-    }
+    let source = match config.generate {
+        None if train.is_empty() => return Err(TrainError::NoSamples(0)),
+        None => SetSource::Files {
+            files: train,
+            seed: config.seed,
+        },
+        Some(generate) if train.is_empty() => SetSource::Generated(generate),
+        Some(_) => {
+            return Err(DataError::GenerateSettings(
+                "a run trains on generated sets or on files, not both".into(),
+            )
+            .into());
+        }
+    };
     let dir = &options.dir;
     std::fs::create_dir_all(dir).map_err(io_err(dir))?;
     let state_path = dir.join("state.safetensors");
@@ -95,38 +106,28 @@ pub fn run(
         batch_samples(validation, &config, 0, 0x5A11_DA7E)?
     };
 
-    // Batches are drawn on a second thread, in step order (from generated sets, built on a
-    // third, when the config asks for them).
+    // Batches are drawn on a second thread, in step order, from the window of sets that a third
+    // reads (or generates) ahead of need.
     let (tx, rx) = mpsc::sync_channel::<Result<Vec<Sample>, TrainError>>(2);
     let first = trainer.step;
-    let producer = {
-        let train = Arc::clone(&train);
-        std::thread::spawn(move || {
-            let mut pool = match config
-                .generate
-                .map(|g| Pool::starting_at(g, first))
-                .transpose()
-            {
-                Ok(pool) => pool,
-                Err(e) => {
-                    let _ = tx.send(Err(e.into()));
-                    return;
-                }
-            };
-            for step in first..config.steps {
-                let batch = match &mut pool {
-                    Some(pool) => pool
-                        .at(step)
-                        .map_err(TrainError::from)
-                        .and_then(|sets| batch_samples(sets, &config, step, 0)),
-                    None => batch_samples(&train, &config, step, 0),
-                };
-                if tx.send(batch).is_err() {
-                    return;
-                }
+    let producer = std::thread::spawn(move || {
+        let mut pool = match Pool::starting_at(source, config.window, first) {
+            Ok(pool) => pool,
+            Err(e) => {
+                let _ = tx.send(Err(e.into()));
+                return;
             }
-        })
-    };
+        };
+        for step in first..config.steps {
+            let batch = pool
+                .at(step)
+                .map_err(TrainError::from)
+                .and_then(|sets| batch_samples(sets, &config, step, 0));
+            if tx.send(batch).is_err() {
+                return;
+            }
+        }
+    });
     let bar = options.progress.then(|| {
         let bar = indicatif::ProgressBar::new(config.steps);
         bar.set_style(
@@ -141,9 +142,7 @@ pub fn run(
     let (mut loss_sum, mut loss_n) = (0.0f64, 0u64);
     let mut since = Instant::now();
     while trainer.step < config.steps {
-        let samples = rx
-            .recv()
-            .map_err(|_| TrainError::NoSamples(train.len()))??;
+        let samples = rx.recv().map_err(|_| DataError::ReaderStopped)??;
         let report = trainer.train_step(&samples);
         loss_sum += report.loss as f64;
         loss_n += 1;

@@ -20,6 +20,7 @@ use safetensors::{Dtype, SafeTensors, tensor::TensorView};
 use crate::{
     data::{Sample, SampleConfig, TaskSet, sample},
     generated::GenerateConfig,
+    sets::SetWindow,
 };
 
 /// The output columns of the rotation-induced flow ∇p_R (after ∇p_t, before ∇a).
@@ -54,6 +55,9 @@ pub struct TrainConfig {
     /// Task sets generated on the fly instead of read from files.
     #[serde(default)]
     pub generate: Option<GenerateConfig>,
+    /// The window of task sets a step draws from (of the files or of the generated sets).
+    #[serde(default)]
+    pub window: SetWindow,
     /// Weight of the rotation-induced flow ∇p_R in the loss (1: the plain MSE over all 7
     /// outputs).
     #[serde(default = "unit_weight")]
@@ -79,6 +83,7 @@ impl Default for TrainConfig {
             samples: SampleConfig::default(),
             seed: 0,
             generate: None,
+            window: SetWindow::default(),
             rotation_weight: 1.0,
         }
     }

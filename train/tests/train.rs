@@ -3,20 +3,27 @@
 
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 
-use std::{path::Path, sync::Arc};
+use std::path::{Path, PathBuf};
 
 use matching_policy::network::{EncoderConfig, NetConfig};
 use matching_sim::dataset::{DatasetConfig, generate};
 use matching_train::{
     data::{self, TaskSet},
-    generated::{GenerateConfig, Pool},
+    generated::GenerateConfig,
     run::{RunOptions, run},
+    sets::{Pool, SetSource, SetWindow, file_of},
     trainer::{TrainConfig, TrainError, Trainer, batch_samples},
 };
 
 fn tiny_dataset(dir: &Path) -> Vec<TaskSet> {
+    tiny_files(dir, 2);
+    data::read_dir(dir).unwrap()
+}
+
+/// `sets` tiny task-set files in `dir`, sorted.
+fn tiny_files(dir: &Path, sets: u64) -> Vec<PathBuf> {
     let config = DatasetConfig {
-        sets: 2,
+        sets,
         realisations: 3,
         frames_per_trajectory: 6,
         width: 64,
@@ -24,7 +31,7 @@ fn tiny_dataset(dir: &Path) -> Vec<TaskSet> {
         ..DatasetConfig::default()
     };
     generate(&config, dir, 2, &|_, _| {}).unwrap();
-    data::read_dir(dir).unwrap()
+    data::task_set_files(dir).unwrap()
 }
 
 fn tiny_config() -> TrainConfig {
@@ -104,7 +111,8 @@ fn the_rotation_weight_scales_the_rotation_part_of_the_loss() {
 #[test]
 fn a_resumed_run_continues_exactly() {
     let dir = tempfile::tempdir().unwrap();
-    let sets = Arc::new(tiny_dataset(&dir.path().join("data")));
+    let sets = tiny_dataset(&dir.path().join("data"));
+    let files = data::task_set_files(&dir.path().join("data")).unwrap();
     let config = TrainConfig {
         steps: 10,
         ..tiny_config()
@@ -116,14 +124,7 @@ fn a_resumed_run_continues_exactly() {
         resume,
         progress: false,
     };
-    run(
-        config,
-        None,
-        Arc::clone(&sets),
-        &[],
-        &options("a", false, 10),
-    )
-    .unwrap();
+    run(config, None, files.clone(), &[], &options("a", false, 10)).unwrap();
     let a = Trainer::resume(&dir.path().join("a/state.safetensors"), config).unwrap();
     // Run b stops after 5 steps (its state on disk), then resumes to 10.
     let mut partial = Trainer::new(config).unwrap();
@@ -134,7 +135,7 @@ fn a_resumed_run_continues_exactly() {
     partial
         .save_state(&dir.path().join("b/state.safetensors"))
         .unwrap();
-    run(config, None, Arc::clone(&sets), &[], &options("b", true, 5)).unwrap();
+    run(config, None, files.clone(), &[], &options("b", true, 5)).unwrap();
     let resumed = Trainer::resume(&dir.path().join("b/state.safetensors"), config).unwrap();
     assert_eq!(resumed.step, 10);
     assert_eq!(resumed.network.params.values, a.network.params.values);
@@ -148,7 +149,7 @@ fn a_resumed_run_continues_exactly() {
         steps: 20,
         ..config
     };
-    let refused = run(other, None, Arc::clone(&sets), &[], &options("b", true, 5)).unwrap_err();
+    let refused = run(other, None, files, &[], &options("b", true, 5)).unwrap_err();
     assert!(format!("{refused:#}").contains("steps"), "{refused:#}");
 }
 
@@ -157,8 +158,6 @@ fn a_run_on_generated_sets_meets_new_sets_and_resumes_exactly() {
     let dir = tempfile::tempdir().unwrap();
     let generate = GenerateConfig {
         seed: 5,
-        pool: 2,
-        steps_per_set: 3,
         realisations: 2,
         width: 64,
         height: 48,
@@ -167,10 +166,14 @@ fn a_run_on_generated_sets_meets_new_sets_and_resumes_exactly() {
     let config = TrainConfig {
         steps: 8,
         generate: Some(generate),
+        window: SetWindow {
+            pool: 2,
+            steps_per_set: 3,
+        },
         ..tiny_config()
     };
     // The pool slides: step 3 no longer draws from set 0 and meets set 2.
-    let mut pool = Pool::starting_at(generate, 0).unwrap();
+    let mut pool = Pool::starting_at(SetSource::Generated(generate), config.window, 0).unwrap();
     let names = |sets: &[TaskSet]| -> Vec<String> {
         sets.iter().map(|s| s.path.display().to_string()).collect()
     };
@@ -198,7 +201,7 @@ fn a_run_on_generated_sets_meets_new_sets_and_resumes_exactly() {
         run(
             config,
             None,
-            Arc::new(Vec::new()),
+            Vec::new(),
             &validation,
             &options(name, resume),
         )
@@ -221,9 +224,57 @@ fn a_run_on_generated_sets_meets_new_sets_and_resumes_exactly() {
         generate: None,
         ..config
     };
-    let sets = Arc::new(tiny_dataset(&dir.path().join("data")));
-    let refused = run(on_files, None, sets, &[], &options("b", true)).unwrap_err();
+    let files = tiny_files(&dir.path().join("data"), 2);
+    let refused = run(on_files, None, files, &[], &options("b", true)).unwrap_err();
     assert!(format!("{refused:#}").contains("generate"), "{refused:#}");
+}
+
+#[test]
+fn a_dataset_larger_than_the_pool_is_streamed_through_a_sliding_window() {
+    let dir = tempfile::tempdir().unwrap();
+    let files = tiny_files(&dir.path().join("data"), 3);
+    let window = SetWindow {
+        pool: 2,
+        steps_per_set: 2,
+    };
+    let source = SetSource::Files {
+        files: files.clone(),
+        seed: 9,
+    };
+    let names =
+        |sets: &[TaskSet]| -> Vec<PathBuf> { sets.iter().map(|s| s.path.clone()).collect() };
+    // Step s draws from sets s / 2 and s / 2 + 1 of the sequence, each pass over the three
+    // files in its own order; a pool started later (a resumed run) sees the same windows.
+    let mut straight = Pool::starting_at(source.clone(), window, 0).unwrap();
+    let mut late = Pool::starting_at(source, window, 7).unwrap();
+    for step in 0..12 {
+        let first = step / 2;
+        let expected = vec![
+            files[file_of(first, 3, 9)].clone(),
+            files[file_of(first + 1, 3, 9)].clone(),
+        ];
+        assert_eq!(names(straight.at(step).unwrap()), expected, "step {step}");
+        if step >= 7 {
+            assert_eq!(names(late.at(step).unwrap()), expected, "step {step}");
+        }
+    }
+    // A bad file among good ones is named when the pool starts, not when it is reached.
+    let broken = dir.path().join("data/zz-broken.mcap");
+    std::fs::write(&broken, b"not mcap").unwrap();
+    let mut with_broken = files;
+    with_broken.push(broken);
+    let refused = Pool::starting_at(
+        SetSource::Files {
+            files: with_broken,
+            seed: 9,
+        },
+        window,
+        0,
+    )
+    .err()
+    .expect("refused")
+    .to_string();
+    assert!(refused.contains("zz-broken.mcap"), "{refused}");
 }
 
 /// A test double that always holds still (every action the current pose).
@@ -303,7 +354,7 @@ fn bad_inputs_are_refused_clearly() {
     let none = run(
         tiny_config(),
         None,
-        Arc::new(Vec::new()),
+        Vec::new(),
         &[],
         &RunOptions {
             dir: dir.path().join("run"),

@@ -1,6 +1,6 @@
 //! `matching-train`: trains the diffusion policy on MatchingEngine task sets.
 
-use std::{path::PathBuf, sync::Arc};
+use std::path::PathBuf;
 
 use anyhow::Context;
 use clap::{Parser, Subcommand};
@@ -18,6 +18,7 @@ use matching_train::{
     generated::{self, GenerateConfig},
     pretrain::{PretrainConfig, pretrain_encoder},
     run::{RunOptions, run},
+    sets::SetWindow,
     trainer::TrainConfig,
 };
 
@@ -46,10 +47,11 @@ enum Command {
         /// meets the same set twice in the same way and needs no dataset on disk.
         #[arg(long)]
         generate: bool,
-        /// With --generate: task sets the batches of a step draw from.
+        /// Task sets the batches of a step draw from (a dataset of no more files is held
+        /// whole; a larger one is streamed through a window of this many sets).
         #[arg(long, default_value_t = 32)]
         pool: usize,
-        /// With --generate: steps after which the oldest set of the pool gives way to a new one.
+        /// Steps after which the oldest set of the window gives way to the next.
         #[arg(long, default_value_t = 20)]
         steps_per_set: u64,
         /// With --generate: the generated dataset's seed.
@@ -225,10 +227,12 @@ fn main() -> anyhow::Result<()> {
                 train_encoder,
                 rotation_weight,
                 seed,
-                generate: generate.then_some(GenerateConfig {
-                    seed: generate_seed,
+                window: SetWindow {
                     pool,
                     steps_per_set,
+                },
+                generate: generate.then_some(GenerateConfig {
+                    seed: generate_seed,
                     layouts: RealisationLayouts::named(&generate_layouts).ok_or_else(|| {
                         anyhow::anyhow!(
                             "invalid argument --generate-layouts = {generate_layouts}: expected {}",
@@ -250,16 +254,31 @@ fn main() -> anyhow::Result<()> {
                 None => None,
             };
             config.network.validate()?;
+            config.window.validate()?;
+            let window = config.window;
             let train = match (&data_dir, config.generate) {
                 (Some(dir), _) => {
-                    eprintln!("reading task sets from {}", dir.display());
-                    data::read_dir(dir)?
+                    let files = data::task_set_files(dir)?;
+                    eprintln!(
+                        "training on {} task-set files in {}{}",
+                        files.len(),
+                        dir.display(),
+                        if files.len() > window.pool {
+                            format!(
+                                ", streamed through a window of {} (a new one every {} steps)",
+                                window.pool, window.steps_per_set
+                            )
+                        } else {
+                            String::new()
+                        }
+                    );
+                    files
                 }
                 (None, Some(g)) => {
                     g.validate()?;
                     eprintln!(
                         "generating task sets on the fly: a pool of {} from seed {}, a new one every {} steps (the first pool takes a while)",
-                        g.pool, g.seed, g.steps_per_set
+                        window.pool, g.seed, window.steps_per_set
                     );
                     Vec::new()
                 }
@@ -274,12 +293,7 @@ fn main() -> anyhow::Result<()> {
                 (None, None) => Vec::new(),
             };
             eprintln!(
-                "{} training and {} validation task sets; run folder {}",
-                if config.generate.is_some() {
-                    "generated".to_owned()
-                } else {
-                    train.len().to_string()
-                },
+                "{} validation task sets; run folder {}",
                 validation.len(),
                 out.display()
             );
@@ -290,7 +304,7 @@ fn main() -> anyhow::Result<()> {
                 resume,
                 progress: true,
             };
-            let log = run(config, init, Arc::new(train), &validation, &options)
+            let log = run(config, init, train, &validation, &options)
                 .with_context(|| format!("training run {}", out.display()))?;
             if let Some(last) = log.last() {
                 eprintln!(

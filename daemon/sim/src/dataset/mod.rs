@@ -635,6 +635,25 @@ pub fn generate(
     })
 }
 
+const NO_SET_RECORD: &str = "no task-set record: not a MatchingEngine file";
+
+/// A task-set record of this format version, from its message's JSON.
+fn parse_set_record(json: &[u8], path: &Path) -> Result<TaskSetRecord, SimError> {
+    let format = |reason: String| SimError::Format {
+        path: path.to_path_buf(),
+        reason,
+    };
+    let record: TaskSetRecord =
+        serde_json::from_slice(json).map_err(|e| format(format!("task-set record: {e}")))?;
+    if record.format_version != FORMAT_VERSION {
+        return Err(format(format!(
+            "format version {} (this build reads {FORMAT_VERSION})",
+            record.format_version
+        )));
+    }
+    Ok(record)
+}
+
 /// A task-set file read back.
 #[derive(Debug, Clone, PartialEq)]
 pub struct TaskSetFile {
@@ -650,6 +669,12 @@ impl TaskSetFile {
     /// Reads and checks a task-set file.
     pub fn read(path: &Path) -> Result<Self, SimError> {
         let bytes = std::fs::read(path).map_err(|e| SimError::io(path, e))?;
+        Self::from_bytes(&bytes, path)
+    }
+
+    /// Parses and checks a task-set file's bytes (read, or memory-mapped), named `path` in
+    /// errors.
+    pub fn from_bytes(bytes: &[u8], path: &Path) -> Result<Self, SimError> {
         let format = |reason: String| SimError::Format {
             path: path.to_path_buf(),
             reason,
@@ -657,27 +682,13 @@ impl TaskSetFile {
         let mut set = None;
         let mut trajectories = Vec::new();
         let mut frames = Vec::new();
-        let stream = mcap::MessageStream::new(&bytes).map_err(|source| SimError::Mcap {
-            path: path.to_path_buf(),
-            source,
-        })?;
-        for message in stream {
+        for message in Self::messages(bytes, path)? {
             let message = message.map_err(|source| SimError::Mcap {
                 path: path.to_path_buf(),
                 source,
             })?;
             match message.channel.topic.as_str() {
-                SET_TOPIC => {
-                    let record: TaskSetRecord = serde_json::from_slice(&message.data)
-                        .map_err(|e| format(format!("task-set record: {e}")))?;
-                    if record.format_version != FORMAT_VERSION {
-                        return Err(format(format!(
-                            "format version {} (this build reads {FORMAT_VERSION})",
-                            record.format_version
-                        )));
-                    }
-                    set = Some(record);
-                }
+                SET_TOPIC => set = Some(parse_set_record(&message.data, path)?),
                 TRAJECTORY_TOPIC => trajectories.push(
                     serde_json::from_slice(&message.data)
                         .map_err(|e| format(format!("trajectory record: {e}")))?,
@@ -686,12 +697,36 @@ impl TaskSetFile {
                 other => return Err(format(format!("unexpected topic `{other}`"))),
             }
         }
-        let set =
-            set.ok_or_else(|| format("no task-set record: not a MatchingEngine file".into()))?;
+        let set = set.ok_or_else(|| format(NO_SET_RECORD.into()))?;
         Ok(Self {
             set,
             trajectories,
             frames,
+        })
+    }
+
+    /// Only the task-set record of a file's bytes (the first message; nothing else is decoded):
+    /// the quick check that a file is a MatchingEngine task set of this format version.
+    pub fn record_from_bytes(bytes: &[u8], path: &Path) -> Result<TaskSetRecord, SimError> {
+        let first = Self::messages(bytes, path)?.next().transpose();
+        match first.map_err(|source| SimError::Mcap {
+            path: path.to_path_buf(),
+            source,
+        })? {
+            Some(message) if message.channel.topic == SET_TOPIC => {
+                parse_set_record(&message.data, path)
+            }
+            _ => Err(SimError::Format {
+                path: path.to_path_buf(),
+                reason: NO_SET_RECORD.into(),
+            }),
+        }
+    }
+
+    fn messages<'a>(bytes: &'a [u8], path: &Path) -> Result<mcap::MessageStream<'a>, SimError> {
+        mcap::MessageStream::new(bytes).map_err(|source| SimError::Mcap {
+            path: path.to_path_buf(),
+            source,
         })
     }
 
