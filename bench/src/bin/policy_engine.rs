@@ -5,7 +5,8 @@
 //! throughput (forward + backward + clipping + AdamW, batch 32) beside the same network's
 //! matmul-only bound (its matmul shapes replayed alone).
 //!
-//! `cargo run --release -p matching-bench --bin policy-engine [-- --quick]`
+//! `cargo run --release -p matching-bench --bin policy-engine [-- --quick] [--width W] [--blocks B]`
+//! (another network size than the default, to weigh a size's latency against its learning)
 
 use std::time::Instant;
 
@@ -85,8 +86,21 @@ fn percentile_ms(h: &Histogram<u64>, q: f64) -> f64 {
 }
 
 fn main() -> anyhow::Result<()> {
-    let quick = std::env::args().any(|a| a == "--quick");
-    let config = NetConfig::default();
+    let args: Vec<String> = std::env::args().collect();
+    let quick = args.iter().any(|a| a == "--quick");
+    let size = |flag: &str, default: usize| -> anyhow::Result<usize> {
+        match args.iter().position(|a| a == flag) {
+            None => Ok(default),
+            Some(i) => args
+                .get(i + 1)
+                .and_then(|v| v.parse().ok())
+                .ok_or_else(|| anyhow::anyhow!("{flag} needs a positive number")),
+        }
+    };
+    let mut config = NetConfig::default();
+    config.width = size("--width", config.width)?;
+    config.blocks = size("--blocks", config.blocks)?;
+    config.validate()?;
     let threads = rayon::current_num_threads();
     let peak = matmul_peak();
     let mut rng = Rng::new(1);

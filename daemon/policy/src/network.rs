@@ -409,6 +409,21 @@ impl Network {
         self.layout.enc_in.w.start..self.layout.enc_out.b.end
     }
 
+    /// Takes `from`'s local geometry encoder (its pre-trained weights, say) into this network
+    /// of possibly another size; the encoders' configs must agree.
+    pub fn copy_encoder(&mut self, from: &Network) -> Result<(), ConfigError> {
+        if self.config.encoder != from.config.encoder {
+            return Err(ConfigError(format!(
+                "the encoders differ: {:?} here, {:?} in the source",
+                self.config.encoder, from.config.encoder
+            )));
+        }
+        let (to, from_range) = (self.encoder_params(), from.encoder_params());
+        debug_assert_eq!(to.len(), from_range.len(), "same encoder config, same layout");
+        self.params.values[to].copy_from_slice(&from.params.values[from_range]);
+        Ok(())
+    }
+
     fn p(&self, r: &Range<usize>) -> &[f32] {
         &self.params.values[r.clone()]
     }

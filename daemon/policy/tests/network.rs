@@ -171,3 +171,37 @@ fn the_context_cache_gives_the_full_recompute() {
         .to_vec();
     assert_ne!(other, full);
 }
+
+#[test]
+fn a_network_of_another_size_takes_an_encoder_and_keeps_the_rest() {
+    let source = Network::new(tiny(), 1).unwrap();
+    let wider = NetConfig {
+        width: 12,
+        blocks: 1,
+        ..tiny()
+    };
+    let mut target = Network::new(wider, 2).unwrap();
+    let before = target.params.values.clone();
+    target.copy_encoder(&source).unwrap();
+    let (to, from) = (target.encoder_params(), source.encoder_params());
+    assert_eq!(
+        target.params.values[to.clone()],
+        source.params.values[from.clone()]
+    );
+    assert_ne!(before[to.clone()], target.params.values[to.clone()]);
+    assert_eq!(before[to.end..], target.params.values[to.end..]);
+    // Another encoder does not fit.
+    let other = Network::new(
+        NetConfig {
+            encoder: EncoderConfig {
+                hidden: 7,
+                ..tiny().encoder
+            },
+            ..tiny()
+        },
+        3,
+    )
+    .unwrap();
+    let e = target.copy_encoder(&other).unwrap_err().to_string();
+    assert!(e.contains("encoders differ"), "{e}");
+}

@@ -9,6 +9,7 @@ use matching_correspond::{
     descriptor::{BuiltinDescriptor, DenseDescriptor},
 };
 use matching_descriptor_onnx::{OnnxDescriptor, OnnxDescriptorConfig};
+use matching_policy::network::{NetConfig, Network};
 use matching_sim::dataset::RealisationLayouts;
 use matching_train::{
     action_eval::score_actions,
@@ -80,12 +81,12 @@ enum Command {
         /// Peak learning rate.
         #[arg(long, default_value_t = 3e-4)]
         lr: f32,
-        /// Token width of the network.
-        #[arg(long, default_value_t = 64)]
-        width: usize,
-        /// Blocks of the network.
-        #[arg(long, default_value_t = 4)]
-        blocks: usize,
+        /// Token width of the network (default 64, or --init's).
+        #[arg(long)]
+        width: Option<usize>,
+        /// Blocks of the network (default 4, or --init's).
+        #[arg(long)]
+        blocks: Option<usize>,
         /// Train the local geometry encoder too (it is frozen by default).
         #[arg(long)]
         train_encoder: bool,
@@ -101,8 +102,9 @@ enum Command {
         /// Steps between checkpoints.
         #[arg(long, default_value_t = 200)]
         checkpoint_every: u64,
-        /// Start from this checkpoint's weights (e.g. `pretrain-encoder`'s output); its network
-        /// config wins over --width and --blocks.
+        /// Start from this checkpoint's weights (e.g. `pretrain-encoder`'s output); with a
+        /// --width or --blocks other than its own, only its local geometry encoder is taken into
+        /// a fresh network of that size.
         #[arg(long)]
         init: Option<PathBuf>,
     },
@@ -243,15 +245,35 @@ fn main() -> anyhow::Result<()> {
                 }),
                 ..TrainConfig::default()
             };
-            config.network.width = width;
-            config.network.blocks = blocks;
             let init = match &init {
                 Some(path) => {
-                    let network = matching_policy::checkpoint::load(path)?.network;
-                    config.network = network.config;
-                    Some(network)
+                    let loaded = matching_policy::checkpoint::load(path)?.network;
+                    config.network = NetConfig {
+                        width: width.unwrap_or(loaded.config.width),
+                        blocks: blocks.unwrap_or(loaded.config.blocks),
+                        ..loaded.config
+                    };
+                    if config.network == loaded.config {
+                        Some(loaded)
+                    } else {
+                        let mut network = Network::new(config.network, seed)?;
+                        network.copy_encoder(&loaded).with_context(|| {
+                            format!("--init {}: taking its encoder", path.display())
+                        })?;
+                        eprintln!(
+                            "--init {}: its encoder, in a fresh network of width {} and {} blocks",
+                            path.display(),
+                            config.network.width,
+                            config.network.blocks
+                        );
+                        Some(network)
+                    }
                 }
-                None => None,
+                None => {
+                    config.network.width = width.unwrap_or(config.network.width);
+                    config.network.blocks = blocks.unwrap_or(config.network.blocks);
+                    None
+                }
             };
             config.network.validate()?;
             config.window.validate()?;
