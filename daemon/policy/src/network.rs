@@ -50,6 +50,9 @@ pub struct NetConfig {
     pub encoder: EncoderConfig,
 }
 
+/// Width 64, 4 heads, 4 blocks: of widths 32, 48, 64 and 96 trained for the same 11 minutes on
+/// 2 cores, 64 reached the lowest validation loss, at a chunk p50 of 3.3 ms (`bench/RESULTS.md`,
+/// "Network size by learning and latency").
 impl Default for NetConfig {
     fn default() -> Self {
         Self {
@@ -419,7 +422,11 @@ impl Network {
             )));
         }
         let (to, from_range) = (self.encoder_params(), from.encoder_params());
-        debug_assert_eq!(to.len(), from_range.len(), "same encoder config, same layout");
+        debug_assert_eq!(
+            to.len(),
+            from_range.len(),
+            "same encoder config, same layout"
+        );
         self.params.values[to].copy_from_slice(&from.params.values[from_range]);
         Ok(())
     }
