@@ -9,8 +9,8 @@ cd "$(dirname "$0")/.."
 . scripts/python-env.sh
 require_toolchain
 export CARGO_TERM_COLOR="${CARGO_TERM_COLOR:-never}"
-# CI builds once from nothing: incremental caches would only take disk (about 5 GB of the
-# 15 GB a clean debug build with them needs; a CI run failed for want of it).
+# CI builds once from nothing: incremental caches would only take disk (several GB beside the
+# 5.3 GB of a clean build without them; a CI run failed for want of it).
 if [ -n "${CI:-}" ]; then
   export CARGO_INCREMENTAL="${CARGO_INCREMENTAL:-0}"
 fi
