@@ -1,6 +1,7 @@
 //! The trainer of the diffusion policy: samples from MatchingEngine task sets (`data`, read from
-//! files or `generated` on the fly, streamed through a window of `sets`), the diffusion objective and optimiser loop on the policy
-//! engine (`trainer`), and the run folder with its log and loss curve (`run`).
+//! files or `generated` on the fly, streamed through a window of `sets`), the diffusion objective
+//! and optimiser loop on the policy engine (`trainer`), and the run folder with its log and loss
+//! curve (`run`).
 
 pub mod action_eval;
 pub mod data;

@@ -50,6 +50,11 @@ impl SetWindow {
         Ok(())
     }
 
+    /// Whether a dataset of `count` files is held whole (in file order) rather than streamed.
+    pub fn holds_whole(&self, count: usize) -> bool {
+        count <= self.pool
+    }
+
     /// The indices of the sequence's sets that step `step` draws from.
     pub fn at(&self, step: u64) -> Range<u64> {
         let first = step / self.steps_per_set;
@@ -112,7 +117,7 @@ impl Pool {
                     check_task_set_file(file)?;
                 }
                 let count = files.len();
-                let whole = (count <= window.pool).then_some(count as u64);
+                let whole = window.holds_whole(count).then_some(count as u64);
                 let make = move |index: u64| {
                     let file = match whole {
                         Some(_) => index as usize,

@@ -285,13 +285,13 @@ fn main() -> anyhow::Result<()> {
                         "training on {} task-set files in {}{}",
                         files.len(),
                         dir.display(),
-                        if files.len() > window.pool {
+                        if window.holds_whole(files.len()) {
+                            String::new()
+                        } else {
                             format!(
                                 ", streamed through a window of {} (a new one every {} steps)",
                                 window.pool, window.steps_per_set
                             )
-                        } else {
-                            String::new()
                         }
                     );
                     files
