@@ -64,8 +64,10 @@ const MAX_PLAIN_POINTS: usize = 1024;
 /// One realisation: its rendered frames as observations and every step's gripper state.
 #[derive(Debug, Clone)]
 pub struct Realisation {
-    /// The rendered frames (the L demo frames), with the step each was rendered at.
+    /// The rendered keyframes (the L demo frames), with the step each was rendered at.
     pub frames: Vec<(u32, ObservedFrame)>,
+    /// The frames rendered besides the keyframes, at random steps: current states only.
+    pub current_frames: Vec<(u32, ObservedFrame)>,
     /// `world_from_gripper` and gripper state after each step.
     pub steps: Vec<(Pose3, bool)>,
 }
@@ -161,6 +163,7 @@ impl TaskSet {
             .iter()
             .map(|t| Realisation {
                 frames: Vec::new(),
+                current_frames: Vec::new(),
                 steps: t
                     .steps
                     .iter()
@@ -169,9 +172,17 @@ impl TaskSet {
             })
             .collect();
         for record in &file.frames {
-            if let Some(r) = realisations.get_mut(record.realisation as usize) {
-                r.frames
-                    .push((record.step, observe_record(record, &cameras)));
+            let realisation = record.realisation as usize;
+            if let (Some(r), Some(t)) = (
+                realisations.get_mut(realisation),
+                file.trajectories.get(realisation),
+            ) {
+                let frame = (record.step, observe_record(record, &cameras));
+                if t.current_steps.contains(&record.step) {
+                    r.current_frames.push(frame);
+                } else {
+                    r.frames.push(frame);
+                }
             }
         }
         realisations.retain(|r| r.frames.len() >= 2 && !r.steps.is_empty());
@@ -252,6 +263,8 @@ pub struct Sample {
     pub graph: KeypointGraph,
     /// The next K actions relative to the current gripper pose.
     pub actions: Vec<Action>,
+    /// The current state's step in its realisation.
+    pub current_step: u32,
 }
 
 fn random_unit(rng: &mut Rng) -> Vec3 {
@@ -281,8 +294,15 @@ pub fn sample(set: &TaskSet, config: &SampleConfig, rng: &mut Rng) -> Option<Sam
         );
     }
     let realisation = &set.realisations[current_r];
-    // A rendered frame before the last, as the current state.
-    let (step, frame) = &realisation.frames[rng.below(realisation.frames.len() - 1)];
+    // The current state: any rendered frame before the last keyframe (the extra frames lie at
+    // random times of the trajectory, the keyframes at its demo frames).
+    let last = realisation.frames.len() - 1;
+    let pick = rng.below(last + realisation.current_frames.len());
+    let (step, frame) = if pick < last {
+        &realisation.frames[pick]
+    } else {
+        &realisation.current_frames[pick - last]
+    };
     let mut current = frame.clone();
     // Correspondence dropout and position noise on the current observation.
     current.points.retain_mut(|p| {
@@ -319,5 +339,9 @@ pub fn sample(set: &TaskSet, config: &SampleConfig, rng: &mut Rng) -> Option<Sam
             }
         })
         .collect();
-    Some(Sample { graph, actions })
+    Some(Sample {
+        graph,
+        actions,
+        current_step: *step,
+    })
 }

@@ -24,6 +24,10 @@ pub struct GenerateConfig {
     pub realisations: u32,
     /// How a set's realisations after the first are laid out.
     pub layouts: RealisationLayouts,
+    /// Frames rendered besides the keyframes per trajectory, at random steps: the current
+    /// states (0 in run configs from before they existed, whose sets had none).
+    #[serde(default)]
+    pub current_frames: u32,
     /// Image width, pixels.
     pub width: u32,
     /// Image height, pixels.
@@ -37,6 +41,7 @@ impl Default for GenerateConfig {
             seed: 0,
             realisations: dataset.realisations,
             layouts: RealisationLayouts::Perturb(LayoutPerturbation::LAYOUT_EASY),
+            current_frames: dataset.current_frames_per_trajectory,
             width: dataset.width,
             height: dataset.height,
         }
@@ -64,6 +69,7 @@ impl GenerateConfig {
             split: Split::Train,
             realisations: self.realisations,
             layouts: self.layouts,
+            current_frames_per_trajectory: self.current_frames,
             width: self.width,
             height: self.height,
             ..DatasetConfig::default()

@@ -303,6 +303,44 @@ impl matching_policy::Policy for HoldStill {
 }
 
 #[test]
+fn current_states_are_drawn_at_any_time_of_a_trajectory() {
+    let dir = tempfile::tempdir().unwrap();
+    let sets = tiny_dataset(dir.path());
+    let set = &sets[0];
+    let current_frames = DatasetConfig::default().current_frames_per_trajectory as usize;
+    for r in &set.realisations {
+        assert_eq!(r.frames.len(), 6, "the keyframes are the demo frames");
+        assert_eq!(r.current_frames.len(), current_frames);
+    }
+    let steps =
+        |pick: fn(&data::Realisation) -> &Vec<(u32, matching_correspond::ObservedFrame)>| {
+            set.realisations
+                .iter()
+                .flat_map(|r| pick(r).iter().map(|(s, _)| *s))
+                .collect::<std::collections::BTreeSet<u32>>()
+        };
+    let (keyframes, extra) = (steps(|r| &r.frames), steps(|r| &r.current_frames));
+    let config = data::SampleConfig::default();
+    let mut rng = matching_policy::engine::params::Rng::new(5);
+    let drawn: Vec<u32> = (0..300)
+        .filter_map(|_| data::sample(set, &config, &mut rng))
+        .map(|s| s.current_step)
+        .collect();
+    assert!(drawn.len() > 250);
+    assert!(
+        drawn
+            .iter()
+            .all(|s| keyframes.contains(s) || extra.contains(s))
+    );
+    let between = drawn.iter().filter(|s| !keyframes.contains(s)).count();
+    assert!(
+        between > drawn.len() / 4,
+        "only {between} of {} current states lie between keyframes",
+        drawn.len()
+    );
+}
+
+#[test]
 fn the_action_error_of_holding_still_is_the_holding_still_baseline() {
     let dir = tempfile::tempdir().unwrap();
     let sets = tiny_dataset(&dir.path().join("data"));

@@ -35,9 +35,13 @@ pub enum DatasetCommand {
         /// Realisations (trajectories) per set.
         #[arg(long, default_value_t = 10)]
         realisations: u32,
-        /// Rendered frames per trajectory.
+        /// Rendered frames per trajectory (the L demo keyframes).
         #[arg(long, default_value_t = 10)]
         frames: u32,
+        /// Frames rendered besides the keyframes, at random steps of each trajectory (the
+        /// current states training draws).
+        #[arg(long, default_value_t = 10)]
+        current_frames: u32,
         /// Image width of each of the 3 cameras, pixels.
         #[arg(long, default_value_t = 160)]
         width: u32,
@@ -96,6 +100,7 @@ pub fn run(command: DatasetCommand) -> anyhow::Result<()> {
             split,
             realisations,
             frames,
+            current_frames,
             width,
             height,
             layouts,
@@ -116,6 +121,7 @@ pub fn run(command: DatasetCommand) -> anyhow::Result<()> {
                 split,
                 realisations,
                 frames_per_trajectory: frames,
+                current_frames_per_trajectory: current_frames,
                 width,
                 height,
                 depth_noise: DepthNoise {

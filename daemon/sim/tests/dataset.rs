@@ -5,7 +5,10 @@
 
 use matching_sim::{
     SimError,
-    dataset::{DatasetConfig, Shard, TaskSetFile, generate, set_file_name},
+    dataset::{
+        DatasetConfig, Shard, TaskSetFile, build_set, format::FrameRecord, generate, set_file_name,
+    },
+    render::{Renderer, default_cameras},
     split::Split,
 };
 
@@ -15,6 +18,7 @@ fn small(seed: u64) -> DatasetConfig {
         seed,
         realisations: 2,
         frames_per_trajectory: 4,
+        current_frames_per_trajectory: 3,
         width: 40,
         height: 30,
         ..DatasetConfig::default()
@@ -61,11 +65,35 @@ fn files_read_back_with_valid_demos_and_consistent_ground_truth() {
     for s in 0..3 {
         let file = TaskSetFile::read(&dir.path().join(set_file_name(s))).unwrap();
         assert_eq!(file.trajectories.len(), 2);
-        assert_eq!(file.frames.len(), 2 * 4);
+        assert_eq!(file.frames.len(), 2 * (4 + 3));
         let spec = file.task_spec().unwrap();
         for t in &file.trajectories {
             assert!(t.success_at_end && !t.success_at_start);
             assert_eq!(t.keyframes.len(), 4);
+            // The current frames: distinct steps, no keyframe, before the last step.
+            assert_eq!(t.current_steps.len(), 3);
+            assert!(t.current_steps.windows(2).all(|w| w[0] < w[1]));
+            assert!(t.current_steps.iter().all(|s| !t.keyframes.contains(s)));
+            assert!(
+                t.current_steps
+                    .iter()
+                    .all(|&s| (s as usize) < t.steps.len() - 1)
+            );
+            // Every rendered step once, in step order.
+            let mut rendered: Vec<u32> = t
+                .keyframes
+                .iter()
+                .chain(&t.current_steps)
+                .copied()
+                .collect();
+            rendered.sort_unstable();
+            let frames: Vec<u32> = file
+                .frames
+                .iter()
+                .filter(|f| f.realisation == t.realisation)
+                .map(|f| f.step)
+                .collect();
+            assert_eq!(frames, rendered);
         }
         for f in &file.frames {
             assert_eq!(f.views.len(), 3);
@@ -81,6 +109,40 @@ fn files_read_back_with_valid_demos_and_consistent_ground_truth() {
     std::fs::write(&path, &bytes[..bytes.len() / 2]).unwrap();
     let err = TaskSetFile::read(&path).unwrap_err();
     assert!(err.to_string().contains("set-0000000.mcap"), "{err}");
+}
+
+#[test]
+fn the_keyframes_do_not_depend_on_the_number_of_current_frames() {
+    let renderer = Renderer::new(default_cameras(40, 30).unwrap()).unwrap();
+    let with = build_set(&small(3), 1, &renderer).unwrap();
+    let without = build_set(
+        &DatasetConfig {
+            current_frames_per_trajectory: 0,
+            ..small(3)
+        },
+        1,
+        &renderer,
+    )
+    .unwrap();
+    assert!(
+        without
+            .trajectories
+            .iter()
+            .all(|t| t.current_steps.is_empty())
+    );
+    let keyframes = |file: &TaskSetFile| -> Vec<FrameRecord> {
+        file.frames
+            .iter()
+            .filter(|f| {
+                file.trajectories[f.realisation as usize]
+                    .keyframes
+                    .contains(&f.step)
+            })
+            .cloned()
+            .collect()
+    };
+    assert_eq!(keyframes(&with), without.frames);
+    assert!(with.frames.len() > without.frames.len());
 }
 
 #[test]

@@ -62,6 +62,10 @@ enum Command {
         /// `matchingd dataset generate --layouts`: random, layout-easy or layout-hard.
         #[arg(long, default_value = "layout-easy")]
         generate_layouts: String,
+        /// With --generate: frames rendered per trajectory besides its keyframes, at random
+        /// steps (the current states a sample draws from, with the keyframes).
+        #[arg(long, default_value_t = GenerateConfig::default().current_frames)]
+        generate_current_frames: u32,
         /// Folder of validation task sets (with --generate and without this: 8 sets generated
         /// from another seed).
         #[arg(long)]
@@ -207,6 +211,7 @@ fn main() -> anyhow::Result<()> {
             steps_per_set,
             generate_seed,
             generate_layouts,
+            generate_current_frames,
             validation,
             out,
             resume,
@@ -241,6 +246,7 @@ fn main() -> anyhow::Result<()> {
                             RealisationLayouts::NAMES
                         )
                     })?,
+                    current_frames: generate_current_frames,
                     ..GenerateConfig::default()
                 }),
                 ..TrainConfig::default()

@@ -124,6 +124,9 @@ pub struct TaskSetRecord {
     pub realisations: u32,
     /// Rendered frames per trajectory.
     pub frames_per_trajectory: u32,
+    /// Frames rendered besides the keyframes per trajectory (0 in files from before they were).
+    #[serde(default)]
+    pub current_frames_per_trajectory: u32,
 }
 
 /// One expert waypoint of a realisation.
@@ -167,6 +170,10 @@ pub struct TrajectoryRecord {
     pub steps: Vec<StepRecord>,
     /// The rendered steps (the L demo frames).
     pub keyframes: Vec<u32>,
+    /// The steps rendered besides the keyframes (current states for training), sorted; empty in
+    /// files from before they were.
+    #[serde(default)]
+    pub current_steps: Vec<u32>,
     /// The success predicate before the first step (false for a valid demo).
     pub success_at_start: bool,
     /// The success predicate after the last step (true for a valid demo).

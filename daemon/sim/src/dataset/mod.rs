@@ -111,6 +111,9 @@ pub struct DatasetConfig {
     pub realisations: u32,
     /// Rendered frames per trajectory (the L demo frames).
     pub frames_per_trajectory: u32,
+    /// Frames rendered besides the keyframes, at distinct random steps of each trajectory: the
+    /// current states a trainer draws at any time of a trajectory, not only at demo keyframes.
+    pub current_frames_per_trajectory: u32,
     /// Image width, pixels.
     pub width: u32,
     /// Image height, pixels.
@@ -134,6 +137,7 @@ impl Default for DatasetConfig {
             split: Split::Train,
             realisations: 10,
             frames_per_trajectory: 10,
+            current_frames_per_trajectory: 10,
             width: 160,
             height: 120,
             r_vis_m: DEFAULT_R_VIS_M,
@@ -260,6 +264,7 @@ pub fn execute_realisation(
             waypoints,
             steps,
             keyframes,
+            current_steps: Vec::new(),
             success_at_start,
             success_at_end: spec.success(&world),
         },
@@ -343,6 +348,7 @@ fn set_record(
         depth_noise: config.depth_noise,
         realisations: config.realisations,
         frames_per_trajectory: config.frames_per_trajectory,
+        current_frames_per_trajectory: config.current_frames_per_trajectory,
     }
 }
 
@@ -488,6 +494,66 @@ pub fn generate_set(
     std::fs::rename(&partial, path).map_err(|e| SimError::io(path, e))
 }
 
+/// Salt of the current frames' seeds.
+const CURRENT_FRAMES_SALT: u64 = 0xC0_22E7_F2A3;
+
+/// `count` distinct steps of `record` that are not keyframes, before its last step, sorted
+/// (fewer where the trajectory has fewer).
+fn current_steps(record: &TrajectoryRecord, count: usize, rng: &mut SimRng) -> Vec<u32> {
+    let last = record.steps.len().saturating_sub(1) as u32;
+    let mut candidates: Vec<u32> = (0..last)
+        .filter(|s| !record.keyframes.contains(s))
+        .collect();
+    let mut chosen = Vec::with_capacity(count.min(candidates.len()));
+    while chosen.len() < count && !candidates.is_empty() {
+        let i = rng.below(candidates.len());
+        chosen.push(candidates.swap_remove(i));
+    }
+    chosen.sort_unstable();
+    chosen
+}
+
+/// Renders step `k` of `record` with its ground truth.
+fn render_frame(
+    spec: &TaskSpec,
+    record: &TrajectoryRecord,
+    k: u32,
+    renderer: &Renderer,
+    config: &DatasetConfig,
+    rng: &mut SimRng,
+) -> Result<FrameRecord, SimError> {
+    let realisation = record.realisation;
+    let step = &record.steps[k as usize];
+    let world = world_at_step(spec, step)?;
+    let views = renderer.render(&world, &config.depth_noise, rng);
+    let gt = ground_truth(&world, renderer.cameras(), &views, config.r_vis_m);
+    Ok(FrameRecord {
+        realisation,
+        step: k,
+        stamp_nanos: u64::from(realisation) * REALISATION_NANOS + u64::from(k) * STEP_NANOS,
+        world_from_gripper: step.world_from_gripper,
+        closed: step.closed,
+        objects: step.objects.clone(),
+        views: views
+            .into_iter()
+            .map(|view| ViewRecord {
+                width: config.width,
+                height: config.height,
+                view,
+            })
+            .collect(),
+        anchors: gt
+            .into_iter()
+            .map(|g| AnchorFrameRecord {
+                anchor_in_world: g.anchor_in_world.iter().map(|p| p.to_array()).collect(),
+                observed_in_world: g.observed_in_world.iter().map(|p| p.to_array()).collect(),
+                observed_pixel: g.observed_pixel,
+                visible: g.visible,
+            })
+            .collect(),
+    })
+}
+
 /// Generates set `set_index` of `config` in memory, as [`generate_set`] writes it (the trainer's
 /// on-the-fly data).
 pub fn build_set(
@@ -527,43 +593,28 @@ pub fn build_set(
                 });
             }
         };
-        for &k in &executed.record.keyframes {
-            let step = &executed.record.steps[k as usize];
-            let world = world_at_step(&spec, step)?;
-            let views = renderer.render(&world, &config.depth_noise, &mut rng);
-            let gt = ground_truth(&world, renderer.cameras(), &views, config.r_vis_m);
-            let frame = FrameRecord {
-                realisation,
-                step: k,
-                stamp_nanos: u64::from(realisation) * REALISATION_NANOS + u64::from(k) * STEP_NANOS,
-                world_from_gripper: step.world_from_gripper,
-                closed: step.closed,
-                objects: step.objects.clone(),
-                views: views
-                    .into_iter()
-                    .map(|view| ViewRecord {
-                        width: config.width,
-                        height: config.height,
-                        view,
-                    })
-                    .collect(),
-                anchors: gt
-                    .into_iter()
-                    .map(|g| AnchorFrameRecord {
-                        anchor_in_world: g.anchor_in_world.iter().map(|p| p.to_array()).collect(),
-                        observed_in_world: g
-                            .observed_in_world
-                            .iter()
-                            .map(|p| p.to_array())
-                            .collect(),
-                        observed_pixel: g.observed_pixel,
-                        visible: g.visible,
-                    })
-                    .collect(),
-            };
-            frames.push(frame);
+        let mut record = executed.record;
+        // The current frames draw from their own generator, so the keyframes (and every other
+        // draw) are the same whatever their number.
+        let mut current_rng = SimRng::new(derive_seed(
+            config.seed ^ CURRENT_FRAMES_SALT,
+            set_index * u64::from(config.realisations) + u64::from(realisation),
+        ));
+        record.current_steps = current_steps(
+            &record,
+            config.current_frames_per_trajectory as usize,
+            &mut current_rng,
+        );
+        // In step order; each frame draws from the generator of its kind.
+        let mut rendered: Vec<(u32, bool)> = (record.keyframes.iter().map(|&k| (k, true)))
+            .chain(record.current_steps.iter().map(|&k| (k, false)))
+            .collect();
+        rendered.sort_unstable();
+        for (k, keyframe) in rendered {
+            let rng = if keyframe { &mut rng } else { &mut current_rng };
+            frames.push(render_frame(&spec, &record, k, renderer, config, rng)?);
         }
-        trajectories.push(executed.record);
+        trajectories.push(record);
     }
     Ok(TaskSetFile {
         set,
