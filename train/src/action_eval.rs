@@ -63,8 +63,8 @@ pub fn score_actions(
             continue;
         }
         policy.reset();
-        let predicted = policy.predict(&s.graph, &[])?;
-        let closed_now = s.graph.current.gripper_closed;
+        let predicted = policy.predict(&s.graph(), &[])?;
+        let closed_now = s.current.gripper_closed;
         for (i, (p, truth)) in predicted.iter().zip(&s.actions).take(k).enumerate() {
             let (pt, tt) = (p.current_from_action, truth.current_from_action);
             e.translation_m[i] += f64::from((pt.translation - tt.translation).length());

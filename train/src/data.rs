@@ -1,11 +1,17 @@
 //! Training samples from MatchingEngine task sets: demos reduced to their rendered frames, a
-//! current state from another realisation, its next K actions, keypoint graphs built by the same
-//! `matching_correspond::build_graph` the matcher runs, and the augmentations of METHOD.md.
+//! current state from another realisation at a random time, its next K actions, keypoint graphs
+//! built by the same `matching_correspond::build_graph` the matcher runs, and the augmentations
+//! of METHOD.md. Several samples can share one context (their demos), which the network then
+//! encodes once for all of them.
 
-use std::path::{Path, PathBuf};
+use std::{
+    path::{Path, PathBuf},
+    sync::Arc,
+};
 
 use matching_correspond::{
-    GraphConfig, Identity, KeypointGraph, ObservedFrame, ObservedPoint, build_graph,
+    GraphConfig, GraphFrame, Identity, KeypointGraph, ObservedFrame, ObservedPoint, PreparedDemos,
+    build_graph_prepared, graph_frame_on,
 };
 use matching_geometry::pose::{Pose3, Quat, Vec3, normalized, pose_from_array};
 use matching_policy::{Action, CHUNK_ACTIONS, engine::params::Rng};
@@ -240,6 +246,14 @@ pub struct SampleConfig {
     pub correspondence_dropout: f32,
     /// Standard deviation of the noise on observed positions, metres.
     pub position_noise_m: f32,
+    /// Samples of a batch that share one context (their demos, encoded once for all of them),
+    /// each with its own current state (1 in run configs from before contexts were shared).
+    #[serde(default = "one")]
+    pub currents_per_context: usize,
+}
+
+fn one() -> usize {
+    1
 }
 
 impl Default for SampleConfig {
@@ -252,19 +266,42 @@ impl Default for SampleConfig {
             perturbation_rad: 0.2,
             correspondence_dropout: 0.1,
             position_noise_m: 0.002,
+            currents_per_context: 4,
         }
     }
+}
+
+/// The part of a sample that several samples can share: demos on one set of nodes.
+#[derive(Debug, Clone)]
+pub struct SampleContext {
+    /// `demos[d][t]`, the demo frames on the context's nodes.
+    pub demos: Vec<Vec<GraphFrame>>,
+    /// The identity of each node.
+    pub identities: Vec<Identity>,
 }
 
 /// One training sample: the graph the policy sees and the K actions it should output.
 #[derive(Debug, Clone)]
 pub struct Sample {
-    /// Demo and current frames.
-    pub graph: KeypointGraph,
+    /// Its demos (shared with the other samples of its group, see [`sample_group`]).
+    pub context: Arc<SampleContext>,
+    /// The current frame on the context's nodes.
+    pub current: GraphFrame,
     /// The next K actions relative to the current gripper pose.
     pub actions: Vec<Action>,
     /// The current state's step in its realisation.
     pub current_step: u32,
+}
+
+impl Sample {
+    /// The keypoint graph of the sample, as the matcher would hand it to the policy.
+    pub fn graph(&self) -> KeypointGraph {
+        KeypointGraph {
+            demos: self.context.demos.clone(),
+            current: self.current.clone(),
+            identities: self.context.identities.clone(),
+        }
+    }
 }
 
 fn random_unit(rng: &mut Rng) -> Vec3 {
@@ -276,26 +313,16 @@ fn random_unit(rng: &mut Rng) -> Vec3 {
     }
 }
 
-/// A sample from `set`, drawn with `rng`; `None` when the draw yields no correspondence.
-pub fn sample(set: &TaskSet, config: &SampleConfig, rng: &mut Rng) -> Option<Sample> {
-    let count = set.realisations.len();
-    let current_r = rng.below(count);
-    let demos = 1 + rng.below(config.max_demos.clamp(1, count - 1));
-    let mut others: Vec<usize> = (0..count).filter(|&r| r != current_r).collect();
-    let mut demo_frames = Vec::with_capacity(demos);
-    for _ in 0..demos {
-        let r = others.swap_remove(rng.below(others.len()));
-        demo_frames.push(
-            set.realisations[r]
-                .frames
-                .iter()
-                .map(|(_, f)| f.clone())
-                .collect::<Vec<_>>(),
-        );
-    }
-    let realisation = &set.realisations[current_r];
-    // The current state: any rendered frame before the last keyframe (the extra frames lie at
-    // random times of the trajectory, the keyframes at its demo frames).
+/// A current state drawn from `realisation`, augmented, with its next K actions.
+struct CurrentState {
+    observed: ObservedFrame,
+    actions: Vec<Action>,
+    step: u32,
+}
+
+fn current_state(realisation: &Realisation, config: &SampleConfig, rng: &mut Rng) -> CurrentState {
+    // Any rendered frame before the last keyframe (the extra frames lie at random times of the
+    // trajectory, the keyframes at its demo frames).
     let last = realisation.frames.len() - 1;
     let pick = rng.below(last + realisation.current_frames.len());
     let (step, frame) = if pick < last {
@@ -328,7 +355,6 @@ pub fn sample(set: &TaskSet, config: &SampleConfig, rng: &mut Rng) -> Option<Sam
     if rng.uniform() < config.gripper_flip {
         current.gripper_closed = !current.gripper_closed;
     }
-    let graph = build_graph(&demo_frames, &current, &GraphConfig::default()).ok()?;
     let current_from_world = world_from_current.inverse();
     let actions = (0..CHUNK_ACTIONS)
         .map(|k| {
@@ -339,9 +365,74 @@ pub fn sample(set: &TaskSet, config: &SampleConfig, rng: &mut Rng) -> Option<Sam
             }
         })
         .collect();
-    Some(Sample {
-        graph,
+    CurrentState {
+        observed: current,
         actions,
-        current_step: *step,
-    })
+        step: *step,
+    }
+}
+
+/// `count` samples from `set` that share their demos (one context): N demos drawn from the set's
+/// realisations, then each sample's current state from another realisation at a random time,
+/// augmented on its own. The nodes are chosen (as the matcher chooses them) on the first current
+/// state; the others show those nodes where they see them, as later frames of an episode do.
+/// Empty when the first draw yields no correspondence.
+pub fn sample_group(
+    set: &TaskSet,
+    config: &SampleConfig,
+    count: usize,
+    rng: &mut Rng,
+) -> Vec<Sample> {
+    let realisations = set.realisations.len();
+    let demos = 1 + rng.below(config.max_demos.clamp(1, realisations - 1));
+    let mut others: Vec<usize> = (0..realisations).collect();
+    let demo_frames: Vec<Vec<ObservedFrame>> = (0..demos)
+        .map(|_| {
+            let r = others.swap_remove(rng.below(others.len()));
+            set.realisations[r]
+                .frames
+                .iter()
+                .map(|(_, f)| f.clone())
+                .collect()
+        })
+        .collect();
+    let currents: Vec<CurrentState> = (0..count)
+        .map(|_| {
+            current_state(
+                &set.realisations[others[rng.below(others.len())]],
+                config,
+                rng,
+            )
+        })
+        .collect();
+    let Some(first) = currents.first() else {
+        return Vec::new();
+    };
+    let prepared = PreparedDemos::new(demo_frames);
+    let Ok(graph) = build_graph_prepared(&prepared, &first.observed, &GraphConfig::default())
+    else {
+        return Vec::new();
+    };
+    let context = Arc::new(SampleContext {
+        demos: graph.demos,
+        identities: graph.identities,
+    });
+    let mut first_frame = Some(graph.current);
+    currents
+        .into_iter()
+        .map(|c| Sample {
+            current: first_frame
+                .take()
+                .unwrap_or_else(|| graph_frame_on(&c.observed, &context.identities)),
+            context: Arc::clone(&context),
+            actions: c.actions,
+            current_step: c.step,
+        })
+        .collect()
+}
+
+/// One sample from `set` (a group of one, [`sample_group`]); `None` when the draw yields no
+/// correspondence.
+pub fn sample(set: &TaskSet, config: &SampleConfig, rng: &mut Rng) -> Option<Sample> {
+    sample_group(set, config, 1, rng).pop()
 }

@@ -2,7 +2,9 @@
 //! decay, gradient clipping, an EMA of the weights, validation, and checkpoints that resume
 //! bit-identically.
 
-use std::{collections::HashMap, path::Path};
+use std::{collections::HashMap, path::Path, sync::Arc};
+
+use matching_correspond::GraphFrame;
 
 use matching_policy::{
     CHUNK_ACTIONS, checkpoint,
@@ -12,13 +14,13 @@ use matching_policy::{
         optim::{AdamW, AdamWConfig, clip_global_norm, ema_update},
         params::Rng,
     },
-    input::{Batch, Context},
+    input::Batch,
     network::{NetConfig, Network, OUTPUT_WIDTH, Workspace},
 };
 use safetensors::{Dtype, SafeTensors, tensor::TensorView};
 
 use crate::{
-    data::{Sample, SampleConfig, TaskSet, sample},
+    data::{Sample, SampleConfig, SampleContext, TaskSet, sample_group},
     generated::GenerateConfig,
     sets::SetWindow,
 };
@@ -166,17 +168,22 @@ pub fn batch_samples(
     let mut rng = Rng::new(config.seed ^ salt ^ step.wrapping_mul(0x9E37_79B9_7F4A_7C15));
     let mut out = Vec::with_capacity(config.batch);
     let mut failures = 0;
+    let group = config.samples.currents_per_context.max(1);
     while out.len() < config.batch {
         let set = &sets[rng.below(sets.len())];
-        match sample(set, &config.samples, &mut rng) {
-            Some(s) => out.push(s),
-            None => {
-                failures += 1;
-                if failures > 20 * config.batch {
-                    return Err(TrainError::NoSamples(sets.len()));
-                }
+        let samples = sample_group(
+            set,
+            &config.samples,
+            group.min(config.batch - out.len()),
+            &mut rng,
+        );
+        if samples.is_empty() {
+            failures += 1;
+            if failures > 20 * config.batch {
+                return Err(TrainError::NoSamples(sets.len()));
             }
         }
+        out.extend(samples);
     }
     Ok(out)
 }
@@ -235,8 +242,25 @@ impl Trainer {
     /// The diffusion loss of `samples` (noise drawn from `rng`); fills the gradient when
     /// `backward`.
     fn loss(&mut self, samples: &[Sample], rng: &mut Rng, backward: bool) -> f32 {
-        let contexts: Vec<Context<'_>> = samples.iter().map(|s| Context::from(&s.graph)).collect();
-        let mut batch = Batch::new(&self.network.config, &contexts, CHUNK_ACTIONS);
+        // Each distinct context once; its samples read it.
+        let mut contexts: Vec<&Arc<SampleContext>> = Vec::new();
+        let demo_of_sample: Vec<usize> = samples
+            .iter()
+            .map(|s| {
+                contexts
+                    .iter()
+                    .position(|c| Arc::ptr_eq(c, &s.context))
+                    .unwrap_or_else(|| {
+                        contexts.push(&s.context);
+                        contexts.len() - 1
+                    })
+            })
+            .collect();
+        let demos: Vec<&[Vec<GraphFrame>]> = contexts.iter().map(|c| c.demos.as_slice()).collect();
+        let mut batch =
+            Batch::with_shared_demos(&self.network.config, &demos, &demo_of_sample, CHUNK_ACTIONS);
+        let currents: Vec<&GraphFrame> = samples.iter().map(|s| &s.current).collect();
+        batch.set_current(&currents);
         let mut nodes = Vec::with_capacity(samples.len() * CHUNK_ACTIONS);
         let mut targets = Vec::with_capacity(samples.len() * CHUNK_ACTIONS * 6 * OUTPUT_WIDTH);
         for s in samples {

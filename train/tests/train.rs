@@ -341,6 +341,38 @@ fn current_states_are_drawn_at_any_time_of_a_trajectory() {
 }
 
 #[test]
+fn a_group_of_samples_shares_one_context_and_draws_its_own_current_states() {
+    let dir = tempfile::tempdir().unwrap();
+    let sets = tiny_dataset(dir.path());
+    let config = data::SampleConfig::default();
+    let mut rng = matching_policy::engine::params::Rng::new(9);
+    let group = (0..20)
+        .map(|_| data::sample_group(&sets[0], &config, 4, &mut rng))
+        .find(|g| !g.is_empty())
+        .unwrap();
+    assert_eq!(group.len(), 4);
+    assert!(
+        group
+            .iter()
+            .all(|s| std::sync::Arc::ptr_eq(&s.context, &group[0].context))
+    );
+    let demo_frames: usize = group[0].context.demos.iter().map(Vec::len).sum();
+    assert!(demo_frames >= 6, "one or two demos of 6 keyframes");
+    let distinct: std::collections::BTreeSet<String> = group
+        .iter()
+        .map(|s| format!("{:?}", s.current.world_from_gripper))
+        .collect();
+    assert!(distinct.len() > 1, "the current states differ");
+    for s in &group {
+        assert!(
+            s.current.nodes.iter().any(Option::is_some),
+            "a current state shows the nodes"
+        );
+        assert_eq!(s.actions.len(), matching_policy::CHUNK_ACTIONS);
+    }
+}
+
+#[test]
 fn the_action_error_of_holding_still_is_the_holding_still_baseline() {
     let dir = tempfile::tempdir().unwrap();
     let sets = tiny_dataset(&dir.path().join("data"));

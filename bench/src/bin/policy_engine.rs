@@ -2,7 +2,8 @@
 //! × L = 10 frames, 4 DDIM steps, default network) with the demo segment recomputed (cold: a new
 //! episode or node selection) and cached (warm: the next chunk of an episode), p50 / p99, its
 //! FLOP count and the ratio to the machine's matmul peak measured in the same run; and training
-//! throughput (forward + backward + clipping + AdamW, batch 32) beside the same network's
+//! throughput (forward + backward + clipping + AdamW, batch 32; each sample with its own demos,
+//! and 4 samples per demo set as the trainer batches them) beside the same network's
 //! matmul-only bound (its matmul shapes replayed alone).
 //!
 //! `cargo run --release -p matching-bench --bin policy-engine [-- --quick] [--width W] [--blocks B]`
@@ -12,10 +13,10 @@ use std::time::Instant;
 
 use hdrhistogram::Histogram;
 use matching_bench::full_graph;
-use matching_correspond::KeypointGraph;
+use matching_correspond::{GraphFrame, KeypointGraph};
 use matching_policy::{
     DiffusionPolicy, Policy,
-    diffusion::{self, SamplerConfig, Schedule, TRAIN_STEPS},
+    diffusion::{self, SamplerConfig, TRAIN_STEPS},
     engine::{
         ops::{self, MatmulShape, Operand},
         optim::{AdamW, AdamWConfig, clip_global_norm},
@@ -85,6 +86,66 @@ fn percentile_ms(h: &Histogram<u64>, q: f64) -> f64 {
     h.value_at_quantile(q) as f64 / 1e6
 }
 
+/// One training step on `graphs` (batch = their number, `per_context` samples sharing each demo
+/// set): its time, and the time of its matmuls replayed alone.
+fn training_step(
+    net: &Network,
+    graphs: &[KeypointGraph],
+    per_context: usize,
+    reps: usize,
+    rng: &mut Rng,
+) -> serde_json::Value {
+    let batch_size = graphs.len();
+    let demos: Vec<&[Vec<GraphFrame>]> = graphs
+        .iter()
+        .step_by(per_context)
+        .map(|g| g.demos.as_slice())
+        .collect();
+    let demo_of_sample: Vec<usize> = (0..batch_size).map(|i| i / per_context).collect();
+    let mut batch = Batch::with_shared_demos(&net.config, &demos, &demo_of_sample, 8);
+    let currents: Vec<&GraphFrame> = graphs.iter().map(|g| &g.current).collect();
+    batch.set_current(&currents);
+    let nodes: Vec<_> = (0..batch_size * 8)
+        .map(|i| {
+            let x: [f32; 7] = std::array::from_fn(|_| rng.normal());
+            diffusion::action_nodes(&x, i % 8, rng.below(TRAIN_STEPS))
+        })
+        .collect();
+    batch.set_actions(&nodes);
+    let mut train_net = net.clone();
+    let mut ws = Workspace::default();
+    let mut grads = vec![0.0f32; net.params.len()];
+    let mut opt = AdamW::new(AdamWConfig::default(), train_net.params.decay_mask());
+    let d_out = vec![1e-3f32; batch_size * 8 * 6 * 7];
+    let mut step = |net: &mut Network, ws: &mut Workspace, grads: &mut Vec<f32>| {
+        grads.fill(0.0);
+        net.forward(ws, &batch);
+        net.backward(ws, &batch, &d_out, grads, false);
+        clip_global_norm(grads, 1.0);
+        opt.update(&mut net.params.values, grads, 1e-5);
+    };
+    step(&mut train_net, &mut ws, &mut grads);
+    let ((), shapes) = ops::log_matmuls(|| step(&mut train_net, &mut ws, &mut grads));
+    let t = Instant::now();
+    for _ in 0..reps {
+        step(&mut train_net, &mut ws, &mut grads);
+    }
+    let step_s = t.elapsed().as_secs_f64() / reps as f64;
+    let matmul_s = replay(&shapes);
+    let matmul_flop: usize = shapes.iter().map(|s| 2 * s.m * s.k * s.n).sum();
+    serde_json::json!({
+        "batch": batch_size,
+        "samples_per_demo_set": per_context,
+        "step_ms": step_s * 1e3,
+        "samples_per_s": batch_size as f64 / step_s,
+        "matmul_only_ms": matmul_s * 1e3,
+        "matmul_bound_samples_per_s": batch_size as f64 / matmul_s,
+        "share_of_matmul_bound": matmul_s / step_s,
+        "matmul_gflop_per_step": matmul_flop as f64 / 1e9,
+        "matmul_calls_per_step": shapes.len(),
+    })
+}
+
 fn main() -> anyhow::Result<()> {
     let args: Vec<String> = std::env::args().collect();
     let quick = args.iter().any(|a| a == "--quick");
@@ -147,44 +208,17 @@ fn main() -> anyhow::Result<()> {
     let cold_flop = demo_flop + warm_flop;
     let gflops = |flop: usize, ms: f64| flop as f64 / (ms / 1e3) / 1e9;
 
-    // Training: batch 32 (demos 1 or 2), forward + backward + clip + AdamW.
+    // Training: batch 32 (demos 1 or 2), forward + backward + clip + AdamW; each sample with its
+    // own demos, and as the trainer batches them, 4 samples per shared demo set.
     let batch_size = 32;
     let graphs: Vec<KeypointGraph> = (0..batch_size)
         .map(|i| full_graph(&mut rng, 1 + i % 2))
         .collect();
-    let contexts: Vec<Context<'_>> = graphs.iter().map(Context::from).collect();
-    let mut train_batch = Batch::new(&config, &contexts, 8);
-    let schedule = Schedule::default();
-    let nodes: Vec<_> = (0..batch_size * 8)
-        .map(|i| {
-            let x: [f32; 7] = std::array::from_fn(|_| rng.normal());
-            diffusion::action_nodes(&x, i % 8, rng.below(TRAIN_STEPS))
-        })
-        .collect();
-    let _ = schedule;
-    train_batch.set_actions(&nodes);
-    let mut train_net = net.clone();
-    let mut ws = Workspace::default();
-    let mut grads = vec![0.0f32; params];
-    let mut opt = AdamW::new(AdamWConfig::default(), train_net.params.decay_mask());
-    let d_out = vec![1e-3f32; batch_size * 8 * 6 * 7];
-    let mut step = |net: &mut Network, ws: &mut Workspace, grads: &mut Vec<f32>| {
-        grads.fill(0.0);
-        net.forward(ws, &train_batch);
-        net.backward(ws, &train_batch, &d_out, grads, false);
-        clip_global_norm(grads, 1.0);
-        opt.update(&mut net.params.values, grads, 1e-5);
-    };
-    step(&mut train_net, &mut ws, &mut grads);
-    let ((), shapes) = ops::log_matmuls(|| step(&mut train_net, &mut ws, &mut grads));
     let reps = if quick { 3 } else { 10 };
-    let t = Instant::now();
-    for _ in 0..reps {
-        step(&mut train_net, &mut ws, &mut grads);
-    }
-    let step_s = t.elapsed().as_secs_f64() / reps as f64;
-    let matmul_s = replay(&shapes);
-    let matmul_flop: usize = shapes.iter().map(|s| 2 * s.m * s.k * s.n).sum();
+    let training: Vec<serde_json::Value> = [1, 4]
+        .into_iter()
+        .map(|per_context| training_step(&net, &graphs, per_context, reps, &mut rng))
+        .collect();
 
     let report = serde_json::json!({
         "machine": { "threads": threads, "matmul_peak_gflops": peak },
@@ -205,16 +239,7 @@ fn main() -> anyhow::Result<()> {
                 "share_of_peak_at_p50": gflops(warm_flop, percentile_ms(&warm, 0.5)) / peak,
             },
         },
-        "training": {
-            "batch": batch_size,
-            "step_ms": step_s * 1e3,
-            "samples_per_s": batch_size as f64 / step_s,
-            "matmul_only_ms": matmul_s * 1e3,
-            "matmul_bound_samples_per_s": batch_size as f64 / matmul_s,
-            "share_of_matmul_bound": matmul_s / step_s,
-            "matmul_gflop_per_step": matmul_flop as f64 / 1e9,
-            "matmul_calls_per_step": shapes.len(),
-        },
+        "training": training,
     });
     println!("{}", serde_json::to_string_pretty(&report)?);
     Ok(())

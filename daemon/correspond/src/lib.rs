@@ -269,6 +269,13 @@ fn graph_frame(
     }
 }
 
+/// The graph frame of another observation on the nodes of an existing graph (`identities`, as
+/// [`KeypointGraph::identities`]): nodes it does not see are missing. The trainer's way to put
+/// several current states on one context's nodes.
+pub fn graph_frame_on(frame: &ObservedFrame, identities: &[Identity]) -> GraphFrame {
+    graph_frame(frame, &hash_lookup(frame), identities)
+}
+
 /// Demonstrations prepared once per episode: their frames with an identity index per frame, so
 /// each new observation only indexes itself.
 #[derive(Debug, Clone)]

@@ -107,13 +107,20 @@ impl<'a> From<&'a matching_correspond::KeypointGraph> for Context<'a> {
     }
 }
 
-/// Per sample: where its frames lie and their nodes, for the edges of later segments.
+/// Per demo set: where its frames lie and their nodes, for the current frames' edges.
+#[derive(Debug, Clone, PartialEq)]
+struct DemoNodes {
+    /// First row of its demo frames within the demo segment.
+    row: usize,
+    /// Its demo frames' nodes.
+    nodes: Vec<([Vec3; FRAME_NODES], [bool; FRAME_NODES])>,
+}
+
+/// Per sample: its demo set and its current frame, for the edges of later segments.
 #[derive(Debug, Clone, PartialEq)]
 struct SampleNodes {
-    /// First row of its demo frames within the demo segment.
-    demo_row: usize,
-    /// Its demo frames' nodes.
-    demo_nodes: Vec<([Vec3; FRAME_NODES], [bool; FRAME_NODES])>,
+    /// Index of its demo set.
+    demo_set: usize,
     /// First row of its current frame within the current segment.
     current_row: usize,
     /// Its current frame's nodes (set by [`Batch::set_current`]).
@@ -132,6 +139,7 @@ pub struct Batch {
     pub total_rows: usize,
     /// Action frames per sample.
     pub actions_per_sample: usize,
+    demo_sets: Vec<DemoNodes>,
     samples: Vec<SampleNodes>,
     config: NetConfig,
     /// The action segment's edge buffers, kept between rebuilds.
@@ -342,14 +350,32 @@ impl Batch {
         demos: &[&[Vec<GraphFrame>]],
         actions_per_sample: usize,
     ) -> Self {
+        let one_each: Vec<usize> = (0..demos.len()).collect();
+        Self::with_shared_demos(config, demos, &one_each, actions_per_sample)
+    }
+
+    /// The demo segment of `demo_of_sample.len()` samples where sample `s` reads the demo set
+    /// `demos[demo_of_sample[s]]`: a demo set that several samples share is encoded once for
+    /// all of them (the demo tokens never read a sample's own tokens). Set the current frames
+    /// next.
+    pub fn with_shared_demos(
+        config: &NetConfig,
+        demos: &[&[Vec<GraphFrame>]],
+        demo_of_sample: &[usize],
+        actions_per_sample: usize,
+    ) -> Self {
+        assert!(
+            demo_of_sample.iter().all(|&d| d < demos.len()),
+            "a sample's demo set out of range"
+        );
         let nf = config.node_frequencies;
         let ef = config.edge_frequencies;
         let mut demo = SegmentInput::default();
         let mut spatial = EdgeBuilder::new(FRAME_NODES, ef);
         let mut identity = EdgeBuilder::new(3, ef);
         demo.group_offsets.push(0);
-        let mut samples = Vec::with_capacity(demos.len());
-        for (i, sample_demos) in demos.iter().enumerate() {
+        let mut demo_sets = Vec::with_capacity(demos.len());
+        for sample_demos in demos {
             let frames: Vec<(usize, usize, &GraphFrame)> = sample_demos
                 .iter()
                 .enumerate()
@@ -407,14 +433,21 @@ impl Batch {
                 }
             }
             demo.rows += frames.len() * FRAME_NODES;
-            samples.push(SampleNodes {
-                demo_row: demo_base,
-                demo_nodes: nodes,
+            demo_sets.push(DemoNodes {
+                row: demo_base,
+                nodes,
+            });
+        }
+        let samples: Vec<SampleNodes> = demo_of_sample
+            .iter()
+            .enumerate()
+            .map(|(i, &demo_set)| SampleNodes {
+                demo_set,
                 current_row: i * FRAME_NODES,
                 current_positions: [Vec3::ZERO; FRAME_NODES],
                 current_valid: [false; FRAME_NODES],
-            });
-        }
+            })
+            .collect();
         let current_rows = samples.len() * FRAME_NODES;
         let action_rows = samples.len() * actions_per_sample * GRIPPER_KEYPOINT_COUNT;
         let offsets = [0, demo.rows, demo.rows + current_rows];
@@ -447,6 +480,7 @@ impl Batch {
             segments: [demo, current, action],
             total_rows,
             actions_per_sample,
+            demo_sets,
             samples,
             config: *config,
             action_keys: Default::default(),
@@ -462,9 +496,9 @@ impl Batch {
         assert_eq!(currents.len(), self.samples(), "current frames per batch");
         let (nf, ef) = (self.config.node_frequencies, self.config.edge_frequencies);
         let max_demo_frames = self
-            .samples
+            .demo_sets
             .iter()
-            .map(|s| s.demo_nodes.len())
+            .map(|d| d.nodes.len())
             .max()
             .unwrap_or(0);
         let mut spatial = EdgeBuilder::new(FRAME_NODES, ef);
@@ -502,11 +536,12 @@ impl Batch {
                     q,
                 ));
                 let mut id = vec![(Segment::Current, base + q, Vec3::ZERO, EDGE_SELF)];
-                for (fi, (p, v)) in sample.demo_nodes.iter().enumerate() {
+                let demo_set = &self.demo_sets[sample.demo_set];
+                for (fi, (p, v)) in demo_set.nodes.iter().enumerate() {
                     if v[q] {
                         id.push((
                             Segment::Demo,
-                            sample.demo_row + fi * FRAME_NODES + q,
+                            demo_set.row + fi * FRAME_NODES + q,
                             p[q] - positions[q],
                             EDGE_CURRENT_FROM_DEMO,
                         ));

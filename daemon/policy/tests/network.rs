@@ -1,5 +1,5 @@
-//! The network as a whole: its gradient against finite differences on a tiny config, and the
-//! context cache against a full recompute.
+//! The network as a whole: its gradient against finite differences on a tiny config, the
+//! context cache against a full recompute, and a shared demo set against a copy per sample.
 
 use matching_correspond::GraphFrame;
 use matching_policy::{
@@ -204,4 +204,58 @@ fn a_network_of_another_size_takes_an_encoder_and_keeps_the_rest() {
     .unwrap();
     let e = target.copy_encoder(&other).unwrap_err().to_string();
     assert!(e.contains("encoders differ"), "{e}");
+}
+
+#[test]
+fn a_demo_set_shared_by_samples_gives_what_a_copy_for_each_gives() {
+    let mut rng = Rng::new(13);
+    let config = tiny();
+    let mut net = Network::new(config, 7).expect("config");
+    for v in net.params.values.iter_mut() {
+        *v += 0.1 * rng.normal();
+    }
+    let fixture = Fixture::new(&mut rng);
+    let extra = synthetic::frame(
+        &mut rng,
+        &GraphShape {
+            demos: 1,
+            frames: 1,
+            group_points: 4,
+            missing: 0.2,
+        },
+    );
+    // Samples 0 and 2 read demo set 0, sample 1 demo set 1.
+    let currents = [&fixture.currents[0], &fixture.currents[1], &extra];
+    let demos: Vec<&[Vec<GraphFrame>]> = fixture.demos.iter().map(|d| d.as_slice()).collect();
+    let k = 3;
+    let actions = synthetic::actions(&mut rng, 3 * k);
+    let mut shared = Batch::with_shared_demos(&config, &demos, &[0, 1, 0], k);
+    let mut copied = Batch::with_demos(&config, &[demos[0], demos[1], demos[0]], k);
+    assert!(shared.segments[0].rows < copied.segments[0].rows);
+    for batch in [&mut shared, &mut copied] {
+        batch.set_current(&currents);
+        batch.set_actions(&actions);
+    }
+    let mut ws = Workspace::default();
+    let a = net.forward(&mut ws, &shared).to_vec();
+    let weights: Vec<f32> = (0..a.len()).map(|_| rng.normal()).collect();
+    let mut grads_shared = vec![0.0; net.params.len()];
+    net.backward(&mut ws, &shared, &weights, &mut grads_shared, true);
+    let mut ws = Workspace::default();
+    let b = net.forward(&mut ws, &copied).to_vec();
+    let mut grads_copied = vec![0.0; net.params.len()];
+    net.backward(&mut ws, &copied, &weights, &mut grads_copied, true);
+    let close = |x: &[f32], y: &[f32]| {
+        let diff: f64 = x.iter().zip(y).map(|(p, q)| f64::from(p - q).powi(2)).sum();
+        let norm: f64 = y.iter().map(|q| f64::from(*q).powi(2)).sum();
+        (diff / norm).sqrt()
+    };
+    assert!(
+        close(&a, &b) < 1e-5,
+        "outputs differ: {:.2e}",
+        close(&a, &b)
+    );
+    let g = close(&grads_shared, &grads_copied);
+    assert!(g < 1e-4, "gradients differ: {g:.2e}");
+    assert!(grads_copied.iter().any(|g| *g != 0.0));
 }
