@@ -1,6 +1,8 @@
 //! The network as a whole: its gradient against finite differences on a tiny config, the
 //! context cache against a full recompute, and a shared demo set against a copy per sample.
 
+#![allow(clippy::expect_used)]
+
 use matching_correspond::GraphFrame;
 use matching_policy::{
     engine::params::Rng,
@@ -25,6 +27,26 @@ fn tiny() -> NetConfig {
     }
 }
 
+/// The fixtures' graph shape: `demos` demos of `frames` frames, small groups, a fifth of the
+/// nodes missing.
+fn shape(demos: usize, frames: usize) -> GraphShape {
+    GraphShape {
+        demos,
+        frames,
+        group_points: 4,
+        missing: 0.2,
+    }
+}
+
+/// A tiny network whose every parameter matters (non-trivial norms and biases).
+fn perturbed_network(seed: u64, rng: &mut Rng) -> Network {
+    let mut net = Network::new(tiny(), seed).expect("config");
+    for v in net.params.values.iter_mut() {
+        *v += 0.1 * rng.normal();
+    }
+    net
+}
+
 struct Fixture {
     demos: Vec<Vec<Vec<GraphFrame>>>,
     currents: Vec<GraphFrame>,
@@ -33,12 +55,6 @@ struct Fixture {
 impl Fixture {
     fn new(rng: &mut Rng) -> Self {
         // Two samples: one with two demos of 3 frames, one with one demo of 2.
-        let shape = |demos, frames| GraphShape {
-            demos,
-            frames,
-            group_points: 4,
-            missing: 0.2,
-        };
         let graphs = [
             synthetic::graph(rng, &shape(2, 3)),
             synthetic::graph(rng, &shape(1, 2)),
@@ -76,11 +92,7 @@ fn loss(net: &Network, batch: &Batch, weights: &[f32]) -> f64 {
 fn network_gradient_matches_finite_differences() {
     let mut rng = Rng::new(11);
     let config = tiny();
-    let mut net = Network::new(config, 3).expect("config");
-    // Non-trivial norms and biases, so every parameter matters.
-    for v in net.params.values.iter_mut() {
-        *v += 0.1 * rng.normal();
-    }
+    let mut net = perturbed_network(3, &mut rng);
     let fixture = Fixture::new(&mut rng);
     let k = 3;
     let mut batch = fixture.batch(&config, k);
@@ -210,20 +222,9 @@ fn a_network_of_another_size_takes_an_encoder_and_keeps_the_rest() {
 fn a_demo_set_shared_by_samples_gives_what_a_copy_for_each_gives() {
     let mut rng = Rng::new(13);
     let config = tiny();
-    let mut net = Network::new(config, 7).expect("config");
-    for v in net.params.values.iter_mut() {
-        *v += 0.1 * rng.normal();
-    }
+    let net = perturbed_network(7, &mut rng);
     let fixture = Fixture::new(&mut rng);
-    let extra = synthetic::frame(
-        &mut rng,
-        &GraphShape {
-            demos: 1,
-            frames: 1,
-            group_points: 4,
-            missing: 0.2,
-        },
-    );
+    let extra = synthetic::frame(&mut rng, &shape(1, 1));
     // Samples 0 and 2 read demo set 0, sample 1 demo set 1.
     let currents = [&fixture.currents[0], &fixture.currents[1], &extra];
     let demos: Vec<&[Vec<GraphFrame>]> = fixture.demos.iter().map(|d| d.as_slice()).collect();
