@@ -173,12 +173,36 @@ impl MatcherConfig {
     }
 }
 
+/// The policy the daemon runs when its config names none (`policy.kind`).
+pub const DEFAULT_POLICY: &str = "retarget";
+
+impl PolicyConfig {
+    /// Whether the learned (diffusion) policy runs.
+    pub fn is_learned(&self) -> bool {
+        self.kind == "learned"
+    }
+
+    /// The learned policy's network: `checkpoint`'s, else the one built in.
+    pub fn load_checkpoint(
+        &self,
+    ) -> Result<matching_policy::checkpoint::Checkpoint, matching_policy::checkpoint::CheckpointError>
+    {
+        match &self.checkpoint {
+            Some(path) => matching_policy::checkpoint::load(path),
+            None => matching_policy::checkpoint::embedded(),
+        }
+    }
+}
+
 /// The policy.
 #[derive(Debug, Clone, Deserialize, Serialize, PartialEq)]
 #[serde(deny_unknown_fields, default, rename_all = "kebab-case")]
 pub struct PolicyConfig {
-    /// A learned checkpoint (safetensors, see `matching_policy::checkpoint`): the diffusion
-    /// policy runs on it. Without one the retargeting baseline runs.
+    /// Which policy answers chunk requests: `learned` (the diffusion policy on `checkpoint`) or
+    /// `retarget` (the retargeting baseline: the demo's gripper poses moved with each object).
+    pub kind: String,
+    /// The learned policy's checkpoint (safetensors, see `matching_policy::checkpoint`); the one
+    /// shipped in the build (`models/default/policy.safetensors`) when unset.
     pub checkpoint: Option<PathBuf>,
     /// DDIM steps per chunk (METHOD.md: 4).
     pub denoising_steps: usize,
@@ -189,6 +213,7 @@ pub struct PolicyConfig {
 impl Default for PolicyConfig {
     fn default() -> Self {
         Self {
+            kind: DEFAULT_POLICY.into(),
             checkpoint: None,
             denoising_steps: 4,
             seed: 0,
@@ -485,10 +510,24 @@ impl Config {
                 self.planner.robot.as_deref().unwrap_or_default()
             );
         }
-        if let Some(c) = &self.policy.checkpoint
-            && let Err(e) = matching_policy::checkpoint::load(c)
-        {
-            bail!("config: policy.checkpoint = {:?}: {e}", c.display());
+        check(
+            ["learned", "retarget"].contains(&self.policy.kind.as_str()),
+            "policy.kind",
+            format!("{:?}", self.policy.kind),
+            "learned or retarget",
+        )?;
+        if let Some(c) = &self.policy.checkpoint {
+            if !self.policy.is_learned() {
+                bail!(
+                    "config: policy.checkpoint = {:?} is set but policy.kind = {:?} does not use \
+                     it (set policy.kind = \"learned\")",
+                    c.display(),
+                    self.policy.kind
+                );
+            }
+            if let Err(e) = matching_policy::checkpoint::load(c) {
+                bail!("config: policy.checkpoint = {:?}: {e}", c.display());
+            }
         }
         check(
             matching_planner::Schedule::parse(&self.planner.schedule).is_some(),
@@ -700,7 +739,10 @@ mod tests {
         let dir = tempfile::tempdir().unwrap();
         let path = dir.path().join("policy.safetensors");
         std::fs::write(&path, b"half a file").unwrap();
-        let text = format!("[policy]\ncheckpoint = {:?}\n", path.display().to_string());
+        let text = format!(
+            "[policy]\nkind = \"learned\"\ncheckpoint = {:?}\n",
+            path.display().to_string()
+        );
         let err = Config::parse(&text).unwrap_err().to_string();
         assert!(
             err.contains("policy.checkpoint")
@@ -708,9 +750,40 @@ mod tests {
                 && err.contains("truncated or corrupt"),
             "{err}"
         );
-        let missing = Config::parse("[policy]\ncheckpoint = \"/nonexistent.safetensors\"\n")
+        let missing = Config::parse(
+            "[policy]\nkind = \"learned\"\ncheckpoint = \"/nonexistent.safetensors\"\n",
+        )
+        .unwrap_err()
+        .to_string();
+        assert!(missing.contains("/nonexistent.safetensors"), "{missing}");
+    }
+
+    #[test]
+    fn the_policy_kind_is_checked_and_a_checkpoint_needs_the_learned_policy() {
+        let kind = Config::parse("[policy]\nkind = \"neural\"\n")
             .unwrap_err()
             .to_string();
-        assert!(missing.contains("/nonexistent.safetensors"), "{missing}");
+        assert!(
+            kind.contains("policy.kind") && kind.contains("neural"),
+            "{kind}"
+        );
+        let unused =
+            Config::parse("[policy]\nkind = \"retarget\"\ncheckpoint = \"/any.safetensors\"\n")
+                .unwrap_err()
+                .to_string();
+        assert!(
+            unused.contains("policy.checkpoint") && unused.contains("learned"),
+            "{unused}"
+        );
+        let learned = Config::parse("[policy]\nkind = \"learned\"\n").unwrap();
+        assert!(learned.policy.is_learned());
+        let shipped = learned
+            .policy
+            .load_checkpoint()
+            .expect("the embedded checkpoint");
+        assert_eq!(
+            shipped.network.config,
+            matching_policy::network::NetConfig::default()
+        );
     }
 }

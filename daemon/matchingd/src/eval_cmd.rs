@@ -54,7 +54,11 @@ impl Level {
 /// What to evaluate (the `eval` command's arguments).
 #[derive(Debug, Clone, clap::Args)]
 pub struct EvalOptions {
-    /// A learned checkpoint (without one: the retargeting baseline, or the base config's).
+    /// The policy: learned or retarget (default: the base config's `policy.kind`; learned when
+    /// --checkpoint is given).
+    #[arg(long, value_parser = ["learned", "retarget"])]
+    pub policy: Option<String>,
+    /// The learned policy's checkpoint (default: the base config's, else the one built in).
     #[arg(long)]
     pub checkpoint: Option<PathBuf>,
     /// The level.
@@ -95,7 +99,7 @@ pub struct EvalOptions {
     #[arg(long, default_value_t = 0)]
     pub jobs: usize,
     /// Run the paper's ablation grid at this level instead: planner overlap / half / whole ×
-    /// 1 / 2 demos × learned (with --checkpoint) / retargeting policy, plus two-stage and naive
+    /// 1 / 2 demos × learned (--checkpoint or the built-in one) / retargeting policy, plus two-stage and naive
     /// matching (overlap, 1 demo) for each policy; one folder per cell and `grid.md` over all.
     /// Started again after an interruption, it reuses the cells already finished.
     #[arg(long)]
@@ -174,7 +178,11 @@ fn episode_config(base: &Config, options: &EvalOptions, i: usize) -> Config {
     c.sim.layout = options.level.layout().into();
     c.sim.split = options.level.split();
     c.sim.family.clone_from(&options.family);
+    if let Some(kind) = &options.policy {
+        c.policy.kind.clone_from(kind);
+    }
     if options.checkpoint.is_some() {
+        c.policy.kind = "learned".into();
         c.policy.checkpoint.clone_from(&options.checkpoint);
     }
     if let Some(p) = &options.planner {
@@ -190,22 +198,15 @@ fn episode_config(base: &Config, options: &EvalOptions, i: usize) -> Config {
 /// (`base_matching`, the base config's, when the options name none), then, for each policy with
 /// the overlap planner and one demo, two-stage and naive matching.
 fn grid_cells(options: &EvalOptions, base_matching: &str) -> Vec<(String, EvalOptions)> {
-    let mut policies: Vec<Option<PathBuf>> = vec![None];
-    if options.checkpoint.is_some() {
-        policies.insert(0, options.checkpoint.clone());
-    }
     let mut cells = Vec::new();
-    for checkpoint in &policies {
-        let policy = if checkpoint.is_some() {
-            "learned"
-        } else {
-            "retarget"
-        };
+    for policy in ["learned", "retarget"] {
+        let checkpoint = options.checkpoint.clone().filter(|_| policy == "learned");
         let cell = |planner: &str, demos: u8, matching: Option<String>| {
             let name = matching.as_deref().unwrap_or(base_matching).to_owned();
             (
                 format!("{policy}, {planner}, {demos} demo(s), {name} matching"),
                 EvalOptions {
+                    policy: Some(policy.into()),
                     checkpoint: checkpoint.clone(),
                     planner: Some(planner.into()),
                     demos,
@@ -349,11 +350,9 @@ pub fn run(options: &EvalOptions) -> anyhow::Result<Vec<EpisodeResult>> {
     };
     std::fs::create_dir_all(&options.out)
         .with_context(|| format!("creating {}", options.out.display()))?;
-    let policy = if options.checkpoint.is_some() || base.policy.checkpoint.is_some() {
-        "learned"
-    } else {
-        "retarget"
-    };
+    let first = episode_config(&base, options, 0);
+    first.validate()?;
+    let policy = first.policy.kind.clone();
     let episodes: Vec<usize> = match options.replay {
         Some(i) => vec![i],
         None => (0..options.episodes).collect(),
@@ -399,7 +398,7 @@ pub fn run(options: &EvalOptions) -> anyhow::Result<Vec<EpisodeResult>> {
         .map_err(|_| anyhow::anyhow!("a worker panicked"))?;
     results.sort_by_key(|r| r.episode);
     bar.finish();
-    write_outputs(options, policy, &results)?;
+    write_outputs(options, &policy, &results)?;
     Ok(results)
 }
 
@@ -408,6 +407,7 @@ pub fn run(options: &EvalOptions) -> anyhow::Result<Vec<EpisodeResult>> {
 fn run_settings(options: &EvalOptions) -> serde_json::Map<String, serde_json::Value> {
     [
         ("level", serde_json::json!(options.level)),
+        ("policy_kind", serde_json::json!(options.policy)),
         ("checkpoint", serde_json::json!(options.checkpoint)),
         ("timeout_s", serde_json::json!(options.timeout_s)),
         ("demos", serde_json::json!(options.demos)),
@@ -496,14 +496,17 @@ mod tests {
         // Asked for two-stage, the main grid runs on it and only naive is added.
         let options = Cli::parse_from(["eval", "--grid", "--matching", "two-stage"]).options;
         let cells = grid_cells(&options, "gt");
-        assert_eq!(cells.len(), 7);
+        assert_eq!(cells.len(), 14);
         assert_eq!(cells[6].1.matching.as_deref(), Some("naive"));
-        // Without --matching the cells are named after the base config's.
+        // Without --checkpoint the learned cells run the built-in checkpoint; without --matching
+        // the cells are named after the base config's.
         let options = Cli::parse_from(["eval", "--grid"]).options;
         let cells = grid_cells(&options, "two-stage");
-        assert_eq!(cells.len(), 7);
+        assert_eq!(cells.len(), 14);
         assert!(cells[0].0.contains("two-stage matching"), "{}", cells[0].0);
-        assert!(cells[0].1.out.ends_with("retarget-overlap-1demo-two-stage"));
+        assert!(cells[0].1.out.ends_with("learned-overlap-1demo-two-stage"));
+        assert!(cells[7].1.out.ends_with("retarget-overlap-1demo-two-stage"));
+        assert!(cells.iter().all(|c| c.1.checkpoint.is_none()));
     }
 
     #[test]

@@ -393,6 +393,7 @@ fn a_configured_checkpoint_runs_the_diffusion_policy() {
         let path = dir.join("policy.safetensors");
         let net = Network::new(NetConfig::default(), 9).unwrap();
         checkpoint::save(&path, &net, &Default::default()).unwrap();
+        config.policy.kind = "learned".into();
         config.policy.checkpoint = Some(path);
     });
     let chunks = s.client.action_chunks().unwrap();

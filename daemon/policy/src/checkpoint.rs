@@ -122,6 +122,15 @@ pub fn load(path: &Path) -> Result<Checkpoint, CheckpointError> {
     from_bytes(&buffer, &p)
 }
 
+/// The default checkpoint shipped in the repository (`models/default/policy.safetensors`), built
+/// into every binary.
+const EMBEDDED: &[u8] = include_bytes!("../../../models/default/policy.safetensors");
+
+/// The default checkpoint built into this binary (`models/default/policy.safetensors`).
+pub fn embedded() -> Result<Checkpoint, CheckpointError> {
+    from_bytes(EMBEDDED, "models/default/policy.safetensors (embedded)")
+}
+
 /// [`load`] from bytes; `name` names the source in errors.
 pub fn from_bytes(buffer: &[u8], name: &str) -> Result<Checkpoint, CheckpointError> {
     let meta_err = |reason: String| CheckpointError::Metadata {
@@ -354,5 +363,11 @@ mod tests {
         )
         .unwrap_err();
         assert!(err.to_string().contains("version \"2\""), "{err}");
+    }
+
+    #[test]
+    fn the_embedded_default_checkpoint_loads_as_the_default_network() {
+        let checkpoint = embedded().expect("the shipped checkpoint");
+        assert_eq!(checkpoint.network.config, NetConfig::default());
     }
 }

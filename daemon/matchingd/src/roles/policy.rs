@@ -53,18 +53,20 @@ fn graph(header: &KeypointGraphHeader, frames: &[KeypointFrame]) -> Option<Keypo
 
 /// Runs the policy role until SIGTERM.
 pub fn run(config: &Config) -> anyhow::Result<()> {
-    let mut policy: Box<dyn Policy> = match &config.policy.checkpoint {
-        Some(path) => Box::new(
-            DiffusionPolicy::from_checkpoint(
-                path,
-                SamplerConfig {
-                    steps: config.policy.denoising_steps,
-                    seed: config.policy.seed,
-                },
-            )
-            .with_context(|| format!("loading the policy checkpoint {}", path.display()))?,
-        ),
-        None => Box::new(RetargetPolicy::default()),
+    let mut policy: Box<dyn Policy> = if config.policy.is_learned() {
+        let checkpoint = config
+            .policy
+            .load_checkpoint()
+            .context("loading the policy checkpoint")?;
+        Box::new(DiffusionPolicy::new(
+            checkpoint.network,
+            SamplerConfig {
+                steps: config.policy.denoising_steps,
+                seed: config.policy.seed,
+            },
+        ))
+    } else {
+        Box::new(RetargetPolicy::default())
     };
     tracing::info!(policy = policy.name(), "policy: ready");
     let services = Services::new(&config.instance, "matchingd-policy")?;
