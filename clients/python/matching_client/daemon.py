@@ -56,7 +56,7 @@ def _toml_value(value: Any) -> str:
 
 def config_toml(instance: str, data_dir: Path, sections: Mapping[str, Mapping[str, Any]] | None = None) -> str:
     """A daemon config with the external-source roles; ``sections`` adds keys, e.g.
-    ``{"policy": {"checkpoint": "models/default/policy.safetensors"}}``."""
+    ``{"policy": {"kind": "retarget"}}`` (the daemon's default policy is the learned one built in)."""
     merged: dict[str, dict[str, Any]] = {"supervisor": {"roles": list(EXTERNAL_SOURCE_ROLES)}}
     for name, keys in (sections or {}).items():
         merged.setdefault(name, {}).update(keys)

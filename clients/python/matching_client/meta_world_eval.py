@@ -2,7 +2,7 @@
 from the task's scripted expert, and prints the success rate.
 
     matching-metaworld --task pick-place-v3 --episodes 10 --demos 1
-    matching-metaworld --task pick-place-v3 --checkpoint models/default/policy.safetensors
+    matching-metaworld --task pick-place-v3 --policy learned
 
 Demos come from train variants 0 (and 1) of the task, episodes from variants 10, 11, …, so every
 episode's objects and goal are placed anew. The daemon (matcher, policy and planner roles) is
@@ -103,7 +103,10 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--task", required=True, help="an ML45 train task, e.g. pick-place-v3")
     p.add_argument("--episodes", type=int, default=10)
     p.add_argument("--demos", type=int, choices=(1, 2), default=1)
-    p.add_argument("--checkpoint", help="a diffusion-policy checkpoint (default: the retargeting baseline)")
+    p.add_argument("--policy", choices=("retarget", "learned"), default="retarget",
+                   help="retarget (the baseline, default) or learned (the diffusion policy)")
+    p.add_argument("--checkpoint", help="the learned policy's checkpoint (implies --policy learned; "
+                   "default: the one built into matchingd)")
     p.add_argument("--matchingd", help="the matchingd binary (default: $MATCHINGD, the PATH, target/)")
     p.add_argument("--max-steps", type=int, default=500, help="steps per episode (Meta-World's limit is 500)")
     p.add_argument("--frame-every", type=int, default=5, help="a scene frame every this many steps")
@@ -127,11 +130,14 @@ def main(argv: list[str] | None = None) -> int:
     sections: dict[str, dict[str, Any]] = {
         "planner": {"max-speed-m-s": args.max_speed, "workspace-min": low, "workspace-max": high}
     }
+    learned = args.policy == "learned" or args.checkpoint is not None
+    sections["policy"] = {"kind": "learned" if learned else "retarget"}
     if args.checkpoint:
-        sections["policy"] = {"checkpoint": str(Path(args.checkpoint).resolve())}
+        sections["policy"]["checkpoint"] = str(Path(args.checkpoint).resolve())
     work = args.out / "daemon" if args.out else None
     daemon = Daemon(sections=sections, matchingd=args.matchingd, work_dir=work)
-    policy = f"checkpoint {args.checkpoint}" if args.checkpoint else "retargeting baseline"
+    policy = (f"checkpoint {args.checkpoint}" if args.checkpoint else "built-in checkpoint") if learned \
+        else "retargeting baseline"
     print(f"{args.task}: {args.episodes} episodes, {args.demos} demo(s), {policy}", flush=True)
     records = []
     with daemon as client:

@@ -59,7 +59,8 @@ def test_push_a_demo_and_receive_arm_commands(tmp_path) -> None:
     from_file = read_demo(tmp_path / "demo.mcap")
     assert len(from_file) == len(demo)
     assert np.array_equal(from_file[5].points, demo[5].points)
-    with Daemon(work_dir=tmp_path / "daemon") as client:
+    # The retargeting baseline: the assertions below are about where retargeting moves the gripper.
+    with Daemon(work_dir=tmp_path / "daemon", sections={"policy": {"kind": "retarget"}}) as client:
         ack = client.push_demo_file(41, tmp_path / "demo.mcap")
         assert ack.persisted == 1 and ack.frames_received == len(demo)
         # The daemon's persisted file reads back in Python as what was pushed.

@@ -174,7 +174,7 @@ impl MatcherConfig {
 }
 
 /// The policy the daemon runs when its config names none (`policy.kind`).
-pub const DEFAULT_POLICY: &str = "retarget";
+pub const DEFAULT_POLICY: &str = "learned";
 
 impl PolicyConfig {
     /// Whether the learned (diffusion) policy runs.
@@ -777,6 +777,11 @@ mod tests {
         );
         let learned = Config::parse("[policy]\nkind = \"learned\"\n").unwrap();
         assert!(learned.policy.is_learned());
+        assert_eq!(
+            learned,
+            Config::default(),
+            "the learned policy on the built-in checkpoint is the default"
+        );
         let shipped = learned
             .policy
             .load_checkpoint()

@@ -43,6 +43,9 @@ fn start_with(name: &str, adjust: impl FnOnce(&mut Config, &Path)) -> Setup {
         data_dir: dir.path().join("data"),
         ..Config::default()
     };
+    // The tests below are about the daemon, not the policy's skill: they run the retargeting
+    // baseline (deterministic, and fast in a debug build) unless they choose the learned one.
+    config.policy.kind = "retarget".into();
     adjust(&mut config, dir.path());
     // Several daemons share 2 cores while the tests run in parallel: a command's life is long
     // enough for that load, so a late command would mean a real fault, not a busy machine.
@@ -426,6 +429,8 @@ fn a_tiny_evaluation_writes_a_table_and_json_that_agree() {
             "pick-place",
             "--timeout-s",
             "45",
+            "--policy",
+            "retarget",
             // Both at once, each through its own daemon.
             "--jobs",
             "2",
