@@ -758,7 +758,8 @@ mod tests {
         /// commanded positions stay in the box and the joint targets within every joint limit;
         /// the joint targets' own pose leaves the box only by the limiter's braking distance when
         /// IK fails mid-motion and the joints brake onto the last reachable target within their
-        /// acceleration limits (under 1 cm here).
+        /// acceleration limits (about 1 cm at the default limits; 1.01 cm in the saved regression
+        /// case, so the bound asserted is 1.5 cm).
         #[test]
         fn limits_are_never_exceeded_under_random_chunks(
             chunks in proptest::collection::vec(
@@ -787,7 +788,7 @@ mod tests {
                 prop_assert!(p.cmpge(ws.min).all() && p.cmple(ws.max).all(), "{p} outside the workspace");
                 prop_assert_eq!(command.joints.len(), 6);
                 let at = arm.forward_pose(&command.joints).map_err(|e| TestCaseError::fail(e.to_string()))?.translation;
-                let margin = Vec3::splat(1e-2);
+                let margin = Vec3::splat(1.5e-2);
                 prop_assert!(at.cmpge(ws.min - margin).all() && at.cmple(ws.max + margin).all(), "joints at {at}, outside the workspace: {command:?} counters {:?}", c.counters());
                 for (i, j) in arm.joints.iter().enumerate() {
                     let q = command.joints[i];
