@@ -173,13 +173,19 @@ impl MatcherConfig {
     }
 }
 
+/// `policy.kind` of the diffusion policy.
+pub const LEARNED_POLICY: &str = "learned";
+/// `policy.kind` of the retargeting baseline.
+pub const RETARGET_POLICY: &str = "retarget";
+/// Every `policy.kind`.
+pub const POLICY_KINDS: [&str; 2] = [LEARNED_POLICY, RETARGET_POLICY];
 /// The policy the daemon runs when its config names none (`policy.kind`).
-pub const DEFAULT_POLICY: &str = "learned";
+pub const DEFAULT_POLICY: &str = LEARNED_POLICY;
 
 impl PolicyConfig {
     /// Whether the learned (diffusion) policy runs.
     pub fn is_learned(&self) -> bool {
-        self.kind == "learned"
+        self.kind == LEARNED_POLICY
     }
 
     /// The learned policy's network: `checkpoint`'s, else the one built in.
@@ -511,7 +517,7 @@ impl Config {
             );
         }
         check(
-            ["learned", "retarget"].contains(&self.policy.kind.as_str()),
+            POLICY_KINDS.contains(&self.policy.kind.as_str()),
             "policy.kind",
             format!("{:?}", self.policy.kind),
             "learned or retarget",

@@ -15,7 +15,7 @@ use matching_plot::Bar;
 use matching_sim::split::Split;
 
 use crate::{
-    config::Config,
+    config::{Config, LEARNED_POLICY, POLICY_KINDS},
     demo_cmd::{run_episode_with_demos, start_on_sim},
     scene::sim_scene,
 };
@@ -56,7 +56,7 @@ impl Level {
 pub struct EvalOptions {
     /// The policy: learned or retarget (default: the base config's `policy.kind`; learned when
     /// --checkpoint is given).
-    #[arg(long, value_parser = ["learned", "retarget"])]
+    #[arg(long, value_parser = POLICY_KINDS)]
     pub policy: Option<String>,
     /// The learned policy's checkpoint (default: the base config's, else the one built in).
     #[arg(long)]
@@ -182,7 +182,7 @@ fn episode_config(base: &Config, options: &EvalOptions, i: usize) -> Config {
         c.policy.kind.clone_from(kind);
     }
     if options.checkpoint.is_some() {
-        c.policy.kind = "learned".into();
+        c.policy.kind = LEARNED_POLICY.into();
         c.policy.checkpoint.clone_from(&options.checkpoint);
     }
     if let Some(p) = &options.planner {
@@ -199,8 +199,11 @@ fn episode_config(base: &Config, options: &EvalOptions, i: usize) -> Config {
 /// the overlap planner and one demo, two-stage and naive matching.
 fn grid_cells(options: &EvalOptions, base_matching: &str) -> Vec<(String, EvalOptions)> {
     let mut cells = Vec::new();
-    for policy in ["learned", "retarget"] {
-        let checkpoint = options.checkpoint.clone().filter(|_| policy == "learned");
+    for policy in POLICY_KINDS {
+        let checkpoint = options
+            .checkpoint
+            .clone()
+            .filter(|_| policy == LEARNED_POLICY);
         let cell = |planner: &str, demos: u8, matching: Option<String>| {
             let name = matching.as_deref().unwrap_or(base_matching).to_owned();
             (
