@@ -303,7 +303,7 @@ impl FlatMlp {
                 &self.params[wo..bo],
                 &self.params[bo..bo + w[1]],
                 w[0],
-                false,
+                None,
             );
             if l + 1 < layers {
                 y.iter_mut().for_each(|v| *v = v.max(0.0));

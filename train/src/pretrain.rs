@@ -256,7 +256,7 @@ pub fn pretrain_encoder(
             &p[decoder.w1.clone()],
             &p[decoder.b1.clone()],
             input,
-            false,
+            None,
         );
         let mut a = vec![0.0; rows * hidden];
         ops::gelu_forward(&mut a, &h);
@@ -267,7 +267,7 @@ pub fn pretrain_encoder(
             &p[decoder.w2.clone()],
             &p[decoder.b2.clone()],
             hidden,
-            false,
+            None,
         );
         let mut dz = vec![0.0; rows];
         let loss = bce(&mut dz, &z, &batch.labels);

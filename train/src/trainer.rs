@@ -313,7 +313,7 @@ impl Trainer {
     /// One optimiser step on `samples`.
     pub fn train_step(&mut self, samples: &[Sample]) -> StepReport {
         let mut rng = self.noise_rng(self.step, 0);
-        let loss = self.loss(samples, &mut rng, true);
+        let loss = ops::on_worker(|| self.loss(samples, &mut rng, true));
         if !self.config.train_encoder {
             let frozen = self.network.encoder_params();
             self.grads[frozen].fill(0.0);
@@ -342,7 +342,7 @@ impl Trainer {
     pub fn validation_loss(&mut self, samples: &[Sample]) -> f32 {
         let live = std::mem::replace(&mut self.network.params.values, self.ema.clone());
         let mut rng = self.noise_rng(0, 0x7A11);
-        let loss = self.loss(samples, &mut rng, false);
+        let loss = ops::on_worker(|| self.loss(samples, &mut rng, false));
         self.network.params.values = live;
         loss
     }

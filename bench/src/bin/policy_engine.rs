@@ -124,14 +124,17 @@ fn training_step(
         clip_global_norm(grads, 1.0);
         opt.update(&mut net.params.values, grads, 1e-5);
     };
-    step(&mut train_net, &mut ws, &mut grads);
-    let ((), shapes) = ops::log_matmuls(|| step(&mut train_net, &mut ws, &mut grads));
-    let t = Instant::now();
-    for _ in 0..reps {
+    // Both on a rayon worker, as the trainer runs its steps.
+    let (step_s, shapes) = ops::on_worker(|| {
         step(&mut train_net, &mut ws, &mut grads);
-    }
-    let step_s = t.elapsed().as_secs_f64() / reps as f64;
-    let matmul_s = replay(&shapes);
+        let ((), shapes) = ops::log_matmuls(|| step(&mut train_net, &mut ws, &mut grads));
+        let t = Instant::now();
+        for _ in 0..reps {
+            step(&mut train_net, &mut ws, &mut grads);
+        }
+        (t.elapsed().as_secs_f64() / reps as f64, shapes)
+    });
+    let matmul_s = ops::on_worker(|| replay(&shapes));
     let matmul_flop: usize = shapes.iter().map(|s| 2 * s.m * s.k * s.n).sum();
     serde_json::json!({
         "batch": batch_size,

@@ -344,7 +344,6 @@ struct GradScratch {
     dmix: Vec<f32>,
     dnormed: Vec<f32>,
     dq: Vec<f32>,
-    dscore: Vec<f32>,
     dhidden: Vec<f32>,
     dbias: [Vec<f32>; 2],
     dgeometry: Vec<f32>,
@@ -352,8 +351,8 @@ struct GradScratch {
 
 /// Sizes `v` to `len` zeros (an accumulator).
 fn fit(v: &mut Vec<f32>, len: usize) {
-    v.clear();
-    v.resize(len, 0.0);
+    fit_overwritten(v, len);
+    ops::zero(v);
 }
 
 /// Sizes `v` to `len`, keeping stale values: for buffers that the next op overwrites entirely
@@ -374,8 +373,9 @@ fn linear_grads<'g>(grads: &'g mut [f32], lin: &Linear) -> (&'g mut [f32], &'g m
     grads[lin.w.start..lin.b.end].split_at_mut(lin.w.len())
 }
 
-fn norm_grads<'g>(grads: &'g mut [f32], n: &Norm) -> (&'g mut [f32], &'g mut [f32]) {
-    grads[n.gamma.start..n.beta.end].split_at_mut(n.gamma.len())
+/// Gradient of a norm's scale then shift (adjacent in the flat buffer).
+fn norm_grads<'g>(grads: &'g mut [f32], n: &Norm) -> &'g mut [f32] {
+    &mut grads[n.gamma.start..n.beta.end]
 }
 
 /// One attention sub-layer's inputs and places.
@@ -435,9 +435,9 @@ impl Network {
         &self.params.values[r.clone()]
     }
 
-    /// `y (+)= x · lin.w + lin.b`.
-    fn linear(&self, y: &mut [f32], x: &[f32], lin: &Linear, accumulate: bool) {
-        ops::linear_forward(y, x, self.p(&lin.w), self.p(&lin.b), lin.fan_in, accumulate);
+    /// `y = (residual +) x · lin.w + lin.b`.
+    fn linear(&self, y: &mut [f32], x: &[f32], lin: &Linear, residual: Option<&[f32]>) {
+        ops::linear_forward(y, x, self.p(&lin.w), self.p(&lin.b), lin.fan_in, residual);
     }
 
     /// `y = LN(x)` with `n`'s scale and shift, sizing `y` and `stats` to `x`'s rows.
@@ -495,13 +495,13 @@ impl Network {
         let (k_all, v_all) = kv;
         let seg_rows = call.row0 * w..(call.row0 + rows) * w;
         for (dst, lin) in [(&mut *k_all, &p.k), (&mut *v_all, &p.v)] {
-            self.linear(&mut dst[seg_rows.clone()], &a.normed, lin, false);
+            self.linear(&mut dst[seg_rows.clone()], &a.normed, lin, None);
         }
         if !call.queries {
             return;
         }
         fit_overwritten(&mut a.q, rows * w);
-        self.linear(&mut a.q, &a.normed, &p.q, false);
+        self.linear(&mut a.q, &a.normed, &p.q, None);
         fit_overwritten(&mut a.probs, call.edges.keys.len() * call.shape.heads);
         fit_overwritten(&mut a.mixed, rows * w);
         ops::attention_forward(
@@ -515,8 +515,7 @@ impl Network {
             call.shape,
         );
         fit_overwritten(out, rows * w);
-        out.copy_from_slice(x);
-        self.linear(out, &a.mixed, &p.o, true);
+        self.linear(out, &a.mixed, &p.o, Some(x));
     }
 
     /// Runs one segment of `batch`, reading the keys and values that the segments before it left
@@ -587,7 +586,7 @@ impl Network {
         {
             let x = &mut acts.blocks[0].input;
             fit_overwritten(x, rows * w);
-            self.linear(x, &seg.features, &lay.embed_features, false);
+            self.linear(x, &seg.features, &lay.embed_features, None);
             ops::matmul(
                 x,
                 Operand::new(&acts.encoder.geometry, rows, c.encoder.width),
@@ -651,7 +650,7 @@ impl Network {
             );
             fit_overwritten(&mut b.hidden, rows * f);
             fit_overwritten(&mut b.activated, rows * f);
-            self.linear(&mut b.hidden, &b.mlp_normed, &bp.up, false);
+            self.linear(&mut b.hidden, &b.mlp_normed, &bp.up, None);
             ops::gelu_forward(&mut b.activated, &b.hidden);
             let out = if last {
                 &mut acts.final_x
@@ -659,8 +658,7 @@ impl Network {
                 &mut tail[0].input
             };
             fit_overwritten(out, rows * w);
-            out.copy_from_slice(&b.after_identity);
-            self.linear(out, &b.activated, &bp.down, true);
+            self.linear(out, &b.activated, &bp.down, Some(&b.after_identity));
         }
 
         if !is_action {
@@ -674,7 +672,7 @@ impl Network {
             &lay.head_norm,
         );
         fit_overwritten(&mut acts.output, rows * OUTPUT_WIDTH);
-        self.linear(&mut acts.output, &acts.head_normed, &lay.head, false);
+        self.linear(&mut acts.output, &acts.head_normed, &lay.head, None);
         &acts.output
     }
 
@@ -694,11 +692,11 @@ impl Network {
         grads: &mut [f32],
     ) {
         let w = self.config.width;
-        let heads = self.config.heads;
         let rows = x.len() / w;
         let p = call.params;
         let (dk_all, dv_all) = dkv;
-        fit(&mut scratch.dnormed, rows * w);
+        // The first projection's backward writes the gradient at the normed input, the others add.
+        fit_overwritten(&mut scratch.dnormed, rows * w);
         if call.queries {
             fit_overwritten(&mut scratch.dmix, rows * w);
             let (dw, db) = linear_grads(grads, &p.o);
@@ -712,10 +710,9 @@ impl Network {
                 Some((&mut scratch.dmix, false)),
             );
             fit_overwritten(&mut scratch.dq, rows * w);
-            fit_overwritten(&mut scratch.dscore, call.edges.keys.len() * heads);
             ops::attention_backward(
                 &mut scratch.dq,
-                &mut scratch.dscore,
+                dbias,
                 dk_all,
                 dv_all,
                 &AttentionTape {
@@ -725,8 +722,7 @@ impl Network {
                     k: kv.0,
                     v: kv.1,
                     edges: call.edges,
-                    width: w,
-                    heads,
+                    shape: call.shape,
                 },
             );
             let (dw, db) = linear_grads(grads, &p.q);
@@ -737,18 +733,11 @@ impl Network {
                 w,
                 dw,
                 db,
-                Some((&mut scratch.dnormed, true)),
+                Some((&mut scratch.dnormed, false)),
             );
-            let cols = call.shape.bias_stride;
-            for (row, ds) in dbias
-                .chunks_exact_mut(cols)
-                .zip(scratch.dscore.chunks_exact(heads))
-            {
-                row[call.shape.bias_col..call.shape.bias_col + heads].copy_from_slice(ds);
-            }
         }
         let seg_rows = call.row0 * w..(call.row0 + rows) * w;
-        for (d_all, lin) in [(&*dk_all, &p.k), (&*dv_all, &p.v)] {
+        for (i, (d_all, lin)) in [(&*dk_all, &p.k), (&*dv_all, &p.v)].into_iter().enumerate() {
             let (dw, db) = linear_grads(grads, lin);
             ops::linear_backward(
                 &d_all[seg_rows.clone()],
@@ -757,14 +746,13 @@ impl Network {
                 w,
                 dw,
                 db,
-                Some((&mut scratch.dnormed, true)),
+                Some((&mut scratch.dnormed, call.queries || i > 0)),
             );
         }
-        let (dg, dbeta) = norm_grads(grads, &p.norm);
+        let dgamma_beta = norm_grads(grads, &p.norm);
         ops::layer_norm_backward(
             dx,
-            dg,
-            dbeta,
+            dgamma_beta,
             &scratch.dnormed,
             x,
             &a.stats,
@@ -812,7 +800,7 @@ impl Network {
             fit(&mut scratch.dx, rows * w);
             let mut dx = std::mem::take(&mut scratch.dx);
             if is_action {
-                fit(&mut scratch.dnormed, rows * w);
+                fit_overwritten(&mut scratch.dnormed, rows * w);
                 let (dw, db) = linear_grads(grads, &lay.head);
                 ops::linear_backward(
                     d_output,
@@ -823,23 +811,30 @@ impl Network {
                     db,
                     Some((&mut scratch.dnormed, false)),
                 );
-                let (dg, dbeta) = norm_grads(grads, &lay.head_norm);
+                let dgamma_beta = norm_grads(grads, &lay.head_norm);
                 ops::layer_norm_backward(
                     &mut dx,
-                    dg,
-                    dbeta,
+                    dgamma_beta,
                     &scratch.dnormed,
                     &acts.final_x,
                     &acts.head_stats,
                     self.p(&lay.head_norm.gamma),
                 );
             }
+            // Every attention call with queries writes its bias columns of every edge; only a
+            // context segment's last identity call has none, so only its columns start at zero.
             let mut dbias = std::mem::take(&mut scratch.dbias);
-            for (d, feats) in dbias
+            for (i, (d, feats)) in dbias
                 .iter_mut()
                 .zip([&seg.spatial_features, &seg.identity_features])
+                .enumerate()
             {
-                fit(d, feats.len() / c.edge_feature_width() * bias_cols);
+                let len = feats.len() / c.edge_feature_width() * bias_cols;
+                if i == 1 && !is_action {
+                    fit(d, len);
+                } else {
+                    fit_overwritten(d, len);
+                }
             }
             for l in (0..c.blocks).rev() {
                 let bp = &lay.blocks[l];
@@ -860,7 +855,7 @@ impl Network {
                         Some((&mut scratch.dhidden, false)),
                     );
                     ops::gelu_backward(&mut scratch.dhidden, &b.hidden);
-                    fit(&mut scratch.dnormed, rows * w);
+                    fit_overwritten(&mut scratch.dnormed, rows * w);
                     let (dw, db) = linear_grads(grads, &bp.up);
                     ops::linear_backward(
                         &scratch.dhidden,
@@ -871,11 +866,10 @@ impl Network {
                         db,
                         Some((&mut scratch.dnormed, false)),
                     );
-                    let (dg, dbeta) = norm_grads(grads, &bp.mlp_norm);
+                    let dgamma_beta = norm_grads(grads, &bp.mlp_norm);
                     ops::layer_norm_backward(
                         &mut dx,
-                        dg,
-                        dbeta,
+                        dgamma_beta,
                         &scratch.dnormed,
                         &b.after_identity,
                         &b.mlp_stats,
@@ -1018,9 +1012,9 @@ impl Network {
         ws.argmax.clear();
         ws.argmax.resize(groups * c.width, 0);
         let (first, second) = (&lay.enc_in, &lay.enc_out);
-        self.linear(&mut ws.hidden, point_features, first, false);
+        self.linear(&mut ws.hidden, point_features, first, None);
         ops::gelu_forward(&mut ws.activated, &ws.hidden);
-        self.linear(&mut ws.points, &ws.activated, second, false);
+        self.linear(&mut ws.points, &ws.activated, second, None);
         ops::max_pool_forward(
             &mut ws.geometry,
             &mut ws.argmax,

@@ -74,9 +74,17 @@ fn linear_backward_matches_finite_differences() {
     );
     let r = random(&mut rng, rows * w_out);
     let mut y = vec![0.0; rows * w_out];
-    linear_forward(&mut y, &x, &w, &b, w_in, false);
+    linear_forward(&mut y, &x, &w, &b, w_in, None);
     let reference = linear_ref(&f64s(&x), &f64s(&w), &f64s(&b), w_in);
     assert_close("forward", &y, &reference);
+    let residual = random(&mut rng, rows * w_out);
+    linear_forward(&mut y, &x, &w, &b, w_in, Some(&residual));
+    let with_residual: Vec<f64> = reference
+        .iter()
+        .zip(&residual)
+        .map(|(a, r)| a + *r as f64)
+        .collect();
+    assert_close("forward with a residual", &y, &with_residual);
     let (mut dw, mut db, mut dx) = (vec![0.0; w.len()], vec![0.0; b.len()], vec![0.0; x.len()]);
     linear_backward(&r, &x, &w, w_in, &mut dw, &mut db, Some((&mut dx, false)));
     let (xd, wd, bd) = (f64s(&x), f64s(&w), f64s(&b));
@@ -130,8 +138,9 @@ fn layer_norm_backward_matches_finite_differences() {
         &y,
         &layer_norm_ref(&f64s(&x), &f64s(&g), &f64s(&b)),
     );
-    let (mut dx, mut dg, mut db) = (vec![0.0; x.len()], vec![0.0; w], vec![0.0; w]);
-    layer_norm_backward(&mut dx, &mut dg, &mut db, &r, &x, &stats, &g);
+    let (mut dx, mut dgb) = (vec![0.0; x.len()], vec![0.0; 2 * w]);
+    layer_norm_backward(&mut dx, &mut dgb, &r, &x, &stats, &g);
+    let (dg, db) = dgb.split_at(w);
     let (xd, gd, bd) = (f64s(&x), f64s(&g), f64s(&b));
     assert_close(
         "dx",
@@ -140,12 +149,12 @@ fn layer_norm_backward_matches_finite_differences() {
     );
     assert_close(
         "dgamma",
-        &dg,
+        dg,
         &numeric_grad(&|v| dot(&layer_norm_ref(&xd, v, &bd), &r), &gd),
     );
     assert_close(
         "dbeta",
-        &db,
+        db,
         &numeric_grad(&|v| dot(&layer_norm_ref(&xd, &gd, v), &r), &bd),
     );
 }
@@ -249,7 +258,7 @@ fn check_attention(edges: &Edges, total: usize, seed: u64) {
     let run = |q: &[f64], k: &[f64], v: &[f64], b: &[f64]| dot(&reference(q, k, v, b), &r);
     assert_close("forward", &out, &reference(&qd, &kd, &vd, &bd));
     let mut dq = vec![0.0; q.len()];
-    let mut dscore = vec![0.0; probs.len()];
+    let mut dbias = vec![0.0; bias.len()];
     let (mut dk, mut dv) = (vec![0.0; k.len()], vec![0.0; v.len()]);
     let tape = AttentionTape {
         dout: &r,
@@ -258,20 +267,16 @@ fn check_attention(edges: &Edges, total: usize, seed: u64) {
         k: &k,
         v: &v,
         edges,
-        width,
-        heads,
+        shape,
     };
-    attention_backward(&mut dq, &mut dscore, &mut dk, &mut dv, &tape);
+    attention_backward(&mut dq, &mut dbias, &mut dk, &mut dv, &tape);
     assert_close("dq", &dq, &numeric_grad(&|x| run(x, &kd, &vd, &bd), &qd));
     assert_close("dk", &dk, &numeric_grad(&|x| run(&qd, x, &vd, &bd), &kd));
     assert_close("dv", &dv, &numeric_grad(&|x| run(&qd, &kd, x, &bd), &vd));
-    // The bias gradient per edge and head, against the bias columns this call reads.
+    // The bias gradient per edge and head lands in the bias columns this call reads (the
+    // numeric gradient of the others is zero, and they are left at zero).
     let numeric_bias = numeric_grad(&|x| run(&qd, &kd, &vd, x), &bd);
-    let picked: Vec<f64> = (0..queries * slots)
-        .flat_map(|e| (0..heads).map(move |h| (e, h)))
-        .map(|(e, h)| numeric_bias[e * stride + col + h])
-        .collect();
-    assert_close("dbias", &dscore, &picked);
+    assert_close("dbias", &dbias, &numeric_bias);
 }
 
 #[test]

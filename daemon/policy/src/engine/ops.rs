@@ -2,6 +2,8 @@
 //! width]` matrices of `f32`): matmul on faer, layer norm, GELU, sparse (edge-list) attention with
 //! an additive edge bias, positional encoding, grouped max-pool and a masked MSE.
 
+use std::ops::Range;
+
 use faer::{Accum, MatMut, MatRef, Par};
 use rayon::prelude::*;
 
@@ -12,6 +14,63 @@ use super::math;
 const PARALLEL_MACS: usize = 1 << 22;
 /// Attention over fewer queries than this runs on the calling thread.
 const PARALLEL_ROWS: usize = 256;
+
+/// Values below which a row-wise pass runs on the calling thread.
+const PARALLEL_VALUES: usize = 1 << 16;
+/// The most values of a reduction's accumulator that a split pass keeps on the stack.
+const MAX_PARTIAL: usize = 512;
+
+/// Runs `f(rows, a_rows, b_rows, acc)` over runs of `rows` rows: `a` and `b` are split with the
+/// rows (`a.len() / rows` and `b.len() / rows` values per row; either may be empty) and each run
+/// adds its part of a reduction to `acc` (may be empty). A pass of at least `PARALLEL_VALUES`
+/// values (`rows · values_per_row`) is split in halves down to one run per rayon thread, each
+/// later half reducing into its own zeroed partial that is then added in a fixed order (the
+/// result does not depend on which thread ran what); a smaller one runs at once on this thread.
+fn par_rows<A: Send, B: Send>(
+    rows: usize,
+    values_per_row: usize,
+    a: &mut [A],
+    b: &mut [B],
+    acc: &mut [f32],
+    f: &(impl Fn(Range<usize>, &mut [A], &mut [B], &mut [f32]) + Sync),
+) {
+    let threads = rayon::current_num_threads();
+    let grain = if rows * values_per_row < PARALLEL_VALUES || threads < 2 || acc.len() > MAX_PARTIAL
+    {
+        rows.max(1)
+    } else {
+        rows.div_ceil(threads)
+    };
+    split_rows(0..rows, grain, a, b, acc, f);
+}
+
+fn split_rows<A: Send, B: Send>(
+    range: Range<usize>,
+    grain: usize,
+    a: &mut [A],
+    b: &mut [B],
+    acc: &mut [f32],
+    f: &(impl Fn(Range<usize>, &mut [A], &mut [B], &mut [f32]) + Sync),
+) {
+    let rows = range.len();
+    if rows <= grain {
+        f(range, a, b, acc);
+        return;
+    }
+    let mid = rows / 2;
+    let (a0, a1) = a.split_at_mut(a.len() / rows * mid);
+    let (b0, b1) = b.split_at_mut(b.len() / rows * mid);
+    let mut partial = [0.0f32; MAX_PARTIAL];
+    let partial = &mut partial[..acc.len()];
+    let split = range.start + mid;
+    rayon::join(
+        || split_rows(range.start..split, grain, a0, b0, acc, f),
+        || split_rows(split..range.end, grain, a1, b1, partial, f),
+    );
+    for (a, p) in acc.iter_mut().zip(partial.iter()) {
+        *a += p;
+    }
+}
 
 fn par_for(macs: usize) -> Par {
     if macs >= PARALLEL_MACS && rayon::current_num_threads() > 1 {
@@ -132,25 +191,31 @@ pub fn matmul(out: &mut [f32], a: Operand<'_>, b: Operand<'_>, accumulate: bool)
     faer::linalg::matmul::matmul(dst, accum, a.view(), b.view(), 1.0, par_for(m * n * k));
 }
 
-/// `y = x · w + b` for `x` `[rows, w_in]`, `w` `[w_in, w_out]`; `y += x · w + b` when
-/// `accumulate`.
+/// `y = x · w + b` for `x` `[rows, w_in]`, `w` `[w_in, w_out]`; `y = residual + x · w + b`
+/// when given a residual (`[rows, w_out]`).
 pub fn linear_forward(
     y: &mut [f32],
     x: &[f32],
     w: &[f32],
     b: &[f32],
     w_in: usize,
-    accumulate: bool,
+    residual: Option<&[f32]>,
 ) {
     let w_out = b.len();
     let rows = x.len() / w_in;
-    for row in y.chunks_exact_mut(w_out) {
-        if accumulate {
-            row.iter_mut().zip(b).for_each(|(o, v)| *o += v);
-        } else {
-            row.copy_from_slice(b);
+    par_rows::<f32, f32>(rows, w_out, y, &mut [], &mut [], &|r, y, _, _| {
+        for (i, row) in r.zip(y.chunks_exact_mut(w_out)) {
+            match residual {
+                Some(res) => {
+                    let res = &res[i * w_out..(i + 1) * w_out];
+                    for ((o, v), bias) in row.iter_mut().zip(res).zip(b) {
+                        *o = v + bias;
+                    }
+                }
+                None => row.copy_from_slice(b),
+            }
         }
-    }
+    });
     matmul(
         y,
         Operand::new(x, rows, w_in),
@@ -178,11 +243,13 @@ pub fn linear_backward(
         Operand::new(dy, rows, w_out),
         true,
     );
-    for row in dy.chunks_exact(w_out) {
-        for (d, g) in db.iter_mut().zip(row) {
-            *d += g;
+    par_rows::<f32, f32>(rows, w_out, &mut [], &mut [], db, &|r, _, _, db| {
+        for row in dy[r.start * w_out..r.end * w_out].chunks_exact(w_out) {
+            for (d, g) in db.iter_mut().zip(row) {
+                *d += g;
+            }
         }
-    }
+    });
     if let Some((dx, accumulate)) = dx {
         matmul(
             dx,
@@ -191,6 +258,11 @@ pub fn linear_backward(
             accumulate,
         );
     }
+}
+
+/// Sets `v` to zeros (in parallel when large).
+pub fn zero(v: &mut [f32]) {
+    par_rows::<f32, f32>(v.len(), 1, v, &mut [], &mut [], &|_, v, _, _| v.fill(0.0));
 }
 
 const LN_EPS: f32 = 1e-5;
@@ -204,26 +276,29 @@ pub fn layer_norm_forward(
     beta: &[f32],
 ) {
     let width = gamma.len();
-    for ((yr, xr), st) in y
-        .chunks_exact_mut(width)
-        .zip(x.chunks_exact(width))
-        .zip(stats.iter_mut())
-    {
-        let mean = lanes(xr, |_, v| v) / width as f32;
-        let var = lanes(xr, |_, v| (v - mean) * (v - mean)) / width as f32;
-        let rstd = 1.0 / (var + LN_EPS).sqrt();
-        for (((o, v), g), b) in yr.iter_mut().zip(xr).zip(gamma).zip(beta) {
-            *o = (v - mean) * rstd * g + b;
+    par_rows(stats.len(), width, y, stats, &mut [], &|r, y, stats, _| {
+        let x = &x[r.start * width..r.end * width];
+        for ((yr, xr), st) in y
+            .chunks_exact_mut(width)
+            .zip(x.chunks_exact(width))
+            .zip(stats.iter_mut())
+        {
+            let mean = lanes(xr, |_, v| v) / width as f32;
+            let var = lanes(xr, |_, v| (v - mean) * (v - mean)) / width as f32;
+            let rstd = 1.0 / (var + LN_EPS).sqrt();
+            for (((o, v), g), b) in yr.iter_mut().zip(xr).zip(gamma).zip(beta) {
+                *o = (v - mean) * rstd * g + b;
+            }
+            *st = [mean, rstd];
         }
-        *st = [mean, rstd];
-    }
+    });
 }
 
-/// The backward of [`layer_norm_forward`]: adds to `dgamma`, `dbeta` and to `dx`.
+/// The backward of [`layer_norm_forward`]: adds to `dgamma_beta` (`dγ` then `dβ`, `2 · width`)
+/// and to `dx`.
 pub fn layer_norm_backward(
     dx: &mut [f32],
-    dgamma: &mut [f32],
-    dbeta: &mut [f32],
+    dgamma_beta: &mut [f32],
     dy: &[f32],
     x: &[f32],
     stats: &[[f32; 2]],
@@ -231,40 +306,58 @@ pub fn layer_norm_backward(
 ) {
     let width = gamma.len();
     let n = width as f32;
-    for (((dxr, dyr), xr), st) in dx
-        .chunks_exact_mut(width)
-        .zip(dy.chunks_exact(width))
-        .zip(x.chunks_exact(width))
-        .zip(stats)
-    {
-        let [mean, rstd] = *st;
-        for c in 0..width {
-            let xhat = (xr[c] - mean) * rstd;
-            dgamma[c] += dyr[c] * xhat;
-            dbeta[c] += dyr[c];
-        }
-        let sum_g = lanes(dyr, |c, dy| dy * gamma[c]);
-        let sum_gx = lanes(dyr, |c, dy| dy * gamma[c] * (xr[c] - mean) * rstd);
-        for c in 0..width {
-            let xhat = (xr[c] - mean) * rstd;
-            let g = dyr[c] * gamma[c];
-            dxr[c] += rstd * (g - sum_g / n - xhat * sum_gx / n);
-        }
-    }
+    par_rows::<f32, f32>(
+        stats.len(),
+        width,
+        dx,
+        &mut [],
+        dgamma_beta,
+        &|r, dx, _, acc| {
+            let (dgamma, dbeta) = acc.split_at_mut(width);
+            let (dy, x) = (
+                &dy[r.start * width..r.end * width],
+                &x[r.start * width..r.end * width],
+            );
+            for (((dxr, dyr), xr), st) in dx
+                .chunks_exact_mut(width)
+                .zip(dy.chunks_exact(width))
+                .zip(x.chunks_exact(width))
+                .zip(&stats[r])
+            {
+                let [mean, rstd] = *st;
+                for c in 0..width {
+                    let xhat = (xr[c] - mean) * rstd;
+                    dgamma[c] += dyr[c] * xhat;
+                    dbeta[c] += dyr[c];
+                }
+                let sum_g = lanes(dyr, |c, dy| dy * gamma[c]);
+                let sum_gx = lanes(dyr, |c, dy| dy * gamma[c] * (xr[c] - mean) * rstd);
+                for c in 0..width {
+                    let xhat = (xr[c] - mean) * rstd;
+                    let g = dyr[c] * gamma[c];
+                    dxr[c] += rstd * (g - sum_g / n - xhat * sum_gx / n);
+                }
+            }
+        },
+    );
 }
 
 /// `y = GELU(x)`.
 pub fn gelu_forward(y: &mut [f32], x: &[f32]) {
-    for (o, v) in y.iter_mut().zip(x) {
-        *o = math::gelu(*v);
-    }
+    par_rows::<f32, f32>(x.len(), 1, y, &mut [], &mut [], &|r, y, _, _| {
+        for (o, v) in y.iter_mut().zip(&x[r]) {
+            *o = math::gelu(*v);
+        }
+    });
 }
 
 /// The backward of [`gelu_forward`] in place: `d ← d · GELU'(x)`.
 pub fn gelu_backward(d: &mut [f32], x: &[f32]) {
-    for (g, v) in d.iter_mut().zip(x) {
-        *g *= math::gelu_derivative(*v);
-    }
+    par_rows::<f32, f32>(x.len(), 1, d, &mut [], &mut [], &|r, d, _, _| {
+        for (g, v) in d.iter_mut().zip(&x[r]) {
+            *g *= math::gelu_derivative(*v);
+        }
+    });
 }
 
 /// The sum of eight partial sums, pairwise in a fixed order.
@@ -652,23 +745,22 @@ pub struct AttentionTape<'a> {
     pub v: &'a [f32],
     /// The edges.
     pub edges: &'a Edges,
-    /// Model width.
-    pub width: usize,
-    /// Heads.
-    pub heads: usize,
+    /// Width, heads and the bias columns of the forward call.
+    pub shape: AttentionShape,
 }
 
-/// The backward of [`attention_forward`]: writes `dq` and the bias gradient per edge
-/// (`dscore`, `[queries · slots, heads]`), adds to `dk` and `dv` (global rows).
+/// The backward of [`attention_forward`]: writes `dq` and the bias gradient per edge and head
+/// into `dbias` (laid out as the forward's bias, `[queries · slots, bias_stride]`, at this call's
+/// columns), adds to `dk` and `dv` (global rows).
 pub fn attention_backward(
     dq: &mut [f32],
-    dscore: &mut [f32],
+    dbias: &mut [f32],
     dk: &mut [f32],
     dv: &mut [f32],
     tape: &AttentionTape<'_>,
 ) {
     if tape.edges.frames {
-        attention_backward_frames(dq, dscore, dk, dv, tape);
+        attention_backward_frames(dq, dbias, dk, dv, tape);
         return;
     }
     let AttentionTape {
@@ -678,8 +770,13 @@ pub fn attention_backward(
         k,
         v,
         edges,
-        width,
-        heads,
+        shape:
+            AttentionShape {
+                width,
+                heads,
+                bias_stride,
+                bias_col,
+            },
     } = *tape;
     let slots = edges.slots;
     let dh = width / heads;
@@ -697,13 +794,13 @@ pub fn attention_backward(
                 } else {
                     dot(&go[cols.clone()], &v[key as usize * width..][cols.clone()])
                 };
-                ds_row[s * heads + h] = dp;
+                ds_row[s * bias_stride + bias_col + h] = dp;
                 weighted += dp * probs[(i * slots + s) * heads + h];
             }
             for s in 0..slots {
                 let p = probs[(i * slots + s) * heads + h];
-                let ds = p * (ds_row[s * heads + h] - weighted);
-                ds_row[s * heads + h] = ds;
+                let ds = p * (ds_row[s * bias_stride + bias_col + h] - weighted);
+                ds_row[s * bias_stride + bias_col + h] = ds;
                 let key = edges.keys[i * slots + s];
                 if key != NO_KEY && ds != 0.0 {
                     axpy(
@@ -718,19 +815,19 @@ pub fn attention_backward(
     let rows = edges.queries();
     if rows >= PARALLEL_ROWS {
         dq.par_chunks_mut(width)
-            .zip(dscore.par_chunks_mut(slots * heads))
+            .zip(dbias.par_chunks_mut(slots * bias_stride))
             .enumerate()
             .for_each(|(i, (d, s))| per_query(i, d, s));
     } else {
         for (i, (d, s)) in dq
             .chunks_mut(width)
-            .zip(dscore.chunks_mut(slots * heads))
+            .zip(dbias.chunks_mut(slots * bias_stride))
             .enumerate()
         {
             per_query(i, d, s);
         }
     }
-    let dscore: &[f32] = dscore;
+    let dbias: &[f32] = dbias;
     let per_key = |r: usize, dk_row: &mut [f32], dv_row: &mut [f32]| {
         let range = edges.by_key_offsets[r] as usize..edges.by_key_offsets[r + 1] as usize;
         for &e in &edges.by_key[range] {
@@ -742,7 +839,7 @@ pub fn attention_backward(
                 let cols = h * dh..(h + 1) * dh;
                 axpy(
                     &mut dk_row[cols.clone()],
-                    dscore[e * heads + h] * scale,
+                    dbias[e * bias_stride + bias_col + h] * scale,
                     &qi[cols.clone()],
                 );
                 axpy(&mut dv_row[cols.clone()], probs[e * heads + h], &go[cols]);
@@ -767,13 +864,19 @@ pub fn attention_backward(
 /// rows, so a frame is one independent task.
 fn attention_backward_frames(
     dq: &mut [f32],
-    dscore: &mut [f32],
+    dbias: &mut [f32],
     dk: &mut [f32],
     dv: &mut [f32],
     tape: &AttentionTape<'_>,
 ) {
     let (dout, probs, q, k, v) = (tape.dout, tape.probs, tape.q, tape.k, tape.v);
-    let (edges, width, heads) = (tape.edges, tape.width, tape.heads);
+    let edges = tape.edges;
+    let AttentionShape {
+        width,
+        heads,
+        bias_stride,
+        bias_col,
+    } = tape.shape;
     let slots = edges.slots;
     let dh = width / heads;
     let scale = 1.0 / (dh as f32).sqrt();
@@ -799,7 +902,7 @@ fn attention_backward_frames(
                         for s in 0..slots {
                             let p = p_at(s);
                             let ds = p * (dp[s] - weighted);
-                            ds_f[(qi * slots + s) * heads + h] = ds;
+                            ds_f[(qi * slots + s) * bias_stride + bias_col + h] = ds;
                             if p == 0.0 {
                                 continue;
                             }
@@ -822,17 +925,17 @@ fn attention_backward_frames(
         };
     let (dk, dv) = (&mut dk[seg.clone()], &mut dv[seg]);
     let chunk = slots * width;
-    let schunk = slots * slots * heads;
+    let schunk = slots * slots * bias_stride;
     if rows >= PARALLEL_ROWS {
         dq.par_chunks_mut(chunk)
-            .zip(dscore.par_chunks_mut(schunk))
+            .zip(dbias.par_chunks_mut(schunk))
             .zip(dk.par_chunks_mut(chunk).zip(dv.par_chunks_mut(chunk)))
             .enumerate()
             .for_each(|(f, ((a, b), (c, d)))| frame(f, a, b, c, d));
     } else {
         for (f, ((a, b), (c, d))) in dq
             .chunks_mut(chunk)
-            .zip(dscore.chunks_mut(schunk))
+            .zip(dbias.chunks_mut(schunk))
             .zip(dk.chunks_mut(chunk).zip(dv.chunks_mut(chunk)))
             .enumerate()
         {
@@ -921,29 +1024,39 @@ pub fn max_pool_forward(
     offsets: &[u32],
     width: usize,
 ) {
-    for (g, (o, a)) in out
-        .chunks_exact_mut(width)
-        .zip(argmax.chunks_exact_mut(width))
-        .enumerate()
-    {
-        let (start, end) = (offsets[g] as usize, offsets[g + 1] as usize);
-        if start == end {
-            o.fill(0.0);
-            a.fill(NO_KEY);
-            continue;
-        }
-        o.copy_from_slice(&x[start * width..(start + 1) * width]);
-        a.fill(start as u32);
-        for r in start + 1..end {
-            for c in 0..width {
-                let value = x[r * width + c];
-                if value > o[c] {
-                    o[c] = value;
-                    a[c] = r as u32;
+    let groups = offsets.len().saturating_sub(1);
+    let per_group = x.len() / groups.max(1);
+    par_rows(
+        groups,
+        per_group,
+        out,
+        argmax,
+        &mut [],
+        &|r, out, argmax, _| {
+            for (g, (o, a)) in r.zip(
+                out.chunks_exact_mut(width)
+                    .zip(argmax.chunks_exact_mut(width)),
+            ) {
+                let (start, end) = (offsets[g] as usize, offsets[g + 1] as usize);
+                if start == end {
+                    o.fill(0.0);
+                    a.fill(NO_KEY);
+                    continue;
+                }
+                o.copy_from_slice(&x[start * width..(start + 1) * width]);
+                a.fill(start as u32);
+                for r in start + 1..end {
+                    for c in 0..width {
+                        let value = x[r * width + c];
+                        if value > o[c] {
+                            o[c] = value;
+                            a[c] = r as u32;
+                        }
+                    }
                 }
             }
-        }
-    }
+        },
+    );
 }
 
 /// The backward of [`max_pool_forward`]: adds each output gradient to its arg-max row of `dx`.
@@ -972,4 +1085,129 @@ pub fn mse(dy: &mut [f32], y: &[f32], target: &[f32], row_weight: &[f32], width:
         }
     }
     (loss / total as f64) as f32
+}
+
+/// Runs `f` on one of rayon's worker threads. The parallel ops inside then split their work by
+/// joins with the other workers, where from any other thread each op would send its job to the
+/// pool and sleep until it is done (a wake-up and a hand-back per op). Training steps run so.
+pub fn on_worker<R: Send>(f: impl FnOnce() -> R + Send) -> R {
+    rayon::scope(|_| f())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::engine::params::Rng;
+
+    fn random(rng: &mut Rng, n: usize) -> Vec<f32> {
+        (0..n).map(|_| rng.normal()).collect()
+    }
+
+    fn assert_near(what: &str, a: &[f32], b: &[f32]) {
+        assert_eq!(a.len(), b.len(), "{what}: lengths");
+        for (i, (x, y)) in a.iter().zip(b).enumerate() {
+            assert!(
+                (x - y).abs() <= 1e-4 * (1.0 + y.abs()),
+                "{what}[{i}]: {x} vs {y}"
+            );
+        }
+    }
+
+    /// Passes large enough to be split across threads give what the same op gives row by row
+    /// (each row alone is far below the split size, so it runs on one thread).
+    #[test]
+    fn split_passes_give_what_row_by_row_passes_give() {
+        let mut rng = Rng::new(9);
+        let (rows, w) = (4096, 32);
+        assert!(rows * w >= PARALLEL_VALUES);
+        let (x, gamma, beta, dy) = (
+            random(&mut rng, rows * w),
+            random(&mut rng, w),
+            random(&mut rng, w),
+            random(&mut rng, rows * w),
+        );
+        on_worker(|| {
+            // Layer norm, forward and backward.
+            let (mut y, mut stats) = (vec![0.0; rows * w], vec![[0.0; 2]; rows]);
+            layer_norm_forward(&mut y, &mut stats, &x, &gamma, &beta);
+            let (mut dx, mut dgb) = (vec![0.0; rows * w], vec![0.0; 2 * w]);
+            layer_norm_backward(&mut dx, &mut dgb, &dy, &x, &stats, &gamma);
+            let (mut y1, mut dx1, mut dgb1) =
+                (vec![0.0; rows * w], vec![0.0; rows * w], vec![0.0; 2 * w]);
+            let mut stats1 = vec![[0.0; 2]; rows];
+            for r in 0..rows {
+                let row = r * w..(r + 1) * w;
+                layer_norm_forward(
+                    &mut y1[row.clone()],
+                    &mut stats1[r..r + 1],
+                    &x[row.clone()],
+                    &gamma,
+                    &beta,
+                );
+                layer_norm_backward(
+                    &mut dx1[row.clone()],
+                    &mut dgb1,
+                    &dy[row.clone()],
+                    &x[row],
+                    &stats1[r..r + 1],
+                    &gamma,
+                );
+            }
+            assert_near("layer norm", &y, &y1);
+            assert_near("layer norm dx", &dx, &dx1);
+            assert_near("layer norm dγ dβ", &dgb, &dgb1);
+            // A linear with a residual, and its bias gradient (a column sum over all rows).
+            let (wt, b) = (random(&mut rng, w * w), random(&mut rng, w));
+            let mut out = vec![0.0; rows * w];
+            linear_forward(&mut out, &x, &wt, &b, w, Some(&dy));
+            let (mut dw, mut db) = (vec![0.0; w * w], vec![0.0; w]);
+            linear_backward(&dy, &x, &wt, w, &mut dw, &mut db, None);
+            let (mut out1, mut db1) = (vec![0.0; rows * w], vec![0.0; w]);
+            for r in 0..rows {
+                let row = r * w..(r + 1) * w;
+                linear_forward(
+                    &mut out1[row.clone()],
+                    &x[row.clone()],
+                    &wt,
+                    &b,
+                    w,
+                    Some(&dy[row.clone()]),
+                );
+                linear_backward(
+                    &dy[row.clone()],
+                    &x[row],
+                    &wt,
+                    w,
+                    &mut vec![0.0; w * w],
+                    &mut db1,
+                    None,
+                );
+            }
+            assert_near("linear", &out, &out1);
+            assert_near("linear db", &db, &db1);
+            // GELU and its backward, elementwise.
+            let (mut g, mut d) = (vec![0.0; rows * w], dy.clone());
+            gelu_forward(&mut g, &x);
+            gelu_backward(&mut d, &x);
+            for i in 0..rows * w {
+                assert_eq!(g[i], math::gelu(x[i]));
+                assert_eq!(d[i], dy[i] * math::gelu_derivative(x[i]));
+            }
+            // Max-pool over groups of 8 rows.
+            let offsets: Vec<u32> = (0..=rows / 8).map(|g| (g * 8) as u32).collect();
+            let (mut pooled, mut arg) = (vec![0.0; rows / 8 * w], vec![0; rows / 8 * w]);
+            max_pool_forward(&mut pooled, &mut arg, &x, &offsets, w);
+            for (i, (p, a)) in pooled.iter().zip(&arg).enumerate() {
+                let (g, c) = (i / w, i % w);
+                let best = (g * 8..g * 8 + 8)
+                    .map(|r| x[r * w + c])
+                    .fold(f32::MIN, f32::max);
+                assert_eq!(*p, best);
+                assert_eq!(x[*a as usize * w + c], best);
+            }
+            let mut z = x.clone();
+            zero(&mut z);
+            assert!(z.iter().all(|v| *v == 0.0));
+        });
+    }
 }
