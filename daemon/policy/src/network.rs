@@ -569,12 +569,13 @@ impl Network {
                 &lay.identity_bias,
             ),
         ] {
+            // Column-major (`[bias column][edge]`): each attention call reads its heads' columns.
             let edges = feats.len() / ew;
             fit_overwritten(bias, edges * bias_cols);
             ops::matmul(
                 bias,
-                Operand::new(feats, edges, ew),
-                Operand::new(self.p(wr), ew, bias_cols),
+                Operand::new(self.p(wr), ew, bias_cols).t(),
+                Operand::new(feats, edges, ew).t(),
                 false,
             );
         }

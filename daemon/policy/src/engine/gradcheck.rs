@@ -195,7 +195,6 @@ fn attention_ref(
     edges: &Edges,
     width: usize,
     heads: usize,
-    stride: usize,
     col: usize,
 ) -> Vec<f64> {
     let dh = width / heads;
@@ -215,7 +214,7 @@ fn attention_ref(
                         .map(|d| q[i * width + h * dh + d] * k[key * width + h * dh + d])
                         .sum::<f64>()
                         / (dh as f64).sqrt()
-                        + bias[(i * edges.slots + s) * stride + col + h]
+                        + bias[(col + h) * edges.keys.len() + i * edges.slots + s]
                 })
                 .collect();
             let max = scores.iter().cloned().fold(f64::NEG_INFINITY, f64::max);
@@ -253,7 +252,7 @@ fn check_attention(edges: &Edges, total: usize, seed: u64) {
     attention_forward(&mut out, &mut probs, &q, &k, &v, edges, &bias, shape);
     let (qd, kd, vd, bd) = (f64s(&q), f64s(&k), f64s(&v), f64s(&bias));
     let reference = |q: &[f64], k: &[f64], v: &[f64], b: &[f64]| {
-        attention_ref(q, k, v, b, edges, width, heads, stride, col)
+        attention_ref(q, k, v, b, edges, width, heads, col)
     };
     let run = |q: &[f64], k: &[f64], v: &[f64], b: &[f64]| dot(&reference(q, k, v, b), &r);
     assert_close("forward", &out, &reference(&qd, &kd, &vd, &bd));
@@ -275,8 +274,13 @@ fn check_attention(edges: &Edges, total: usize, seed: u64) {
     assert_close("dv", &dv, &numeric_grad(&|x| run(&qd, &kd, x, &bd), &vd));
     // The bias gradient per edge and head lands in the bias columns this call reads (the
     // numeric gradient of the others is zero, and they are left at zero).
+    // The forward's bias is column-major, its gradient row-major.
     let numeric_bias = numeric_grad(&|x| run(&qd, &kd, &vd, x), &bd);
-    assert_close("dbias", &dbias, &numeric_bias);
+    let edge_count = queries * slots;
+    let row_major: Vec<f64> = (0..edge_count * stride)
+        .map(|i| numeric_bias[(i % stride) * edge_count + i / stride])
+        .collect();
+    assert_close("dbias", &dbias, &row_major);
 }
 
 #[test]

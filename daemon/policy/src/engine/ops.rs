@@ -554,7 +554,7 @@ pub struct AttentionShape {
     pub width: usize,
     /// Heads.
     pub heads: usize,
-    /// Columns of a bias row (all layers' heads).
+    /// Bias columns (all layers' heads): the width of a row of the bias gradient.
     pub bias_stride: usize,
     /// This call's first bias column.
     pub bias_col: usize,
@@ -562,6 +562,8 @@ pub struct AttentionShape {
 
 /// Attention of each query over its edge list: `p = softmax_e(q·k/√d + bias_e)` per head and
 /// `out = Σ p v`. `k` and `v` hold every key row (global); `probs` gets `[queries · slots, heads]`.
+/// The bias is column-major (`[bias column][queries · slots]`): head `h` reads column
+/// `bias_col + h`, its slots of a query side by side, and a call reads only its own columns.
 #[allow(clippy::too_many_arguments)]
 pub fn attention_forward(
     out: &mut [f32],
@@ -576,12 +578,14 @@ pub fn attention_forward(
     let AttentionShape {
         width,
         heads,
-        bias_stride,
         bias_col,
+        ..
     } = shape;
     let slots = edges.slots;
     let dh = width / heads;
     let scale = 1.0 / (dh as f32).sqrt();
+    let edge_count = edges.keys.len();
+    let head_bias = |h: usize| &bias[(bias_col + h) * edge_count..][..edge_count];
     // One query, slot-major: each key row is read once for all heads, the exponentials run
     // branch-free over the whole `[slots, heads]` row (an unused slot's score is −∞ and its
     // probability is set to 0 afterwards, so it never counts).
@@ -595,10 +599,9 @@ pub fn attention_forward(
                 continue;
             }
             let kr = &k[key as usize * width..(key as usize + 1) * width];
-            let b = &bias[(i * slots + s) * bias_stride + bias_col..][..heads];
-            for (h, ((p, b), m)) in p.iter_mut().zip(b).zip(&mut max).enumerate() {
+            for (h, (p, m)) in p.iter_mut().zip(&mut max).enumerate() {
                 let cols = h * dh..(h + 1) * dh;
-                *p = dot(&qi[cols.clone()], &kr[cols]) * scale + b;
+                *p = dot(&qi[cols.clone()], &kr[cols]) * scale + head_bias(h)[i * slots + s];
                 *m = m.max(*p);
             }
         }
@@ -658,6 +661,7 @@ pub fn attention_forward(
                     }
                     for h in 0..heads {
                         let cols = h * dh..(h + 1) * dh;
+                        let edge_bias = &head_bias(h)[i * slots..(i + 1) * slots];
                         frame_scores(
                             &mut scores,
                             &q[i * width..][cols.clone()],
@@ -667,8 +671,7 @@ pub fn attention_forward(
                         );
                         let mut max = f32::NEG_INFINITY;
                         for s in 0..slots {
-                            let logit = scores[s] * scale
-                                + bias[(i * slots + s) * bias_stride + bias_col + h];
+                            let logit = scores[s] * scale + edge_bias[s];
                             scores[s] = logit;
                             max = max.max(if mask[s] > 0.0 {
                                 logit
@@ -750,8 +753,8 @@ pub struct AttentionTape<'a> {
 }
 
 /// The backward of [`attention_forward`]: writes `dq` and the bias gradient per edge and head
-/// into `dbias` (laid out as the forward's bias, `[queries · slots, bias_stride]`, at this call's
-/// columns), adds to `dk` and `dv` (global rows).
+/// into `dbias` (row-major, `[queries · slots, bias_stride]`, at this call's columns: a task
+/// writes the rows of its own queries), adds to `dk` and `dv` (global rows).
 pub fn attention_backward(
     dq: &mut [f32],
     dbias: &mut [f32],
