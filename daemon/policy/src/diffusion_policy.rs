@@ -10,6 +10,7 @@ use crate::{
     Action, CHUNK_ACTIONS, Policy, PolicyError,
     checkpoint::{self, CheckpointError},
     diffusion::{self, ActionVector, SamplerConfig, Schedule},
+    engine::ops,
     input::{Batch, Segment},
     network::{Network, OUTPUT_WIDTH, Workspace},
 };
@@ -63,7 +64,26 @@ impl Policy for DiffusionPolicy {
         "diffusion"
     }
 
+    /// Runs on a rayon worker ([`ops::on_worker`]): the chunk's parallel ops then split by joins
+    /// instead of each sending its job to the pool from the caller's thread (a cold chunk's p50
+    /// on 2 cores fell by a quarter, `bench/RESULTS.md`).
     fn predict(
+        &mut self,
+        graph: &KeypointGraph,
+        seed: &[Action],
+    ) -> Result<Vec<Action>, PolicyError> {
+        ops::on_worker(|| self.predict_here(graph, seed))
+    }
+
+    fn reset(&mut self) {
+        self.cached = None;
+        self.chunks = 0;
+    }
+}
+
+impl DiffusionPolicy {
+    /// One chunk on the calling thread.
+    fn predict_here(
         &mut self,
         graph: &KeypointGraph,
         seed: &[Action],
@@ -125,11 +145,6 @@ impl Policy for DiffusionPolicy {
             .enumerate()
             .map(|(k, x)| diffusion::denormalize(x, k))
             .collect())
-    }
-
-    fn reset(&mut self) {
-        self.cached = None;
-        self.chunks = 0;
     }
 }
 
