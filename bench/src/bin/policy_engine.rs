@@ -21,6 +21,7 @@ use matching_policy::{
         ops::{self, MatmulShape, Operand},
         optim::{AdamW, AdamWConfig, clip_global_norm},
         params::Rng,
+        simd::{self, Level},
     },
     input::{Batch, Context, Segment},
     network::{NetConfig, Network, Workspace},
@@ -87,11 +88,13 @@ fn percentile_ms(h: &Histogram<u64>, q: f64) -> f64 {
 }
 
 /// One training step on `graphs` (batch = their number, `per_context` samples sharing each demo
-/// set): its time, and the time of its matmuls replayed alone.
+/// set), the engine's own loops at `level` at most: its time, and the time of its matmuls
+/// replayed alone.
 fn training_step(
     net: &Network,
     graphs: &[KeypointGraph],
     per_context: usize,
+    level: Level,
     reps: usize,
     rng: &mut Rng,
 ) -> serde_json::Value {
@@ -126,19 +129,22 @@ fn training_step(
     };
     // Both on a rayon worker, as the trainer runs its steps.
     let (step_s, shapes) = ops::on_worker(|| {
-        step(&mut train_net, &mut ws, &mut grads);
-        let ((), shapes) = ops::log_matmuls(|| step(&mut train_net, &mut ws, &mut grads));
-        let t = Instant::now();
-        for _ in 0..reps {
+        simd::with_level(level, || {
             step(&mut train_net, &mut ws, &mut grads);
-        }
-        (t.elapsed().as_secs_f64() / reps as f64, shapes)
+            let ((), shapes) = ops::log_matmuls(|| step(&mut train_net, &mut ws, &mut grads));
+            let t = Instant::now();
+            for _ in 0..reps {
+                step(&mut train_net, &mut ws, &mut grads);
+            }
+            (t.elapsed().as_secs_f64() / reps as f64, shapes)
+        })
     });
     let matmul_s = ops::on_worker(|| replay(&shapes));
     let matmul_flop: usize = shapes.iter().map(|s| 2 * s.m * s.k * s.n).sum();
     serde_json::json!({
         "batch": batch_size,
         "samples_per_demo_set": per_context,
+        "elementwise_simd": format!("{:?}", level.min(simd::level())),
         "step_ms": step_s * 1e3,
         "samples_per_s": batch_size as f64 / step_s,
         "matmul_only_ms": matmul_s * 1e3,
@@ -218,10 +224,14 @@ fn main() -> anyhow::Result<()> {
         .map(|i| full_graph(&mut rng, 1 + i % 2))
         .collect();
     let reps = if quick { 3 } else { 10 };
-    let training: Vec<serde_json::Value> = [1, 4]
-        .into_iter()
-        .map(|per_context| training_step(&net, &graphs, per_context, reps, &mut rng))
-        .collect();
+    // The engine's loops at this CPU's best vector width, and (4 per set) at the baseline's.
+    let training: Vec<serde_json::Value> =
+        [(1, Level::Avx512), (4, Level::Avx512), (4, Level::Base)]
+            .into_iter()
+            .map(|(per_context, level)| {
+                training_step(&net, &graphs, per_context, level, reps, &mut rng)
+            })
+            .collect();
 
     let report = serde_json::json!({
         "machine": { "threads": threads, "matmul_peak_gflops": peak },

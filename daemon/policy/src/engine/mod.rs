@@ -5,6 +5,7 @@ pub mod math;
 pub mod ops;
 pub mod optim;
 pub mod params;
+pub mod simd;
 
 #[cfg(test)]
 mod gradcheck;

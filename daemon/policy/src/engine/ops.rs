@@ -7,7 +7,7 @@ use std::ops::Range;
 use faer::{Accum, MatMut, MatRef, Par};
 use rayon::prelude::*;
 
-use super::math;
+use super::{math, simd::multiversion};
 
 /// Work below this many multiply-adds runs on the calling thread (waking a second thread costs
 /// tens of microseconds).
@@ -191,173 +191,187 @@ pub fn matmul(out: &mut [f32], a: Operand<'_>, b: Operand<'_>, accumulate: bool)
     faer::linalg::matmul::matmul(dst, accum, a.view(), b.view(), 1.0, par_for(m * n * k));
 }
 
-/// `y = x · w + b` for `x` `[rows, w_in]`, `w` `[w_in, w_out]`; `y = residual + x · w + b`
-/// when given a residual (`[rows, w_out]`).
-pub fn linear_forward(
-    y: &mut [f32],
-    x: &[f32],
-    w: &[f32],
-    b: &[f32],
-    w_in: usize,
-    residual: Option<&[f32]>,
-) {
-    let w_out = b.len();
-    let rows = x.len() / w_in;
-    par_rows::<f32, f32>(rows, w_out, y, &mut [], &mut [], &|r, y, _, _| {
-        for (i, row) in r.zip(y.chunks_exact_mut(w_out)) {
-            match residual {
-                Some(res) => {
-                    let res = &res[i * w_out..(i + 1) * w_out];
-                    for ((o, v), bias) in row.iter_mut().zip(res).zip(b) {
-                        *o = v + bias;
+multiversion! {
+    /// `y = x · w + b` for `x` `[rows, w_in]`, `w` `[w_in, w_out]`; `y = residual + x · w + b`
+    /// when given a residual (`[rows, w_out]`).
+    pub fn linear_forward(
+        y: &mut [f32],
+        x: &[f32],
+        w: &[f32],
+        b: &[f32],
+        w_in: usize,
+        residual: Option<&[f32]>,
+    ) {
+        let w_out = b.len();
+        let rows = x.len() / w_in;
+        par_rows::<f32, f32>(rows, w_out, y, &mut [], &mut [], &|r, y, _, _| {
+            for (i, row) in r.zip(y.chunks_exact_mut(w_out)) {
+                match residual {
+                    Some(res) => {
+                        let res = &res[i * w_out..(i + 1) * w_out];
+                        for ((o, v), bias) in row.iter_mut().zip(res).zip(b) {
+                            *o = v + bias;
+                        }
                     }
+                    None => row.copy_from_slice(b),
                 }
-                None => row.copy_from_slice(b),
             }
-        }
-    });
-    matmul(
-        y,
-        Operand::new(x, rows, w_in),
-        Operand::new(w, w_in, w_out),
-        true,
-    );
-}
-
-/// The backward of [`linear_forward`]: adds `xᵀ dy` to `dw` and the column sums of `dy` to `db`;
-/// writes `dy wᵀ` to `dx` when given (adds when `accumulate_dx`).
-pub fn linear_backward(
-    dy: &[f32],
-    x: &[f32],
-    w: &[f32],
-    w_in: usize,
-    dw: &mut [f32],
-    db: &mut [f32],
-    dx: Option<(&mut [f32], bool)>,
-) {
-    let w_out = db.len();
-    let rows = x.len() / w_in;
-    matmul(
-        dw,
-        Operand::new(x, rows, w_in).t(),
-        Operand::new(dy, rows, w_out),
-        true,
-    );
-    par_rows::<f32, f32>(rows, w_out, &mut [], &mut [], db, &|r, _, _, db| {
-        for row in dy[r.start * w_out..r.end * w_out].chunks_exact(w_out) {
-            for (d, g) in db.iter_mut().zip(row) {
-                *d += g;
-            }
-        }
-    });
-    if let Some((dx, accumulate)) = dx {
+        });
         matmul(
-            dx,
-            Operand::new(dy, rows, w_out),
-            Operand::new(w, w_in, w_out).t(),
-            accumulate,
+            y,
+            Operand::new(x, rows, w_in),
+            Operand::new(w, w_in, w_out),
+            true,
         );
     }
 }
 
-/// Sets `v` to zeros (in parallel when large).
-pub fn zero(v: &mut [f32]) {
-    par_rows::<f32, f32>(v.len(), 1, v, &mut [], &mut [], &|_, v, _, _| v.fill(0.0));
+multiversion! {
+    /// The backward of [`linear_forward`]: adds `xᵀ dy` to `dw` and the column sums of `dy` to `db`;
+    /// writes `dy wᵀ` to `dx` when given (adds when `accumulate_dx`).
+    pub fn linear_backward(
+        dy: &[f32],
+        x: &[f32],
+        w: &[f32],
+        w_in: usize,
+        dw: &mut [f32],
+        db: &mut [f32],
+        dx: Option<(&mut [f32], bool)>,
+    ) {
+        let w_out = db.len();
+        let rows = x.len() / w_in;
+        matmul(
+            dw,
+            Operand::new(x, rows, w_in).t(),
+            Operand::new(dy, rows, w_out),
+            true,
+        );
+        par_rows::<f32, f32>(rows, w_out, &mut [], &mut [], db, &|r, _, _, db| {
+            for row in dy[r.start * w_out..r.end * w_out].chunks_exact(w_out) {
+                for (d, g) in db.iter_mut().zip(row) {
+                    *d += g;
+                }
+            }
+        });
+        if let Some((dx, accumulate)) = dx {
+            matmul(
+                dx,
+                Operand::new(dy, rows, w_out),
+                Operand::new(w, w_in, w_out).t(),
+                accumulate,
+            );
+        }
+    }
+}
+
+multiversion! {
+    /// Sets `v` to zeros (in parallel when large).
+    pub fn zero(v: &mut [f32]) {
+        par_rows::<f32, f32>(v.len(), 1, v, &mut [], &mut [], &|_, v, _, _| v.fill(0.0));
+    }
 }
 
 const LN_EPS: f32 = 1e-5;
 
-/// Layer norm over each row of `x` (`[rows, gamma.len()]`); keeps the mean and 1/σ per row.
-pub fn layer_norm_forward(
-    y: &mut [f32],
-    stats: &mut [[f32; 2]],
-    x: &[f32],
-    gamma: &[f32],
-    beta: &[f32],
-) {
-    let width = gamma.len();
-    par_rows(stats.len(), width, y, stats, &mut [], &|r, y, stats, _| {
-        let x = &x[r.start * width..r.end * width];
-        for ((yr, xr), st) in y
-            .chunks_exact_mut(width)
-            .zip(x.chunks_exact(width))
-            .zip(stats.iter_mut())
-        {
-            let mean = lanes(xr, |_, v| v) / width as f32;
-            let var = lanes(xr, |_, v| (v - mean) * (v - mean)) / width as f32;
-            let rstd = 1.0 / (var + LN_EPS).sqrt();
-            for (((o, v), g), b) in yr.iter_mut().zip(xr).zip(gamma).zip(beta) {
-                *o = (v - mean) * rstd * g + b;
-            }
-            *st = [mean, rstd];
-        }
-    });
-}
-
-/// The backward of [`layer_norm_forward`]: adds to `dgamma_beta` (`dγ` then `dβ`, `2 · width`)
-/// and to `dx`.
-pub fn layer_norm_backward(
-    dx: &mut [f32],
-    dgamma_beta: &mut [f32],
-    dy: &[f32],
-    x: &[f32],
-    stats: &[[f32; 2]],
-    gamma: &[f32],
-) {
-    let width = gamma.len();
-    let n = width as f32;
-    par_rows::<f32, f32>(
-        stats.len(),
-        width,
-        dx,
-        &mut [],
-        dgamma_beta,
-        &|r, dx, _, acc| {
-            let (dgamma, dbeta) = acc.split_at_mut(width);
-            let (dy, x) = (
-                &dy[r.start * width..r.end * width],
-                &x[r.start * width..r.end * width],
-            );
-            for (((dxr, dyr), xr), st) in dx
+multiversion! {
+    /// Layer norm over each row of `x` (`[rows, gamma.len()]`); keeps the mean and 1/σ per row.
+    pub fn layer_norm_forward(
+        y: &mut [f32],
+        stats: &mut [[f32; 2]],
+        x: &[f32],
+        gamma: &[f32],
+        beta: &[f32],
+    ) {
+        let width = gamma.len();
+        par_rows(stats.len(), width, y, stats, &mut [], &|r, y, stats, _| {
+            let x = &x[r.start * width..r.end * width];
+            for ((yr, xr), st) in y
                 .chunks_exact_mut(width)
-                .zip(dy.chunks_exact(width))
                 .zip(x.chunks_exact(width))
-                .zip(&stats[r])
+                .zip(stats.iter_mut())
             {
-                let [mean, rstd] = *st;
-                for c in 0..width {
-                    let xhat = (xr[c] - mean) * rstd;
-                    dgamma[c] += dyr[c] * xhat;
-                    dbeta[c] += dyr[c];
+                let mean = lanes(xr, |_, v| v) / width as f32;
+                let var = lanes(xr, |_, v| (v - mean) * (v - mean)) / width as f32;
+                let rstd = 1.0 / (var + LN_EPS).sqrt();
+                for (((o, v), g), b) in yr.iter_mut().zip(xr).zip(gamma).zip(beta) {
+                    *o = (v - mean) * rstd * g + b;
                 }
-                let sum_g = lanes(dyr, |c, dy| dy * gamma[c]);
-                let sum_gx = lanes(dyr, |c, dy| dy * gamma[c] * (xr[c] - mean) * rstd);
-                for c in 0..width {
-                    let xhat = (xr[c] - mean) * rstd;
-                    let g = dyr[c] * gamma[c];
-                    dxr[c] += rstd * (g - sum_g / n - xhat * sum_gx / n);
-                }
+                *st = [mean, rstd];
             }
-        },
-    );
+        });
+    }
 }
 
-/// `y = GELU(x)`.
-pub fn gelu_forward(y: &mut [f32], x: &[f32]) {
-    par_rows::<f32, f32>(x.len(), 1, y, &mut [], &mut [], &|r, y, _, _| {
-        for (o, v) in y.iter_mut().zip(&x[r]) {
-            *o = math::gelu(*v);
-        }
-    });
+multiversion! {
+    /// The backward of [`layer_norm_forward`]: adds to `dgamma_beta` (`dγ` then `dβ`, `2 · width`)
+    /// and to `dx`.
+    pub fn layer_norm_backward(
+        dx: &mut [f32],
+        dgamma_beta: &mut [f32],
+        dy: &[f32],
+        x: &[f32],
+        stats: &[[f32; 2]],
+        gamma: &[f32],
+    ) {
+        let width = gamma.len();
+        let n = width as f32;
+        par_rows::<f32, f32>(
+            stats.len(),
+            width,
+            dx,
+            &mut [],
+            dgamma_beta,
+            &|r, dx, _, acc| {
+                let (dgamma, dbeta) = acc.split_at_mut(width);
+                let (dy, x) = (
+                    &dy[r.start * width..r.end * width],
+                    &x[r.start * width..r.end * width],
+                );
+                for (((dxr, dyr), xr), st) in dx
+                    .chunks_exact_mut(width)
+                    .zip(dy.chunks_exact(width))
+                    .zip(x.chunks_exact(width))
+                    .zip(&stats[r])
+                {
+                    let [mean, rstd] = *st;
+                    for c in 0..width {
+                        let xhat = (xr[c] - mean) * rstd;
+                        dgamma[c] += dyr[c] * xhat;
+                        dbeta[c] += dyr[c];
+                    }
+                    let sum_g = lanes(dyr, |c, dy| dy * gamma[c]);
+                    let sum_gx = lanes(dyr, |c, dy| dy * gamma[c] * (xr[c] - mean) * rstd);
+                    for c in 0..width {
+                        let xhat = (xr[c] - mean) * rstd;
+                        let g = dyr[c] * gamma[c];
+                        dxr[c] += rstd * (g - sum_g / n - xhat * sum_gx / n);
+                    }
+                }
+            },
+        );
+    }
 }
 
-/// The backward of [`gelu_forward`] in place: `d ← d · GELU'(x)`.
-pub fn gelu_backward(d: &mut [f32], x: &[f32]) {
-    par_rows::<f32, f32>(x.len(), 1, d, &mut [], &mut [], &|r, d, _, _| {
-        for (g, v) in d.iter_mut().zip(&x[r]) {
-            *g *= math::gelu_derivative(*v);
-        }
-    });
+multiversion! {
+    /// `y = GELU(x)`.
+    pub fn gelu_forward(y: &mut [f32], x: &[f32]) {
+        par_rows::<f32, f32>(x.len(), 1, y, &mut [], &mut [], &|r, y, _, _| {
+            for (o, v) in y.iter_mut().zip(&x[r]) {
+                *o = math::gelu(*v);
+            }
+        });
+    }
+}
+
+multiversion! {
+    /// The backward of [`gelu_forward`] in place: `d ← d · GELU'(x)`.
+    pub fn gelu_backward(d: &mut [f32], x: &[f32]) {
+        par_rows::<f32, f32>(x.len(), 1, d, &mut [], &mut [], &|r, d, _, _| {
+            for (g, v) in d.iter_mut().zip(&x[r]) {
+                *g *= math::gelu_derivative(*v);
+            }
+        });
+    }
 }
 
 /// The sum of eight partial sums, pairwise in a fixed order.
@@ -1018,55 +1032,59 @@ pub fn positional_encoding_backward(dout: &[f32], x: [f32; 3], frequencies: usiz
     dx
 }
 
-/// Max over each group of rows: group `g` is rows `offsets[g]..offsets[g + 1]` of `x`
-/// (`[rows, width]`); an empty group gives zeros. Keeps the arg-max row per output value.
-pub fn max_pool_forward(
-    out: &mut [f32],
-    argmax: &mut [u32],
-    x: &[f32],
-    offsets: &[u32],
-    width: usize,
-) {
-    let groups = offsets.len().saturating_sub(1);
-    let per_group = x.len() / groups.max(1);
-    par_rows(
-        groups,
-        per_group,
-        out,
-        argmax,
-        &mut [],
-        &|r, out, argmax, _| {
-            for (g, (o, a)) in r.zip(
-                out.chunks_exact_mut(width)
-                    .zip(argmax.chunks_exact_mut(width)),
-            ) {
-                let (start, end) = (offsets[g] as usize, offsets[g + 1] as usize);
-                if start == end {
-                    o.fill(0.0);
-                    a.fill(NO_KEY);
-                    continue;
-                }
-                o.copy_from_slice(&x[start * width..(start + 1) * width]);
-                a.fill(start as u32);
-                for r in start + 1..end {
-                    for c in 0..width {
-                        let value = x[r * width + c];
-                        if value > o[c] {
-                            o[c] = value;
-                            a[c] = r as u32;
+multiversion! {
+    /// Max over each group of rows: group `g` is rows `offsets[g]..offsets[g + 1]` of `x`
+    /// (`[rows, width]`); an empty group gives zeros. Keeps the arg-max row per output value.
+    pub fn max_pool_forward(
+        out: &mut [f32],
+        argmax: &mut [u32],
+        x: &[f32],
+        offsets: &[u32],
+        width: usize,
+    ) {
+        let groups = offsets.len().saturating_sub(1);
+        let per_group = x.len() / groups.max(1);
+        par_rows(
+            groups,
+            per_group,
+            out,
+            argmax,
+            &mut [],
+            &|r, out, argmax, _| {
+                for (g, (o, a)) in r.zip(
+                    out.chunks_exact_mut(width)
+                        .zip(argmax.chunks_exact_mut(width)),
+                ) {
+                    let (start, end) = (offsets[g] as usize, offsets[g + 1] as usize);
+                    if start == end {
+                        o.fill(0.0);
+                        a.fill(NO_KEY);
+                        continue;
+                    }
+                    o.copy_from_slice(&x[start * width..(start + 1) * width]);
+                    a.fill(start as u32);
+                    for r in start + 1..end {
+                        for c in 0..width {
+                            let value = x[r * width + c];
+                            if value > o[c] {
+                                o[c] = value;
+                                a[c] = r as u32;
+                            }
                         }
                     }
                 }
-            }
-        },
-    );
+            },
+        );
+    }
 }
 
-/// The backward of [`max_pool_forward`]: adds each output gradient to its arg-max row of `dx`.
-pub fn max_pool_backward(dx: &mut [f32], dout: &[f32], argmax: &[u32], width: usize) {
-    for (i, (&d, &a)) in dout.iter().zip(argmax).enumerate() {
-        if a != NO_KEY {
-            dx[a as usize * width + i % width] += d;
+multiversion! {
+    /// The backward of [`max_pool_forward`]: adds each output gradient to its arg-max row of `dx`.
+    pub fn max_pool_backward(dx: &mut [f32], dout: &[f32], argmax: &[u32], width: usize) {
+        for (i, (&d, &a)) in dout.iter().zip(argmax).enumerate() {
+            if a != NO_KEY {
+                dx[a as usize * width + i % width] += d;
+            }
         }
     }
 }
@@ -1113,6 +1131,43 @@ mod tests {
                 (x - y).abs() <= 1e-4 * (1.0 + y.abs()),
                 "{what}[{i}]: {x} vs {y}"
             );
+        }
+    }
+
+    /// Every instruction-set level computes the same values, bit for bit (wider vectors change
+    /// how many lanes run at once, not the arithmetic).
+    #[test]
+    fn every_simd_level_gives_the_same_values() {
+        use crate::engine::simd::{Level, with_level};
+        let mut rng = Rng::new(4);
+        let (rows, w) = (300, 24);
+        let (x, gamma, beta, dy) = (
+            random(&mut rng, rows * w),
+            random(&mut rng, w),
+            random(&mut rng, w),
+            random(&mut rng, rows * w),
+        );
+        let (wt, b) = (random(&mut rng, w * w), random(&mut rng, w));
+        let run = |level: Level| {
+            with_level(level, || {
+                let (mut y, mut stats) = (vec![0.0; rows * w], vec![[0.0; 2]; rows]);
+                layer_norm_forward(&mut y, &mut stats, &x, &gamma, &beta);
+                let (mut dx, mut dgb) = (vec![0.0; rows * w], vec![0.0; 2 * w]);
+                layer_norm_backward(&mut dx, &mut dgb, &dy, &x, &stats, &gamma);
+                let mut g = vec![0.0; rows * w];
+                gelu_forward(&mut g, &x);
+                let mut d = dy.clone();
+                gelu_backward(&mut d, &x);
+                let mut out = vec![0.0; rows * w];
+                linear_forward(&mut out, &x, &wt, &b, w, Some(&dy));
+                let (mut dw, mut db) = (vec![0.0; w * w], vec![0.0; w]);
+                linear_backward(&dy, &x, &wt, w, &mut dw, &mut db, None);
+                [y, dx, dgb, g, d, out, db]
+            })
+        };
+        let base = run(Level::Base);
+        for level in Level::ALL.into_iter().filter(|l| l.supported()) {
+            assert_eq!(run(level), base, "{level:?}");
         }
     }
 
