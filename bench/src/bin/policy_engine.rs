@@ -3,8 +3,12 @@
 //! episode or node selection) and cached (warm: the next chunk of an episode), p50 / p99, its
 //! FLOP count and the ratio to the machine's matmul peak measured in the same run; and training
 //! throughput (forward + backward + clipping + AdamW, batch 32; each sample with its own demos,
-//! and 4 samples per demo set as the trainer batches them) beside the same network's
-//! matmul-only bound (its matmul shapes replayed alone).
+//! and 4 samples per demo set as the trainer batches them; the step on a rayon worker as the
+//! trainer runs it) beside two bounds of the same work: its matmuls replayed alone (matmul-only),
+//! and its matmuls plus its other ops' memory passes replayed alone (each pass reading and
+//! writing the values its op must, every tensor once). Both replays reuse one set of buffers,
+//! so they run from cache where the step streams from memory: the bounds are optimistic. A
+//! step at the baseline vector width (`engine::simd`) is measured beside the best one.
 //!
 //! `cargo run --release -p matching-bench --bin policy-engine [-- --quick] [--width W] [--blocks B]`
 //! (another network size than the default, to weigh a size's latency against its learning)
@@ -18,7 +22,7 @@ use matching_policy::{
     DiffusionPolicy, Policy,
     diffusion::{self, SamplerConfig, TRAIN_STEPS},
     engine::{
-        ops::{self, MatmulShape, Operand},
+        ops::{self, MatmulShape, MemoryPass, Operand},
         optim::{AdamW, AdamWConfig, clip_global_norm},
         params::Rng,
         simd::{self, Level},
@@ -83,6 +87,55 @@ fn replay(shapes: &[MatmulShape]) -> f64 {
     t.elapsed().as_secs_f64() / reps as f64
 }
 
+/// Seconds to run `passes` alone: each reads its values (a sum) and writes its values, split
+/// across rayon's threads from the same size as the ops split theirs, on one pair of buffers.
+fn replay_passes(passes: &[MemoryPass]) -> f64 {
+    use rayon::prelude::*;
+    let max = passes
+        .iter()
+        .map(|p| p.read.max(p.written))
+        .max()
+        .unwrap_or(0);
+    let src = vec![0.5f32; max];
+    let mut dst = vec![0.0f32; max];
+    let threads = rayon::current_num_threads();
+    let mut run = || {
+        let mut total = 0.0f32;
+        for p in passes {
+            let chunk = |n: usize| {
+                if n >= 1 << 16 {
+                    n.div_ceil(threads).max(1)
+                } else {
+                    n.max(1)
+                }
+            };
+            total += src[..p.read]
+                .par_chunks(chunk(p.read))
+                .map(|c| {
+                    let mut acc = [0.0f32; 8];
+                    for block in c.chunks(8) {
+                        for (a, v) in acc.iter_mut().zip(block) {
+                            *a += v;
+                        }
+                    }
+                    acc.iter().sum::<f32>()
+                })
+                .sum::<f32>();
+            dst[..p.written]
+                .par_chunks_mut(chunk(p.written))
+                .for_each(|c| c.fill(total));
+        }
+        std::hint::black_box(&dst);
+    };
+    run();
+    let reps = 5;
+    let t = Instant::now();
+    for _ in 0..reps {
+        run();
+    }
+    t.elapsed().as_secs_f64() / reps as f64
+}
+
 fn percentile_ms(h: &Histogram<u64>, q: f64) -> f64 {
     h.value_at_quantile(q) as f64 / 1e6
 }
@@ -128,18 +181,21 @@ fn training_step(
         opt.update(&mut net.params.values, grads, 1e-5);
     };
     // Both on a rayon worker, as the trainer runs its steps.
-    let (step_s, shapes) = ops::on_worker(|| {
+    let (step_s, work) = ops::on_worker(|| {
         simd::with_level(level, || {
             step(&mut train_net, &mut ws, &mut grads);
-            let ((), shapes) = ops::log_matmuls(|| step(&mut train_net, &mut ws, &mut grads));
+            let ((), work) = ops::log_work(|| step(&mut train_net, &mut ws, &mut grads));
             let t = Instant::now();
             for _ in 0..reps {
                 step(&mut train_net, &mut ws, &mut grads);
             }
-            (t.elapsed().as_secs_f64() / reps as f64, shapes)
+            (t.elapsed().as_secs_f64() / reps as f64, work)
         })
     });
-    let matmul_s = ops::on_worker(|| replay(&shapes));
+    let shapes = &work.matmuls;
+    let matmul_s = ops::on_worker(|| replay(shapes));
+    let passes_s = ops::on_worker(|| replay_passes(&work.passes));
+    let pass_values: usize = work.passes.iter().map(|p| p.read + p.written).sum();
     let matmul_flop: usize = shapes.iter().map(|s| 2 * s.m * s.k * s.n).sum();
     serde_json::json!({
         "batch": batch_size,
@@ -150,6 +206,10 @@ fn training_step(
         "matmul_only_ms": matmul_s * 1e3,
         "matmul_bound_samples_per_s": batch_size as f64 / matmul_s,
         "share_of_matmul_bound": matmul_s / step_s,
+        "memory_passes_only_ms": passes_s * 1e3,
+        "memory_pass_mb_per_step": pass_values as f64 * 4.0 / 1e6,
+        "matmul_and_pass_bound_samples_per_s": batch_size as f64 / (matmul_s + passes_s),
+        "share_of_matmul_and_pass_bound": (matmul_s + passes_s) / step_s,
         "matmul_gflop_per_step": matmul_flop as f64 / 1e9,
         "matmul_calls_per_step": shapes.len(),
     })

@@ -127,7 +127,7 @@ impl<'a> Operand<'a> {
     }
 }
 
-/// The shape of one matmul call, as [`log_matmuls`] records it.
+/// The shape of one matmul call, as [`log_work`] records it.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct MatmulShape {
     /// Rows of the output.
@@ -142,27 +142,56 @@ pub struct MatmulShape {
     pub b_transposed: bool,
 }
 
-thread_local! {
-    static MATMUL_LOG: std::cell::RefCell<Option<Vec<MatmulShape>>> =
-        const { std::cell::RefCell::new(None) };
+/// One memory pass of an op other than a matmul, as [`log_work`] records it: the `f32`-sized
+/// values it must read and write, each tensor it touches counted once.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct MemoryPass {
+    /// Values read.
+    pub read: usize,
+    /// Values written.
+    pub written: usize,
 }
 
-/// Runs `f` and returns the shapes of the matmuls it ran on this thread (for benchmarks: the
-/// matmul-only bound of a pass is these shapes replayed).
-pub fn log_matmuls<R>(f: impl FnOnce() -> R) -> (R, Vec<MatmulShape>) {
-    MATMUL_LOG.with_borrow_mut(|log| *log = Some(Vec::new()));
+/// The work of a computation: its matmuls and its other ops' memory passes.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct Work {
+    /// The matmuls, in order.
+    pub matmuls: Vec<MatmulShape>,
+    /// The other ops' passes, in order.
+    pub passes: Vec<MemoryPass>,
+}
+
+thread_local! {
+    static WORK_LOG: std::cell::RefCell<Option<Work>> = const { std::cell::RefCell::new(None) };
+}
+
+/// Runs `f` and returns the work that the ops it called on this thread did (for benchmarks: a
+/// step's bound is its matmuls and memory passes replayed alone).
+pub fn log_work<R>(f: impl FnOnce() -> R) -> (R, Work) {
+    WORK_LOG.with_borrow_mut(|log| *log = Some(Work::default()));
     let result = f();
-    let shapes = MATMUL_LOG.with_borrow_mut(Option::take).unwrap_or_default();
-    (result, shapes)
+    let work = WORK_LOG.with_borrow_mut(Option::take).unwrap_or_default();
+    (result, work)
+}
+
+/// Records a memory pass (`values()`: read, written) when [`log_work`] is logging on this
+/// thread.
+pub(crate) fn log_pass(values: impl FnOnce() -> (usize, usize)) {
+    WORK_LOG.with_borrow_mut(|log| {
+        if let Some(log) = log {
+            let (read, written) = values();
+            log.passes.push(MemoryPass { read, written });
+        }
+    });
 }
 
 /// `out (+)= a · b` with `out` row-major `[a.rows, b.cols]`; adds to `out` when `accumulate`.
 pub fn matmul(out: &mut [f32], a: Operand<'_>, b: Operand<'_>, accumulate: bool) {
     let (m, k) = a.shape();
     let (k2, n) = b.shape();
-    MATMUL_LOG.with_borrow_mut(|log| {
+    WORK_LOG.with_borrow_mut(|log| {
         if let Some(log) = log {
-            log.push(MatmulShape {
+            log.matmuls.push(MatmulShape {
                 m,
                 k,
                 n,
@@ -204,6 +233,7 @@ multiversion! {
     ) {
         let w_out = b.len();
         let rows = x.len() / w_in;
+        log_pass(|| (residual.map_or(0, <[f32]>::len) + w_out, y.len()));
         par_rows::<f32, f32>(rows, w_out, y, &mut [], &mut [], &|r, y, _, _| {
             for (i, row) in r.zip(y.chunks_exact_mut(w_out)) {
                 match residual {
@@ -240,6 +270,7 @@ multiversion! {
     ) {
         let w_out = db.len();
         let rows = x.len() / w_in;
+        log_pass(|| (dy.len(), w_out));
         matmul(
             dw,
             Operand::new(x, rows, w_in).t(),
@@ -267,6 +298,7 @@ multiversion! {
 multiversion! {
     /// Sets `v` to zeros (in parallel when large).
     pub fn zero(v: &mut [f32]) {
+        log_pass(|| (0, v.len()));
         par_rows::<f32, f32>(v.len(), 1, v, &mut [], &mut [], &|_, v, _, _| v.fill(0.0));
     }
 }
@@ -283,6 +315,7 @@ multiversion! {
         beta: &[f32],
     ) {
         let width = gamma.len();
+        log_pass(|| (x.len(), y.len() + 2 * stats.len()));
         par_rows(stats.len(), width, y, stats, &mut [], &|r, y, stats, _| {
             let x = &x[r.start * width..r.end * width];
             for ((yr, xr), st) in y
@@ -315,6 +348,7 @@ multiversion! {
     ) {
         let width = gamma.len();
         let n = width as f32;
+        log_pass(|| (dy.len() + x.len() + 2 * stats.len() + dx.len(), dx.len()));
         par_rows::<f32, f32>(
             stats.len(),
             width,
@@ -355,6 +389,7 @@ multiversion! {
 multiversion! {
     /// `y = GELU(x)`.
     pub fn gelu_forward(y: &mut [f32], x: &[f32]) {
+        log_pass(|| (x.len(), y.len()));
         par_rows::<f32, f32>(x.len(), 1, y, &mut [], &mut [], &|r, y, _, _| {
             for (o, v) in y.iter_mut().zip(&x[r]) {
                 *o = math::gelu(*v);
@@ -366,6 +401,7 @@ multiversion! {
 multiversion! {
     /// The backward of [`gelu_forward`] in place: `d ← d · GELU'(x)`.
     pub fn gelu_backward(d: &mut [f32], x: &[f32]) {
+        log_pass(|| (x.len() + d.len(), d.len()));
         par_rows::<f32, f32>(x.len(), 1, d, &mut [], &mut [], &|r, d, _, _| {
             for (g, v) in d.iter_mut().zip(&x[r]) {
                 *g *= math::gelu_derivative(*v);
@@ -506,6 +542,14 @@ impl Edges {
     pub fn queries(&self) -> usize {
         self.keys.len().checked_div(self.slots).unwrap_or(0)
     }
+
+    /// Key rows with at least one edge.
+    pub fn key_rows(&self) -> usize {
+        self.by_key_offsets
+            .windows(2)
+            .filter(|w| w[1] > w[0])
+            .count()
+    }
 }
 
 /// The most slots a dense-frame kernel handles.
@@ -600,6 +644,11 @@ pub fn attention_forward(
     let scale = 1.0 / (dh as f32).sqrt();
     let edge_count = edges.keys.len();
     let head_bias = |h: usize| &bias[(bias_col + h) * edge_count..][..edge_count];
+    // Queries, each key and value row once, the edges, their bias; outputs and probabilities.
+    log_pass(|| {
+        let read = q.len() + 2 * edges.key_rows() * width + edge_count * (1 + heads);
+        (read, out.len() + probs.len())
+    });
     // One query, slot-major: each key row is read once for all heads, the exponentials run
     // branch-free over the whole `[slots, heads]` row (an unused slot's score is −∞ and its
     // probability is set to 0 afterwards, so it never counts).
@@ -776,6 +825,15 @@ pub fn attention_backward(
     dv: &mut [f32],
     tape: &AttentionTape<'_>,
 ) {
+    // Output gradients, probabilities, queries, each key and value row and its gradients once,
+    // the edges; query and bias gradients.
+    log_pass(|| {
+        let (width, heads) = (tape.shape.width, tape.shape.heads);
+        let key_rows = tape.edges.key_rows() * width;
+        let edge_count = tape.edges.keys.len();
+        let read = tape.dout.len() + tape.probs.len() + tape.q.len() + 4 * key_rows + edge_count;
+        (read, dq.len() + edge_count * heads + 2 * key_rows)
+    });
     if tape.edges.frames {
         attention_backward_frames(dq, dbias, dk, dv, tape);
         return;
@@ -1044,6 +1102,7 @@ multiversion! {
     ) {
         let groups = offsets.len().saturating_sub(1);
         let per_group = x.len() / groups.max(1);
+        log_pass(|| (x.len() + offsets.len(), out.len() + argmax.len()));
         par_rows(
             groups,
             per_group,
@@ -1081,6 +1140,7 @@ multiversion! {
 multiversion! {
     /// The backward of [`max_pool_forward`]: adds each output gradient to its arg-max row of `dx`.
     pub fn max_pool_backward(dx: &mut [f32], dout: &[f32], argmax: &[u32], width: usize) {
+        log_pass(|| (3 * dout.len(), dout.len()));
         for (i, (&d, &a)) in dout.iter().zip(argmax).enumerate() {
             if a != NO_KEY {
                 dx[a as usize * width + i % width] += d;
@@ -1132,6 +1192,41 @@ mod tests {
                 "{what}[{i}]: {x} vs {y}"
             );
         }
+    }
+
+    /// The work log holds each matmul and each other op's memory pass, and only while logging.
+    #[test]
+    fn the_work_log_records_matmuls_and_memory_passes() {
+        let (rows, w) = (5, 4);
+        let x = vec![0.5f32; rows * w];
+        let (gamma, beta) = (vec![1.0f32; w], vec![0.0f32; w]);
+        let (mut y, mut stats) = (vec![0.0; rows * w], vec![[0.0; 2]; rows]);
+        let wt = vec![0.1f32; w * w];
+        let ((), work) = log_work(|| {
+            layer_norm_forward(&mut y, &mut stats, &x, &gamma, &beta);
+            linear_forward(&mut y, &x, &wt, &beta, w, None);
+        });
+        assert_eq!(
+            work.passes,
+            vec![
+                MemoryPass {
+                    read: rows * w,
+                    written: rows * w + 2 * rows
+                },
+                MemoryPass {
+                    read: w,
+                    written: rows * w
+                },
+            ]
+        );
+        assert_eq!(work.matmuls.len(), 1);
+        assert_eq!(
+            (work.matmuls[0].m, work.matmuls[0].k, work.matmuls[0].n),
+            (rows, w, w)
+        );
+        gelu_forward(&mut y, &x);
+        let ((), empty) = log_work(|| ());
+        assert_eq!(empty, Work::default());
     }
 
     /// Every instruction-set level computes the same values, bit for bit (wider vectors change

@@ -1,6 +1,8 @@
 //! AdamW with decoupled weight decay, global-norm gradient clipping and an exponential moving
 //! average of the weights, over flat parameter buffers.
 
+use super::ops::log_pass;
+
 /// AdamW settings.
 #[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct AdamWConfig {
@@ -54,6 +56,8 @@ impl AdamW {
 
     /// One update of `params` with `grads` at learning rate `lr`.
     pub fn update(&mut self, params: &mut [f32], grads: &[f32], lr: f32) {
+        // Parameters, gradients and both moments read; parameters and moments written.
+        log_pass(|| (4 * params.len(), 3 * params.len()));
         self.step += 1;
         let c = self.config;
         let bc1 = 1.0 - c.beta1.powi(self.step.min(i32::MAX as u64) as i32);
@@ -74,6 +78,7 @@ impl AdamW {
 
 /// Scales `grads` so their global L2 norm is at most `max_norm`; returns the norm before.
 pub fn clip_global_norm(grads: &mut [f32], max_norm: f32) -> f32 {
+    log_pass(|| (grads.len(), grads.len()));
     let norm = grads.iter().map(|g| (g * g) as f64).sum::<f64>().sqrt() as f32;
     if norm > max_norm && norm > 0.0 {
         let s = max_norm / norm;
