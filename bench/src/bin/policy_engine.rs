@@ -56,13 +56,24 @@ fn matmul_peak() -> f64 {
     2.0 * (n * n * n * reps) as f64 / t.elapsed().as_secs_f64() / 1e9
 }
 
+/// Seconds per call of `run` (after one call to warm up), over 5 calls.
+fn seconds_per_run(mut run: impl FnMut()) -> f64 {
+    run();
+    let reps = 5;
+    let t = Instant::now();
+    for _ in 0..reps {
+        run();
+    }
+    t.elapsed().as_secs_f64() / reps as f64
+}
+
 /// Seconds to run `shapes` alone, on buffers of their sizes (one set, reused).
 fn replay(shapes: &[MatmulShape]) -> f64 {
     let max = |f: fn(&MatmulShape) -> usize| shapes.iter().map(f).max().unwrap_or(0);
     let mut a = vec![0.1f32; max(|s| s.m * s.k)];
     let mut b = vec![0.2f32; max(|s| s.k * s.n)];
     let mut c = vec![0.0f32; max(|s| s.m * s.n)];
-    let mut run = || {
+    let run = || {
         for s in shapes {
             let (a, b) = (&mut a[..s.m * s.k], &mut b[..s.k * s.n]);
             let a = if s.a_transposed {
@@ -78,13 +89,7 @@ fn replay(shapes: &[MatmulShape]) -> f64 {
             ops::matmul(&mut c[..s.m * s.n], a, b, true);
         }
     };
-    run();
-    let reps = 5;
-    let t = Instant::now();
-    for _ in 0..reps {
-        run();
-    }
-    t.elapsed().as_secs_f64() / reps as f64
+    seconds_per_run(run)
 }
 
 /// Seconds to run `passes` alone: each reads its values (a sum) and writes its values, split
@@ -99,7 +104,7 @@ fn replay_passes(passes: &[MemoryPass]) -> f64 {
     let src = vec![0.5f32; max];
     let mut dst = vec![0.0f32; max];
     let threads = rayon::current_num_threads();
-    let mut run = || {
+    let run = || {
         let mut total = 0.0f32;
         for p in passes {
             let chunk = |n: usize| {
@@ -127,13 +132,7 @@ fn replay_passes(passes: &[MemoryPass]) -> f64 {
         }
         std::hint::black_box(&dst);
     };
-    run();
-    let reps = 5;
-    let t = Instant::now();
-    for _ in 0..reps {
-        run();
-    }
-    t.elapsed().as_secs_f64() / reps as f64
+    seconds_per_run(run)
 }
 
 fn percentile_ms(h: &Histogram<u64>, q: f64) -> f64 {
