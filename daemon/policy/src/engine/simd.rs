@@ -54,16 +54,42 @@ thread_local! {
     static CAP: Cell<Option<Level>> = const { Cell::new(None) };
 }
 
-/// The level the engine's loops run at on this thread: the best this CPU has, or lower within
-/// [`with_level`].
+/// The environment variable that caps the level process-wide: `base`, `avx2` or `avx512` (for
+/// a host where AVX-512 lowers the clock of other work, or to compare).
+pub const LEVEL_VARIABLE: &str = "MATCHING_SIMD";
+
+/// The level a [`LEVEL_VARIABLE`] value names.
+pub fn parse_level(value: &str) -> Option<Level> {
+    match value {
+        "base" => Some(Level::Base),
+        "avx2" => Some(Level::Avx2),
+        "avx512" => Some(Level::Avx512),
+        _ => None,
+    }
+}
+
+/// The level the engine's loops run at on this thread: the best this CPU has, capped by
+/// [`LEVEL_VARIABLE`] and within [`with_level`].
 pub fn level() -> Level {
     static BEST: OnceLock<Level> = OnceLock::new();
     let best = *BEST.get_or_init(|| {
-        Level::ALL
+        let supported = Level::ALL
             .into_iter()
             .rev()
             .find(|l| l.supported())
-            .unwrap_or(Level::Base)
+            .unwrap_or(Level::Base);
+        match std::env::var(LEVEL_VARIABLE) {
+            Err(_) => supported,
+            Ok(value) => match parse_level(&value) {
+                Some(cap) => cap.min(supported),
+                None => {
+                    eprintln!(
+                        "{LEVEL_VARIABLE}={value:?} is not base, avx2 or avx512; using {supported:?}"
+                    );
+                    supported
+                }
+            },
+        }
     });
     CAP.get().map_or(best, |cap| cap.min(best))
 }
@@ -104,3 +130,23 @@ macro_rules! multiversion {
     };
 }
 pub(crate) use multiversion;
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn levels_are_named_and_capped() {
+        for (name, level) in [
+            ("base", Level::Base),
+            ("avx2", Level::Avx2),
+            ("avx512", Level::Avx512),
+        ] {
+            assert_eq!(parse_level(name), Some(level));
+        }
+        assert_eq!(parse_level("sse"), None);
+        assert!(Level::Base.supported());
+        assert_eq!(with_level(Level::Base, level), Level::Base);
+        assert!(level() >= Level::Base);
+    }
+}
