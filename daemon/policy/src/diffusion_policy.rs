@@ -64,15 +64,20 @@ impl Policy for DiffusionPolicy {
         "diffusion"
     }
 
-    /// Runs on a rayon worker ([`ops::on_worker`]): the chunk's parallel ops then split by joins
-    /// instead of each sending its job to the pool from the caller's thread (a cold chunk's p50
-    /// on 2 cores fell by a quarter, `bench/RESULTS.md`).
+    /// A chunk that recomputes the demo segment runs on a rayon worker ([`ops::on_worker`]): its
+    /// parallel ops then split by joins instead of each sending its job to the pool from the
+    /// caller's thread (a cold chunk's p50 on 2 cores fell by a quarter, `bench/RESULTS.md`). A
+    /// chunk on cached demos has no op large enough to split, so it stays on the caller's thread.
     fn predict(
         &mut self,
         graph: &KeypointGraph,
         seed: &[Action],
     ) -> Result<Vec<Action>, PolicyError> {
-        ops::on_worker(|| self.predict_here(graph, seed))
+        if self.demo_cached(graph) {
+            self.predict_here(graph, seed)
+        } else {
+            ops::on_worker(|| self.predict_here(graph, seed))
+        }
     }
 
     fn reset(&mut self) {
