@@ -1,6 +1,6 @@
 //! The vector width of the engine's own elementwise loops. The crate compiles for the baseline
 //! x86-64 (so a binary runs on any x86-64 host), which gives the compiler 128-bit vectors only;
-//! faer picks AVX-512 or AVX2 at run time for the matmuls, and [`multiversion!`] does the same
+//! faer picks AVX-512 or AVX2 at run time for the matmuls, and `multiversion!` does the same
 //! for our row-wise passes: it compiles a function's body for AVX-512, for AVX2 + FMA and for
 //! the baseline, and each call runs the best the CPU has (GELU on a million values: 2.0, 1.05
 //! and 0.9 ns a value, baseline, AVX2, AVX-512). Results are the same at every level: Rust
