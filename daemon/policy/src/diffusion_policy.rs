@@ -57,51 +57,21 @@ impl DiffusionPolicy {
             .as_ref()
             .is_some_and(|(demos, _)| *demos == graph.demos)
     }
-}
 
-impl Policy for DiffusionPolicy {
-    fn name(&self) -> &'static str {
-        "diffusion"
+    /// Runs the demo segment of `graph` and caches it (with its demos, to recognise them).
+    fn encode_demos(&mut self, graph: &KeypointGraph) {
+        let batch = Batch::with_demos(&self.network.config, &[&graph.demos], CHUNK_ACTIONS);
+        self.network
+            .forward_segment(&mut self.workspace, &batch, Segment::Demo);
+        self.cached = Some((graph.demos.clone(), batch));
     }
 
-    /// A chunk that recomputes the demo segment runs on a rayon worker ([`ops::on_worker`]): its
-    /// parallel ops then split by joins instead of each sending its job to the pool from the
-    /// caller's thread (a cold chunk's p50 on 2 cores fell by a quarter, `bench/RESULTS.md`). A
-    /// chunk on cached demos has no op large enough to split, so it stays on the caller's thread.
-    fn predict(
+    /// One chunk on the cached demo segment, on the calling thread.
+    fn denoise_chunk(
         &mut self,
         graph: &KeypointGraph,
         seed: &[Action],
     ) -> Result<Vec<Action>, PolicyError> {
-        if self.demo_cached(graph) {
-            self.predict_here(graph, seed)
-        } else {
-            ops::on_worker(|| self.predict_here(graph, seed))
-        }
-    }
-
-    fn reset(&mut self) {
-        self.cached = None;
-        self.chunks = 0;
-    }
-}
-
-impl DiffusionPolicy {
-    /// One chunk on the calling thread.
-    fn predict_here(
-        &mut self,
-        graph: &KeypointGraph,
-        seed: &[Action],
-    ) -> Result<Vec<Action>, PolicyError> {
-        if graph.demos.iter().all(Vec::is_empty) {
-            return Err(PolicyError::NoDemo);
-        }
-        if !self.demo_cached(graph) {
-            let batch = Batch::with_demos(&self.network.config, &[&graph.demos], CHUNK_ACTIONS);
-            self.network
-                .forward_segment(&mut self.workspace, &batch, Segment::Demo);
-            self.cached = Some((graph.demos.clone(), batch));
-        }
         let Some((_, batch)) = self.cached.as_mut() else {
             return Err(PolicyError::NoDemo);
         };
@@ -150,6 +120,39 @@ impl DiffusionPolicy {
             .enumerate()
             .map(|(k, x)| diffusion::denormalize(x, k))
             .collect())
+    }
+}
+
+impl Policy for DiffusionPolicy {
+    fn name(&self) -> &'static str {
+        "diffusion"
+    }
+
+    /// A chunk that recomputes the demo segment runs on a rayon worker ([`ops::on_worker`]): its
+    /// parallel ops then split by joins instead of each sending its job to the pool from the
+    /// caller's thread (a cold chunk's p50 on 2 cores fell by a quarter, `bench/RESULTS.md`). A
+    /// chunk on cached demos has no op large enough to split, so it stays on the caller's thread.
+    fn predict(
+        &mut self,
+        graph: &KeypointGraph,
+        seed: &[Action],
+    ) -> Result<Vec<Action>, PolicyError> {
+        if graph.demos.iter().all(Vec::is_empty) {
+            return Err(PolicyError::NoDemo);
+        }
+        if self.demo_cached(graph) {
+            self.denoise_chunk(graph, seed)
+        } else {
+            ops::on_worker(|| {
+                self.encode_demos(graph);
+                self.denoise_chunk(graph, seed)
+            })
+        }
+    }
+
+    fn reset(&mut self) {
+        self.cached = None;
+        self.chunks = 0;
     }
 }
 
