@@ -108,7 +108,7 @@ fn replay_passes(passes: &[MemoryPass]) -> f64 {
         let mut total = 0.0f32;
         for p in passes {
             let chunk = |n: usize| {
-                if n >= 1 << 16 {
+                if n >= ops::PARALLEL_VALUES {
                     n.div_ceil(threads).max(1)
                 } else {
                     n.max(1)

@@ -16,7 +16,7 @@ use matching_ipc_schema::{
     CloudPoint, MessageHeader, NO_ANCHOR, SceneFrameHeader, role, services as names,
 };
 use matchingd::{
-    config::Config,
+    config::{Config, RETARGET_POLICY},
     demo_cmd::{Daemon, run_episode, toml_of, wait_for_roles},
     demo_store::{demo_path, read_demo},
 };
@@ -45,7 +45,7 @@ fn start_with(name: &str, adjust: impl FnOnce(&mut Config, &Path)) -> Setup {
     };
     // The tests below are about the daemon, not the policy's skill: they run the retargeting
     // baseline (deterministic, and fast in a debug build) unless they choose the learned one.
-    config.policy.kind = "retarget".into();
+    config.policy.kind = RETARGET_POLICY.into();
     adjust(&mut config, dir.path());
     // Several daemons share 2 cores while the tests run in parallel: a command's life is long
     // enough for that load, so a late command would mean a real fault, not a busy machine.

@@ -16,7 +16,7 @@ const PARALLEL_MACS: usize = 1 << 22;
 const PARALLEL_ROWS: usize = 256;
 
 /// Values below which a row-wise pass runs on the calling thread.
-const PARALLEL_VALUES: usize = 1 << 16;
+pub const PARALLEL_VALUES: usize = 1 << 16;
 /// The most values of a reduction's accumulator that a split pass keeps on the stack.
 const MAX_PARTIAL: usize = 512;
 
@@ -295,12 +295,10 @@ multiversion! {
     }
 }
 
-multiversion! {
-    /// Sets `v` to zeros (in parallel when large).
-    pub fn zero(v: &mut [f32]) {
-        log_pass(|| (0, v.len()));
-        par_rows::<f32, f32>(v.len(), 1, v, &mut [], &mut [], &|_, v, _, _| v.fill(0.0));
-    }
+/// Sets `v` to zeros (in parallel when large).
+pub fn zero(v: &mut [f32]) {
+    log_pass(|| (0, v.len()));
+    par_rows::<f32, f32>(v.len(), 1, v, &mut [], &mut [], &|_, v, _, _| v.fill(0.0));
 }
 
 const LN_EPS: f32 = 1e-5;
@@ -1137,14 +1135,12 @@ multiversion! {
     }
 }
 
-multiversion! {
-    /// The backward of [`max_pool_forward`]: adds each output gradient to its arg-max row of `dx`.
-    pub fn max_pool_backward(dx: &mut [f32], dout: &[f32], argmax: &[u32], width: usize) {
-        log_pass(|| (3 * dout.len(), dout.len()));
-        for (i, (&d, &a)) in dout.iter().zip(argmax).enumerate() {
-            if a != NO_KEY {
-                dx[a as usize * width + i % width] += d;
-            }
+/// The backward of [`max_pool_forward`]: adds each output gradient to its arg-max row of `dx`.
+pub fn max_pool_backward(dx: &mut [f32], dout: &[f32], argmax: &[u32], width: usize) {
+    log_pass(|| (3 * dout.len(), dout.len()));
+    for (i, (&d, &a)) in dout.iter().zip(argmax).enumerate() {
+        if a != NO_KEY {
+            dx[a as usize * width + i % width] += d;
         }
     }
 }
