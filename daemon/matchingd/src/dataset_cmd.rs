@@ -48,7 +48,7 @@ pub enum DatasetCommand {
         /// Image height, pixels.
         #[arg(long, default_value_t = 120)]
         height: u32,
-        /// Layouts of realisations after the first: random, layout-easy or layout-hard.
+        /// Layouts of realisations after the first: random, layout-easy, layout-hard or any-turn.
         #[arg(long, default_value = "random")]
         layouts: String,
         /// Standard deviation of depth noise, metres.

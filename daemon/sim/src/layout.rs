@@ -60,6 +60,12 @@ impl LayoutPerturbation {
         ),
         shift_m: (0.03, 0.05),
     };
+    /// Every turn the evaluation levels use, 0°..150° (either way), shifted 3–5 cm: Layout-Easy's
+    /// and Layout-Hard's ranges and the turns between them, for training data that covers both.
+    pub const ANY_TURN: Self = Self {
+        rotation_rad: (0.0, 150.0 * std::f32::consts::PI / 180.0),
+        shift_m: (0.03, 0.05),
+    };
 }
 
 /// Whether the objects of `spec` collide (closer than [`LAYOUT_CLEARANCE_M`]) in `layout`.

@@ -224,3 +224,23 @@ fn bad_arguments_are_named() {
     let err = generate(&small(1), &file, 1, &|_, _| {}).unwrap_err();
     assert!(err.to_string().contains("not-a-dir"), "{err}");
 }
+
+#[test]
+fn any_turn_layouts_cover_both_layout_levels() {
+    use matching_sim::{dataset::RealisationLayouts, layout::LayoutPerturbation};
+    let any = LayoutPerturbation::ANY_TURN;
+    assert_eq!(
+        RealisationLayouts::named("any-turn"),
+        Some(RealisationLayouts::Perturb(any))
+    );
+    for level in [
+        LayoutPerturbation::LAYOUT_EASY,
+        LayoutPerturbation::LAYOUT_HARD,
+    ] {
+        assert!(any.rotation_rad.0 <= level.rotation_rad.0);
+        assert!(any.rotation_rad.1 >= level.rotation_rad.1);
+        assert_eq!(any.shift_m, level.shift_m);
+    }
+    assert!(RealisationLayouts::NAMES.contains("any-turn"));
+    assert_eq!(RealisationLayouts::named("any"), None);
+}

@@ -59,7 +59,7 @@ enum Command {
         #[arg(long, default_value_t = 0)]
         generate_seed: u64,
         /// With --generate: how a set's realisations after the first are laid out, as
-        /// `matchingd dataset generate --layouts`: random, layout-easy or layout-hard.
+        /// `matchingd dataset generate --layouts`: random, layout-easy, layout-hard or any-turn.
         #[arg(long, default_value = "layout-easy")]
         generate_layouts: String,
         /// With --generate: frames rendered per trajectory besides its keyframes, at random

@@ -82,15 +82,16 @@ pub enum RealisationLayouts {
 
 impl RealisationLayouts {
     /// The names [`RealisationLayouts::named`] knows, for error messages.
-    pub const NAMES: &'static str = "random, layout-easy or layout-hard";
+    pub const NAMES: &'static str = "random, layout-easy, layout-hard or any-turn";
 
-    /// The layouts named `random`, `layout-easy` or `layout-hard` (as the command lines spell
+    /// The layouts named `random`, `layout-easy`, `layout-hard` or `any-turn` (as the command lines spell
     /// them).
     pub fn named(name: &str) -> Option<Self> {
         match name {
             "random" => Some(Self::Random),
             "layout-easy" => Some(Self::Perturb(LayoutPerturbation::LAYOUT_EASY)),
             "layout-hard" => Some(Self::Perturb(LayoutPerturbation::LAYOUT_HARD)),
+            "any-turn" => Some(Self::Perturb(LayoutPerturbation::ANY_TURN)),
             _ => None,
         }
     }
