@@ -178,7 +178,7 @@ pub fn wire_layouts() -> Vec<TypeLayout> {
             dropped,
             episode_id,
             flag,
-            reserved
+            detail
         }),
     ]
 }

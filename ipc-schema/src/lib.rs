@@ -392,10 +392,12 @@ pub struct Heartbeat {
     pub dropped: u64,
     /// The episode the role works on (0 for none).
     pub episode_id: u64,
-    /// Role-specific: the simulator's success predicate (1 met), the planner's hold flag.
+    /// Role-specific: the simulator's success predicate (1 met; with the lockstep clock: met
+    /// at some period of the episode), the planner's hold flag.
     pub flag: u32,
-    /// Reserved, zero.
-    pub reserved: u32,
+    /// Role-specific: with the lockstep clock, the simulator's simulated milliseconds from the
+    /// episode's start to its success (or to now); zero otherwise.
+    pub detail: u32,
 }
 
 /// Service names under one daemon instance.

@@ -287,7 +287,7 @@ class Heartbeat(_Wire):
         ("dropped", U64),
         ("episode_id", U64),
         ("flag", U32),
-        ("reserved", U32),
+        ("detail", U32),
     ]
 
 

@@ -70,6 +70,26 @@ pub struct SimConfig {
     pub width: u32,
     /// Image height, pixels.
     pub height: u32,
+    /// How the simulated world's time runs: `realtime` (it follows the monotonic clock and the
+    /// pipeline keeps up or not, as on a robot) or `lockstep` (a simulated clock that advances one
+    /// controller period at a time and waits for the pipeline: outcomes do not depend on machine
+    /// load and a seed reproduces exactly).
+    pub clock: SimClock,
+}
+
+/// How the simulator's time runs (`sim.clock`).
+#[derive(Debug, Clone, Copy, Deserialize, Serialize, PartialEq, Eq, Default, clap::ValueEnum)]
+#[serde(rename_all = "kebab-case")]
+pub enum SimClock {
+    /// The monotonic clock: frames at `sim.camera-hz`, commands applied as they arrive, every
+    /// role on its own timers. The figure that counts for deployment.
+    #[default]
+    Realtime,
+    /// A simulated clock: each controller period the simulator renders a frame when one is due
+    /// and waits for the matcher's answer to it, publishes the robot state and waits for the
+    /// planner's command (which itself waits for the policy's chunk when it asked for one); the
+    /// clock stands still between episodes. Every stamp on the wire is simulated time.
+    Lockstep,
 }
 
 /// `sim.family` in TOML: a family's name, or `any` for none (a missing key means the default).
@@ -198,6 +218,20 @@ impl PolicyConfig {
             None => matching_policy::checkpoint::embedded(),
         }
     }
+
+    /// The SHA-256 (hex) of the learned policy's checkpoint file, or of the built-in one's: what
+    /// identifies a checkpoint in evaluation results, wherever the file lies.
+    pub fn checkpoint_sha256(&self) -> anyhow::Result<String> {
+        use sha2::Digest;
+        let digest = match &self.checkpoint {
+            Some(path) => sha2::Sha256::digest(
+                std::fs::read(path)
+                    .with_context(|| format!("reading checkpoint {}", path.display()))?,
+            ),
+            None => sha2::Sha256::digest(matching_policy::checkpoint::EMBEDDED),
+        };
+        Ok(digest.iter().map(|b| format!("{b:02x}")).collect())
+    }
 }
 
 /// The policy.
@@ -311,6 +345,7 @@ impl Default for SimConfig {
             cameras: 3,
             width: 160,
             height: 120,
+            clock: SimClock::Realtime,
         }
     }
 }
@@ -409,6 +444,12 @@ impl Config {
             "supervisor.roles",
             format!("{:?}", self.supervisor.roles),
             "sim or capture, not both (both are camera sources)",
+        )?;
+        check(
+            self.sim.clock == SimClock::Realtime || has("sim"),
+            "sim.clock",
+            "\"lockstep\"",
+            "realtime unless the sim role runs (only the simulator can hold the clock)",
         )?;
         if has("capture") {
             let file = self

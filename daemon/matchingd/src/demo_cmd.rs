@@ -13,7 +13,7 @@ use matching_client::Client;
 use matching_ipc_schema::role;
 
 use crate::{
-    config::Config,
+    config::{Config, SimClock},
     scene::{record_demo, sim_renderer, sim_scene},
 };
 
@@ -125,6 +125,20 @@ pub fn run_episode_with_demos(
         demo_ids.push(demo_id);
     }
     client.start_episode(episode_id, &demo_ids)?;
+    let outcome = match config.sim.clock {
+        SimClock::Realtime => wait_realtime(client, episode_id, timeout),
+        SimClock::Lockstep => wait_lockstep(client, episode_id, timeout),
+    };
+    client.stop_episode(episode_id)?;
+    outcome
+}
+
+/// Waits for the simulator's success flag or `timeout` of the monotonic clock.
+fn wait_realtime(
+    client: &Client,
+    episode_id: u64,
+    timeout: Duration,
+) -> anyhow::Result<EpisodeOutcome> {
     let started = Instant::now();
     let mut success = false;
     while started.elapsed() < timeout && !success {
@@ -134,10 +148,57 @@ pub fn run_episode_with_demos(
             .any(|b| b.role == role::SIM && b.flag == 1 && b.episode_id == episode_id);
         std::thread::sleep(Duration::from_millis(50));
     }
-    let seconds = started.elapsed().as_secs_f64();
-    client.stop_episode(episode_id)?;
-    Ok(EpisodeOutcome { success, seconds })
+    Ok(EpisodeOutcome {
+        success,
+        seconds: started.elapsed().as_secs_f64(),
+    })
 }
+
+/// Waits until the lockstep simulator reports success within `timeout` of simulated time, or
+/// that much simulated time has passed without it (the outcome and its time are the
+/// simulator's, whatever the machine's load). Fails when simulated time stops advancing.
+fn wait_lockstep(
+    client: &Client,
+    episode_id: u64,
+    timeout: Duration,
+) -> anyhow::Result<EpisodeOutcome> {
+    let limit_ms = timeout.as_millis().min(u128::from(u32::MAX)) as u32;
+    let mut progress = (0u32, Instant::now());
+    loop {
+        for b in client.status()? {
+            if b.role != role::SIM || b.episode_id != episode_id {
+                continue;
+            }
+            if b.flag == 1 && b.detail <= limit_ms {
+                return Ok(EpisodeOutcome {
+                    success: true,
+                    seconds: f64::from(b.detail) * 1e-3,
+                });
+            }
+            if b.detail >= limit_ms {
+                return Ok(EpisodeOutcome {
+                    success: false,
+                    seconds: timeout.as_secs_f64(),
+                });
+            }
+            if b.detail > progress.0 {
+                progress = (b.detail, Instant::now());
+            }
+        }
+        if progress.1.elapsed() > LOCKSTEP_STANDSTILL {
+            bail!(
+                "episode {episode_id}: the lockstep simulator's clock stood still at {} ms for {LOCKSTEP_STANDSTILL:?} (a role not answering)",
+                progress.0
+            );
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    }
+}
+
+/// How long a lockstep episode's simulated clock may stand still before the episode is given
+/// up on as an error (the simulator itself moves on after `lockstep::STALL_AFTER` without an
+/// answer, so this only fires when it is gone).
+const LOCKSTEP_STANDSTILL: Duration = Duration::from_secs(60);
 
 /// Writes `config` to `<data-dir>/matchingd.toml`, starts this binary's `run` on it and waits
 /// until the four simulator roles report.

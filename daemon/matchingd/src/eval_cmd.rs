@@ -15,7 +15,7 @@ use matching_plot::Bar;
 use matching_sim::split::Split;
 
 use crate::{
-    config::{Config, LEARNED_POLICY, POLICY_KINDS},
+    config::{Config, LEARNED_POLICY, POLICY_KINDS, SimClock},
     demo_cmd::{run_episode_with_demos, start_on_sim},
     scene::sim_scene,
 };
@@ -51,6 +51,45 @@ impl Level {
     }
 }
 
+/// The evaluation's task seeds: a validation range for choosing checkpoints and settings, and a
+/// test range that is only reported (README and `bench/RESULTS.md` figures come from it). Each
+/// range holds a million seeds; episode `i` runs seed `first + i`. Training data never uses
+/// them: `matchingd dataset generate` and `train --generate` derive each set's seed by hashing
+/// (dataset seed, set index).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum, serde::Serialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum SeedRange {
+    /// Seeds 1 000 000 .. 1 999 999: choose checkpoints and settings here (every earlier figure
+    /// of the project was measured from 1 000 000 on).
+    Validation,
+    /// Seeds 7 000 000 .. 7 999 999: report only; never tune on them.
+    Test,
+}
+
+impl SeedRange {
+    /// The range's first seed.
+    pub const fn first_seed(self) -> u64 {
+        match self {
+            SeedRange::Validation => 1_000_000,
+            SeedRange::Test => 7_000_000,
+        }
+    }
+}
+
+/// The Wilson score interval of `successes` in `episodes` at 95 % confidence, as fractions.
+pub fn wilson_interval(successes: usize, episodes: usize) -> (f64, f64) {
+    if episodes == 0 {
+        return (0.0, 1.0);
+    }
+    const Z: f64 = 1.959_963_984_540_054;
+    let n = episodes as f64;
+    let p = successes as f64 / n;
+    let z2 = Z * Z;
+    let centre = (p + z2 / (2.0 * n)) / (1.0 + z2 / n);
+    let half = Z / (1.0 + z2 / n) * (p * (1.0 - p) / n + z2 / (4.0 * n * n)).sqrt();
+    ((centre - half).max(0.0), (centre + half).min(1.0))
+}
+
 /// What to evaluate (the `eval` command's arguments).
 #[derive(Debug, Clone, clap::Args)]
 pub struct EvalOptions {
@@ -64,12 +103,20 @@ pub struct EvalOptions {
     /// The level.
     #[arg(long, value_enum, default_value = "layout-easy")]
     pub level: Level,
-    /// Episodes (task seeds `seed`, `seed + 1`, ...).
+    /// Episodes (task seeds `first`, `first + 1`, ... of the seed range).
     #[arg(long, default_value_t = 20)]
     pub episodes: usize,
-    /// First task seed (the training data draws its own).
-    #[arg(long, default_value_t = 1_000_000)]
-    pub seed: u64,
+    /// The seed range: validation (choose checkpoints and settings on it) or test (report only).
+    #[arg(long, value_enum, default_value = "validation")]
+    pub seeds: SeedRange,
+    /// First task seed, instead of the seed range's first (recorded as such in results.json).
+    #[arg(long)]
+    pub seed: Option<u64>,
+    /// The simulator's clock: lockstep (simulated time that waits for the pipeline: outcomes
+    /// independent of machine load, reproducible per seed) or realtime (as deployed: the
+    /// pipeline keeps up or not).
+    #[arg(long, value_enum, default_value = "lockstep")]
+    pub clock: SimClock,
     /// Planner schedule: overlap, half or whole (default: the base config's).
     #[arg(long)]
     pub planner: Option<String>,
@@ -121,8 +168,16 @@ pub struct EpisodeResult {
     pub objects: Vec<String>,
     /// Whether the success predicate held before the timeout.
     pub success: bool,
-    /// Seconds from the episode's start to success (or the timeout).
+    /// Seconds from the episode's start to success (or the timeout); simulated seconds with
+    /// the lockstep clock.
     pub seconds: f64,
+}
+
+impl EvalOptions {
+    /// The first task seed: `--seed`, else the seed range's first.
+    pub fn first_seed(&self) -> u64 {
+        self.seed.unwrap_or(self.seeds.first_seed())
+    }
 }
 
 /// Per family: (successes, episodes, mean seconds of the successes).
@@ -145,7 +200,7 @@ pub fn summary(results: &[EpisodeResult]) -> BTreeMap<String, (usize, usize, f64
 /// The markdown table of `results`.
 pub fn table(level: Level, policy: &str, results: &[EpisodeResult]) -> String {
     let mut out = String::from(
-        "| level | policy | family | success | episodes | mean seconds to success |\n|---|---|---|---|---|---|\n",
+        "| level | policy | family | success | 95 % interval | episodes | mean seconds to success |\n|---|---|---|---|---|---|---|\n",
     );
     let level = serde_json::to_value(level)
         .ok()
@@ -157,15 +212,23 @@ pub fn table(level: Level, policy: &str, results: &[EpisodeResult]) -> String {
         ok += s;
         all += n;
         out += &format!(
-            "| {level} | {policy} | {family} | {:.0} % ({s}/{n}) | {n} | {secs:.1} |\n",
-            100.0 * *s as f64 / *n as f64
+            "| {level} | {policy} | {family} | {:.0} % ({s}/{n}) | {} | {n} | {secs:.1} |\n",
+            100.0 * *s as f64 / *n as f64,
+            interval(*s, *n)
         );
     }
     out += &format!(
-        "| {level} | {policy} | all | {:.0} % ({ok}/{all}) | {all} | |\n",
-        100.0 * ok as f64 / all.max(1) as f64
+        "| {level} | {policy} | all | {:.0} % ({ok}/{all}) | {} | {all} | |\n",
+        100.0 * ok as f64 / all.max(1) as f64,
+        interval(ok, all)
     );
     out
+}
+
+/// The Wilson 95 % interval of `s` in `n` as percentages, `lo–hi %`.
+fn interval(s: usize, n: usize) -> String {
+    let (lo, hi) = wilson_interval(s, n);
+    format!("{:.0}–{:.0} %", 100.0 * lo, 100.0 * hi)
 }
 
 /// The config of episode `i`.
@@ -173,8 +236,9 @@ fn episode_config(base: &Config, options: &EvalOptions, i: usize) -> Config {
     let mut c = base.clone();
     c.instance = format!("eval-{}-{i}", std::process::id());
     c.data_dir = options.out.join("episodes").join(format!("{i:04}"));
-    c.sim.task_seed = options.seed + i as u64;
-    c.sim.layout_seed = options.seed + i as u64;
+    c.sim.task_seed = options.first_seed() + i as u64;
+    c.sim.layout_seed = options.first_seed() + i as u64;
+    c.sim.clock = options.clock;
     c.sim.layout = options.level.layout().into();
     c.sim.split = options.level.split();
     c.sim.family.clone_from(&options.family);
@@ -238,10 +302,11 @@ fn grid_cells(options: &EvalOptions, base_matching: &str) -> Vec<(String, EvalOp
 
 /// The episodes of a cell that an earlier (interrupted) grid run finished: its `results.json`
 /// when that has every episode of the same settings, so a grid started again resumes.
-fn finished_cell(cell: &EvalOptions) -> Option<Vec<EpisodeResult>> {
+fn finished_cell(base: &Config, cell: &EvalOptions) -> Option<Vec<EpisodeResult>> {
     let text = std::fs::read_to_string(cell.out.join("results.json")).ok()?;
     let json: serde_json::Value = serde_json::from_str(&text).ok()?;
-    let settings = run_settings(cell)
+    let settings = run_settings(cell, base)
+        .ok()?
         .iter()
         .all(|(key, value)| json.get(key) == Some(value));
     let episodes: Vec<EpisodeResult> =
@@ -250,7 +315,7 @@ fn finished_cell(cell: &EvalOptions) -> Option<Vec<EpisodeResult>> {
         && episodes
             .iter()
             .enumerate()
-            .all(|(i, e)| e.episode == i && e.task_seed == cell.seed + i as u64);
+            .all(|(i, e)| e.episode == i && e.task_seed == cell.first_seed() + i as u64);
     (settings && complete).then_some(episodes)
 }
 
@@ -262,7 +327,7 @@ pub fn run_grid(options: &EvalOptions) -> anyhow::Result<()> {
     };
     let mut grid = String::new();
     for (label, cell) in grid_cells(options, &base.matcher.matching) {
-        let results = match finished_cell(&cell) {
+        let results = match finished_cell(&base, &cell) {
             Some(results) => {
                 eprintln!(
                     "grid: {label}: reusing the finished cell in {}",
@@ -401,29 +466,50 @@ pub fn run(options: &EvalOptions) -> anyhow::Result<Vec<EpisodeResult>> {
         .map_err(|_| anyhow::anyhow!("a worker panicked"))?;
     results.sort_by_key(|r| r.episode);
     bar.finish();
-    write_outputs(options, &policy, &results)?;
+    write_outputs(options, &base, &policy, &results)?;
     Ok(results)
 }
 
-/// The settings an evaluation's outcome depends on (besides its seeds), as results.json records
-/// them and a resumed grid compares them.
-fn run_settings(options: &EvalOptions) -> serde_json::Map<String, serde_json::Value> {
-    [
+/// The settings an evaluation's outcome depends on (besides its seeds) as episode 0's `config`
+/// resolves them — the learned policy's checkpoint by the SHA-256 of its content, not its path —
+/// as results.json records them and a resumed grid compares them.
+fn run_settings(
+    options: &EvalOptions,
+    base: &Config,
+) -> anyhow::Result<serde_json::Map<String, serde_json::Value>> {
+    let config = episode_config(base, options, 0);
+    let checkpoint_sha256 = if config.policy.is_learned() {
+        Some(config.policy.checkpoint_sha256()?)
+    } else {
+        None
+    };
+    Ok([
         ("level", serde_json::json!(options.level)),
-        ("policy_kind", serde_json::json!(options.policy)),
-        ("checkpoint", serde_json::json!(options.checkpoint)),
         ("timeout_s", serde_json::json!(options.timeout_s)),
         ("demos", serde_json::json!(options.demos)),
-        ("planner", serde_json::json!(options.planner)),
-        ("matching", serde_json::json!(options.matching)),
+        ("family", serde_json::json!(config.sim.family)),
+        ("policy_kind", serde_json::json!(config.policy.kind)),
+        ("checkpoint_sha256", serde_json::json!(checkpoint_sha256)),
+        (
+            "denoising_steps",
+            serde_json::json!(config.policy.denoising_steps),
+        ),
+        ("planner", serde_json::json!(config.planner.schedule)),
+        ("matching", serde_json::json!(config.matcher.matching)),
+        ("clock", serde_json::json!(config.sim.clock)),
+        ("first_seed", serde_json::json!(config.sim.task_seed)),
     ]
     .into_iter()
     .map(|(key, value)| (key.to_owned(), value))
-    .collect()
+    .collect())
 }
+
+/// The commit the binary was built from (`unknown` outside a git checkout).
+pub const BUILD_COMMIT: &str = env!("MATCHINGD_COMMIT");
 
 fn write_outputs(
     options: &EvalOptions,
+    base: &Config,
     policy: &str,
     results: &[EpisodeResult],
 ) -> anyhow::Result<()> {
@@ -431,7 +517,20 @@ fn write_outputs(
     let md_path = options.out.join("results.md");
     std::fs::write(&md_path, &md).with_context(|| format!("writing {}", md_path.display()))?;
     let json_path = options.out.join("results.json");
-    let mut json = run_settings(options);
+    let mut json = run_settings(options, base)?;
+    let seeds = match options.seed {
+        Some(_) => serde_json::json!("custom"),
+        None => serde_json::json!(options.seeds),
+    };
+    json.insert("seeds".into(), seeds);
+    json.insert("checkpoint".into(), serde_json::json!(options.checkpoint));
+    json.insert("commit".into(), BUILD_COMMIT.into());
+    let ok = results.iter().filter(|r| r.success).count();
+    let (lo, hi) = wilson_interval(ok, results.len());
+    json.insert(
+        "success".into(),
+        serde_json::json!({"successes": ok, "episodes": results.len(), "wilson95": [lo, hi]}),
+    );
     json.insert("policy".into(), policy.into());
     json.insert("episodes".into(), serde_json::to_value(results)?);
     std::fs::write(&json_path, serde_json::to_string_pretty(&json)?)
@@ -517,32 +616,125 @@ mod tests {
         let dir = tempfile::tempdir().unwrap();
         let mut cell = Cli::parse_from(["eval", "--episodes", "2", "--timeout-s", "30"]).options;
         cell.out = dir.path().to_path_buf();
-        assert_eq!(finished_cell(&cell), None, "nothing run yet");
+        assert_eq!(
+            finished_cell(&Config::default(), &cell),
+            None,
+            "nothing run yet"
+        );
         let results: Vec<EpisodeResult> = (0..2)
             .map(|i| EpisodeResult {
                 episode: i,
-                task_seed: cell.seed + i as u64,
-                layout_seed: cell.seed + i as u64,
+                task_seed: cell.first_seed() + i as u64,
+                layout_seed: cell.first_seed() + i as u64,
                 family: "push".into(),
                 objects: vec!["block".into()],
                 success: i == 0,
                 seconds: 4.0,
             })
             .collect();
-        write_outputs(&cell, "retarget", &results).unwrap();
-        assert_eq!(finished_cell(&cell), Some(results.clone()));
+        write_outputs(&cell, &Config::default(), "retarget", &results).unwrap();
+        assert_eq!(
+            finished_cell(&Config::default(), &cell),
+            Some(results.clone())
+        );
         let longer = EvalOptions {
             timeout_s: 60,
             ..cell.clone()
         };
-        assert_eq!(finished_cell(&longer), None, "another timeout");
+        assert_eq!(
+            finished_cell(&Config::default(), &longer),
+            None,
+            "another timeout"
+        );
         let more = EvalOptions {
             episodes: 3,
             ..cell.clone()
         };
-        assert_eq!(finished_cell(&more), None, "an episode missing");
-        write_outputs(&cell, "retarget", &results[..1]).unwrap();
-        assert_eq!(finished_cell(&cell), None, "an interrupted cell");
+        assert_eq!(
+            finished_cell(&Config::default(), &more),
+            None,
+            "an episode missing"
+        );
+        write_outputs(&cell, &Config::default(), "retarget", &results[..1]).unwrap();
+        assert_eq!(
+            finished_cell(&Config::default(), &cell),
+            None,
+            "an interrupted cell"
+        );
+    }
+
+    #[test]
+    fn wilson_intervals_match_known_values_and_stay_in_range() {
+        // 8 of 10: 0.490–0.943 (Wilson 1927; the usual textbook example).
+        let (lo, hi) = wilson_interval(8, 10);
+        assert!(
+            (lo - 0.4902).abs() < 1e-3 && (hi - 0.9433).abs() < 1e-3,
+            "{lo} {hi}"
+        );
+        let (lo, hi) = wilson_interval(0, 40);
+        assert_eq!(lo, 0.0);
+        assert!((hi - 0.0876).abs() < 1e-3, "{hi}");
+        let (lo, hi) = wilson_interval(40, 40);
+        assert!((lo - 0.9124).abs() < 1e-3 && hi == 1.0, "{lo} {hi}");
+        assert_eq!(wilson_interval(0, 0), (0.0, 1.0));
+        assert!(table(Level::Shape, "learned", &[]).contains("| 0–100 % |"));
+    }
+
+    #[test]
+    fn seed_ranges_are_disjoint_and_an_explicit_seed_wins() {
+        let options = Cli::parse_from(["eval", "--episodes", "40"]).options;
+        assert_eq!(options.seeds, SeedRange::Validation);
+        assert_eq!(options.clock, SimClock::Lockstep);
+        let test = Cli::parse_from(["eval", "--seeds", "test"]).options;
+        assert!(SeedRange::Validation.first_seed() + 1_000_000 <= test.first_seed());
+        let custom = Cli::parse_from(["eval", "--seeds", "test", "--seed", "5"]).options;
+        assert_eq!(custom.first_seed(), 5);
+        assert_eq!(
+            episode_config(&Config::default(), &test, 3).sim.task_seed,
+            7_000_003
+        );
+    }
+
+    #[test]
+    fn a_finished_cell_is_keyed_on_the_checkpoints_content_not_its_path() {
+        let dir = tempfile::tempdir().unwrap();
+        let (a, b) = (
+            dir.path().join("a.safetensors"),
+            dir.path().join("b.safetensors"),
+        );
+        std::fs::write(&a, matching_policy::checkpoint::EMBEDDED).unwrap();
+        std::fs::copy(&a, &b).unwrap();
+        let mut cell = Cli::parse_from(["eval", "--episodes", "1"]).options;
+        cell.out = dir.path().join("cell");
+        std::fs::create_dir_all(&cell.out).unwrap();
+        cell.checkpoint = Some(a.clone());
+        let results = vec![EpisodeResult {
+            episode: 0,
+            task_seed: cell.first_seed(),
+            layout_seed: cell.first_seed(),
+            family: "push".into(),
+            objects: vec!["block".into()],
+            success: true,
+            seconds: 3.0,
+        }];
+        let base = Config::default();
+        write_outputs(&cell, &base, LEARNED_POLICY, &results).unwrap();
+        // The same bytes elsewhere: the same checkpoint.
+        let moved = EvalOptions {
+            checkpoint: Some(b.clone()),
+            ..cell.clone()
+        };
+        assert_eq!(finished_cell(&base, &moved), Some(results.clone()));
+        // Other bytes at the same path: another checkpoint.
+        std::fs::write(&a, b"not the same checkpoint").unwrap();
+        assert_eq!(finished_cell(&base, &cell), None);
+        // Another clock is another cell.
+        let realtime = EvalOptions {
+            clock: SimClock::Realtime,
+            checkpoint: Some(b),
+            ..cell.clone()
+        };
+        assert_eq!(finished_cell(&base, &realtime), None);
     }
 
     #[test]

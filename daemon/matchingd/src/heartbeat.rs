@@ -35,15 +35,25 @@ impl Heart {
         self.beat.processed += 1;
     }
 
+    /// Counts one message as processed (`true`) or dropped.
+    pub fn count(&mut self, processed: bool) {
+        if processed {
+            self.processed();
+        } else {
+            self.dropped();
+        }
+    }
+
     /// Counts one dropped message.
     pub fn dropped(&mut self) {
         self.beat.dropped += 1;
     }
 
-    /// Sets the episode and the role's flag.
-    pub fn set(&mut self, episode_id: u64, flag: u32) {
+    /// Sets the episode and the role's flag and detail (see `Heartbeat`).
+    pub fn set(&mut self, episode_id: u64, flag: u32, detail: u32) {
         self.beat.episode_id = episode_id;
         self.beat.flag = flag;
+        self.beat.detail = detail;
     }
 
     /// Sends a heartbeat now; fails once the process that started the role (the supervisor)

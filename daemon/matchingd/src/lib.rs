@@ -4,11 +4,13 @@
 pub mod bench_cmd;
 pub mod bench_correspond;
 pub mod bench_stream;
+pub mod codec;
 pub mod config;
 pub mod demo_cmd;
 pub mod demo_store;
 pub mod eval_cmd;
 pub mod heartbeat;
+pub mod lockstep;
 pub mod recorder;
 pub mod roles;
 pub mod scene;

@@ -62,7 +62,13 @@ fn start_with(name: &str, adjust: impl FnOnce(&mut Config, &Path)) -> Setup {
     let client = Client::connect(&config.instance)
         .unwrap()
         .with_timeout(Duration::from_secs(30));
-    wait_for_roles(&client, &ROLES, Duration::from_secs(90)).unwrap();
+    let roles: Vec<u32> = ROLES
+        .into_iter()
+        .zip(["sim", "matcher", "policy", "planner"])
+        .filter(|(_, name)| config.supervisor.roles.iter().any(|r| r == name))
+        .map(|(code, _)| code)
+        .collect();
+    wait_for_roles(&client, &roles, Duration::from_secs(90)).unwrap();
     Setup {
         data_dir: config.data_dir.clone(),
         _dir: dir,
@@ -260,6 +266,247 @@ fn a_killed_policy_is_restarted_and_no_command_outlives_its_deadline() {
     s.client.stop_episode(1).unwrap();
 }
 
+#[test]
+fn rejected_chunks_and_robot_states_never_move_the_arm() {
+    use matching_ipc_schema::{
+        Action, ActionChunk, ArmCommand, ChunkRequest, RobotState, SCHEMA_VERSION, hold,
+    };
+    // The test plays the robot driver and the policy; the daemon runs the matcher and planner.
+    let mut s = start_with("reject", |config, _| {
+        config.supervisor.roles = vec!["matcher".into(), "planner".into()];
+    });
+    let demo = matchingd::scene::record_demo(
+        &matchingd::scene::sim_scene(&s.config.sim).unwrap(),
+        &matchingd::scene::sim_renderer(&s.config.sim).unwrap(),
+        3,
+    )
+    .unwrap();
+    s.client.push_demo(1, &demo).unwrap();
+    let services = Services::new(&s.config.instance, "test-driver").unwrap();
+    let states = services
+        .sender::<RobotState>(names::ROBOT_STATE, 4)
+        .unwrap();
+    let requests = services
+        .subscriber::<ChunkRequest>(names::CHUNK_REQUEST, 8)
+        .unwrap();
+    let chunks = services
+        .sender::<ActionChunk>(names::ACTION_CHUNK, 16)
+        .unwrap();
+    let commands = s.client.arm_commands().unwrap();
+    let rest = demo[0].world_from_gripper;
+    let state = |stamp| RobotState {
+        header: MessageHeader::new(0, stamp),
+        world_from_gripper: rest,
+        ..RobotState::default()
+    };
+    // A chunk answering `r` that would carry the arm 10 cm down (onto the table) if executed.
+    let answer = |r: &ChunkRequest| {
+        let mut c = ActionChunk {
+            header: MessageHeader::new(0, monotonic_nanos()),
+            episode_id: r.episode_id,
+            request_sequence: r.header.sequence,
+            world_from_current: rest,
+            count: 8,
+            ..ActionChunk::default()
+        };
+        for (k, a) in c.actions.iter_mut().enumerate() {
+            *a = Action {
+                current_from_action: [0.0, 0.0, -0.0125 * (k + 1) as f32, 0.0, 0.0, 0.0, 1.0],
+                gripper: -1.0,
+            };
+        }
+        c
+    };
+    s.client.start_episode(1, &[1]).unwrap();
+    // Runs `phase` seconds: a fresh state every 10 ms (unless `states_stop`), each request
+    // answered by `respond`; returns the commands sent meanwhile.
+    let run = |seconds: f64,
+               states_stop: bool,
+               respond: &mut dyn FnMut(&ChunkRequest) -> Option<ActionChunk>|
+     -> Vec<ArmCommand> {
+        let started = Instant::now();
+        let mut sent = Vec::new();
+        while started.elapsed().as_secs_f64() < seconds {
+            if !states_stop {
+                states.send(state(monotonic_nanos())).unwrap();
+            }
+            while let Some(r) = requests.receive().unwrap() {
+                if let Some(c) = respond(r.payload()) {
+                    chunks.send(c).unwrap();
+                }
+            }
+            while let Some(c) = commands.receive().unwrap() {
+                sent.push(*c.payload());
+            }
+            std::thread::sleep(Duration::from_millis(10));
+        }
+        sent
+    };
+    let moved = |c: &ArmCommand| {
+        (0..3)
+            .map(|i| (c.world_from_gripper[i] - rest[i]).powi(2))
+            .sum::<f32>()
+            .sqrt()
+    };
+    // Bad answers, in turn: a NaN pose, another schema version, a count over capacity, a zero
+    // quaternion. The planner asks again after its chunk timeout; none is executed.
+    let mut bad = 0u64;
+    let held = run(4.0, false, &mut |r| {
+        let mut c = answer(r);
+        match bad % 4 {
+            0 => c.actions[4].current_from_action[2] = f32::NAN,
+            1 => c.header.schema_version = SCHEMA_VERSION + 1,
+            2 => c.count = 9,
+            _ => c.world_from_current[6] = 0.0,
+        }
+        bad += 1;
+        Some(c)
+    });
+    assert!(bad >= 2, "only {bad} requests in 4 s");
+    assert!(held.len() > 100, "{} commands", held.len());
+    let farthest = held.iter().map(moved).fold(0.0f32, f32::max);
+    assert!(
+        farthest < 1e-3,
+        "the arm moved {farthest} m on rejected chunks"
+    );
+    assert!(
+        held.iter()
+            .all(|c| c.world_from_gripper.iter().all(|v| v.is_finite()))
+    );
+    assert_eq!(held.last().unwrap().hold, hold::NO_CHUNK);
+    let planner = beats_of(&s.client, role::PLANNER, Duration::from_millis(300));
+    assert!(
+        planner.last().unwrap().dropped >= bad,
+        "rejections not counted"
+    );
+    // A good answer moves it: the bad ones above could have.
+    let mut answered = false;
+    let moving = run(1.5, false, &mut |r| {
+        (!answered).then(|| {
+            answered = true;
+            answer(r)
+        })
+    });
+    let farthest = moving.iter().map(moved).fold(0.0f32, f32::max);
+    assert!(farthest > 0.02, "a valid chunk moved the arm {farthest} m");
+    // One state stamped an hour ahead, then none: it is refused, so the last real state goes
+    // stale and the arm holds saying so (it took the future state as fresh forever before).
+    states
+        .send(state(monotonic_nanos() + 3_600_000_000_000))
+        .unwrap();
+    let after = run(1.0, true, &mut |_| None);
+    let last = after.last().unwrap();
+    assert_eq!(last.hold, hold::STALE_STATE, "{last:?}");
+    s.client.stop_episode(1).unwrap();
+}
+
+#[test]
+fn the_policy_survives_a_thousand_malformed_graphs_and_counts_each() {
+    use matching_ipc_schema::{
+        GRAPH_FRAMES, GROUP_POINTS, KeypointFrame, KeypointGraphHeader, SCHEMA_VERSION,
+    };
+    let s = start_with("graphs", |config, _| {
+        config.supervisor.roles = vec!["policy".into()];
+    });
+    let services = Services::new(&s.config.instance, "test-matcher").unwrap();
+    let graphs = services
+        .pubsub_slice::<KeypointFrame, KeypointGraphHeader>(names::KEYPOINT_GRAPH, 2)
+        .unwrap()
+        .publisher_builder()
+        .initial_max_slice_len(GRAPH_FRAMES)
+        .allocation_strategy(matching_client::services::SLICE_ALLOCATION)
+        .create()
+        .unwrap();
+    let notifier = services.notifier(names::KEYPOINT_GRAPH).unwrap();
+    let before = beats_of(&s.client, role::POLICY, Duration::from_millis(300));
+    let pid = before.last().unwrap().pid;
+    let dropped_before = before.last().unwrap().dropped;
+    // A small LCG: random content, and one defect per graph in turn.
+    let mut state = 0x2545_f491_4f6c_dd1du64;
+    let mut next = move || {
+        state = state
+            .wrapping_mul(6_364_136_223_846_793_005)
+            .wrapping_add(1_442_695_040_888_963_407);
+        (state >> 33) as u32
+    };
+    const GRAPHS: u64 = 1000;
+    let mut last = *before.last().unwrap();
+    // A policy that loses count fails the test by this time, not 500 waits later.
+    let deadline = Instant::now() + Duration::from_secs(240);
+    for i in 0..GRAPHS {
+        let (demos, per_demo) = (1 + next() % 2, 1 + next() % 10);
+        let mut frames = demos * per_demo + 1;
+        let mut header = KeypointGraphHeader {
+            header: MessageHeader::new(i, monotonic_nanos()),
+            episode_id: u64::from(next()),
+            scene_sequence: i,
+            demo_count: demos,
+            frames_per_demo: per_demo,
+        };
+        let defect = i % 6;
+        match defect {
+            0 => header.header.schema_version = SCHEMA_VERSION + 1 + next() % 5,
+            1 => header.demo_count = 3 + next() % 100,
+            2 => frames -= 1,
+            3 => header.header.capture_stamp_nanos += 3_600_000_000_000,
+            _ => {}
+        }
+        let frames = (frames as usize).min(GRAPH_FRAMES);
+        let corrupt = next() as usize % frames;
+        let mut values = Vec::with_capacity(frames);
+        for k in 0..frames {
+            let mut f = KeypointFrame {
+                world_from_gripper: [0.1, 0.0, 0.3, 0.0, 0.0, 0.0, 1.0],
+                ..KeypointFrame::default()
+            };
+            for n in 0..16 {
+                f.scene_valid[n] = (next() % 2) as u8;
+                f.scene_nodes[n] = [0.01 * (next() % 10) as f32, 0.0, 0.05];
+                f.group_len[n] = (next() % GROUP_POINTS as u32) as u8;
+            }
+            if k == corrupt {
+                match defect {
+                    4 => {
+                        f.scene_valid[0] = 1;
+                        f.scene_nodes[0][next() as usize % 3] = f32::NAN;
+                    }
+                    5 => f.world_from_gripper[next() as usize % 7] = f32::INFINITY,
+                    _ => {}
+                }
+            }
+            values.push(f);
+        }
+        let mut sample = graphs.loan_slice_uninit(frames).unwrap();
+        *sample.user_header_mut() = header;
+        sample.write_from_fn(|k| values[k]).send().unwrap();
+        notifier.notify().unwrap();
+        // The policy's inbox keeps the newest two graphs (a third overwrites the oldest): after
+        // every two, wait until its heartbeat has counted them, so none is overwritten unseen
+        // however loaded the machine is.
+        if i % 2 == 1 || i + 1 == GRAPHS {
+            while Instant::now() < deadline && last.dropped < dropped_before + i + 1 {
+                if let Some(b) = s
+                    .client
+                    .status()
+                    .unwrap()
+                    .into_iter()
+                    .rev()
+                    .find(|b| b.role == role::POLICY)
+                {
+                    last = b;
+                }
+                std::thread::sleep(Duration::from_millis(2));
+            }
+        }
+    }
+    assert_eq!(last.pid, pid, "the policy was restarted");
+    assert_eq!(
+        last.dropped - dropped_before,
+        GRAPHS,
+        "each malformed graph counted once"
+    );
+}
+
 fn client_policy_pid(client: &Client) -> Option<u32> {
     client
         .status()
@@ -416,13 +663,25 @@ fn a_configured_checkpoint_runs_the_diffusion_policy() {
     );
 }
 
+/// Runs `matchingd eval ARGS --out OUT` and returns its results.json.
+fn evaluate(args: &[&str], out: &Path) -> serde_json::Value {
+    let status = std::process::Command::new(env!("CARGO_BIN_EXE_matchingd"))
+        .arg("eval")
+        .args(args)
+        .arg("--out")
+        .arg(out)
+        .status()
+        .unwrap();
+    assert!(status.success());
+    serde_json::from_str(&std::fs::read_to_string(out.join("results.json")).unwrap()).unwrap()
+}
+
 #[test]
 fn a_tiny_evaluation_writes_a_table_and_json_that_agree() {
     let dir = tempfile::tempdir().unwrap();
     let out = dir.path().join("eval");
-    let status = std::process::Command::new(env!("CARGO_BIN_EXE_matchingd"))
-        .args([
-            "eval",
+    let json = evaluate(
+        &[
             "--episodes",
             "2",
             "--family",
@@ -434,14 +693,9 @@ fn a_tiny_evaluation_writes_a_table_and_json_that_agree() {
             // Both at once, each through its own daemon.
             "--jobs",
             "2",
-        ])
-        .arg("--out")
-        .arg(&out)
-        .status()
-        .unwrap();
-    assert!(status.success());
-    let json: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(out.join("results.json")).unwrap()).unwrap();
+        ],
+        &out,
+    );
     let episodes = json["episodes"].as_array().unwrap();
     assert_eq!(episodes.len(), 2);
     assert_eq!(json["policy"], "retarget");
@@ -461,6 +715,45 @@ fn a_tiny_evaluation_writes_a_table_and_json_that_agree() {
     assert_ne!(episodes[0]["task_seed"], episodes[1]["task_seed"]);
     assert_eq!(episodes[0]["episode"], 0);
     assert_eq!(episodes[1]["episode"], 1);
+}
+
+#[test]
+fn a_lockstep_evaluation_reproduces_each_episode_exactly() {
+    let dir = tempfile::tempdir().unwrap();
+    let run = |name: &str| {
+        evaluate(
+            &[
+                "--episodes",
+                "1",
+                "--family",
+                "pick-place",
+                "--timeout-s",
+                "20",
+                "--clock",
+                "lockstep",
+                "--seeds",
+                "test",
+                // The diffusion policy (its sampler's noise) on the built-in checkpoint.
+                "--policy",
+                "learned",
+            ],
+            &dir.path().join(name),
+        )
+    };
+    let (first, second) = (run("first"), run("second"));
+    // Same outcome at the same simulated millisecond, though the two runs met the machine
+    // in other states.
+    assert_eq!(first["episodes"], second["episodes"]);
+    let episode = &first["episodes"][0];
+    assert_eq!(episode["task_seed"], 7_000_000);
+    let seconds = episode["seconds"].as_f64().unwrap();
+    assert!(seconds > 0.0 && seconds <= 20.0, "{seconds}");
+    assert_eq!(first["clock"], "lockstep");
+    assert_eq!(first["seeds"], "test");
+    assert_eq!(first["checkpoint_sha256"].as_str().unwrap().len(), 64);
+    assert!(first["commit"].as_str().is_some_and(|c| !c.is_empty()));
+    let wilson = first["success"]["wilson95"].as_array().unwrap();
+    assert!(wilson[0].as_f64().unwrap() <= wilson[1].as_f64().unwrap());
 }
 
 #[test]

@@ -123,8 +123,8 @@ pub fn load(path: &Path) -> Result<Checkpoint, CheckpointError> {
 }
 
 /// The default checkpoint shipped in the repository (`models/default/policy.safetensors`), built
-/// into every binary.
-const EMBEDDED: &[u8] = include_bytes!("../../../models/default/policy.safetensors");
+/// into every binary: its file's bytes.
+pub const EMBEDDED: &[u8] = include_bytes!("../../../models/default/policy.safetensors");
 
 /// The default checkpoint built into this binary (`models/default/policy.safetensors`).
 pub fn embedded() -> Result<Checkpoint, CheckpointError> {

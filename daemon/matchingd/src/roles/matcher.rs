@@ -18,7 +18,6 @@ use matching_correspond::{
     rgbd::RgbdFrame,
     track::LucasKanadeConfig,
 };
-use matching_geometry::{gripper::GRIPPER_KEYPOINTS_IN_GRIPPER, pose::pose_to_array};
 use matching_ipc_schema::{
     CloudPoint, DEMO_FRAMES, DEMO_LAST_FRAME, DemoAck, DemoFrameHeader, EpisodeAck, EpisodeControl,
     KeypointFrame, KeypointGraphHeader, MessageHeader, SCHEMA_VERSION, SceneFrameHeader, episode,
@@ -26,10 +25,11 @@ use matching_ipc_schema::{
 };
 
 use crate::{
-    config::Config,
+    codec::keypoint_graph,
+    config::{Config, SimClock},
     demo_store::{DemoWriter, list_demos, read_demo},
     heartbeat::{HEARTBEAT_PERIOD, Heart},
-    roles::event_loop,
+    roles::{SliceInbox, event_loop},
     scene::{FrameProblem, observe, rgbd_frame},
 };
 
@@ -122,35 +122,10 @@ impl RealEpisode {
     }
 }
 
-fn keypoint_frame(frame: &GraphFrame) -> KeypointFrame {
-    let mut out = KeypointFrame {
-        world_from_gripper: pose_to_array(&frame.world_from_gripper),
-        gripper_closed: u32::from(frame.gripper_closed),
-        scene_object: frame.node_object,
-        gripper_nodes: GRIPPER_KEYPOINTS_IN_GRIPPER.map(|p| p.to_array()),
-        ..KeypointFrame::default()
-    };
-    for (n, node) in frame.nodes.iter().enumerate() {
-        if let Some(p) = node {
-            out.scene_nodes[n] = p.to_array();
-            out.scene_valid[n] = 1;
-        }
-        let group = &frame.groups[n];
-        for (k, p) in group
-            .iter()
-            .enumerate()
-            .take(matching_ipc_schema::GROUP_POINTS)
-        {
-            out.groups[n][k] = p.to_array();
-        }
-        out.group_len[n] = group.len().min(matching_ipc_schema::GROUP_POINTS) as u8;
-    }
-    out
-}
-
 /// Runs the matcher role until SIGTERM.
 pub fn run(config: &Config) -> anyhow::Result<()> {
     let demo_dir = config.data_dir.join("demos");
+    let lockstep = config.sim.clock == SimClock::Lockstep;
     // RGB-D matching's method and descriptor; `None` for ground-truth correspondences.
     let rgbd = config
         .matcher
@@ -185,12 +160,8 @@ pub fn run(config: &Config) -> anyhow::Result<()> {
         .map_err(|e| ipc("episode server")(&e))?;
     let (_, episode_listener) = services.event(names::EPISODE)?;
     let episode_state = services.sender::<EpisodeControl>(names::EPISODE_STATE, 4)?;
-    let frames = services
-        .pubsub_slice::<CloudPoint, SceneFrameHeader>(names::SCENE_FRAME, 2)?
-        .subscriber_builder()
-        .create()
-        .map_err(|e| ipc("scene frame subscriber")(&e))?;
-    let (_, frame_listener) = services.event(names::SCENE_FRAME)?;
+    let frames =
+        SliceInbox::<CloudPoint, SceneFrameHeader>::open(&services, names::SCENE_FRAME, 2)?;
     let graphs = services
         .pubsub_slice::<KeypointFrame, KeypointGraphHeader>(names::KEYPOINT_GRAPH, 2)?
         .publisher_builder()
@@ -210,9 +181,7 @@ pub fn run(config: &Config) -> anyhow::Result<()> {
     let episode_guard = waitset
         .attach_notification(&episode_listener)
         .map_err(|e| ipc("attaching episodes")(&e))?;
-    let frame_guard = waitset
-        .attach_notification(&frame_listener)
-        .map_err(|e| ipc("attaching frames")(&e))?;
+    let frame_guard = frames.attach(&waitset)?;
     let heart_guard = waitset
         .attach_interval(HEARTBEAT_PERIOD)
         .map_err(|e| ipc("heartbeat timer")(&e))?;
@@ -378,13 +347,7 @@ pub fn run(config: &Config) -> anyhow::Result<()> {
             }
         }
         if id.has_event_from(&frame_guard) {
-            frame_listener
-                .try_wait(|_| {})
-                .map_err(|e| ipc("draining frame events")(&e))?;
-            while let Some(sample) = frames
-                .receive()
-                .map_err(|e| ipc("receiving a scene frame")(&e))?
-            {
+            frames.drain(|sample| {
                 let header = sample.user_header();
                 let observed = match &mut real {
                     None => observe(header, sample.payload()).map_err(|p| p.to_string()),
@@ -396,58 +359,72 @@ pub fn run(config: &Config) -> anyhow::Result<()> {
                                 .map_err(|e| format!("correspondences: {e}"))
                         }),
                 };
-                let observed = match observed {
-                    Ok(o) => o,
+                let graph = match observed {
+                    Ok(observed) => {
+                        heart.processed();
+                        match (active, &prepared) {
+                            (Some(control), Some(prepared)) => {
+                                match build_graph_prepared(
+                                    prepared,
+                                    &observed,
+                                    &GraphConfig::default(),
+                                ) {
+                                    Ok(g) => Some((control, observed.stamp_nanos, g)),
+                                    Err(e) => {
+                                        tracing::debug!("matcher: no graph: {e}");
+                                        None
+                                    }
+                                }
+                            }
+                            _ => None,
+                        }
+                    }
                     Err(problem) => {
                         heart.dropped();
                         tracing::warn!(
                             "matcher: scene frame {} dropped: {problem}",
                             header.header.sequence
                         );
-                        continue;
-                    }
-                };
-                heart.processed();
-                let (Some(control), Some(prepared)) = (active, &prepared) else {
-                    continue;
-                };
-                let graph = match build_graph_prepared(prepared, &observed, &GraphConfig::default())
-                {
-                    Ok(g) => g,
-                    Err(e) => {
-                        tracing::debug!("matcher: no graph: {e}");
-                        continue;
+                        None
                     }
                 };
                 let all: Vec<&GraphFrame> = graph
-                    .demos
-                    .iter()
-                    .flatten()
-                    .chain(std::iter::once(&graph.current))
-                    .collect();
+                    .as_ref()
+                    .map(|(_, _, g)| keypoint_graph::frames_of(g))
+                    .unwrap_or_default();
+                // In lockstep the simulator waits for an answer to every frame: a frame without
+                // a graph gets an empty one.
+                if all.is_empty() && !lockstep {
+                    return Ok(());
+                }
                 let mut out = graphs
                     .loan_slice_uninit(all.len())
                     .map_err(|e| ipc("loaning a keypoint graph")(&e))?;
                 sequence += 1;
-                *out.user_header_mut() = KeypointGraphHeader {
-                    header: MessageHeader::new(sequence, observed.stamp_nanos),
-                    episode_id: control.episode_id,
-                    scene_sequence: sample.user_header().header.sequence,
-                    demo_count: graph.demos.len() as u32,
-                    frames_per_demo: graph.demos.first().map(|d| d.len() as u32).unwrap_or(0),
-                };
-                let out = out.write_from_fn(|i| keypoint_frame(all[i]));
+                let (episode_id, stamp_nanos) = graph.as_ref().map_or(
+                    (0, header.header.capture_stamp_nanos),
+                    |(control, stamp_nanos, _)| (control.episode_id, *stamp_nanos),
+                );
+                *out.user_header_mut() = keypoint_graph::encode_header(
+                    graph.as_ref().map(|(_, _, g)| g),
+                    episode_id,
+                    header.header.sequence,
+                    MessageHeader::new(sequence, stamp_nanos),
+                );
+                let out = out.write_from_fn(|i| keypoint_graph::encode_frame(all[i]));
                 out.send()
                     .map_err(|e| ipc("sending a keypoint graph")(&e))?;
                 graph_notifier
                     .notify()
                     .map_err(|e| ipc("notifying a keypoint graph")(&e))?;
-            }
+                Ok(())
+            })?;
         }
         if id.has_event_from(&heart_guard) {
             heart.set(
                 active.map(|a| a.episode_id).unwrap_or(0),
                 demos.keyframes.len() as u32,
+                0,
             );
             heart.beat()?;
         }

@@ -6,10 +6,13 @@ pub mod planner;
 pub mod policy;
 pub mod sim;
 
+use core::fmt::Debug;
+
 use iceoryx2::{
-    port::{notifier::Notifier, publisher::Publisher},
-    prelude::{CallbackProgression, WaitSet, WaitSetAttachmentId},
-    waitset::{WaitSetRunError, WaitSetRunResult},
+    port::{listener::Listener, notifier::Notifier, publisher::Publisher, subscriber::Subscriber},
+    prelude::{CallbackProgression, WaitSet, WaitSetAttachmentId, ZeroCopySend},
+    sample::Sample,
+    waitset::{WaitSetGuard, WaitSetRunError, WaitSetRunResult},
 };
 use matching_client::{
     ClientError,
@@ -47,14 +50,15 @@ impl CameraPublisher {
         })
     }
 
-    /// Publishes `snapshot` as one scene frame captured at `stamp_nanos`.
+    /// Publishes `snapshot` as one scene frame captured at `stamp_nanos`; returns its header's
+    /// sequence number.
     pub fn frame(
         &mut self,
         snapshot: &Snapshot,
         world_from_gripper: [f32; 7],
         gripper_closed: bool,
         stamp_nanos: u64,
-    ) -> Result<(), ClientError> {
+    ) -> Result<u64, ClientError> {
         let cameras = snapshot.cameras();
         let total = snapshot.cloud_points() + snapshot.anchor_points();
         let mut sample = self
@@ -76,7 +80,7 @@ impl CameraPublisher {
         self.frame_notifier
             .notify()
             .map_err(|e| ipc("notifying a scene frame")(&e))?;
-        Ok(())
+        Ok(self.sequence)
     }
 
     /// Publishes the robot's state (`joints`: measured joint positions, empty when unknown).
@@ -99,6 +103,101 @@ impl CameraPublisher {
             *slot = *q;
         }
         self.states.send(state)
+    }
+}
+
+/// A role's typed inbox: a service's subscriber `S` and the listener of its paired event, so a
+/// role attaches one thing to its WaitSet and drains one thing when it fires.
+pub struct Inbox<S> {
+    subscriber: S,
+    listener: Listener<Svc>,
+    receiving: String,
+}
+
+/// The inbox of a fixed-size message service.
+pub type MessageInbox<T> = Inbox<Subscriber<Svc, T, ()>>;
+/// The inbox of a slice service (payload `[T]`, header `H`).
+pub type SliceInbox<T, H> = Inbox<Subscriber<Svc, [T], H>>;
+
+impl<S> Inbox<S> {
+    fn new(subscriber: S, services: &Services, service: &str) -> Result<Self, ClientError> {
+        Ok(Self {
+            subscriber,
+            listener: services.event(service)?.1,
+            receiving: format!("receiving from `{service}`"),
+        })
+    }
+
+    /// Attaches the inbox's event to `waitset`.
+    pub fn attach<'w>(
+        &'w self,
+        waitset: &'w WaitSet<Svc>,
+    ) -> Result<WaitSetGuard<'w, 'w, Svc>, ClientError> {
+        waitset
+            .attach_notification(&self.listener)
+            .map_err(|e| ipc("attaching an inbox")(&e))
+    }
+
+    fn clear_events(&self) -> Result<(), ClientError> {
+        self.listener
+            .try_wait(|_| {})
+            .map(|_| ())
+            .map_err(|e| ipc(&self.receiving)(&e))
+    }
+}
+
+/// Drains an inbox: clears its event, then hands every message that has arrived to `each`,
+/// oldest first (one body for both kinds of subscriber, whose `receive`s are distinct).
+macro_rules! drain_inbox {
+    ($inbox:expr, $each:expr) => {{
+        $inbox.clear_events()?;
+        while let Some(sample) = $inbox
+            .subscriber
+            .receive()
+            .map_err(|e| ipc(&$inbox.receiving)(&e))?
+        {
+            $each(&sample)?;
+        }
+        Ok(())
+    }};
+}
+
+impl<T: Debug + ZeroCopySend + 'static> MessageInbox<T> {
+    /// The inbox of fixed-size service `service`, keeping `buffer` messages.
+    pub fn open(services: &Services, service: &str, buffer: usize) -> Result<Self, ClientError> {
+        Self::new(
+            services.subscriber::<T>(service, buffer)?,
+            services,
+            service,
+        )
+    }
+
+    /// Hands every message that has arrived to `each`, oldest first (and clears the event).
+    pub fn drain(
+        &self,
+        mut each: impl FnMut(&Sample<Svc, T, ()>) -> anyhow::Result<()>,
+    ) -> anyhow::Result<()> {
+        drain_inbox!(self, each)
+    }
+}
+
+impl<T: Debug + ZeroCopySend + 'static, H: Debug + ZeroCopySend + 'static> SliceInbox<T, H> {
+    /// The inbox of slice service `service`, keeping `buffer` messages.
+    pub fn open(services: &Services, service: &str, buffer: usize) -> Result<Self, ClientError> {
+        let subscriber = services
+            .pubsub_slice::<T, H>(service, buffer)?
+            .subscriber_builder()
+            .create()
+            .map_err(|e| ipc("slice subscriber")(&e))?;
+        Self::new(subscriber, services, service)
+    }
+
+    /// Hands every message that has arrived to `each`, oldest first (and clears the event).
+    pub fn drain(
+        &self,
+        mut each: impl FnMut(&Sample<Svc, [T], H>) -> anyhow::Result<()>,
+    ) -> anyhow::Result<()> {
+        drain_inbox!(self, each)
     }
 }
 

@@ -2,7 +2,7 @@
 //! period it takes the newest robot state and the policy's answers, and publishes one arm command
 //! with its deadline and hold reason, and a chunk request when the controller asks for one.
 
-use std::time::Duration;
+use std::time::{Duration, Instant};
 
 use anyhow::Context;
 use iceoryx2::prelude::WaitSetBuilder;
@@ -10,17 +10,19 @@ use matching_client::{
     monotonic_nanos,
     services::{Services, Svc, ipc},
 };
-use matching_geometry::pose::{pose_from_array, pose_to_array};
+use matching_geometry::pose::pose_to_array;
 use matching_ipc_schema::{
-    Action as WireAction, ActionChunk, ArmCommand, CHUNK_ACTIONS, ChunkRequest, EpisodeControl,
-    MessageHeader, RobotState, SCHEMA_VERSION, episode, hold, role, services as names,
+    ActionChunk, ArmCommand, CHUNK_ACTIONS, ChunkRequest, EpisodeControl, MessageHeader,
+    RobotState, episode, hold, role, services as names,
 };
-use matching_planner::controller::{Command, Controller, Hold, Request, RobotObservation};
+use matching_planner::controller::{Command, Controller, Hold, Request};
+use matching_policy::Action;
 
 use crate::{
-    config::Config,
+    codec::{RejectionCounts, chunk, robot_state},
+    config::{Config, SimClock},
     heartbeat::{HEARTBEAT_PERIOD, Heart},
-    roles::event_loop,
+    roles::{MessageInbox, event_loop},
 };
 
 /// The wire code of a hold reason.
@@ -33,16 +35,6 @@ fn hold_code(h: Hold) -> u32 {
     }
 }
 
-fn observation(s: &RobotState) -> RobotObservation {
-    let n = (s.joint_count as usize).min(s.joints.len());
-    RobotObservation {
-        world_from_gripper: pose_from_array(&s.world_from_gripper),
-        gripper_closed: s.gripper_closed != 0,
-        joints: s.joints[..n].iter().map(|v| f64::from(*v)).collect(),
-        stamp_nanos: s.header.capture_stamp_nanos,
-    }
-}
-
 fn request_message(r: &Request, episode_id: u64, now: u64) -> ChunkRequest {
     let mut request = ChunkRequest {
         header: MessageHeader::new(r.sequence, now),
@@ -52,10 +44,10 @@ fn request_message(r: &Request, episode_id: u64, now: u64) -> ChunkRequest {
         ..ChunkRequest::default()
     };
     for (slot, (p, g)) in request.seed.iter_mut().zip(&r.seed) {
-        *slot = WireAction {
-            current_from_action: pose_to_array(p),
-            gripper: if *g { 1.0 } else { -1.0 },
-        };
+        *slot = chunk::encode_action(&Action {
+            current_from_action: *p,
+            gripper_closed: *g,
+        });
     }
     request
 }
@@ -134,16 +126,151 @@ fn set_realtime_priority(priority: u8) {
     }
 }
 
+/// The planner's episode and controller, fed from the services.
+struct PlannerState {
+    controller: Controller,
+    /// Whether stamps are checked against this process's clock (not in lockstep, where the
+    /// simulator's stamps are the time).
+    clock_check: bool,
+    rejections: RejectionCounts,
+    episode_id: u64,
+    sequence: u64,
+    holding: bool,
+    ik_failures: u64,
+}
+
+impl PlannerState {
+    /// Takes the episode states that have arrived (a new episode resets the controller).
+    fn take_episodes(&mut self, episodes: &MessageInbox<EpisodeControl>) -> anyhow::Result<()> {
+        episodes.drain(|s| {
+            let e = *s.payload();
+            if self.episode_id != 0 {
+                report(&self.controller, self.episode_id);
+            }
+            self.episode_id = if e.command == episode::START {
+                e.episode_id
+            } else {
+                0
+            };
+            self.controller.reset();
+            self.ik_failures = 0;
+            tracing::info!(episode = self.episode_id, "planner: episode changed");
+            Ok(())
+        })
+    }
+
+    /// Takes the robot states that have arrived; returns the newest one's stamp.
+    fn take_states(
+        &mut self,
+        states: &MessageInbox<RobotState>,
+        heart: &mut Heart,
+    ) -> anyhow::Result<Option<u64>> {
+        let mut newest = None;
+        let now = self.clock_check.then(monotonic_nanos);
+        states.drain(|s| {
+            match robot_state::decode(s.payload(), now) {
+                Ok(state) => {
+                    newest = newest.max(Some(state.stamp_nanos));
+                    self.controller.observe(&state);
+                }
+                Err(rejection) => {
+                    heart.dropped();
+                    self.rejections.count(names::ROBOT_STATE, &rejection);
+                }
+            }
+            Ok(())
+        })?;
+        Ok(newest)
+    }
+
+    /// Offers chunk `c` (received at `now`) to the controller, unless it is another episode's.
+    fn offer(&mut self, c: &ActionChunk, now: u64, heart: &mut Heart) {
+        if c.episode_id != self.episode_id || self.episode_id == 0 {
+            return;
+        }
+        let c = match chunk::decode(c, self.clock_check.then_some(now)) {
+            Ok(c) => c,
+            Err(rejection) => {
+                heart.dropped();
+                self.rejections.count(names::ACTION_CHUNK, &rejection);
+                return;
+            }
+        };
+        let actions: Vec<_> = c
+            .actions
+            .iter()
+            .map(|a| (a.current_from_action, a.gripper_closed))
+            .collect();
+        // A chunk that answers no outstanding request (late, or for a request sent again) is
+        // never executed.
+        self.controller.offer_chunk(
+            c.request_sequence,
+            c.world_from_current,
+            &actions,
+            c.capture_nanos,
+            now,
+        );
+    }
+
+    /// One controller period at `now`: the chunk request to send (if one is due) and the arm
+    /// command; nothing between episodes or before the first robot state.
+    fn tick(&mut self, now: u64) -> Option<(Option<ChunkRequest>, ArmCommand)> {
+        if self.episode_id == 0 {
+            return None;
+        }
+        let tick = self.controller.tick(now)?;
+        let request = tick
+            .request
+            .as_ref()
+            .map(|r| request_message(r, self.episode_id, now));
+        let c = &tick.command;
+        self.holding = c.hold != Hold::Moving;
+        if self.controller.counters().ik_failures > self.ik_failures {
+            self.ik_failures = self.controller.counters().ik_failures;
+            if self.ik_failures.is_power_of_two() {
+                tracing::warn!(
+                    failures = self.ik_failures,
+                    target = ?c.world_from_gripper,
+                    "planner: holding the last reachable pose: {}",
+                    self.controller.last_ik_failure().map(ToString::to_string).unwrap_or_default()
+                );
+            }
+        }
+        self.sequence += 1;
+        Some((
+            request,
+            command_message(c, self.episode_id, self.sequence, now),
+        ))
+    }
+}
+
+/// How long a lockstep tick waits for the policy's answer before its command goes out anyway.
+const LOCKSTEP_CHUNK_WAIT: Duration = Duration::from_secs(2);
+
 /// Runs the planner role until SIGTERM.
+///
+/// Real time: every controller period of the monotonic clock it takes the newest robot state
+/// and the policy's answers and publishes one command. Lockstep (`sim.clock`): it ticks on each
+/// robot state, at the state's (simulated) stamp, and a tick that sends a chunk request holds
+/// its command until the policy has answered, so the chunk arrives at the same simulated time
+/// whatever the machine's load.
 pub fn run(config: &Config) -> anyhow::Result<()> {
     set_realtime_priority(config.planner.realtime_priority);
     let period = Duration::from_secs_f64(1.0 / config.planner.controller_hz);
-    let mut controller = Controller::new(config.controller_settings(), config.arm()?);
+    let mut planner = PlannerState {
+        controller: Controller::new(config.controller_settings(), config.arm()?),
+        clock_check: config.sim.clock == SimClock::Realtime,
+        rejections: RejectionCounts::default(),
+        episode_id: 0,
+        sequence: 0,
+        holding: true,
+        ik_failures: 0,
+    };
 
     let services = Services::new(&config.instance, "matchingd-planner")?;
-    let episodes = services.subscriber::<EpisodeControl>(names::EPISODE_STATE, 4)?;
-    let chunks = services.subscriber::<ActionChunk>(names::ACTION_CHUNK, 16)?;
-    let states = services.subscriber::<RobotState>(names::ROBOT_STATE, 4)?;
+    let episodes = MessageInbox::<EpisodeControl>::open(&services, names::EPISODE_STATE, 4)?;
+    let chunks = MessageInbox::<ActionChunk>::open(&services, names::ACTION_CHUNK, 16)?;
+    let states = MessageInbox::<RobotState>::open(&services, names::ROBOT_STATE, 4)?;
     let requests = services.sender::<ChunkRequest>(names::CHUNK_REQUEST, 8)?;
     let commands = services.sender::<ArmCommand>(names::ARM_COMMAND, 64)?;
     let mut heart = Heart::new(&services, role::PLANNER)?;
@@ -151,98 +278,97 @@ pub fn run(config: &Config) -> anyhow::Result<()> {
     let waitset = WaitSetBuilder::new()
         .create::<Svc>()
         .map_err(|e| ipc("waitset")(&e))?;
-    let tick_guard = waitset
-        .attach_interval(period)
-        .map_err(|e| ipc("controller timer")(&e))?;
     let heart_guard = waitset
         .attach_interval(HEARTBEAT_PERIOD)
         .map_err(|e| ipc("heartbeat timer")(&e))?;
+    let beat = |planner: &PlannerState, heart: &mut Heart| {
+        heart.set(planner.episode_id, u32::from(planner.holding), 0);
+        heart.beat()
+    };
 
-    let mut episode_id = 0u64;
-    let mut sequence = 0u64;
-    let mut holding = true;
-    let mut ik_failures = 0u64;
-    event_loop(&waitset, |id| {
-        if id.has_event_from(&tick_guard) {
-            while let Some(s) = episodes
-                .receive()
-                .map_err(|e| ipc("receiving the episode state")(&e))?
-            {
-                let e = *s.payload();
-                if episode_id != 0 {
-                    report(&controller, episode_id);
+    match config.sim.clock {
+        SimClock::Realtime => {
+            let tick_guard = waitset
+                .attach_interval(period)
+                .map_err(|e| ipc("controller timer")(&e))?;
+            event_loop(&waitset, |id| {
+                if id.has_event_from(&tick_guard) {
+                    planner.take_episodes(&episodes)?;
+                    planner.take_states(&states, &mut heart)?;
+                    let now = monotonic_nanos();
+                    chunks.drain(|s| {
+                        planner.offer(s.payload(), now, &mut heart);
+                        Ok(())
+                    })?;
+                    if let Some((request, command)) = planner.tick(now) {
+                        if let Some(r) = request {
+                            requests.send(r)?;
+                        }
+                        commands.send(command)?;
+                        heart.processed();
+                    }
                 }
-                episode_id = if e.command == episode::START {
-                    e.episode_id
-                } else {
-                    0
-                };
-                controller.reset();
-                ik_failures = 0;
-                tracing::info!(episode = episode_id, "planner: episode changed");
-            }
-            while let Some(s) = states
-                .receive()
-                .map_err(|e| ipc("receiving robot state")(&e))?
-            {
-                if s.payload().header.schema_version == SCHEMA_VERSION {
-                    controller.observe(&observation(s.payload()));
-                } else {
-                    heart.dropped();
+                if id.has_event_from(&heart_guard) {
+                    beat(&planner, &mut heart)?;
                 }
-            }
-            let now = monotonic_nanos();
-            while let Some(s) = chunks.receive().map_err(|e| ipc("receiving a chunk")(&e))? {
-                let c = s.payload();
-                if c.episode_id != episode_id || episode_id == 0 {
-                    continue;
-                }
-                let actions: Vec<_> = c.actions[..(c.count as usize).min(CHUNK_ACTIONS)]
-                    .iter()
-                    .map(|a| (pose_from_array(&a.current_from_action), a.gripper > 0.0))
-                    .collect();
-                // A chunk that answers no outstanding request (late, or for a request sent
-                // again) is never executed.
-                controller.offer_chunk(
-                    c.request_sequence,
-                    pose_from_array(&c.world_from_current),
-                    &actions,
-                    c.header.capture_stamp_nanos,
-                    now,
-                );
-            }
-            if episode_id == 0 {
-                return Ok(());
-            }
-            // Before the first robot state there is no pose to command.
-            let Some(tick) = controller.tick(now) else {
-                return Ok(());
-            };
-            if let Some(r) = &tick.request {
-                requests.send(request_message(r, episode_id, now))?;
-            }
-            let c = &tick.command;
-            holding = c.hold != Hold::Moving;
-            if controller.counters().ik_failures > ik_failures {
-                ik_failures = controller.counters().ik_failures;
-                if ik_failures.is_power_of_two() {
-                    tracing::warn!(
-                        failures = ik_failures,
-                        target = ?c.world_from_gripper,
-                        "planner: holding the last reachable pose: {}",
-                        controller.last_ik_failure().map(ToString::to_string).unwrap_or_default()
-                    );
-                }
-            }
-            sequence += 1;
-            commands.send(command_message(c, episode_id, sequence, now))?;
-            heart.processed();
+                Ok(())
+            })
         }
-        if id.has_event_from(&heart_guard) {
-            heart.set(episode_id, u32::from(holding));
-            heart.beat()?;
+        SimClock::Lockstep => {
+            // Both attached only to wake the loop: every wake-up drains them (below).
+            let _state_guard = states.attach(&waitset)?;
+            let _chunk_guard = chunks.attach(&waitset)?;
+            // The command of a tick that asked for a chunk: (request, tick time, command, since).
+            let mut held: Option<(u64, u64, ArmCommand, Instant)> = None;
+            let mut last_now = 0u64;
+            event_loop(&waitset, |id| {
+                planner.take_episodes(&episodes)?;
+                chunks.drain(|s| {
+                    let c = s.payload();
+                    match held {
+                        Some((asked, at, command, _)) if c.request_sequence == asked => {
+                            planner.offer(c, at, &mut heart);
+                            commands.send(command)?;
+                            heart.processed();
+                            held = None;
+                        }
+                        // Late (the held command went out without it): taken at the last tick.
+                        _ => planner.offer(c, last_now, &mut heart),
+                    }
+                    Ok(())
+                })?;
+                if held.is_none()
+                    && let Some(now) = planner.take_states(&states, &mut heart)?
+                    && let Some((request, command)) = planner.tick(now)
+                {
+                    last_now = now;
+                    match request {
+                        Some(r) => {
+                            requests.send(r)?;
+                            held = Some((r.header.sequence, now, command, Instant::now()));
+                        }
+                        None => {
+                            commands.send(command)?;
+                            heart.processed();
+                        }
+                    }
+                }
+                if id.has_event_from(&heart_guard) {
+                    if let Some((asked, _, command, since)) = held
+                        && since.elapsed() > LOCKSTEP_CHUNK_WAIT
+                    {
+                        tracing::warn!(
+                            request = asked,
+                            "planner: no answer from the policy; the command goes out without it"
+                        );
+                        commands.send(command)?;
+                        held = None;
+                    }
+                    beat(&planner, &mut heart)?;
+                }
+                Ok(())
+            })
         }
-        Ok(())
-    })
+    }
     .context("planner role")
 }

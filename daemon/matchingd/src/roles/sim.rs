@@ -1,10 +1,15 @@
 //! The sim role: the embedded default robot and cameras. It obeys arm commands (ignoring and
 //! counting any past its deadline) — their gripper pose, or with `sim.execute = "joints"` their
 //! joint targets through the arm's forward kinematics — publishes robot state (with the joints in
-//! joint mode) and scene frames at the camera rate, and reports the task's success predicate in
-//! its heartbeat flag.
+//! joint mode) and scene frames, and reports the task's success predicate in its heartbeat flag.
+//!
+//! With `sim.clock = "realtime"` frames go out at `sim.camera-hz` of the monotonic clock and
+//! commands are applied as they arrive. With `"lockstep"` the world runs on
+//! [`LockstepClock`]'s simulated time, one controller period at a time, waiting for the
+//! pipeline's answers; the heartbeat's flag then says whether the predicate has held at some
+//! period of the episode, and its `detail` the simulated milliseconds until then (or until now).
 
-use std::time::Duration;
+use std::time::{Duration, Instant};
 
 use anyhow::Context;
 use iceoryx2::prelude::WaitSetBuilder;
@@ -13,126 +18,241 @@ use matching_client::{
     services::{Services, Svc, ipc},
 };
 use matching_geometry::pose::{pose_from_array, pose_to_array};
-use matching_ipc_schema::{ArmCommand, SCHEMA_VERSION, role, services as names};
+use matching_ipc_schema::{
+    ArmCommand, EpisodeControl, KeypointFrame, KeypointGraphHeader, SCHEMA_VERSION, episode, role,
+    services as names,
+};
+use matching_planner::robot::Robot;
 use matching_sim::{
     rng::SimRng,
     world::{GripperCommand, World},
 };
 
 use crate::{
-    config::Config,
+    config::{Config, SimClock},
     heartbeat::{HEARTBEAT_PERIOD, Heart},
-    roles::{CameraPublisher, event_loop},
+    lockstep::{LockstepClock, Phase, Publish},
+    roles::{CameraPublisher, MessageInbox, SliceInbox, event_loop},
     scene::{Snapshot, sim_renderer, sim_scene},
 };
+
+/// The simulated arm: the world and how it executes commands.
+struct SimArm {
+    world: World,
+    /// Joint mode: the arm executes the joint targets; its pose is their forward kinematics.
+    arm: Option<Robot>,
+    joints: Vec<f32>,
+    late: u64,
+    episode: u64,
+}
+
+impl SimArm {
+    /// Applies `command` at time `now_nanos` (its stamps' clock); false when it is ignored
+    /// (another schema, past its deadline, joint targets without a pose).
+    fn apply(&mut self, command: &ArmCommand, now_nanos: u64) -> anyhow::Result<bool> {
+        if command.header.schema_version != SCHEMA_VERSION {
+            return Ok(false);
+        }
+        if now_nanos > command.deadline_nanos {
+            self.late += 1;
+            tracing::warn!(
+                late = self.late,
+                "sim: arm command past its deadline ignored"
+            );
+            return Ok(false);
+        }
+        let world_from_gripper = match &self.arm {
+            None => pose_from_array(&command.world_from_gripper),
+            Some(arm) => {
+                let n = (command.joint_count as usize).min(command.joint_targets.len());
+                let q: Vec<f64> = command.joint_targets[..n]
+                    .iter()
+                    .map(|v| f64::from(*v))
+                    .collect();
+                match arm.forward_pose(&q) {
+                    Ok(pose) => {
+                        self.joints = command.joint_targets[..n].to_vec();
+                        pose
+                    }
+                    Err(e) => {
+                        tracing::warn!("sim: a command without usable joint targets ignored: {e}");
+                        return Ok(false);
+                    }
+                }
+            }
+        };
+        self.episode = command.episode_id;
+        self.world.step(&GripperCommand {
+            world_from_gripper,
+            close: command.gripper_close != 0,
+        })?;
+        Ok(true)
+    }
+
+    fn pose(&self) -> [f32; 7] {
+        pose_to_array(&self.world.gripper.world_from_gripper)
+    }
+}
+
+/// Publishes the robot state at the lockstep clock's time and waits for the planner.
+fn publish_state(
+    camera: &mut CameraPublisher,
+    sim: &SimArm,
+    clock: &mut LockstepClock,
+) -> anyhow::Result<()> {
+    let closed = sim.world.gripper.closed;
+    camera.state(sim.pose(), closed, &sim.joints, clock.now_nanos())?;
+    clock.state_published();
+    Ok(())
+}
 
 /// Runs the sim role until SIGTERM.
 pub fn run(config: &Config) -> anyhow::Result<()> {
     let scene = sim_scene(&config.sim)?;
     let renderer = sim_renderer(&config.sim)?;
-    let mut world = World::new(scene.spec.objects.clone(), scene.live.clone())?;
-    tracing::info!(family = %scene.spec.family, objects = scene.spec.objects.len(), "sim: task set ready");
+    let mut sim = SimArm {
+        world: World::new(scene.spec.objects.clone(), scene.live.clone())?,
+        arm: if config.sim.execute == "joints" {
+            config.arm()?
+        } else {
+            None
+        },
+        joints: Vec::new(),
+        late: 0,
+        episode: 0,
+    };
+    tracing::info!(family = %scene.spec.family, objects = scene.spec.objects.len(), clock = ?config.sim.clock, "sim: task set ready");
 
     let services = Services::new(&config.instance, "matchingd-sim")?;
     let mut camera = CameraPublisher::new(&services)?;
-    let commands = services.subscriber::<ArmCommand>(names::ARM_COMMAND, 64)?;
-    let (_, command_listener) = services.event(names::ARM_COMMAND)?;
+    let commands = MessageInbox::<ArmCommand>::open(&services, names::ARM_COMMAND, 64)?;
     let mut heart = Heart::new(&services, role::SIM)?;
-
     let waitset = WaitSetBuilder::new()
         .create::<Svc>()
         .map_err(|e| ipc("waitset")(&e))?;
-    let command_guard = waitset
-        .attach_notification(&command_listener)
-        .map_err(|e| ipc("attaching commands")(&e))?;
-    let camera_guard = waitset
-        .attach_interval(Duration::from_secs_f64(1.0 / config.sim.camera_hz))
-        .map_err(|e| ipc("camera timer")(&e))?;
+    let command_guard = commands.attach(&waitset)?;
     let heart_guard = waitset
         .attach_interval(HEARTBEAT_PERIOD)
         .map_err(|e| ipc("heartbeat timer")(&e))?;
     let mut rng = SimRng::new(config.sim.layout_seed ^ 0x51);
-    let mut late = 0u64;
-    let mut episode = 0u64;
-    // Joint mode: the arm executes the joint targets; its pose is their forward kinematics.
-    let arm = if config.sim.execute == "joints" {
-        config.arm()?
-    } else {
-        None
-    };
-    let mut joints: Vec<f32> = Vec::new();
+    let mut render = |world: &World| Snapshot::render(world, &renderer, &mut rng);
 
-    let result = event_loop(&waitset, |id| {
-        let mut publish_state = false;
-        if id.has_event_from(&command_guard) {
-            command_listener
-                .try_wait(|_| {})
-                .map_err(|e| ipc("draining command events")(&e))?;
-            while let Some(sample) = commands
-                .receive()
-                .map_err(|e| ipc("receiving commands")(&e))?
-            {
-                let command = *sample.payload();
-                if command.header.schema_version != SCHEMA_VERSION {
-                    heart.dropped();
-                    continue;
+    let result = match config.sim.clock {
+        SimClock::Realtime => {
+            let camera_guard = waitset
+                .attach_interval(Duration::from_secs_f64(1.0 / config.sim.camera_hz))
+                .map_err(|e| ipc("camera timer")(&e))?;
+            event_loop(&waitset, |id| {
+                let mut publish_state = false;
+                if id.has_event_from(&command_guard) {
+                    commands.drain(|sample| {
+                        let applied = sim.apply(sample.payload(), monotonic_nanos())?;
+                        heart.count(applied);
+                        Ok(())
+                    })?;
+                    publish_state = true;
                 }
-                if monotonic_nanos() > command.deadline_nanos {
-                    late += 1;
-                    heart.dropped();
-                    tracing::warn!(late, "sim: arm command past its deadline ignored");
-                    continue;
+                if id.has_event_from(&camera_guard) {
+                    let snapshot = render(&sim.world);
+                    let closed = sim.world.gripper.closed;
+                    camera.frame(&snapshot, sim.pose(), closed, monotonic_nanos())?;
+                    publish_state = true;
                 }
-                let world_from_gripper = match &arm {
-                    None => pose_from_array(&command.world_from_gripper),
-                    Some(arm) => {
-                        let n = command.joint_count as usize;
-                        let q: Vec<f64> = command.joint_targets
-                            [..n.min(command.joint_targets.len())]
-                            .iter()
-                            .map(|v| f64::from(*v))
-                            .collect();
-                        match arm.forward_pose(&q) {
-                            Ok(pose) => {
-                                joints = command.joint_targets[..q.len()].to_vec();
-                                pose
+                if publish_state {
+                    let closed = sim.world.gripper.closed;
+                    camera.state(sim.pose(), closed, &sim.joints, monotonic_nanos())?;
+                }
+                if id.has_event_from(&heart_guard) {
+                    heart.set(sim.episode, u32::from(scene.spec.success(&sim.world)), 0);
+                    heart.beat()?;
+                }
+                Ok(())
+            })
+        }
+        SimClock::Lockstep => {
+            let graphs = SliceInbox::<KeypointFrame, KeypointGraphHeader>::open(
+                &services,
+                names::KEYPOINT_GRAPH,
+                2,
+            )?;
+            let episodes =
+                MessageInbox::<EpisodeControl>::open(&services, names::EPISODE_STATE, 4)?;
+            let graph_guard = graphs.attach(&waitset)?;
+            let episode_guard = episodes.attach(&waitset)?;
+            let mut clock = LockstepClock::new(
+                config.planner.controller_hz,
+                config.sim.camera_hz,
+                monotonic_nanos(),
+            );
+            event_loop(&waitset, |id| {
+                if id.has_event_from(&episode_guard) {
+                    episodes.drain(|s| {
+                        let e = s.payload();
+                        if e.command == episode::START {
+                            sim.episode = e.episode_id;
+                            clock.start_episode();
+                        } else {
+                            clock.stop();
+                        }
+                        Ok(())
+                    })?;
+                }
+                if id.has_event_from(&graph_guard) {
+                    graphs.drain(|g| {
+                        if clock.graph_answered(g.user_header().scene_sequence) {
+                            publish_state(&mut camera, &sim, &mut clock)?;
+                        }
+                        Ok(())
+                    })?;
+                }
+                if id.has_event_from(&command_guard) {
+                    commands.drain(|sample| {
+                        let command = sample.payload();
+                        if clock.phase() == Phase::AwaitCommand && command.episode_id == sim.episode
+                        {
+                            let applied = sim.apply(command, clock.now_nanos())?;
+                            heart.count(applied);
+                            clock.period_done(scene.spec.success(&sim.world));
+                        }
+                        Ok(())
+                    })?;
+                }
+                if id.has_event_from(&heart_guard) {
+                    if clock.stalled(Instant::now()) {
+                        tracing::warn!(
+                            phase = ?clock.phase(),
+                            stalls = clock.stalls(),
+                            "sim: lockstep answer missing; the period goes on without it"
+                        );
+                        match clock.phase() {
+                            Phase::AwaitGraph { .. } => {
+                                publish_state(&mut camera, &sim, &mut clock)?
                             }
-                            Err(e) => {
-                                heart.dropped();
-                                tracing::warn!(
-                                    "sim: a command without usable joint targets ignored: {e}"
-                                );
-                                continue;
-                            }
+                            _ => clock.period_done(scene.spec.success(&sim.world)),
                         }
                     }
-                };
-                episode = command.episode_id;
-                world.step(&GripperCommand {
-                    world_from_gripper,
-                    close: command.gripper_close != 0,
-                })?;
-                heart.processed();
-            }
-            publish_state = true;
+                    heart.set(
+                        sim.episode,
+                        u32::from(clock.succeeded()),
+                        clock.episode_ms(),
+                    );
+                    heart.beat()?;
+                }
+                match clock.begin_period() {
+                    Some(Publish::Frame) => {
+                        let snapshot = render(&sim.world);
+                        let closed = sim.world.gripper.closed;
+                        let sequence =
+                            camera.frame(&snapshot, sim.pose(), closed, clock.now_nanos())?;
+                        clock.frame_published(sequence);
+                    }
+                    Some(Publish::State) => publish_state(&mut camera, &sim, &mut clock)?,
+                    None => {}
+                }
+                Ok(())
+            })
         }
-        let pose = pose_to_array(&world.gripper.world_from_gripper);
-        if id.has_event_from(&camera_guard) {
-            let stamp = monotonic_nanos();
-            let snapshot = Snapshot::render(&world, &renderer, &mut rng);
-            camera.frame(&snapshot, pose, world.gripper.closed, stamp)?;
-            publish_state = true;
-        }
-        if publish_state {
-            camera.state(pose, world.gripper.closed, &joints, monotonic_nanos())?;
-        }
-        if id.has_event_from(&heart_guard) {
-            heart.set(episode, u32::from(scene.spec.success(&world)));
-            heart.beat()?;
-        }
-        Ok(())
-    })
-    .context("sim role");
-    tracing::info!(late, "sim: stopping");
-    result
+    };
+    tracing::info!(late = sim.late, "sim: stopping");
+    result.context("sim role")
 }

@@ -1,0 +1,258 @@
+//! One codec per hop: each module holds both directions of one message — the library value to
+//! its wire struct, and the wire struct back to a library value that is valid (schema version
+//! checked, every float finite, counts within their capacities, stamps not in the future beyond
+//! [`FUTURE_SKEW_NANOS`], quaternions unit length). A message that fails decoding is a
+//! [`Rejection`]: the role drops it and counts it ([`RejectionCounts`]), and nothing derived
+//! from it reaches the arm.
+
+pub mod chunk;
+pub mod keypoint_graph;
+pub mod robot_state;
+
+use matching_geometry::pose::{Pose3, PoseArray, Quat, Vec3};
+use matching_ipc_schema::{MessageHeader, SCHEMA_VERSION};
+
+/// How far a stamp may lie ahead of the receiver's monotonic clock (clock skew between the
+/// host's processes is nil; this covers a sender that stamps just before a receiver reads its
+/// clock), nanoseconds.
+pub const FUTURE_SKEW_NANOS: u64 = 50_000_000;
+
+/// How far a quaternion's norm may lie from 1 (a sender's f32 rounding is far below it).
+pub const QUATERNION_NORM_TOLERANCE: f32 = 1e-3;
+
+/// Why a wire message was refused.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Hash, thiserror::Error)]
+pub enum Rejection {
+    /// Its schema version is not this build's `SCHEMA_VERSION`.
+    #[error("schema version {0} (this build speaks {SCHEMA_VERSION})")]
+    UnknownVersion(u32),
+    /// A float is NaN or infinite.
+    #[error("a non-finite {0}")]
+    NonFinite(&'static str),
+    /// A quaternion is far from unit length (or zero).
+    #[error("a quaternion of {0} that is not unit length")]
+    NotNormalised(&'static str),
+    /// A count exceeds its capacity.
+    #[error("{field} = {count} over its capacity {capacity}")]
+    OverCapacity {
+        /// The count's field.
+        field: &'static str,
+        /// Its value.
+        count: u32,
+        /// Its capacity.
+        capacity: usize,
+    },
+    /// A count disagrees with the message's other counts.
+    #[error("{field} = {count} where the header says {expected}")]
+    CountMismatch {
+        /// The count's field.
+        field: &'static str,
+        /// Its value.
+        count: usize,
+        /// What the other counts make it.
+        expected: usize,
+    },
+    /// An enumerated field holds a code this build does not know.
+    #[error("{field} = {code}, not a known code")]
+    UnknownCode {
+        /// The field.
+        field: &'static str,
+        /// Its value.
+        code: u32,
+    },
+    /// Stamped later than the receiver's clock allows.
+    #[error("stamped {ahead_nanos} ns in the future")]
+    FutureStamp {
+        /// How far ahead.
+        ahead_nanos: u64,
+    },
+}
+
+impl Rejection {
+    /// A short name per kind of rejection (the key of [`RejectionCounts`] and of the log).
+    pub fn reason(&self) -> &'static str {
+        match self {
+            Rejection::UnknownVersion(_) => "unknown-version",
+            Rejection::NonFinite(_) => "non-finite",
+            Rejection::NotNormalised(_) => "not-normalised",
+            Rejection::OverCapacity { .. } => "over-capacity",
+            Rejection::CountMismatch { .. } => "count-mismatch",
+            Rejection::UnknownCode { .. } => "unknown-code",
+            Rejection::FutureStamp { .. } => "future-stamp",
+        }
+    }
+}
+
+/// Rejections counted per reason, logged at most once per reason per second (never per frame).
+#[derive(Debug, Default)]
+pub struct RejectionCounts {
+    counts: std::collections::BTreeMap<&'static str, (u64, Option<std::time::Instant>)>,
+}
+
+impl RejectionCounts {
+    /// Counts `rejection` of a message of `service`; logs it unless this reason was logged in
+    /// the last second.
+    pub fn count(&mut self, service: &str, rejection: &Rejection) {
+        let (count, logged) = self.counts.entry(rejection.reason()).or_default();
+        *count += 1;
+        if logged.is_none_or(|at| at.elapsed() >= std::time::Duration::from_secs(1)) {
+            *logged = Some(std::time::Instant::now());
+            tracing::warn!(
+                service,
+                reason = rejection.reason(),
+                total = *count,
+                "dropped a message: {rejection}"
+            );
+        }
+    }
+
+    /// Rejections of `reason` so far.
+    pub fn of(&self, reason: &str) -> u64 {
+        self.counts.get(reason).map_or(0, |c| c.0)
+    }
+}
+
+/// Checks a header: this build's schema version, a stamp no later than `now_nanos` plus
+/// [`FUTURE_SKEW_NANOS`] (`None`: the receiver has no clock of its own to compare with, as in
+/// lockstep, where the simulator's stamps are the time).
+pub fn check_header(header: &MessageHeader, now_nanos: Option<u64>) -> Result<(), Rejection> {
+    if header.schema_version != SCHEMA_VERSION {
+        return Err(Rejection::UnknownVersion(header.schema_version));
+    }
+    if let Some(now) = now_nanos {
+        let ahead = header.capture_stamp_nanos.saturating_sub(now);
+        if ahead > FUTURE_SKEW_NANOS {
+            return Err(Rejection::FutureStamp { ahead_nanos: ahead });
+        }
+    }
+    Ok(())
+}
+
+/// A pose from its wire layout `[x, y, z, qx, qy, qz, qw]`, refused when a value is not finite
+/// or the quaternion is not unit length; `what` names it in the rejection.
+pub fn decode_pose(a: &PoseArray, what: &'static str) -> Result<Pose3, Rejection> {
+    if a.iter().any(|v| !v.is_finite()) {
+        return Err(Rejection::NonFinite(what));
+    }
+    let q = Quat::from_xyzw(a[3], a[4], a[5], a[6]);
+    if (q.length() - 1.0).abs() > QUATERNION_NORM_TOLERANCE {
+        return Err(Rejection::NotNormalised(what));
+    }
+    Ok(Pose3::from_parts(
+        Vec3::new(a[0], a[1], a[2]),
+        q.normalize(),
+    ))
+}
+
+/// A count within `capacity`, else a rejection naming `field`.
+pub fn check_count(count: u32, capacity: usize, field: &'static str) -> Result<usize, Rejection> {
+    let n = count as usize;
+    if n > capacity {
+        return Err(Rejection::OverCapacity {
+            field,
+            count,
+            capacity,
+        });
+    }
+    Ok(n)
+}
+
+#[cfg(test)]
+pub(crate) mod strategies {
+    //! Proptest strategies of library values shared by the codecs' round-trip tests.
+    use matching_geometry::pose::{Pose3, Quat, Vec3};
+    use proptest::prelude::*;
+
+    /// Poses within a metre, any rotation.
+    pub fn pose() -> impl Strategy<Value = Pose3> {
+        (
+            prop::array::uniform3(-1.0f32..1.0),
+            prop::array::uniform4(-1.0f32..1.0),
+        )
+            .prop_filter_map("a quaternion away from zero", |(t, q)| {
+                let q = Quat::from_xyzw(q[0], q[1], q[2], q[3]);
+                (q.length() > 0.1).then(|| Pose3::from_parts(Vec3::from(t), q.normalize()))
+            })
+    }
+
+    /// Whether two poses agree to f32 rounding.
+    pub fn same_pose(a: &Pose3, b: &Pose3) -> bool {
+        (a.translation - b.translation).length() < 1e-6
+            && a.rotation.dot(b.rotation).abs() > 1.0 - 1e-6
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_header_of_another_version_or_from_the_future_is_refused() {
+        let now = 1_000_000_000;
+        assert_eq!(check_header(&MessageHeader::new(1, now), Some(now)), Ok(()));
+        let soon = MessageHeader::new(1, now + FUTURE_SKEW_NANOS);
+        assert_eq!(check_header(&soon, Some(now)), Ok(()), "within the skew");
+        let hour = MessageHeader::new(1, now + 3_600_000_000_000);
+        assert_eq!(
+            check_header(&hour, Some(now)),
+            Err(Rejection::FutureStamp {
+                ahead_nanos: 3_600_000_000_000
+            })
+        );
+        assert_eq!(
+            check_header(&hour, None),
+            Ok(()),
+            "no clock to compare with"
+        );
+        let other = MessageHeader {
+            schema_version: SCHEMA_VERSION + 1,
+            ..MessageHeader::new(1, now)
+        };
+        assert_eq!(
+            check_header(&other, Some(now)),
+            Err(Rejection::UnknownVersion(SCHEMA_VERSION + 1))
+        );
+    }
+
+    #[test]
+    fn poses_must_be_finite_with_a_unit_quaternion() {
+        let ok = [0.1, 0.2, 0.3, 0.0, 0.0, 0.0, 1.0];
+        assert!(decode_pose(&ok, "pose").is_ok());
+        let mut nan = ok;
+        nan[1] = f32::NAN;
+        assert_eq!(decode_pose(&nan, "pose"), Err(Rejection::NonFinite("pose")));
+        let mut inf = ok;
+        inf[6] = f32::INFINITY;
+        assert_eq!(decode_pose(&inf, "pose"), Err(Rejection::NonFinite("pose")));
+        let zero = [0.0; 7];
+        assert_eq!(
+            decode_pose(&zero, "pose"),
+            Err(Rejection::NotNormalised("pose"))
+        );
+        let long = [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.1];
+        assert_eq!(
+            decode_pose(&long, "pose"),
+            Err(Rejection::NotNormalised("pose"))
+        );
+    }
+
+    #[test]
+    fn rejections_are_counted_per_reason() {
+        let mut counts = RejectionCounts::default();
+        for _ in 0..3 {
+            counts.count("chunk", &Rejection::NonFinite("pose"));
+        }
+        counts.count("chunk", &Rejection::UnknownVersion(9));
+        assert_eq!(counts.of("non-finite"), 3);
+        assert_eq!(counts.of("unknown-version"), 1);
+        assert_eq!(counts.of("future-stamp"), 0);
+        assert_eq!(
+            check_count(9, 8, "count"),
+            Err(Rejection::OverCapacity {
+                field: "count",
+                count: 9,
+                capacity: 8
+            })
+        );
+    }
+}
