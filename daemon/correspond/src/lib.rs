@@ -1,7 +1,8 @@
 //! The matcher's logic: demo keyframes, keypoint selection by correspondence, local point groups and
 //! keypoint-graph assembly, independent of IPC. Correspondences come with the observation (the
 //! simulator's ground truth) or from RGB-D alone: [`segment`], [`descriptor`], [`dense_match`]
-//! (two-stage and naive), [`track`] and [`real`], which ties them into one episode.
+//! (two-stage and naive), [`track`] and [`real`], which ties them into one episode. [`session`]
+//! is the matcher's state: its demos, the active episode, and frame → graph.
 //!
 //! ```
 //! use matching_correspond::{GraphConfig, Identity, ObservedFrame, ObservedPoint, build_graph};
@@ -28,6 +29,7 @@ pub mod descriptor;
 pub mod real;
 pub mod rgbd;
 pub mod segment;
+pub mod session;
 pub mod track;
 
 use matching_geometry::{

@@ -17,8 +17,7 @@ use matching_correspond::{
 
 use crate::{
     config::Config,
-    roles::matcher::{demo_frames, demo_recording},
-    scene::{SimScene, record_demo, sim_renderer, sim_scene},
+    scene::{SimScene, matcher_demo, record_demo, rgbd_frames, sim_renderer, sim_scene},
 };
 
 /// One task's demo and live stream as RGB-D recordings.
@@ -31,7 +30,6 @@ fn episode(config: &Config) -> anyhow::Result<Episode> {
     let scene = sim_scene(&config.sim)?;
     let renderer = sim_renderer(&config.sim)?;
     let demo = record_demo(&scene, &renderer, 3)?;
-    let (_, keyframes) = demo_frames(&demo)?;
     let live_scene = SimScene {
         spec: scene.spec.clone(),
         reference: scene.live.clone(),
@@ -39,8 +37,13 @@ fn episode(config: &Config) -> anyhow::Result<Episode> {
     };
     let live = record_demo(&live_scene, &renderer, 1)?;
     Ok(Episode {
-        demo: demo_recording(&demo, keyframes)?,
-        live: demo_recording(&live, vec![0])?,
+        demo: matcher_demo(&demo, true)?
+            .recording
+            .context("a demo kept for RGB-D matching has its recording")?,
+        live: DemoRecording {
+            frames: rgbd_frames(&live)?,
+            keyframes: vec![0],
+        },
     })
 }
 

@@ -170,6 +170,29 @@ impl MatcherConfig {
         }
     }
 
+    /// Where the matcher session's correspondences come from: ground truth, or RGB-D with the
+    /// configured method and descriptor and the built-in Lucas-Kanade tracker.
+    pub fn correspondences(
+        &self,
+    ) -> Result<matching_correspond::session::Correspondences, matching_correspond::CorrespondError>
+    {
+        use matching_correspond::{
+            real::{RealConfig, lucas_kanade_factory},
+            session::Correspondences,
+        };
+        Ok(match self.method() {
+            None => Correspondences::GroundTruth,
+            Some(method) => Correspondences::Rgbd {
+                config: RealConfig {
+                    method,
+                    ..RealConfig::default()
+                },
+                descriptor: self.load_descriptor()?,
+                trackers: lucas_kanade_factory(Default::default()),
+            },
+        })
+    }
+
     /// The configured descriptor: the ONNX network when one is set, else the built-in one.
     pub fn load_descriptor(
         &self,

@@ -209,6 +209,51 @@ impl DemoWriter {
     }
 }
 
+/// Demos being uploaded, each one's file written frame by frame beside its frames so far.
+#[derive(Default)]
+pub struct DemoUploads {
+    uploads: BTreeMap<u64, (DemoWriter, Vec<DemoFrame>)>,
+}
+
+impl DemoUploads {
+    /// Appends frame `index` of demo `demo_id` to its file under `dir` (frame 0 starts the demo
+    /// over); on its `last` frame, persists the file and returns the whole demo.
+    pub fn append(
+        &mut self,
+        dir: &Path,
+        demo_id: u64,
+        index: u32,
+        last: bool,
+        frame: DemoFrame,
+    ) -> anyhow::Result<Option<Vec<DemoFrame>>> {
+        if index == 0 {
+            self.uploads.remove(&demo_id);
+            self.uploads
+                .insert(demo_id, (DemoWriter::create(dir, demo_id)?, Vec::new()));
+        }
+        let (writer, frames) = self
+            .uploads
+            .get_mut(&demo_id)
+            .with_context(|| format!("frame {index} of demo {demo_id} before its frame 0"))?;
+        writer.append(&frame)?;
+        frames.push(frame);
+        if !last {
+            return Ok(None);
+        }
+        let (writer, frames) = self
+            .uploads
+            .remove(&demo_id)
+            .context("demo writer vanished")?;
+        writer.finish()?;
+        Ok(Some(frames))
+    }
+
+    /// Frames of demo `demo_id` received so far, while it is uploading.
+    pub fn received(&self, demo_id: u64) -> Option<usize> {
+        self.uploads.get(&demo_id).map(|(_, frames)| frames.len())
+    }
+}
+
 /// Reads a persisted demo.
 pub fn read_demo(path: &Path) -> anyhow::Result<Vec<DemoFrame>> {
     let bytes = std::fs::read(path).with_context(|| format!("reading {}", path.display()))?;

@@ -6,12 +6,15 @@ use matching_client::DemoFrame;
 use matching_correspond::{
     Identity, ObservedFrame, ObservedPoint,
     rgbd::{RgbdFrame, RgbdView},
+    session::{FrameError, MatcherDemo, SceneSource},
 };
 use matching_geometry::{
     camera::PinholeIntrinsics,
     pose::{Vec3, pose_from_array, pose_to_array},
 };
-use matching_ipc_schema::{CameraInfo, CloudPoint, NO_ANCHOR, SCHEMA_VERSION, SceneFrameHeader};
+use matching_ipc_schema::{
+    CameraInfo, CloudPoint, DEMO_FRAMES, MessageHeader, NO_ANCHOR, SCHEMA_VERSION, SceneFrameHeader,
+};
 use matching_sim::{
     dataset::{execute_realisation, world_at_step},
     ground_truth::{DEFAULT_R_VIS_M, ObjectGroundTruth, ground_truth},
@@ -364,6 +367,8 @@ impl std::fmt::Display for FrameProblem {
     }
 }
 
+impl std::error::Error for FrameProblem {}
+
 /// The observation of a scene frame: its object points and identified anchor points. Frames of
 /// another schema version, with non-finite values or inconsistent counts are refused.
 pub fn observe(
@@ -401,10 +406,65 @@ pub fn observe(
     })
 }
 
+/// A scene frame (on the wire, or a stored demo frame) as the matcher session reads it.
+pub struct WireFrame<'a> {
+    /// Its header.
+    pub header: &'a SceneFrameHeader,
+    /// Its points: organized clouds camera after camera, then the anchor points.
+    pub points: &'a [CloudPoint],
+}
+
+impl SceneSource for WireFrame<'_> {
+    type Error = FrameProblem;
+
+    fn observed(&self) -> Result<ObservedFrame, FrameProblem> {
+        observe(self.header, self.points)
+    }
+
+    fn rgbd(&self) -> Result<RgbdFrame, FrameProblem> {
+        rgbd_frame(self.header, self.points)
+    }
+}
+
+/// Each demo frame's scene header (sequence: the frame's index).
+fn demo_headers(frames: &[DemoFrame]) -> Vec<SceneFrameHeader> {
+    frames
+        .iter()
+        .enumerate()
+        .map(|(i, f)| matching_client::scene_header(MessageHeader::new(i as u64, f.stamp_nanos), f))
+        .collect()
+}
+
+/// A recorded demo as the matcher session keeps it: its L demo frames and, with `rgbd`, its
+/// RGB-D recording.
+pub fn matcher_demo(
+    frames: &[DemoFrame],
+    rgbd: bool,
+) -> Result<MatcherDemo, FrameError<FrameProblem>> {
+    let headers = demo_headers(frames);
+    let sources: Vec<WireFrame> = headers
+        .iter()
+        .zip(frames)
+        .map(|(header, f)| WireFrame {
+            header,
+            points: &f.points,
+        })
+        .collect();
+    MatcherDemo::new(&sources, DEMO_FRAMES, rgbd)
+}
+
+/// The RGB-D views of each recorded frame.
+pub fn rgbd_frames(frames: &[DemoFrame]) -> Result<Vec<RgbdFrame>, FrameProblem> {
+    demo_headers(frames)
+        .iter()
+        .zip(frames)
+        .map(|(header, f)| rgbd_frame(header, &f.points))
+        .collect()
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
-    use matching_ipc_schema::MessageHeader;
 
     fn frame() -> (SceneFrameHeader, Vec<CloudPoint>) {
         let header = SceneFrameHeader {

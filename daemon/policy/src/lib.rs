@@ -39,6 +39,20 @@ pub struct Action {
     pub gripper_closed: bool,
 }
 
+impl Action {
+    /// This action, relative to gripper pose `world_from_reference`, re-expressed relative to
+    /// `world_from_current` (a seed sent in the planner's frame, brought into the graph's
+    /// current frame).
+    pub fn reexpressed(&self, world_from_reference: Pose3, world_from_current: Pose3) -> Action {
+        Action {
+            current_from_action: world_from_current.inverse()
+                * world_from_reference
+                * self.current_from_action,
+            gripper_closed: self.gripper_closed,
+        }
+    }
+}
+
 /// What a policy could not do.
 #[derive(Debug, thiserror::Error, PartialEq)]
 pub enum PolicyError {

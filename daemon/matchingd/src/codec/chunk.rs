@@ -95,14 +95,7 @@ mod tests {
     use proptest::prelude::*;
 
     use super::*;
-    use crate::codec::strategies::{pose, same_pose};
-
-    fn action() -> impl Strategy<Value = Action> {
-        (pose(), any::<bool>()).prop_map(|(p, g)| Action {
-            current_from_action: p,
-            gripper_closed: g,
-        })
-    }
+    use crate::codec::strategies::{action, pose, same_pose};
 
     proptest! {
         #[test]

@@ -6,6 +6,7 @@
 //! from it reaches the arm.
 
 pub mod chunk;
+pub mod chunk_request;
 pub mod keypoint_graph;
 pub mod robot_state;
 
@@ -173,6 +174,14 @@ pub(crate) mod strategies {
                 let q = Quat::from_xyzw(q[0], q[1], q[2], q[3]);
                 (q.length() > 0.1).then(|| Pose3::from_parts(Vec3::from(t), q.normalize()))
             })
+    }
+
+    /// Actions on [`pose`]s, the gripper either way.
+    pub fn action() -> impl Strategy<Value = matching_policy::Action> {
+        (pose(), any::<bool>()).prop_map(|(p, g)| matching_policy::Action {
+            current_from_action: p,
+            gripper_closed: g,
+        })
     }
 
     /// Whether two poses agree to f32 rounding.

@@ -1,9 +1,7 @@
-//! The matcher role: persists pushed demos before acknowledging them, keeps their L = 10 demo
-//! frames, runs episode control, and turns every scene frame of an active episode into a keypoint
-//! graph. Correspondences come from the simulator's ground truth (`matching = "gt"`) or from
-//! RGB-D alone (`two-stage`, `naive`): matched at the first frame of each episode, then tracked.
-
-use std::collections::BTreeMap;
+//! The matcher role: persists pushed demos before acknowledging them, hands them and the
+//! episode commands to its [`MatcherSession`], and publishes the session's keypoint graph of
+//! every scene frame. Correspondences come from the simulator's ground truth (`matching = "gt"`)
+//! or from RGB-D alone (`two-stage`, `naive`).
 
 use anyhow::Context;
 use iceoryx2::prelude::WaitSetBuilder;
@@ -12,139 +10,139 @@ use matching_client::{
     services::{SLICE_ALLOCATION, Services, Svc, ipc},
 };
 use matching_correspond::{
-    CorrespondError, GraphConfig, GraphFrame, ObservedFrame, PreparedDemos, build_graph_prepared,
-    demo_keyframes,
-    real::{DemoRecording, RealConfig, RealCorrespondence, lucas_kanade_factory},
-    rgbd::RgbdFrame,
-    track::LucasKanadeConfig,
+    GraphConfig,
+    session::{EpisodeError, FrameGraph, MatcherSession},
 };
 use matching_ipc_schema::{
-    CloudPoint, DEMO_FRAMES, DEMO_LAST_FRAME, DemoAck, DemoFrameHeader, EpisodeAck, EpisodeControl,
-    KeypointFrame, KeypointGraphHeader, MessageHeader, SCHEMA_VERSION, SceneFrameHeader, episode,
-    role, services as names, status,
+    CloudPoint, DEMO_LAST_FRAME, DemoAck, DemoFrameHeader, EpisodeAck, EpisodeControl,
+    KeypointFrame, KeypointGraphHeader, MAX_DEMOS, MessageHeader, SCHEMA_VERSION, SceneFrameHeader,
+    episode, role, services as names, status,
 };
 
 use crate::{
     codec::keypoint_graph,
     config::{Config, SimClock},
-    demo_store::{DemoWriter, list_demos, read_demo},
+    demo_store::{DemoUploads, list_demos, read_demo},
     heartbeat::{HEARTBEAT_PERIOD, Heart},
     roles::{SliceInbox, event_loop},
-    scene::{FrameProblem, observe, rgbd_frame},
+    scene::{WireFrame, matcher_demo, observe},
 };
 
-/// `read` applied to each frame of a demo as a scene frame.
-fn each_frame<T>(
-    frames: &[DemoFrame],
-    read: impl Fn(&SceneFrameHeader, &[CloudPoint]) -> Result<T, FrameProblem>,
-) -> anyhow::Result<Vec<T>> {
-    frames
-        .iter()
-        .enumerate()
-        .map(|(i, f)| {
-            read(
-                &matching_client::scene_header(MessageHeader::new(i as u64, f.stamp_nanos), f),
-                &f.points,
-            )
-            .map_err(|p| anyhow::anyhow!("demo frame {i}: {p}"))
-        })
-        .collect()
-}
-
-/// A demo reduced to its demo frames, with their indices.
-pub(crate) fn demo_frames(
-    frames: &[DemoFrame],
-) -> anyhow::Result<(Vec<ObservedFrame>, Vec<usize>)> {
-    let observed = each_frame(frames, observe)?;
-    let keep = demo_keyframes(&observed, DEMO_FRAMES)?;
-    Ok((keep.iter().map(|k| observed[*k].clone()).collect(), keep))
-}
-
-/// The RGB-D recording of a demo, for real matching.
-pub(crate) fn demo_recording(
-    frames: &[DemoFrame],
-    keyframes: Vec<usize>,
-) -> anyhow::Result<DemoRecording> {
-    Ok(DemoRecording {
-        frames: each_frame(frames, rgbd_frame)?,
-        keyframes,
-    })
-}
-
-/// The matcher's demos: their demo frames (ground-truth identities) and, for real matching,
-/// their RGB-D recordings.
-#[derive(Default)]
-struct Demos {
-    keyframes: BTreeMap<u64, Vec<ObservedFrame>>,
-    recordings: BTreeMap<u64, DemoRecording>,
-}
-
-impl Demos {
-    fn insert(&mut self, id: u64, frames: &[DemoFrame], real: bool) -> anyhow::Result<()> {
-        let (kept, indices) = demo_frames(frames)?;
-        if real {
-            self.recordings.insert(id, demo_recording(frames, indices)?);
+/// The matcher session with the persisted demos under `demo_dir` (a demo that does not load
+/// is skipped with an error).
+fn load_session(config: &Config, demo_dir: &std::path::Path) -> anyhow::Result<MatcherSession> {
+    let mut session = MatcherSession::new(
+        config
+            .matcher
+            .correspondences()
+            .context("matcher descriptor")?,
+        GraphConfig::default(),
+    );
+    for (id, path) in list_demos(demo_dir)? {
+        let demo = read_demo(&path).and_then(|f| Ok(matcher_demo(&f, session.wants_recordings())?));
+        match demo {
+            Ok(demo) => session.add_demo(id, demo),
+            Err(e) => tracing::error!("matcher: skipping demo {}: {e:#}", path.display()),
         }
-        self.keyframes.insert(id, kept);
-        Ok(())
+    }
+    tracing::info!(
+        demos = session.demo_count(),
+        dir = %demo_dir.display(),
+        matching = %config.matcher.matching,
+        "matcher: demos loaded"
+    );
+    Ok(session)
+}
+
+/// A demo frame off the wire.
+fn demo_frame(h: &DemoFrameHeader, points: &[CloudPoint]) -> DemoFrame {
+    DemoFrame {
+        stamp_nanos: h.scene.header.capture_stamp_nanos,
+        world_from_gripper: h.scene.world_from_gripper,
+        gripper_closed: h.scene.gripper_closed != 0,
+        cameras: h.scene.cameras[..(h.scene.camera_count as usize).min(h.scene.cameras.len())]
+            .to_vec(),
+        points: points.to_vec(),
+        anchor_points: h.scene.anchor_points,
     }
 }
 
-/// RGB-D correspondences of the active episode.
-struct RealEpisode {
-    correspondence: RealCorrespondence,
-    demos: Vec<DemoRecording>,
-    /// Matching has run (on the episode's first usable frame).
-    started: bool,
+/// Stores one pushed demo frame; on the demo's last frame, persists it and adds it to the
+/// session. Returns the acknowledgement's status and whether the demo was persisted.
+fn receive_demo_frame(
+    dir: &std::path::Path,
+    uploads: &mut DemoUploads,
+    session: &mut MatcherSession,
+    h: &DemoFrameHeader,
+    points: &[CloudPoint],
+) -> (u32, bool) {
+    if h.header.schema_version != SCHEMA_VERSION {
+        return (status::BAD_SCHEMA, false);
+    }
+    if observe(&h.scene, points).is_err() {
+        return (status::BAD_MESSAGE, false);
+    }
+    let last = h.flags & DEMO_LAST_FRAME != 0;
+    let frames = match uploads.append(dir, h.demo_id, h.frame_index, last, demo_frame(h, points)) {
+        Ok(None) => return (status::OK, false),
+        Ok(Some(frames)) => frames,
+        Err(e) => {
+            tracing::error!("matcher: storing demo {}: {e:#}", h.demo_id);
+            return (status::STORAGE_FAILED, false);
+        }
+    };
+    match matcher_demo(&frames, session.wants_recordings()) {
+        Ok(demo) => {
+            session.add_demo(h.demo_id, demo);
+            tracing::info!(
+                demo = h.demo_id,
+                frames = frames.len(),
+                "matcher: demo persisted"
+            );
+            (status::OK, true)
+        }
+        Err(e) => {
+            tracing::error!("matcher: demo {}: {e}", h.demo_id);
+            (status::BAD_MESSAGE, false)
+        }
+    }
 }
 
-impl RealEpisode {
-    /// The observation of `frame`: matching on the episode's first frame (the demos' frames
-    /// come back in `prepared`), tracking after it.
-    fn observe(
-        &mut self,
-        frame: &RgbdFrame,
-        prepared: &mut Option<PreparedDemos>,
-    ) -> Result<ObservedFrame, CorrespondError> {
-        if self.started {
-            return self.correspondence.observe(frame);
+/// Applies an episode command to the session; returns the acknowledgement's status.
+fn episode_command(session: &mut MatcherSession, control: &EpisodeControl) -> u32 {
+    if control.header.schema_version != SCHEMA_VERSION {
+        return status::BAD_SCHEMA;
+    }
+    match control.command {
+        episode::START => {
+            let ids = &control.demo_ids[..(control.demo_count as usize).min(MAX_DEMOS)];
+            match session.start_episode(control.episode_id, ids) {
+                Ok(()) => status::OK,
+                Err(e @ (EpisodeError::NoDemo | EpisodeError::UnknownDemo(_))) => {
+                    tracing::warn!("matcher: episode {} not started: {e}", control.episode_id);
+                    status::UNKNOWN
+                }
+                Err(e @ EpisodeError::NoRecording(_)) => {
+                    tracing::error!("matcher: episode {} not started: {e}", control.episode_id);
+                    status::BAD_MESSAGE
+                }
+            }
         }
-        let began = std::time::Instant::now();
-        let start = self.correspondence.start(&self.demos, frame)?;
-        tracing::info!(
-            matches = ?start.matches,
-            millis = began.elapsed().as_millis() as u64,
-            "matcher: episode matched"
-        );
-        *prepared = Some(PreparedDemos::new(start.demos));
-        self.started = true;
-        Ok(start.current)
+        episode::STOP => {
+            session.stop_episode();
+            status::OK
+        }
+        _ => status::BAD_MESSAGE,
     }
 }
 
 /// Runs the matcher role until SIGTERM.
 pub fn run(config: &Config) -> anyhow::Result<()> {
     let demo_dir = config.data_dir.join("demos");
-    let lockstep = config.sim.clock == SimClock::Lockstep;
-    // RGB-D matching's method and descriptor; `None` for ground-truth correspondences.
-    let rgbd = config
-        .matcher
-        .method()
-        .map(|m| anyhow::Ok((m, config.matcher.load_descriptor()?)))
-        .transpose()
-        .context("matcher descriptor")?;
-    let mut demos = Demos::default();
-    for (id, path) in list_demos(&demo_dir)? {
-        if let Err(e) = read_demo(&path).and_then(|f| demos.insert(id, &f, rgbd.is_some())) {
-            tracing::error!("matcher: skipping demo {}: {e:#}", path.display());
-        }
-    }
-    tracing::info!(
-        demos = demos.keyframes.len(),
-        dir = %demo_dir.display(),
-        matching = %config.matcher.matching,
-        "matcher: demos loaded"
-    );
+    // In lockstep the simulator waits for an answer to every frame: a frame without a graph
+    // gets an empty one.
+    let answer_every_frame = config.sim.clock == SimClock::Lockstep;
+    let mut session = load_session(config, &demo_dir)?;
 
     let services = Services::new(&config.instance, "matchingd-matcher")?;
     let demo_server = services
@@ -186,13 +184,7 @@ pub fn run(config: &Config) -> anyhow::Result<()> {
         .attach_interval(HEARTBEAT_PERIOD)
         .map_err(|e| ipc("heartbeat timer")(&e))?;
 
-    let mut uploads: BTreeMap<u64, DemoWriter> = BTreeMap::new();
-    let mut pending: BTreeMap<u64, Vec<DemoFrame>> = BTreeMap::new();
-    let mut active: Option<EpisodeControl> = None;
-    // The active episode's demos, indexed once at its start.
-    let mut prepared: Option<PreparedDemos> = None;
-    // The active episode's RGB-D correspondences (real matching only).
-    let mut real: Option<RealEpisode> = None;
+    let mut uploads = DemoUploads::default();
     let mut sequence = 0u64;
 
     event_loop(&waitset, |id| {
@@ -205,59 +197,26 @@ pub fn run(config: &Config) -> anyhow::Result<()> {
                 .map_err(|e| ipc("receiving a demo frame")(&e))?
             {
                 let h = *request.user_header();
-                let frame = DemoFrame {
-                    stamp_nanos: h.scene.header.capture_stamp_nanos,
-                    world_from_gripper: h.scene.world_from_gripper,
-                    gripper_closed: h.scene.gripper_closed != 0,
-                    cameras: h.scene.cameras
-                        [..(h.scene.camera_count as usize).min(h.scene.cameras.len())]
-                        .to_vec(),
-                    points: request.payload().to_vec(),
-                    anchor_points: h.scene.anchor_points,
-                };
-                let mut ack = DemoAck {
+                let (code, persisted) = receive_demo_frame(
+                    &demo_dir,
+                    &mut uploads,
+                    &mut session,
+                    &h,
+                    request.payload(),
+                );
+                if code != status::OK {
+                    heart.dropped();
+                }
+                let ack = DemoAck {
                     header: MessageHeader::new(h.header.sequence, monotonic_nanos()),
                     demo_id: h.demo_id,
                     frame_index: h.frame_index,
-                    ..DemoAck::default()
+                    frames_received: uploads
+                        .received(h.demo_id)
+                        .map_or(h.frame_index.saturating_add(1), |n| n as u32),
+                    status: code,
+                    persisted: u32::from(persisted),
                 };
-                ack.status = if h.header.schema_version != SCHEMA_VERSION {
-                    status::BAD_SCHEMA
-                } else if observe(&h.scene, &frame.points).is_err() {
-                    status::BAD_MESSAGE
-                } else {
-                    match store_frame(&demo_dir, &mut uploads, &mut pending, h, frame) {
-                        Ok(Some(frames)) => {
-                            match demos.insert(h.demo_id, &frames, rgbd.is_some()) {
-                                Ok(()) => {
-                                    ack.persisted = 1;
-                                    tracing::info!(
-                                        demo = h.demo_id,
-                                        frames = frames.len(),
-                                        "matcher: demo persisted"
-                                    );
-                                    status::OK
-                                }
-                                Err(e) => {
-                                    tracing::error!("matcher: demo {}: {e:#}", h.demo_id);
-                                    status::BAD_MESSAGE
-                                }
-                            }
-                        }
-                        Ok(None) => status::OK,
-                        Err(e) => {
-                            tracing::error!("matcher: storing demo {}: {e:#}", h.demo_id);
-                            status::STORAGE_FAILED
-                        }
-                    }
-                };
-                ack.frames_received = pending
-                    .get(&h.demo_id)
-                    .map(|p| p.len() as u32)
-                    .unwrap_or(h.frame_index + 1);
-                if ack.status != status::OK {
-                    heart.dropped();
-                }
                 request
                     .loan_uninit()
                     .map_err(|e| ipc("loaning a demo ack")(&e))?
@@ -275,50 +234,7 @@ pub fn run(config: &Config) -> anyhow::Result<()> {
                 .map_err(|e| ipc("receiving an episode command")(&e))?
             {
                 let control = *request.payload();
-                let ids = &control.demo_ids[..(control.demo_count as usize).min(2)];
-                let known = ids.iter().all(|d| demos.keyframes.contains_key(d));
-                let code = match control.command {
-                    _ if control.header.schema_version != SCHEMA_VERSION => status::BAD_SCHEMA,
-                    episode::START if control.demo_count >= 1 && known => {
-                        active = Some(control);
-                        match &rgbd {
-                            Some((method, descriptor)) => {
-                                prepared = None;
-                                real = Some(RealEpisode {
-                                    correspondence: RealCorrespondence::new(
-                                        RealConfig {
-                                            method: *method,
-                                            ..RealConfig::default()
-                                        },
-                                        descriptor.clone(),
-                                        lucas_kanade_factory(LucasKanadeConfig::default()),
-                                    ),
-                                    demos: ids
-                                        .iter()
-                                        .filter_map(|d| demos.recordings.get(d).cloned())
-                                        .collect(),
-                                    started: false,
-                                });
-                            }
-                            None => {
-                                prepared = Some(PreparedDemos::new(
-                                    ids.iter()
-                                        .filter_map(|d| demos.keyframes.get(d).cloned())
-                                        .collect(),
-                                ));
-                            }
-                        }
-                        status::OK
-                    }
-                    episode::START => status::UNKNOWN,
-                    episode::STOP => {
-                        active = None;
-                        prepared = None;
-                        real = None;
-                        status::OK
-                    }
-                    _ => status::BAD_MESSAGE,
-                };
+                let code = episode_command(&mut session, &control);
                 tracing::info!(
                     episode = control.episode_id,
                     command = control.command,
@@ -338,81 +254,62 @@ pub fn run(config: &Config) -> anyhow::Result<()> {
                     .send()
                     .map_err(|e| ipc("sending an episode ack")(&e))?;
                 if code == status::OK {
-                    let state = active.unwrap_or(EpisodeControl {
-                        command: episode::STOP,
-                        ..control
-                    });
-                    episode_state.send(state)?;
+                    episode_state.send(control)?;
                 }
             }
         }
         if id.has_event_from(&frame_guard) {
             frames.drain(|sample| {
                 let header = sample.user_header();
-                let observed = match &mut real {
-                    None => observe(header, sample.payload()).map_err(|p| p.to_string()),
-                    Some(episode) => rgbd_frame(header, sample.payload())
-                        .map_err(|p| p.to_string())
-                        .and_then(|frame| {
-                            episode
-                                .observe(&frame, &mut prepared)
-                                .map_err(|e| format!("correspondences: {e}"))
-                        }),
+                let frame = WireFrame {
+                    header,
+                    points: sample.payload(),
                 };
-                let graph = match observed {
-                    Ok(observed) => {
+                let graph = match session.graph(&frame) {
+                    Ok(FrameGraph::Graph { graph, stamp_nanos }) => {
                         heart.processed();
-                        match (active, &prepared) {
-                            (Some(control), Some(prepared)) => {
-                                match build_graph_prepared(
-                                    prepared,
-                                    &observed,
-                                    &GraphConfig::default(),
-                                ) {
-                                    Ok(g) => Some((control, observed.stamp_nanos, g)),
-                                    Err(e) => {
-                                        tracing::debug!("matcher: no graph: {e}");
-                                        None
-                                    }
-                                }
-                            }
-                            _ => None,
-                        }
+                        Some((graph, stamp_nanos))
                     }
-                    Err(problem) => {
+                    Ok(FrameGraph::NoEpisode) => {
+                        heart.processed();
+                        None
+                    }
+                    Ok(FrameGraph::NoGraph(e)) => {
+                        heart.processed();
+                        tracing::debug!("matcher: no graph: {e}");
+                        None
+                    }
+                    Err(e) => {
                         heart.dropped();
                         tracing::warn!(
-                            "matcher: scene frame {} dropped: {problem}",
+                            "matcher: scene frame {} dropped: {e}",
                             header.header.sequence
                         );
                         None
                     }
                 };
-                let all: Vec<&GraphFrame> = graph
-                    .as_ref()
-                    .map(|(_, _, g)| keypoint_graph::frames_of(g))
-                    .unwrap_or_default();
-                // In lockstep the simulator waits for an answer to every frame: a frame without
-                // a graph gets an empty one.
-                if all.is_empty() && !lockstep {
+                if graph.is_none() && !answer_every_frame {
                     return Ok(());
                 }
+                let all = graph
+                    .as_ref()
+                    .map(|(g, _)| keypoint_graph::frames_of(g))
+                    .unwrap_or_default();
                 let mut out = graphs
                     .loan_slice_uninit(all.len())
                     .map_err(|e| ipc("loaning a keypoint graph")(&e))?;
                 sequence += 1;
-                let (episode_id, stamp_nanos) = graph.as_ref().map_or(
-                    (0, header.header.capture_stamp_nanos),
-                    |(control, stamp_nanos, _)| (control.episode_id, *stamp_nanos),
-                );
+                let stamp_nanos = graph
+                    .as_ref()
+                    .map_or(header.header.capture_stamp_nanos, |(_, stamp)| *stamp);
                 *out.user_header_mut() = keypoint_graph::encode_header(
-                    graph.as_ref().map(|(_, _, g)| g),
-                    episode_id,
+                    graph.as_ref().map(|(g, _)| g.as_ref()),
+                    session.episode().filter(|_| graph.is_some()).unwrap_or(0),
                     header.header.sequence,
                     MessageHeader::new(sequence, stamp_nanos),
                 );
-                let out = out.write_from_fn(|i| keypoint_graph::encode_frame(all[i]));
-                out.send()
+                out.write_from_fn(|i| keypoint_graph::encode_frame(all[i]))
+                    .send()
                     .map_err(|e| ipc("sending a keypoint graph")(&e))?;
                 graph_notifier
                     .notify()
@@ -422,8 +319,8 @@ pub fn run(config: &Config) -> anyhow::Result<()> {
         }
         if id.has_event_from(&heart_guard) {
             heart.set(
-                active.map(|a| a.episode_id).unwrap_or(0),
-                demos.keyframes.len() as u32,
+                session.episode().unwrap_or(0),
+                session.demo_count() as u32,
                 0,
             );
             heart.beat()?;
@@ -433,49 +330,22 @@ pub fn run(config: &Config) -> anyhow::Result<()> {
     .context("matcher role")
 }
 
-/// Appends a demo frame to its file; on the last frame, persists the file and returns the demo.
-fn store_frame(
-    dir: &std::path::Path,
-    uploads: &mut BTreeMap<u64, DemoWriter>,
-    pending: &mut BTreeMap<u64, Vec<DemoFrame>>,
-    header: DemoFrameHeader,
-    frame: DemoFrame,
-) -> anyhow::Result<Option<Vec<DemoFrame>>> {
-    if header.frame_index == 0 {
-        uploads.remove(&header.demo_id);
-        pending.remove(&header.demo_id);
-        uploads.insert(header.demo_id, DemoWriter::create(dir, header.demo_id)?);
-    }
-    let writer = uploads.get_mut(&header.demo_id).with_context(|| {
-        format!(
-            "frame {} of demo {} before its frame 0",
-            header.frame_index, header.demo_id
-        )
-    })?;
-    writer.append(&frame)?;
-    pending.entry(header.demo_id).or_default().push(frame);
-    if header.flags & DEMO_LAST_FRAME == 0 {
-        return Ok(None);
-    }
-    let writer = uploads
-        .remove(&header.demo_id)
-        .context("demo writer vanished")?;
-    writer.finish()?;
-    Ok(pending.remove(&header.demo_id))
-}
-
 #[cfg(test)]
 mod tests {
     use std::collections::HashMap;
 
     use matching_correspond::{
-        Identity, dense_match::MatchingMethod, descriptor::BuiltinDescriptor,
+        Identity, ObservedFrame,
+        dense_match::MatchingMethod,
+        descriptor::BuiltinDescriptor,
+        real::{RealConfig, RealCorrespondence, lucas_kanade_factory},
+        track::LucasKanadeConfig,
     };
     use matching_geometry::pose::Vec3;
     use matching_ipc_schema::NO_ANCHOR;
 
     use super::*;
-    use crate::scene::{SimScene, record_demo, sim_renderer, sim_scene};
+    use crate::scene::{SimScene, record_demo, rgbd_frames, sim_renderer, sim_scene};
 
     /// The ground-truth anchors a frame carries: (object, anchor) → observed position.
     fn anchors(frame: &DemoFrame) -> HashMap<(u8, u32), Vec3> {
@@ -539,9 +409,9 @@ mod tests {
             .unwrap()
             .into_iter()
             .collect();
-        let (_, keyframes) = demo_frames(&demo).unwrap();
-        let recording = demo_recording(&demo, keyframes.clone()).unwrap();
-        let live_rgbd = demo_recording(&live, vec![0]).unwrap().frames;
+        let recording = matcher_demo(&demo, true).unwrap().recording.unwrap();
+        let keyframes = recording.keyframes.clone();
+        let live_rgbd = rgbd_frames(&live).unwrap();
         let mut real = RealCorrespondence::new(
             RealConfig {
                 method: MatchingMethod::TwoStage,

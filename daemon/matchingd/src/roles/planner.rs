@@ -12,14 +12,13 @@ use matching_client::{
 };
 use matching_geometry::pose::pose_to_array;
 use matching_ipc_schema::{
-    ActionChunk, ArmCommand, CHUNK_ACTIONS, ChunkRequest, EpisodeControl, MessageHeader,
-    RobotState, episode, hold, role, services as names,
+    ActionChunk, ArmCommand, ChunkRequest, EpisodeControl, MessageHeader, RobotState, episode,
+    hold, role, services as names,
 };
-use matching_planner::controller::{Command, Controller, Hold, Request};
-use matching_policy::Action;
+use matching_planner::controller::{Command, Controller, Hold};
 
 use crate::{
-    codec::{RejectionCounts, chunk, robot_state},
+    codec::{RejectionCounts, chunk, chunk_request, robot_state},
     config::{Config, SimClock},
     heartbeat::{HEARTBEAT_PERIOD, Heart},
     roles::{MessageInbox, event_loop},
@@ -33,23 +32,6 @@ fn hold_code(h: Hold) -> u32 {
         Hold::StaleState => hold::STALE_STATE,
         Hold::Unreachable => hold::UNREACHABLE,
     }
-}
-
-fn request_message(r: &Request, episode_id: u64, now: u64) -> ChunkRequest {
-    let mut request = ChunkRequest {
-        header: MessageHeader::new(r.sequence, now),
-        episode_id,
-        world_from_current: pose_to_array(&r.world_from_current),
-        seed_count: r.seed.len().min(CHUNK_ACTIONS) as u32,
-        ..ChunkRequest::default()
-    };
-    for (slot, (p, g)) in request.seed.iter_mut().zip(&r.seed) {
-        *slot = chunk::encode_action(&Action {
-            current_from_action: *p,
-            gripper_closed: *g,
-        });
-    }
-    request
 }
 
 fn command_message(c: &Command, episode_id: u64, sequence: u64, now: u64) -> ArmCommand {
@@ -222,7 +204,7 @@ impl PlannerState {
         let request = tick
             .request
             .as_ref()
-            .map(|r| request_message(r, self.episode_id, now));
+            .map(|r| chunk_request::encode(r, self.episode_id, now));
         let c = &tick.command;
         self.holding = c.hold != Hold::Moving;
         if self.controller.counters().ik_failures > self.ik_failures {

@@ -9,10 +9,9 @@ use matching_client::{
     services::{Services, Svc, ipc},
 };
 use matching_correspond::KeypointGraph;
-use matching_geometry::pose::pose_from_array;
 use matching_ipc_schema::{
-    ActionChunk, CHUNK_ACTIONS, ChunkRequest, EpisodeControl, KeypointFrame, KeypointGraphHeader,
-    SCHEMA_VERSION, episode, role, services as names,
+    ActionChunk, ChunkRequest, EpisodeControl, KeypointFrame, KeypointGraphHeader, episode, role,
+    services as names,
 };
 use matching_policy::{Action, DiffusionPolicy, Policy, RetargetPolicy, diffusion::SamplerConfig};
 
@@ -20,6 +19,7 @@ use crate::{
     codec::{
         RejectionCounts,
         chunk::{self, Chunk},
+        chunk_request::{self, EpisodeRequest},
         keypoint_graph,
     },
     config::{Config, SimClock},
@@ -27,41 +27,44 @@ use crate::{
     roles::{MessageInbox, SliceInbox, event_loop},
 };
 
-/// The chunk that answers `request` on `graph`, captured at `capture_nanos`.
+/// The chunk that answers `asked` on `graph`, captured at `capture_nanos`: the seed brought
+/// into the graph's current frame, and the policy's actions.
 fn answer(
     policy: &mut dyn Policy,
-    request: &ChunkRequest,
+    asked: &EpisodeRequest,
     graph: &KeypointGraph,
     capture_nanos: u64,
 ) -> Result<Chunk, matching_policy::PolicyError> {
     let world_from_current = graph.current.world_from_gripper;
-    let request_frame = pose_from_array(&request.world_from_current);
-    let seed: Vec<Action> = request.seed[..(request.seed_count as usize).min(CHUNK_ACTIONS)]
+    let seed: Vec<Action> = asked
+        .request
+        .seed
         .iter()
-        .map(|a| Action {
-            current_from_action: world_from_current.inverse()
-                * request_frame
-                * pose_from_array(&a.current_from_action),
-            gripper_closed: chunk::gripper_closed(a.gripper),
+        .map(|(pose, closed)| {
+            Action {
+                current_from_action: *pose,
+                gripper_closed: *closed,
+            }
+            .reexpressed(asked.request.world_from_current, world_from_current)
         })
         .collect();
     Ok(Chunk {
-        episode_id: request.episode_id,
-        request_sequence: request.header.sequence,
+        episode_id: asked.episode_id,
+        request_sequence: asked.request.sequence,
         world_from_current,
         actions: policy.predict(graph, &seed)?,
         capture_nanos,
     })
 }
 
-/// An answer to `request` without actions (lockstep: the planner goes on and asks again).
-fn no_chunk(request: &ChunkRequest) -> Chunk {
+/// An answer to `asked` without actions (lockstep: the planner goes on and asks again).
+fn no_chunk(asked: &EpisodeRequest) -> Chunk {
     Chunk {
-        episode_id: request.episode_id,
-        request_sequence: request.header.sequence,
-        world_from_current: pose_from_array(&request.world_from_current),
+        episode_id: asked.episode_id,
+        request_sequence: asked.request.sequence,
+        world_from_current: asked.request.world_from_current,
         actions: Vec::new(),
-        capture_nanos: request.header.capture_stamp_nanos,
+        capture_nanos: asked.stamp_nanos,
     }
 }
 
@@ -110,7 +113,7 @@ pub fn run(config: &Config) -> anyhow::Result<()> {
     let clock_check = !lockstep;
     let mut rejections = RejectionCounts::default();
     let mut latest: Option<(KeypointGraphHeader, KeypointGraph)> = None;
-    let mut waiting: Option<ChunkRequest> = None;
+    let mut waiting: Option<EpisodeRequest> = None;
     let mut episode_id = 0u64;
     let mut sequence = 0u64;
     event_loop(&waitset, |id| {
@@ -144,21 +147,26 @@ pub fn run(config: &Config) -> anyhow::Result<()> {
             Ok(())
         })?;
         requests.drain(|s| {
-            let r = *s.payload();
+            let asked = match chunk_request::decode(s.payload(), clock_check.then(monotonic_nanos))
+            {
+                Ok(asked) => asked,
+                Err(rejection) => {
+                    heart.dropped();
+                    rejections.count(names::CHUNK_REQUEST, &rejection);
+                    return Ok(());
+                }
+            };
             // A restarted policy missed the episode broadcast: the planner's requests say it.
-            if episode_id == 0 && r.episode_id != 0 && r.header.schema_version == SCHEMA_VERSION {
+            if episode_id == 0 && asked.episode_id != 0 {
                 tracing::info!(
-                    episode = r.episode_id,
+                    episode = asked.episode_id,
                     "policy: joining the running episode"
                 );
-                episode_id = r.episode_id;
+                episode_id = asked.episode_id;
                 policy.reset();
             }
-            if r.header.schema_version == SCHEMA_VERSION
-                && r.episode_id == episode_id
-                && episode_id != 0
-            {
-                waiting = Some(r);
+            if asked.episode_id == episode_id && episode_id != 0 {
+                waiting = Some(asked);
             } else {
                 heart.dropped();
             }
@@ -179,7 +187,7 @@ pub fn run(config: &Config) -> anyhow::Result<()> {
                             // planner asks again.
                             heart.dropped();
                             tracing::warn!(
-                                request = request.header.sequence,
+                                request = request.request.sequence,
                                 "policy: no chunk for this graph: {e}"
                             );
                             lockstep.then(|| no_chunk(&request))
