@@ -111,7 +111,10 @@ pub fn wire_layouts() -> Vec<TypeLayout> {
             episode_id,
             scene_sequence,
             demo_count,
-            frames_per_demo
+            frames_per_demo,
+            node_count,
+            node_anchor,
+            node_object
         }),
         describe!(Action {
             current_from_action,

@@ -172,7 +172,7 @@ pub struct KeypointFrame {
 /// then the current frame).
 #[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
 #[repr(C)]
-#[type_name("matchingd/KeypointGraphHeaderV1")]
+#[type_name("matchingd/KeypointGraphHeaderV2")]
 pub struct KeypointGraphHeader {
     /// Common header (capture time of the current scene frame).
     pub header: MessageHeader,
@@ -184,6 +184,13 @@ pub struct KeypointGraphHeader {
     pub demo_count: u32,
     /// Frames per demo (L).
     pub frames_per_demo: u32,
+    /// Scene nodes with an identity (at most [`SCENE_NODES`]; node `n` is node `n` of every
+    /// frame).
+    pub node_count: u32,
+    /// Each node's identity: the anchor (or matched point) index on its object.
+    pub node_anchor: [u32; SCENE_NODES],
+    /// Each node's identity: the object it lies on (the source's segmentation id).
+    pub node_object: [u8; SCENE_NODES],
 }
 
 /// One action: a gripper pose relative to the current gripper frame and a gripper command.

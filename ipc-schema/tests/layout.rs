@@ -27,7 +27,7 @@ fn sizes_and_alignments_are_pinned() {
     pin!(SceneFrameHeader, 288, 8);
     pin!(RobotState, 96, 8);
     pin!(KeypointFrame, 6488, 4);
-    pin!(KeypointGraphHeader, 48, 8);
+    pin!(KeypointGraphHeader, 136, 8);
     pin!(Action, 32, 4);
     pin!(ChunkRequest, 320, 8);
     pin!(ActionChunk, 328, 8);

@@ -163,13 +163,16 @@ class KeypointFrame(_Wire):
 class KeypointGraphHeader(_Wire):
     """Header of a keypoint graph; the frames follow as the sample's slice."""
 
-    _type_name = "matchingd/KeypointGraphHeaderV1"
+    _type_name = "matchingd/KeypointGraphHeaderV2"
     _fields_ = [
         ("header", MessageHeader),
         ("episode_id", U64),
         ("scene_sequence", U64),
         ("demo_count", U32),
         ("frames_per_demo", U32),
+        ("node_count", U32),
+        ("node_anchor", U32 * SCENE_NODES),
+        ("node_object", U8 * SCENE_NODES),
     ]
 
 

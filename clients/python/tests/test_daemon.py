@@ -87,6 +87,9 @@ def test_push_a_demo_and_receive_arm_commands(tmp_path) -> None:
         assert len(frames) == header.frames_per_demo + 1  # the demo's keyframes, then the current one
         current = frames[-1]
         assert sum(current.scene_valid) == wire.SCENE_NODES and set(current.scene_object) == {wire.OBJECT_ID_FIRST}
+        # Node identities travel in the header: one per node, on the object the frames name.
+        assert header.node_count == wire.SCENE_NODES
+        assert list(header.node_object) == list(current.scene_object)
         assert abs(current.world_from_gripper[2] - gripper[2]) < 1e-6
         target = np.array(moving[-1].world_from_gripper[:3])
         assert np.all(np.isfinite(target))

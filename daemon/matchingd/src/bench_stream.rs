@@ -14,7 +14,11 @@ use hdrhistogram::Histogram;
 use matching_client::monotonic_nanos;
 use matching_ipc_schema::{ArmCommand, hold, role};
 
-use crate::{bench_cmd::EpisodeCycle, config::Config, demo_cmd::start_on_sim};
+use crate::{
+    bench_cmd::EpisodeCycle,
+    config::{Config, Execute},
+    demo_cmd::start_on_sim,
+};
 
 /// What the stream came to.
 #[derive(Debug, Clone, serde::Serialize)]
@@ -58,7 +62,7 @@ pub fn measure(
     config.planner.controller_hz = controller_hz;
     config.planner.realtime_priority = realtime_priority;
     config.planner.robot = Some("generic6".into());
-    config.sim.execute = "joints".into();
+    config.sim.execute = Execute::Joints;
     let (_daemon, mut client) = start_on_sim(&config, None)?;
     let commands = client.arm_commands()?;
     let mut episodes = EpisodeCycle::new(&mut client, &config)?;

@@ -33,7 +33,7 @@ pub struct Config {
 #[serde(deny_unknown_fields, default, rename_all = "kebab-case")]
 pub struct SupervisorConfig {
     /// The roles to run, each as its own process.
-    pub roles: Vec<String>,
+    pub roles: Vec<Role>,
     /// A role whose last heartbeat is older than this is restarted, milliseconds.
     pub heartbeat_timeout_ms: u64,
     /// First restart delay, milliseconds; doubles per consecutive restart.
@@ -58,10 +58,10 @@ pub struct SimConfig {
     /// Seed of the reference layout (where the demo is recorded).
     pub layout_seed: u64,
     /// The episode's layout: `reference`, `layout-easy` or `layout-hard`.
-    pub layout: String,
+    pub layout: SimLayout,
     /// What the simulated arm executes: `pose` (each command's gripper pose) or `joints` (its
     /// IK joint targets, through forward kinematics of `planner.robot`).
-    pub execute: String,
+    pub execute: Execute,
     /// Scene frames per second.
     pub camera_hz: f64,
     /// Cameras used, of the 3 around the table (front, left, right).
@@ -75,6 +75,93 @@ pub struct SimConfig {
     /// controller period at a time and waits for the pipeline: outcomes do not depend on machine
     /// load and a seed reproduces exactly).
     pub clock: SimClock,
+}
+
+/// A choice's name as the config and the command line spell it.
+fn choice_name<T: clap::ValueEnum>(
+    choice: &T,
+    f: &mut std::fmt::Formatter<'_>,
+) -> std::fmt::Result {
+    match choice.to_possible_value() {
+        Some(value) => f.write_str(value.get_name()),
+        None => Ok(()),
+    }
+}
+
+/// Each choice displays as it is spelt in the config.
+macro_rules! display_as_spelt {
+    ($($choice:ty),*) => {$(
+        impl std::fmt::Display for $choice {
+            fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+                choice_name(self, f)
+            }
+        }
+    )*};
+}
+
+display_as_spelt!(Role, SimLayout, Execute, SimClock, Matching, PolicyKind);
+
+/// A role the supervisor runs as its own process (`supervisor.roles`).
+#[derive(
+    Debug, Clone, Copy, Deserialize, Serialize, PartialEq, Eq, PartialOrd, Ord, clap::ValueEnum,
+)]
+#[serde(rename_all = "kebab-case")]
+pub enum Role {
+    /// The embedded simulated robot and cameras.
+    Sim,
+    /// A camera source replaying a MatchingEngine task set.
+    Capture,
+    /// Demos, episodes, frame → keypoint graph.
+    Matcher,
+    /// Request → chunk.
+    Policy,
+    /// Chunks → arm commands.
+    Planner,
+}
+
+/// The episode's layout in the simulator (`sim.layout`).
+#[derive(Debug, Clone, Copy, Deserialize, Serialize, PartialEq, Eq, clap::ValueEnum)]
+#[serde(rename_all = "kebab-case")]
+pub enum SimLayout {
+    /// The demo's own layout.
+    Reference,
+    /// Objects moved and turned a little (METHOD.md's Layout-Easy).
+    LayoutEasy,
+    /// Objects moved and turned round (Layout-Hard).
+    LayoutHard,
+}
+
+/// What the simulated arm executes (`sim.execute`).
+#[derive(Debug, Clone, Copy, Deserialize, Serialize, PartialEq, Eq, clap::ValueEnum)]
+#[serde(rename_all = "kebab-case")]
+pub enum Execute {
+    /// Each command's gripper pose.
+    Pose,
+    /// Each command's IK joint targets, through forward kinematics of `planner.robot`.
+    Joints,
+}
+
+/// Where the matcher's correspondences come from (`matcher.matching`).
+#[derive(Debug, Clone, Copy, Deserialize, Serialize, PartialEq, Eq, clap::ValueEnum)]
+#[serde(rename_all = "kebab-case")]
+pub enum Matching {
+    /// The simulator's ground-truth anchors.
+    Gt,
+    /// RGB-D only: view alignment and dense matching, then tracking.
+    TwoStage,
+    /// RGB-D only, the ablation: descriptors fused and matched in 3D, then tracking.
+    Naive,
+}
+
+/// Which policy answers chunk requests (`policy.kind`).
+#[derive(Debug, Clone, Copy, Deserialize, Serialize, PartialEq, Eq, Default, clap::ValueEnum)]
+#[serde(rename_all = "kebab-case")]
+pub enum PolicyKind {
+    /// The diffusion policy on `policy.checkpoint`.
+    #[default]
+    Learned,
+    /// The retargeting baseline: the demo's gripper poses moved with each object.
+    Retarget,
 }
 
 /// How the simulator's time runs (`sim.clock`).
@@ -137,7 +224,7 @@ pub struct MatcherConfig {
     /// Where correspondences come from: `gt` (the simulator's ground-truth anchors),
     /// `two-stage` (RGB-D only: view alignment and dense matching, then tracking) or `naive`
     /// (the ablation: descriptors fused in 3D, matched in 3D, then tracking).
-    pub matching: String,
+    pub matching: Matching,
     /// The built-in descriptor's checkpoint for `two-stage` and `naive` (from `matching-train
     /// train-descriptor`); the one shipped in the build when unset.
     pub descriptor: Option<PathBuf>,
@@ -151,7 +238,7 @@ pub struct MatcherConfig {
 impl Default for MatcherConfig {
     fn default() -> Self {
         Self {
-            matching: "gt".into(),
+            matching: Matching::Gt,
             descriptor: None,
             onnx_model: None,
             onnx_input_size: [224, 224],
@@ -163,10 +250,10 @@ impl MatcherConfig {
     /// The matching method of a real-matching setting, `None` for `gt`.
     pub fn method(&self) -> Option<matching_correspond::dense_match::MatchingMethod> {
         use matching_correspond::dense_match::MatchingMethod;
-        match self.matching.as_str() {
-            "two-stage" => Some(MatchingMethod::TwoStage),
-            "naive" => Some(MatchingMethod::Naive),
-            _ => None,
+        match self.matching {
+            Matching::TwoStage => Some(MatchingMethod::TwoStage),
+            Matching::Naive => Some(MatchingMethod::Naive),
+            Matching::Gt => None,
         }
     }
 
@@ -216,19 +303,10 @@ impl MatcherConfig {
     }
 }
 
-/// `policy.kind` of the diffusion policy.
-pub const LEARNED_POLICY: &str = "learned";
-/// `policy.kind` of the retargeting baseline.
-pub const RETARGET_POLICY: &str = "retarget";
-/// Every `policy.kind`.
-pub const POLICY_KINDS: [&str; 2] = [LEARNED_POLICY, RETARGET_POLICY];
-/// The policy the daemon runs when its config names none (`policy.kind`).
-pub const DEFAULT_POLICY: &str = LEARNED_POLICY;
-
 impl PolicyConfig {
     /// Whether the learned (diffusion) policy runs.
     pub fn is_learned(&self) -> bool {
-        self.kind == LEARNED_POLICY
+        self.kind == PolicyKind::Learned
     }
 
     /// The learned policy's network: `checkpoint`'s, else the one built in.
@@ -263,7 +341,7 @@ impl PolicyConfig {
 pub struct PolicyConfig {
     /// Which policy answers chunk requests: `learned` (the diffusion policy on `checkpoint`) or
     /// `retarget` (the retargeting baseline: the demo's gripper poses moved with each object).
-    pub kind: String,
+    pub kind: PolicyKind,
     /// The learned policy's checkpoint (safetensors, see `matching_policy::checkpoint`); the one
     /// shipped in the build (`models/default/policy.safetensors`) when unset.
     pub checkpoint: Option<PathBuf>,
@@ -276,7 +354,7 @@ pub struct PolicyConfig {
 impl Default for PolicyConfig {
     fn default() -> Self {
         Self {
-            kind: DEFAULT_POLICY.into(),
+            kind: PolicyKind::default(),
             checkpoint: None,
             denoising_steps: 4,
             seed: 0,
@@ -289,7 +367,7 @@ impl Default for PolicyConfig {
 #[serde(deny_unknown_fields, default, rename_all = "kebab-case")]
 pub struct PlannerConfig {
     /// `overlap`, `half` or `whole`.
-    pub schedule: String,
+    pub schedule: matching_planner::Schedule,
     /// Arm commands per second.
     pub controller_hz: f64,
     /// Largest gripper speed, m/s.
@@ -345,9 +423,7 @@ impl Default for Config {
 impl Default for SupervisorConfig {
     fn default() -> Self {
         Self {
-            roles: ["sim", "matcher", "policy", "planner"]
-                .map(String::from)
-                .to_vec(),
+            roles: vec![Role::Sim, Role::Matcher, Role::Policy, Role::Planner],
             heartbeat_timeout_ms: 3000,
             restart_backoff_ms: 200,
             max_restart_backoff_ms: 5000,
@@ -362,8 +438,8 @@ impl Default for SimConfig {
             split: matching_sim::split::Split::Train,
             family: Some("pick-place".into()),
             layout_seed: 1,
-            layout: "layout-easy".into(),
-            execute: "pose".into(),
+            layout: SimLayout::LayoutEasy,
+            execute: Execute::Pose,
             camera_hz: 10.0,
             cameras: 3,
             width: 160,
@@ -376,7 +452,7 @@ impl Default for SimConfig {
 impl Default for PlannerConfig {
     fn default() -> Self {
         Self {
-            schedule: "overlap".into(),
+            schedule: matching_planner::Schedule::Overlap,
             controller_hz: 100.0,
             max_speed_m_s: 0.25,
             max_rotation_rad_s: 1.5,
@@ -396,9 +472,6 @@ impl Default for PlannerConfig {
         }
     }
 }
-
-/// The roles a supervisor can run.
-pub const ROLES: [&str; 5] = ["sim", "capture", "matcher", "policy", "planner"];
 
 fn check(ok: bool, key: &str, value: impl std::fmt::Display, expected: &str) -> anyhow::Result<()> {
     if ok {
@@ -453,28 +526,28 @@ impl Config {
             format!("{:?}", self.instance),
             "letters, digits, - and _ only",
         )?;
-        for role in &self.supervisor.roles {
-            check(
-                ROLES.contains(&role.as_str()),
-                "supervisor.roles",
-                format!("{role:?}"),
-                "each one of sim, capture, matcher, policy, planner",
-            )?;
-        }
-        let has = |r: &str| self.supervisor.roles.iter().any(|x| x == r);
+        let roles = &self.supervisor.roles;
+        let distinct: std::collections::BTreeSet<&Role> = roles.iter().collect();
         check(
-            !(has("sim") && has("capture")),
+            !roles.is_empty() && distinct.len() == roles.len(),
+            "supervisor.roles",
+            format!("{roles:?}"),
+            "one or more of sim, capture, matcher, policy, planner, each at most once",
+        )?;
+        let has = |r: Role| roles.contains(&r);
+        check(
+            !(has(Role::Sim) && has(Role::Capture)),
             "supervisor.roles",
             format!("{:?}", self.supervisor.roles),
             "sim or capture, not both (both are camera sources)",
         )?;
         check(
-            self.sim.clock == SimClock::Realtime || has("sim"),
+            self.sim.clock == SimClock::Realtime || has(Role::Sim),
             "sim.clock",
             "\"lockstep\"",
             "realtime unless the sim role runs (only the simulator can hold the clock)",
         )?;
-        if has("capture") {
+        if has(Role::Capture) {
             let file = self
                 .capture
                 .file
@@ -512,16 +585,9 @@ impl Config {
             )?;
         }
         check(
-            ["reference", "layout-easy", "layout-hard"].contains(&self.sim.layout.as_str()),
-            "sim.layout",
-            format!("{:?}", self.sim.layout),
-            "reference, layout-easy or layout-hard",
-        )?;
-        check(
-            self.sim.execute == "pose"
-                || (self.sim.execute == "joints" && self.planner.robot.is_some()),
+            self.sim.execute == Execute::Pose || self.planner.robot.is_some(),
             "sim.execute",
-            format!("{:?}", self.sim.execute),
+            format!("{:?}", self.sim.execute.to_string()),
             "pose, or joints with planner.robot set",
         )?;
         check(
@@ -547,12 +613,6 @@ impl Config {
             "sim.height",
             self.sim.height,
             "within 6..=960",
-        )?;
-        check(
-            ["gt", "two-stage", "naive"].contains(&self.matcher.matching.as_str()),
-            "matcher.matching",
-            format!("{:?}", self.matcher.matching),
-            "gt, two-stage or naive",
         )?;
         if self.matcher.method().is_some()
             && let Err(e) = self.matcher.load_descriptor()
@@ -580,31 +640,19 @@ impl Config {
                 self.planner.robot.as_deref().unwrap_or_default()
             );
         }
-        check(
-            POLICY_KINDS.contains(&self.policy.kind.as_str()),
-            "policy.kind",
-            format!("{:?}", self.policy.kind),
-            "learned or retarget",
-        )?;
         if let Some(c) = &self.policy.checkpoint {
             if !self.policy.is_learned() {
                 bail!(
                     "config: policy.checkpoint = {:?} is set but policy.kind = {:?} does not use \
                      it (set policy.kind = \"learned\")",
                     c.display(),
-                    self.policy.kind
+                    self.policy.kind.to_string()
                 );
             }
             if let Err(e) = matching_policy::checkpoint::load(c) {
                 bail!("config: policy.checkpoint = {:?}: {e}", c.display());
             }
         }
-        check(
-            matching_planner::Schedule::parse(&self.planner.schedule).is_some(),
-            "planner.schedule",
-            format!("{:?}", self.planner.schedule),
-            "overlap, half or whole",
-        )?;
         check(
             (10.0..=1000.0).contains(&self.planner.controller_hz),
             "planner.controller-hz",
@@ -678,18 +726,12 @@ impl Config {
         Ok(())
     }
 
-    /// The planner's schedule.
-    pub fn schedule(&self) -> matching_planner::Schedule {
-        matching_planner::Schedule::parse(&self.planner.schedule)
-            .unwrap_or(matching_planner::Schedule::Overlap)
-    }
-
     /// The planner's controller settings.
     pub fn controller_settings(&self) -> matching_planner::controller::ControllerSettings {
         use matching_geometry::pose::Vec3;
         let p = &self.planner;
         matching_planner::controller::ControllerSettings {
-            schedule: self.schedule(),
+            schedule: self.planner.schedule,
             limits: matching_planner::Limits {
                 max_speed_m_s: p.max_speed_m_s,
                 max_rotation_rad_s: p.max_rotation_rad_s,
@@ -717,7 +759,7 @@ mod tests {
     #[test]
     fn a_written_config_reads_back_the_same() {
         let mut config = Config::default();
-        config.sim.execute = "joints".into();
+        config.sim.execute = Execute::Joints;
         config.sim.family = None;
         config.planner.robot = Some("generic6".into());
         config.planner.workspace_min = [0.1, -0.5, 0.02];
@@ -762,13 +804,39 @@ mod tests {
             let e = Config::parse(text).unwrap_err().to_string();
             assert!(e.contains(key), "{text}: {e}");
         }
-        let schedule = Config::parse("[planner]\nschedule = \"sometimes\"\n")
-            .unwrap_err()
-            .to_string();
-        assert!(
-            schedule.contains("planner.schedule") && schedule.contains("sometimes"),
-            "{schedule}"
-        );
+        // A choice outside its values: the error names the key, the value and every allowed one.
+        for (text, allowed) in [
+            (
+                "[planner]\nschedule = \"sometimes\"\n",
+                "`overlap`, `half`, `whole`",
+            ),
+            (
+                "[matcher]\nmatching = \"magic\"\n",
+                "`gt`, `two-stage`, `naive`",
+            ),
+            (
+                "[sim]\nlayout = \"sideways\"\n",
+                "`reference`, `layout-easy`, `layout-hard`",
+            ),
+            ("[sim]\nexecute = \"dance\"\n", "`pose` or `joints`"),
+            (
+                "[supervisor]\nroles = [\"sim\", \"camera\"]\n",
+                "`sim`, `capture`, `matcher`, `policy`, `planner`",
+            ),
+        ] {
+            let e = Config::parse(text).unwrap_err().to_string();
+            let line = text.lines().nth(1).unwrap();
+            assert!(e.contains(line) && e.contains(allowed), "{text}: {e}");
+        }
+        for roles in ["[]", "[\"sim\", \"matcher\", \"sim\"]"] {
+            let e = Config::parse(&format!("[supervisor]\nroles = {roles}\n"))
+                .unwrap_err()
+                .to_string();
+            assert!(
+                e.contains("supervisor.roles") && e.contains("at most once"),
+                "{roles}: {e}"
+            );
+        }
         let typed = Config::parse("[sim]\ncamera-hz = \"fast\"\n")
             .unwrap_err()
             .to_string();
@@ -834,7 +902,9 @@ mod tests {
             .unwrap_err()
             .to_string();
         assert!(
-            kind.contains("policy.kind") && kind.contains("neural"),
+            kind.contains("kind")
+                && kind.contains("neural")
+                && kind.contains("`learned` or `retarget`"),
             "{kind}"
         );
         let unused =

@@ -11,11 +11,12 @@ use std::{
 };
 
 use anyhow::Context;
+use matching_planner::Schedule;
 use matching_plot::Bar;
 use matching_sim::split::Split;
 
 use crate::{
-    config::{Config, LEARNED_POLICY, POLICY_KINDS, SimClock},
+    config::{Config, Matching, PolicyKind, SimClock, SimLayout},
     demo_cmd::{run_episode_with_demos, start_on_sim},
     scene::sim_scene,
 };
@@ -35,10 +36,10 @@ pub enum Level {
 }
 
 impl Level {
-    fn layout(self) -> &'static str {
+    fn layout(self) -> SimLayout {
         match self {
-            Level::LayoutHard => "layout-hard",
-            _ => "layout-easy",
+            Level::LayoutHard => SimLayout::LayoutHard,
+            _ => SimLayout::LayoutEasy,
         }
     }
 
@@ -76,6 +77,11 @@ impl SeedRange {
     }
 }
 
+/// A planner schedule from the command line.
+fn parse_schedule(text: &str) -> Result<Schedule, String> {
+    Schedule::parse(text).ok_or_else(|| format!("`{text}`: expected overlap, half or whole"))
+}
+
 /// The Wilson score interval of `successes` in `episodes` at 95 % confidence, as fractions.
 pub fn wilson_interval(successes: usize, episodes: usize) -> (f64, f64) {
     if episodes == 0 {
@@ -95,8 +101,8 @@ pub fn wilson_interval(successes: usize, episodes: usize) -> (f64, f64) {
 pub struct EvalOptions {
     /// The policy: learned or retarget (default: the base config's `policy.kind`; learned when
     /// --checkpoint is given).
-    #[arg(long, value_parser = POLICY_KINDS)]
-    pub policy: Option<String>,
+    #[arg(long, value_enum)]
+    pub policy: Option<PolicyKind>,
     /// The learned policy's checkpoint (default: the base config's, else the one built in).
     #[arg(long)]
     pub checkpoint: Option<PathBuf>,
@@ -118,11 +124,11 @@ pub struct EvalOptions {
     #[arg(long, value_enum, default_value = "lockstep")]
     pub clock: SimClock,
     /// Planner schedule: overlap, half or whole (default: the base config's).
-    #[arg(long)]
-    pub planner: Option<String>,
+    #[arg(long, value_parser = parse_schedule)]
+    pub planner: Option<Schedule>,
     /// Correspondences: gt, two-stage or naive (default: the base config's `matcher.matching`).
-    #[arg(long)]
-    pub matching: Option<String>,
+    #[arg(long, value_enum)]
+    pub matching: Option<Matching>,
     /// Only this task family (all families by default).
     #[arg(long)]
     pub family: Option<String>,
@@ -239,21 +245,21 @@ fn episode_config(base: &Config, options: &EvalOptions, i: usize) -> Config {
     c.sim.task_seed = options.first_seed() + i as u64;
     c.sim.layout_seed = options.first_seed() + i as u64;
     c.sim.clock = options.clock;
-    c.sim.layout = options.level.layout().into();
+    c.sim.layout = options.level.layout();
     c.sim.split = options.level.split();
     c.sim.family.clone_from(&options.family);
-    if let Some(kind) = &options.policy {
-        c.policy.kind.clone_from(kind);
+    if let Some(kind) = options.policy {
+        c.policy.kind = kind;
     }
     if options.checkpoint.is_some() {
-        c.policy.kind = LEARNED_POLICY.into();
+        c.policy.kind = PolicyKind::Learned;
         c.policy.checkpoint.clone_from(&options.checkpoint);
     }
-    if let Some(p) = &options.planner {
-        c.planner.schedule.clone_from(p);
+    if let Some(p) = options.planner {
+        c.planner.schedule = p;
     }
-    if let Some(m) = &options.matching {
-        c.matcher.matching.clone_from(m);
+    if let Some(m) = options.matching {
+        c.matcher.matching = m;
     }
     c
 }
@@ -261,39 +267,40 @@ fn episode_config(base: &Config, options: &EvalOptions, i: usize) -> Config {
 /// The cells of the ablation grid: planner × demos × policy on the options' correspondences
 /// (`base_matching`, the base config's, when the options name none), then, for each policy with
 /// the overlap planner and one demo, two-stage and naive matching.
-fn grid_cells(options: &EvalOptions, base_matching: &str) -> Vec<(String, EvalOptions)> {
+fn grid_cells(options: &EvalOptions, base_matching: Matching) -> Vec<(String, EvalOptions)> {
     let mut cells = Vec::new();
-    for policy in POLICY_KINDS {
+    for policy in [PolicyKind::Learned, PolicyKind::Retarget] {
         let checkpoint = options
             .checkpoint
             .clone()
-            .filter(|_| policy == LEARNED_POLICY);
-        let cell = |planner: &str, demos: u8, matching: Option<String>| {
-            let name = matching.as_deref().unwrap_or(base_matching).to_owned();
+            .filter(|_| policy == PolicyKind::Learned);
+        let cell = |planner: Schedule, demos: u8, matching: Option<Matching>| {
+            let name = matching.unwrap_or(base_matching);
+            let planner_name = planner.name();
             (
-                format!("{policy}, {planner}, {demos} demo(s), {name} matching"),
+                format!("{policy}, {planner_name}, {demos} demo(s), {name} matching"),
                 EvalOptions {
-                    policy: Some(policy.into()),
+                    policy: Some(policy),
                     checkpoint: checkpoint.clone(),
-                    planner: Some(planner.into()),
+                    planner: Some(planner),
                     demos,
                     grid: false,
                     out: options
                         .out
-                        .join(format!("{policy}-{planner}-{demos}demo-{name}")),
+                        .join(format!("{policy}-{planner_name}-{demos}demo-{name}")),
                     matching,
                     ..options.clone()
                 },
             )
         };
-        for planner in ["overlap", "half", "whole"] {
+        for planner in Schedule::ALL {
             for demos in [1u8, 2] {
-                cells.push(cell(planner, demos, options.matching.clone()));
+                cells.push(cell(planner, demos, options.matching));
             }
         }
-        for real in ["two-stage", "naive"] {
-            if options.matching.as_deref().unwrap_or(base_matching) != real {
-                cells.push(cell("overlap", 1, Some(real.into())));
+        for real in [Matching::TwoStage, Matching::Naive] {
+            if options.matching.unwrap_or(base_matching) != real {
+                cells.push(cell(Schedule::Overlap, 1, Some(real)));
             }
         }
     }
@@ -326,7 +333,7 @@ pub fn run_grid(options: &EvalOptions) -> anyhow::Result<()> {
         None => Config::default(),
     };
     let mut grid = String::new();
-    for (label, cell) in grid_cells(options, &base.matcher.matching) {
+    for (label, cell) in grid_cells(options, base.matcher.matching) {
         let results = match finished_cell(&base, &cell) {
             Some(results) => {
                 eprintln!(
@@ -420,7 +427,7 @@ pub fn run(options: &EvalOptions) -> anyhow::Result<Vec<EpisodeResult>> {
         .with_context(|| format!("creating {}", options.out.display()))?;
     let first = episode_config(&base, options, 0);
     first.validate()?;
-    let policy = first.policy.kind.clone();
+    let policy = first.policy.kind.to_string();
     let episodes: Vec<usize> = match options.replay {
         Some(i) => vec![i],
         None => (0..options.episodes).collect(),
@@ -578,7 +585,7 @@ mod tests {
     #[test]
     fn the_grid_varies_planner_demos_policy_and_matching_in_distinct_folders() {
         let options = Cli::parse_from(["eval", "--grid", "--checkpoint", "p.safetensors"]).options;
-        let cells = grid_cells(&options, "gt");
+        let cells = grid_cells(&options, Matching::Gt);
         // (3 planners × 2 demo counts + two-stage + naive) × (learned, retarget).
         assert_eq!(cells.len(), 16);
         let folders: std::collections::BTreeSet<_> =
@@ -586,24 +593,24 @@ mod tests {
         assert_eq!(folders.len(), cells.len());
         let naive: Vec<_> = cells
             .iter()
-            .filter(|c| c.1.matching.as_deref() == Some("naive"))
+            .filter(|c| c.1.matching == Some(Matching::Naive))
             .collect();
         assert_eq!(naive.len(), 2);
         assert!(
             naive
                 .iter()
-                .all(|c| c.1.planner.as_deref() == Some("overlap") && c.1.demos == 1)
+                .all(|c| c.1.planner == Some(Schedule::Overlap) && c.1.demos == 1)
         );
         assert!(cells.iter().all(|c| !c.1.grid));
         // Asked for two-stage, the main grid runs on it and only naive is added.
         let options = Cli::parse_from(["eval", "--grid", "--matching", "two-stage"]).options;
-        let cells = grid_cells(&options, "gt");
+        let cells = grid_cells(&options, Matching::Gt);
         assert_eq!(cells.len(), 14);
-        assert_eq!(cells[6].1.matching.as_deref(), Some("naive"));
+        assert_eq!(cells[6].1.matching, Some(Matching::Naive));
         // Without --checkpoint the learned cells run the built-in checkpoint; without --matching
         // the cells are named after the base config's.
         let options = Cli::parse_from(["eval", "--grid"]).options;
-        let cells = grid_cells(&options, "two-stage");
+        let cells = grid_cells(&options, Matching::TwoStage);
         assert_eq!(cells.len(), 14);
         assert!(cells[0].0.contains("two-stage matching"), "{}", cells[0].0);
         assert!(cells[0].1.out.ends_with("learned-overlap-1demo-two-stage"));
@@ -718,7 +725,7 @@ mod tests {
             seconds: 3.0,
         }];
         let base = Config::default();
-        write_outputs(&cell, &base, LEARNED_POLICY, &results).unwrap();
+        write_outputs(&cell, &base, "learned", &results).unwrap();
         // The same bytes elsewhere: the same checkpoint.
         let moved = EvalOptions {
             checkpoint: Some(b.clone()),

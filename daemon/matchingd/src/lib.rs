@@ -11,6 +11,7 @@ pub mod demo_store;
 pub mod eval_cmd;
 pub mod heartbeat;
 pub mod lockstep;
+pub mod logging;
 pub mod recorder;
 pub mod roles;
 pub mod scene;

@@ -11,6 +11,13 @@ use clap::{Parser, Subcommand};
 #[derive(Debug, Parser)]
 #[command(name = "matchingd", version, about)]
 struct Cli {
+    /// More log output: -v debug (with each stage's time per message), -vv trace. RUST_LOG,
+    /// when set, overrides both flags.
+    #[arg(short, long, action = clap::ArgAction::Count, global = true)]
+    verbose: u8,
+    /// Less log output: -q warnings and errors, -qq errors only.
+    #[arg(short, long, action = clap::ArgAction::Count, global = true)]
+    quiet: u8,
     #[command(subcommand)]
     command: Command,
 }
@@ -82,8 +89,9 @@ enum Command {
     },
     /// Run one role (the supervisor starts these).
     Role {
-        /// sim, matcher, policy or planner.
-        name: String,
+        /// The role.
+        #[arg(value_enum)]
+        name: matchingd::config::Role,
         /// The config file.
         #[arg(long)]
         config: PathBuf,
@@ -99,15 +107,10 @@ enum Command {
 }
 
 fn main() -> std::process::ExitCode {
-    tracing_subscriber::fmt()
-        .with_env_filter(
-            tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()),
-        )
-        .with_writer(std::io::stderr)
-        .init();
+    let cli = Cli::parse();
+    matchingd::logging::init(cli.verbose.min(8) as i8 - cli.quiet.min(8) as i8);
     // iceoryx2 warns on stderr that it runs on its default config; that is our intent.
     iceoryx2::prelude::set_log_level(iceoryx2::prelude::LogLevel::Error);
-    let cli = Cli::parse();
     let result = match cli.command {
         Command::Dataset { command } => dataset_cmd::run(command),
         Command::Eval(options) => matchingd::eval_cmd::run(&options).map(|_| ()),
@@ -138,7 +141,7 @@ fn main() -> std::process::ExitCode {
         Command::Run { config, record } => matchingd::config::Config::load(&config)
             .and_then(|c| matchingd::supervisor::run(&c, &config, record.as_deref())),
         Command::Role { name, config } => {
-            matchingd::config::Config::load(&config).and_then(|c| matchingd::roles::run(&name, &c))
+            matchingd::config::Config::load(&config).and_then(|c| matchingd::roles::run(name, &c))
         }
     };
     match result {

@@ -25,7 +25,7 @@ use matching_sim::{
     world::{ObjectState, World},
 };
 
-use crate::config::SimConfig;
+use crate::config::{SimConfig, SimLayout};
 
 /// The simulated task of a config: the task set, where its demo is recorded and where its episode
 /// starts.
@@ -60,20 +60,20 @@ pub fn sim_scene(config: &SimConfig) -> anyhow::Result<SimScene> {
     };
     let mut rng = SimRng::new(config.layout_seed);
     let reference = sample_layout(&spec, &Workspace::default(), &mut rng)?;
-    let live = match config.layout.as_str() {
-        "layout-easy" => perturb_layout(
+    let live = match config.layout {
+        SimLayout::LayoutEasy => perturb_layout(
             &spec,
             &reference,
             &LayoutPerturbation::LAYOUT_EASY,
             &mut rng,
         )?,
-        "layout-hard" => perturb_layout(
+        SimLayout::LayoutHard => perturb_layout(
             &spec,
             &reference,
             &LayoutPerturbation::LAYOUT_HARD,
             &mut rng,
         )?,
-        _ => reference.clone(),
+        SimLayout::Reference => reference.clone(),
     };
     Ok(SimScene {
         spec,

@@ -18,7 +18,7 @@ use iceoryx2::{
 use matching_client::services::{Services, Svc, ipc};
 use matching_ipc_schema::{Heartbeat, role, services as names};
 
-use crate::config::Config;
+use crate::config::{Config, Role};
 
 /// Removes the iceoryx2 resources of dead nodes (a crashed earlier run); returns how many.
 pub fn clean_stale_nodes() -> usize {
@@ -35,18 +35,19 @@ pub fn clean_stale_nodes() -> usize {
     removed
 }
 
-fn role_code(name: &str) -> u32 {
-    match name {
-        "sim" => role::SIM,
-        "capture" => role::CAPTURE,
-        "matcher" => role::MATCHER,
-        "policy" => role::POLICY,
-        _ => role::PLANNER,
+/// The heartbeat code of `r`.
+fn role_code(r: Role) -> u32 {
+    match r {
+        Role::Sim => role::SIM,
+        Role::Capture => role::CAPTURE,
+        Role::Matcher => role::MATCHER,
+        Role::Policy => role::POLICY,
+        Role::Planner => role::PLANNER,
     }
 }
 
 struct Managed {
-    name: String,
+    name: Role,
     child: Option<Child>,
     started: Instant,
     last_beat: Option<Instant>,
@@ -54,11 +55,12 @@ struct Managed {
     restart_at: Option<Instant>,
 }
 
-fn spawn(name: &str, config_path: &Path) -> anyhow::Result<Child> {
+fn spawn(name: Role, config_path: &Path) -> anyhow::Result<Child> {
     let exe = std::env::current_exe().context("locating the matchingd binary")?;
     Command::new(exe)
-        .args(["role", name, "--config"])
+        .args(["role", &name.to_string(), "--config"])
         .arg(config_path)
+        .env("RUST_LOG", crate::logging::filter())
         .spawn()
         .with_context(|| format!("starting role {name}"))
 }
@@ -108,11 +110,11 @@ pub fn run(config: &Config, config_path: &Path, record: Option<&Path>) -> anyhow
         std::thread::spawn(move || crate::recorder::record(&instance, &path, stop))
     });
     let mut roles: BTreeMap<u32, Managed> = BTreeMap::new();
-    for name in &config.supervisor.roles {
+    for &name in &config.supervisor.roles {
         roles.insert(
             role_code(name),
             Managed {
-                name: name.clone(),
+                name,
                 child: Some(spawn(name, config_path)?),
                 started: Instant::now(),
                 last_beat: None,
@@ -172,7 +174,7 @@ pub fn run(config: &Config, config_path: &Path, record: Option<&Path>) -> anyhow
                     m.restarts = 0;
                 }
             } else if m.restart_at.is_some_and(|t| now >= t) {
-                match spawn(&m.name, config_path) {
+                match spawn(m.name, config_path) {
                     Ok(child) => {
                         tracing::info!(role = %m.name, restarts = m.restarts, "supervisor: role restarted");
                         m.child = Some(child);

@@ -16,7 +16,7 @@ use matching_ipc_schema::{
     CloudPoint, MessageHeader, NO_ANCHOR, SceneFrameHeader, role, services as names,
 };
 use matchingd::{
-    config::{Config, RETARGET_POLICY},
+    config::{Config, Execute, Matching, PolicyKind, Role},
     demo_cmd::{Daemon, run_episode, toml_of, wait_for_roles},
     demo_store::{demo_path, read_demo},
 };
@@ -45,7 +45,7 @@ fn start_with(name: &str, adjust: impl FnOnce(&mut Config, &Path)) -> Setup {
     };
     // The tests below are about the daemon, not the policy's skill: they run the retargeting
     // baseline (deterministic, and fast in a debug build) unless they choose the learned one.
-    config.policy.kind = RETARGET_POLICY.into();
+    config.policy.kind = PolicyKind::Retarget;
     adjust(&mut config, dir.path());
     // Several daemons share 2 cores while the tests run in parallel: a command's life is long
     // enough for that load, so a late command would mean a real fault, not a busy machine.
@@ -64,8 +64,8 @@ fn start_with(name: &str, adjust: impl FnOnce(&mut Config, &Path)) -> Setup {
         .with_timeout(Duration::from_secs(30));
     let roles: Vec<u32> = ROLES
         .into_iter()
-        .zip(["sim", "matcher", "policy", "planner"])
-        .filter(|(_, name)| config.supervisor.roles.iter().any(|r| r == name))
+        .zip([Role::Sim, Role::Matcher, Role::Policy, Role::Planner])
+        .filter(|(_, r)| config.supervisor.roles.contains(r))
         .map(|(code, _)| code)
         .collect();
     wait_for_roles(&client, &roles, Duration::from_secs(90)).unwrap();
@@ -122,7 +122,7 @@ fn a_demo_is_persisted_before_its_ack_and_the_baseline_succeeds_in_a_new_layout(
 fn with_rgbd_matching_alone_the_baseline_succeeds_in_a_new_layout() {
     // No ground-truth correspondences: the matcher segments, describes, matches and tracks.
     let mut s = start_with("rgbd", |config, _| {
-        config.matcher.matching = "two-stage".into();
+        config.matcher.matching = Matching::TwoStage;
     });
     let outcome = run_episode(&mut s.client, &s.config, 3, Duration::from_secs(120)).unwrap();
     assert!(
@@ -273,7 +273,7 @@ fn rejected_chunks_and_robot_states_never_move_the_arm() {
     };
     // The test plays the robot driver and the policy; the daemon runs the matcher and planner.
     let mut s = start_with("reject", |config, _| {
-        config.supervisor.roles = vec!["matcher".into(), "planner".into()];
+        config.supervisor.roles = vec![Role::Matcher, Role::Planner];
     });
     let demo = matchingd::scene::record_demo(
         &matchingd::scene::sim_scene(&s.config.sim).unwrap(),
@@ -403,10 +403,10 @@ fn rejected_chunks_and_robot_states_never_move_the_arm() {
 #[test]
 fn the_policy_survives_a_thousand_malformed_graphs_and_counts_each() {
     use matching_ipc_schema::{
-        GRAPH_FRAMES, GROUP_POINTS, KeypointFrame, KeypointGraphHeader, SCHEMA_VERSION,
+        GRAPH_FRAMES, GROUP_POINTS, KeypointFrame, KeypointGraphHeader, SCENE_NODES, SCHEMA_VERSION,
     };
     let s = start_with("graphs", |config, _| {
-        config.supervisor.roles = vec!["policy".into()];
+        config.supervisor.roles = vec![Role::Policy];
     });
     let services = Services::new(&s.config.instance, "test-matcher").unwrap();
     let graphs = services
@@ -442,6 +442,8 @@ fn the_policy_survives_a_thousand_malformed_graphs_and_counts_each() {
             scene_sequence: i,
             demo_count: demos,
             frames_per_demo: per_demo,
+            node_count: next() % (SCENE_NODES as u32 + 1),
+            ..KeypointGraphHeader::default()
         };
         let defect = i % 6;
         match defect {
@@ -643,7 +645,7 @@ fn a_configured_checkpoint_runs_the_diffusion_policy() {
         let path = dir.join("policy.safetensors");
         let net = Network::new(NetConfig::default(), 9).unwrap();
         checkpoint::save(&path, &net, &Default::default()).unwrap();
-        config.policy.kind = "learned".into();
+        config.policy.kind = PolicyKind::Learned;
         config.policy.checkpoint = Some(path);
     });
     let chunks = s.client.action_chunks().unwrap();
@@ -761,7 +763,7 @@ fn in_joint_mode_the_arm_executes_ik_joint_targets_and_the_task_succeeds() {
     use matching_planner::robot::Robot;
     let mut s = start_with("arm", |config, _| {
         config.planner.robot = Some("generic6".into());
-        config.sim.execute = "joints".into();
+        config.sim.execute = Execute::Joints;
     });
     let commands = s.client.arm_commands().unwrap();
     let services = Services::new(&s.config.instance, "test-arm-states").unwrap();

@@ -21,8 +21,9 @@ use std::collections::VecDeque;
 
 use matching_geometry::pose::{Pose3, Vec3, normalized, rotation_angle_between};
 
-/// Which part of a chunk is executed.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+/// Which part of a chunk is executed (spelt `overlap`, `half`, `whole` in a config).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Deserialize, serde::Serialize)]
+#[serde(rename_all = "kebab-case")]
 pub enum Schedule {
     /// Execute K/2, seed the next chunk with the other K/2 (the paper's planner).
     Overlap,
@@ -33,13 +34,20 @@ pub enum Schedule {
 }
 
 impl Schedule {
+    /// Every schedule.
+    pub const ALL: [Schedule; 3] = [Schedule::Overlap, Schedule::Half, Schedule::Whole];
+
     /// Parses `overlap`, `half` or `whole`.
     pub fn parse(text: &str) -> Option<Self> {
-        match text {
-            "overlap" => Some(Schedule::Overlap),
-            "half" => Some(Schedule::Half),
-            "whole" => Some(Schedule::Whole),
-            _ => None,
+        Self::ALL.into_iter().find(|s| s.name() == text)
+    }
+
+    /// Its name in a config: `overlap`, `half` or `whole`.
+    pub fn name(self) -> &'static str {
+        match self {
+            Schedule::Overlap => "overlap",
+            Schedule::Half => "half",
+            Schedule::Whole => "whole",
         }
     }
 

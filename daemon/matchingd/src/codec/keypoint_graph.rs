@@ -53,7 +53,10 @@ pub fn encode_header(
     scene_sequence: u64,
     header: MessageHeader,
 ) -> KeypointGraphHeader {
-    KeypointGraphHeader {
+    let identities = graph.map_or(&[][..], |g| {
+        &g.identities[..g.identities.len().min(SCENE_NODES)]
+    });
+    let mut wire = KeypointGraphHeader {
         header,
         episode_id,
         scene_sequence,
@@ -61,7 +64,15 @@ pub fn encode_header(
         frames_per_demo: graph
             .and_then(|g| g.demos.first())
             .map_or(0, |d| d.len() as u32),
+        node_count: identities.len() as u32,
+        node_anchor: [0; SCENE_NODES],
+        node_object: [0; SCENE_NODES],
+    };
+    for (n, id) in identities.iter().enumerate() {
+        wire.node_anchor[n] = id.anchor;
+        wire.node_object[n] = id.object;
     }
+    wire
 }
 
 fn decode_frame(f: &KeypointFrame) -> Result<GraphFrame, Rejection> {
@@ -117,6 +128,7 @@ pub fn decode(
         return Ok(None);
     }
     let n = check_count(header.demo_count, MAX_DEMOS, "demo_count")?;
+    let nodes = check_count(header.node_count, SCENE_NODES, "node_count")?;
     let l = check_count(header.frames_per_demo, DEMO_FRAMES, "frames_per_demo")?;
     if n == 0 || l == 0 || frames.len() != n * l + 1 {
         return Err(Rejection::CountMismatch {
@@ -139,8 +151,11 @@ pub fn decode(
     Ok(Some(KeypointGraph {
         demos,
         current,
-        identities: (0..SCENE_NODES as u32)
-            .map(|anchor| Identity { object: 0, anchor })
+        identities: (0..nodes)
+            .map(|n| Identity {
+                object: header.node_object[n],
+                anchor: header.node_anchor[n],
+            })
             .collect(),
     }))
 }
@@ -175,16 +190,21 @@ mod tests {
 
     fn graph() -> impl Strategy<Value = KeypointGraph> {
         (1..=MAX_DEMOS, 1..=DEMO_FRAMES).prop_flat_map(|(n, l)| {
-            (prop::collection::vec(frame(), n * l + 1)).prop_map(move |mut frames| {
-                let current = frames.pop().unwrap_or_else(|| unreachable!());
-                KeypointGraph {
-                    demos: frames.chunks(l).map(<[GraphFrame]>::to_vec).collect(),
-                    current,
-                    identities: (0..SCENE_NODES as u32)
-                        .map(|anchor| Identity { object: 0, anchor })
-                        .collect(),
-                }
-            })
+            (
+                prop::collection::vec(frame(), n * l + 1),
+                prop::collection::vec(any::<(u8, u32)>(), 0..=SCENE_NODES),
+            )
+                .prop_map(move |(mut frames, identities)| {
+                    let current = frames.pop().unwrap_or_else(|| unreachable!());
+                    KeypointGraph {
+                        demos: frames.chunks(l).map(<[GraphFrame]>::to_vec).collect(),
+                        current,
+                        identities: identities
+                            .into_iter()
+                            .map(|(object, anchor)| Identity { object, anchor })
+                            .collect(),
+                    }
+                })
         })
     }
 
@@ -210,6 +230,7 @@ mod tests {
             let (header, frames) = wire(&sent, stamp);
             let back = decode(&header, &frames, Some(stamp)).unwrap().unwrap();
             prop_assert_eq!(back.demos.len(), sent.demos.len());
+            prop_assert_eq!(&back.identities, &sent.identities);
             for (a, b) in frames_of(&back).into_iter().zip(frames_of(&sent)) {
                 prop_assert!(same_frame(a, b));
             }
@@ -252,6 +273,17 @@ mod tests {
             reject(&header, &group),
             Some(Rejection::OverCapacity {
                 field: "group_len",
+                ..
+            })
+        ));
+        let nodes = KeypointGraphHeader {
+            node_count: SCENE_NODES as u32 + 1,
+            ..header
+        };
+        assert!(matches!(
+            reject(&nodes, &frames),
+            Some(Rejection::OverCapacity {
+                field: "node_count",
                 ..
             })
         ));

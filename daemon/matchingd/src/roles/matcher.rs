@@ -261,6 +261,12 @@ pub fn run(config: &Config) -> anyhow::Result<()> {
         if id.has_event_from(&frame_guard) {
             frames.drain(|sample| {
                 let header = sample.user_header();
+                let _span = tracing::debug_span!(
+                    "frame",
+                    sequence = header.header.sequence,
+                    capture_ns = header.header.capture_stamp_nanos
+                )
+                .entered();
                 let frame = WireFrame {
                     header,
                     points: sample.payload(),

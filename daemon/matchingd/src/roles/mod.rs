@@ -22,7 +22,7 @@ use matching_ipc_schema::{
     CloudPoint, MessageHeader, RobotState, SceneFrameHeader, services as names,
 };
 
-use crate::scene::Snapshot;
+use crate::{config::Role, scene::Snapshot};
 
 /// Publishes scene frames (written point by point into loaned samples) and robot states: the
 /// camera side of the sim and capture roles.
@@ -238,17 +238,13 @@ pub fn event_loop(
     }
 }
 
-/// Runs role `name`.
-pub fn run(name: &str, config: &crate::config::Config) -> anyhow::Result<()> {
-    match name {
-        "sim" => sim::run(config),
-        "capture" => capture::run(config),
-        "matcher" => matcher::run(config),
-        "policy" => policy::run(config),
-        "planner" => planner::run(config),
-        other => anyhow::bail!(
-            "unknown role `{other}` (expected one of {:?})",
-            crate::config::ROLES
-        ),
+/// Runs role `role`.
+pub fn run(role: Role, config: &crate::config::Config) -> anyhow::Result<()> {
+    match role {
+        Role::Sim => sim::run(config),
+        Role::Capture => capture::run(config),
+        Role::Matcher => matcher::run(config),
+        Role::Policy => policy::run(config),
+        Role::Planner => planner::run(config),
     }
 }

@@ -170,6 +170,12 @@ impl PlannerState {
         if c.episode_id != self.episode_id || self.episode_id == 0 {
             return;
         }
+        let _span = tracing::debug_span!(
+            "chunk",
+            request = c.request_sequence,
+            capture_ns = c.header.capture_stamp_nanos
+        )
+        .entered();
         let c = match chunk::decode(c, self.clock_check.then_some(now)) {
             Ok(c) => c,
             Err(rejection) => {
@@ -200,6 +206,8 @@ impl PlannerState {
         if self.episode_id == 0 {
             return None;
         }
+        let _span =
+            tracing::debug_span!("command", sequence = self.sequence + 1, now_ns = now).entered();
         let tick = self.controller.tick(now)?;
         let request = tick
             .request

@@ -134,6 +134,12 @@ pub fn run(config: &Config) -> anyhow::Result<()> {
         })?;
         graphs.drain(|s| {
             let header = *s.user_header();
+            let _span = tracing::debug_span!(
+                "graph",
+                sequence = header.header.sequence,
+                capture_ns = header.header.capture_stamp_nanos
+            )
+            .entered();
             match keypoint_graph::decode(&header, s.payload(), clock_check.then(monotonic_nanos)) {
                 // The matcher's "no graph for this frame" (lockstep), or another episode's.
                 Ok(None) => {}
@@ -173,6 +179,12 @@ pub fn run(config: &Config) -> anyhow::Result<()> {
             Ok(())
         })?;
         if let Some(request) = waiting.take() {
+            let _span = tracing::debug_span!(
+                "chunk",
+                request = request.request.sequence,
+                graph_capture_ns = latest.as_ref().map(|(h, _)| h.header.capture_stamp_nanos)
+            )
+            .entered();
             let answer = match &latest {
                 Some((header, graph)) => {
                     match answer(

@@ -29,7 +29,7 @@ use matching_sim::{
 };
 
 use crate::{
-    config::{Config, SimClock},
+    config::{Config, Execute, SimClock},
     heartbeat::{HEARTBEAT_PERIOD, Heart},
     lockstep::{LockstepClock, Phase, Publish},
     roles::{CameraPublisher, MessageInbox, SliceInbox, event_loop},
@@ -112,7 +112,7 @@ pub fn run(config: &Config) -> anyhow::Result<()> {
     let renderer = sim_renderer(&config.sim)?;
     let mut sim = SimArm {
         world: World::new(scene.spec.objects.clone(), scene.live.clone())?,
-        arm: if config.sim.execute == "joints" {
+        arm: if config.sim.execute == Execute::Joints {
             config.arm()?
         } else {
             None
