@@ -8,6 +8,7 @@ pub mod codec;
 pub mod config;
 pub mod demo_cmd;
 pub mod demo_store;
+pub mod episode_store;
 pub mod eval_cmd;
 pub mod heartbeat;
 pub mod lockstep;

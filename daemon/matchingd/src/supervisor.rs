@@ -96,6 +96,8 @@ pub fn run(config: &Config, config_path: &Path, record: Option<&Path>) -> anyhow
     }
     std::fs::create_dir_all(&config.data_dir)
         .with_context(|| format!("creating data-dir {}", config.data_dir.display()))?;
+    // A daemon starting afresh runs no episode (only roles restarted under it rejoin one).
+    crate::episode_store::clear(&config.data_dir)?;
     // The supervisor handles SIGTERM/SIGINT itself (signal-hook above): its node must not
     // replace those handlers.
     let services = Services::without_signal_handling(&config.instance, "matchingd-supervisor")?;

@@ -266,6 +266,70 @@ fn a_killed_policy_is_restarted_and_no_command_outlives_its_deadline() {
     s.client.stop_episode(1).unwrap();
 }
 
+/// The pid of `role`'s process once one other than `old` beats in episode `episode_id`.
+fn rejoined(client: &Client, role: u32, old: u32, episode_id: u64, wait: Duration) -> Option<u32> {
+    let started = Instant::now();
+    while started.elapsed() < wait {
+        let beat = client
+            .status()
+            .unwrap()
+            .into_iter()
+            .find(|b| b.role == role && b.pid != old && b.episode_id == episode_id);
+        if let Some(b) = beat {
+            return Some(b.pid);
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    None
+}
+
+#[test]
+fn a_killed_matcher_or_planner_rejoins_the_running_episode_and_the_task_succeeds() {
+    let mut s = start("rejoin");
+    let scene_demo = matchingd::scene::record_demo(
+        &matchingd::scene::sim_scene(&s.config.sim).unwrap(),
+        &matchingd::scene::sim_renderer(&s.config.sim).unwrap(),
+        3,
+    )
+    .unwrap();
+    s.client.push_demo(4, &scene_demo).unwrap();
+    s.client.start_episode(4, &[4]).unwrap();
+    let started = Instant::now();
+    for (role, name) in [(role::MATCHER, "matcher"), (role::PLANNER, "planner")] {
+        std::thread::sleep(Duration::from_millis(1500));
+        let pid = beats_of(&s.client, role, Duration::from_millis(300))
+            .last()
+            .unwrap()
+            .pid;
+        rustix::process::kill_process(
+            rustix::process::Pid::from_raw(pid as i32).unwrap(),
+            rustix::process::Signal::KILL,
+        )
+        .unwrap();
+        assert!(
+            rejoined(&s.client, role, pid, 4, Duration::from_secs(20)).is_some(),
+            "the restarted {name} did not rejoin episode 4"
+        );
+    }
+    let mut success = false;
+    while started.elapsed() < Duration::from_secs(90) && !success {
+        success = s
+            .client
+            .status()
+            .unwrap()
+            .iter()
+            .any(|b| b.role == role::SIM && b.flag == 1 && b.episode_id == 4);
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    assert!(
+        success,
+        "the episode did not succeed after its matcher and planner were killed"
+    );
+    s.client.stop_episode(4).unwrap();
+    // Stopped: no episode for a role restarted from now on to rejoin.
+    assert_eq!(matchingd::episode_store::load(&s.data_dir), None);
+}
+
 #[test]
 fn rejected_chunks_and_robot_states_never_move_the_arm() {
     use matching_ipc_schema::{

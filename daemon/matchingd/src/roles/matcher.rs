@@ -23,6 +23,7 @@ use crate::{
     codec::keypoint_graph,
     config::{Config, SimClock},
     demo_store::{DemoUploads, list_demos, read_demo},
+    episode_store::{self, ActiveEpisode},
     heartbeat::{HEARTBEAT_PERIOD, Heart},
     roles::{SliceInbox, event_loop},
     scene::{WireFrame, matcher_demo, observe},
@@ -108,8 +109,13 @@ fn receive_demo_frame(
     }
 }
 
-/// Applies an episode command to the session; returns the acknowledgement's status.
-fn episode_command(session: &mut MatcherSession, control: &EpisodeControl) -> u32 {
+/// Applies an episode command to the session and records the active episode under `data_dir`
+/// (for a restarted role to rejoin it); returns the acknowledgement's status.
+fn episode_command(
+    session: &mut MatcherSession,
+    data_dir: &std::path::Path,
+    control: &EpisodeControl,
+) -> u32 {
     if control.header.schema_version != SCHEMA_VERSION {
         return status::BAD_SCHEMA;
     }
@@ -117,7 +123,19 @@ fn episode_command(session: &mut MatcherSession, control: &EpisodeControl) -> u3
         episode::START => {
             let ids = &control.demo_ids[..(control.demo_count as usize).min(MAX_DEMOS)];
             match session.start_episode(control.episode_id, ids) {
-                Ok(()) => status::OK,
+                Ok(()) => {
+                    let active = ActiveEpisode {
+                        episode_id: control.episode_id,
+                        demo_ids: ids.to_vec(),
+                    };
+                    if let Err(e) = episode_store::persist(data_dir, &active) {
+                        tracing::error!(
+                            "matcher: episode {} runs, but a restarted role cannot rejoin it: {e:#}",
+                            control.episode_id
+                        );
+                    }
+                    status::OK
+                }
                 Err(e @ (EpisodeError::NoDemo | EpisodeError::UnknownDemo(_))) => {
                     tracing::warn!("matcher: episode {} not started: {e}", control.episode_id);
                     status::UNKNOWN
@@ -130,6 +148,9 @@ fn episode_command(session: &mut MatcherSession, control: &EpisodeControl) -> u3
         }
         episode::STOP => {
             session.stop_episode();
+            if let Err(e) = episode_store::clear(data_dir) {
+                tracing::error!("matcher: {e:#}");
+            }
             status::OK
         }
         _ => status::BAD_MESSAGE,
@@ -143,6 +164,16 @@ pub fn run(config: &Config) -> anyhow::Result<()> {
     // gets an empty one.
     let answer_every_frame = config.sim.clock == SimClock::Lockstep;
     let mut session = load_session(config, &demo_dir)?;
+    // Restarted mid-episode: the episode goes on, matched again on its next frame.
+    if let Some(active) = episode_store::load(&config.data_dir) {
+        match session.start_episode(active.episode_id, &active.demo_ids) {
+            Ok(()) => tracing::info!(
+                episode = active.episode_id,
+                "matcher: rejoining the running episode"
+            ),
+            Err(e) => tracing::error!("matcher: cannot rejoin episode {}: {e}", active.episode_id),
+        }
+    }
 
     let services = Services::new(&config.instance, "matchingd-matcher")?;
     let demo_server = services
@@ -234,7 +265,7 @@ pub fn run(config: &Config) -> anyhow::Result<()> {
                 .map_err(|e| ipc("receiving an episode command")(&e))?
             {
                 let control = *request.payload();
-                let code = episode_command(&mut session, &control);
+                let code = episode_command(&mut session, &config.data_dir, &control);
                 tracing::info!(
                     episode = control.episode_id,
                     command = control.command,

@@ -20,6 +20,7 @@ use matching_planner::controller::{Command, Controller, Hold};
 use crate::{
     codec::{RejectionCounts, chunk, chunk_request, robot_state},
     config::{Config, SimClock},
+    episode_store,
     heartbeat::{HEARTBEAT_PERIOD, Heart},
     roles::{MessageInbox, event_loop},
 };
@@ -251,7 +252,9 @@ pub fn run(config: &Config) -> anyhow::Result<()> {
         controller: Controller::new(config.controller_settings(), config.arm()?),
         clock_check: config.sim.clock == SimClock::Realtime,
         rejections: RejectionCounts::default(),
-        episode_id: 0,
+        // Restarted mid-episode: the running one (its first command starts from the arm's
+        // measured state, as at any episode's start).
+        episode_id: episode_store::load(&config.data_dir).map_or(0, |e| e.episode_id),
         sequence: 0,
         holding: true,
         ik_failures: 0,

@@ -23,6 +23,7 @@ use crate::{
         keypoint_graph,
     },
     config::{Config, SimClock},
+    episode_store,
     heartbeat::{HEARTBEAT_PERIOD, Heart},
     roles::{MessageInbox, SliceInbox, event_loop},
 };
@@ -114,7 +115,8 @@ pub fn run(config: &Config) -> anyhow::Result<()> {
     let mut rejections = RejectionCounts::default();
     let mut latest: Option<(KeypointGraphHeader, KeypointGraph)> = None;
     let mut waiting: Option<EpisodeRequest> = None;
-    let mut episode_id = 0u64;
+    // Restarted mid-episode: the running one (else its requests say it, below).
+    let mut episode_id = episode_store::load(&config.data_dir).map_or(0, |e| e.episode_id);
     let mut sequence = 0u64;
     event_loop(&waitset, |id| {
         // Every wake-up takes the episode states, graphs and requests that have arrived, in the

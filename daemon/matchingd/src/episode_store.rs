@@ -1,0 +1,76 @@
+//! The active episode on disk, so that a role the supervisor restarts mid-episode rejoins it: the
+//! matcher writes it when an episode starts and removes it when it stops; a restarted matcher
+//! starts the episode again on its demos, a restarted planner or policy takes up its id. The
+//! supervisor removes it when the daemon starts: a daemon that starts again never resumes an
+//! episode nobody asked for.
+
+use std::path::{Path, PathBuf};
+
+use anyhow::Context;
+
+/// The running episode: its id and the demos it runs on.
+#[derive(Debug, Clone, PartialEq, Eq, serde::Deserialize, serde::Serialize)]
+pub struct ActiveEpisode {
+    /// The episode's id.
+    pub episode_id: u64,
+    /// Its demos' ids.
+    pub demo_ids: Vec<u64>,
+}
+
+/// The file of the active episode under `data_dir`.
+pub fn episode_path(data_dir: &Path) -> PathBuf {
+    data_dir.join("active-episode.json")
+}
+
+/// Writes `episode` as the active one (atomically: a reader sees the old file or the new one).
+pub fn persist(data_dir: &Path, episode: &ActiveEpisode) -> anyhow::Result<()> {
+    let path = episode_path(data_dir);
+    let partial = path.with_extension("json.partial");
+    std::fs::create_dir_all(data_dir)
+        .with_context(|| format!("creating {}", data_dir.display()))?;
+    std::fs::write(&partial, serde_json::to_vec(episode)?)
+        .with_context(|| format!("writing {}", partial.display()))?;
+    std::fs::rename(&partial, &path).with_context(|| format!("renaming to {}", path.display()))
+}
+
+/// Removes the active episode (none is running).
+pub fn clear(data_dir: &Path) -> anyhow::Result<()> {
+    let path = episode_path(data_dir);
+    match std::fs::remove_file(&path) {
+        Err(e) if e.kind() != std::io::ErrorKind::NotFound => {
+            Err(e).with_context(|| format!("removing {}", path.display()))
+        }
+        _ => Ok(()),
+    }
+}
+
+/// The active episode, if one is running; an unreadable file counts as none (and says so).
+pub fn load(data_dir: &Path) -> Option<ActiveEpisode> {
+    let path = episode_path(data_dir);
+    let text = std::fs::read(&path).ok()?;
+    serde_json::from_slice(&text)
+        .inspect_err(|e| tracing::warn!("ignoring {}: {e}", path.display()))
+        .ok()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn an_episode_persists_until_cleared_and_garbage_is_none() {
+        let dir = tempfile::tempdir().unwrap();
+        assert_eq!(load(dir.path()), None);
+        let episode = ActiveEpisode {
+            episode_id: 7,
+            demo_ids: vec![7, 7 + (1 << 32)],
+        };
+        persist(dir.path(), &episode).unwrap();
+        assert_eq!(load(dir.path()), Some(episode));
+        clear(dir.path()).unwrap();
+        assert_eq!(load(dir.path()), None);
+        clear(dir.path()).unwrap();
+        std::fs::write(episode_path(dir.path()), b"{\"episode_id\": ").unwrap();
+        assert_eq!(load(dir.path()), None);
+    }
+}
