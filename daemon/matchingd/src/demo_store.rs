@@ -13,6 +13,7 @@ use std::{
     fs::File,
     io::BufWriter,
     path::{Path, PathBuf},
+    time::Instant,
 };
 
 use anyhow::{Context, bail};
@@ -185,6 +186,14 @@ impl DemoWriter {
         Ok(())
     }
 
+    /// Gives the demo up: closes and removes its partial file.
+    pub fn abandon(self) {
+        drop(self.writer);
+        if let Err(e) = std::fs::remove_file(&self.partial) {
+            tracing::warn!("removing {}: {e}", self.partial.display());
+        }
+    }
+
     /// Finishes the file, fsyncs it, renames it to its final name and fsyncs the folder.
     pub fn finish(mut self) -> anyhow::Result<PathBuf> {
         self.writer
@@ -209,10 +218,25 @@ impl DemoWriter {
     }
 }
 
-/// Demos being uploaded, each one's file written frame by frame beside its frames so far.
+/// Demos uploading at once; a further one abandons the one that has waited longest.
+pub const MAX_UPLOADS: usize = 4;
+
+/// An upload without a new frame for this long is abandoned.
+pub const UPLOAD_TIMEOUT: std::time::Duration = std::time::Duration::from_secs(60);
+
+/// One demo being uploaded: its file, its frames so far, when its last frame came.
+struct Upload {
+    writer: DemoWriter,
+    frames: Vec<DemoFrame>,
+    last_frame: Instant,
+}
+
+/// Demos being uploaded, each one's file written frame by frame beside its frames so far: at
+/// most [`MAX_UPLOADS`], each abandoned (its partial file removed) after [`UPLOAD_TIMEOUT`]
+/// without a frame, so a client that gives up mid-demo costs neither memory nor disk.
 #[derive(Default)]
 pub struct DemoUploads {
-    uploads: BTreeMap<u64, (DemoWriter, Vec<DemoFrame>)>,
+    uploads: BTreeMap<u64, Upload>,
 }
 
 impl DemoUploads {
@@ -227,31 +251,90 @@ impl DemoUploads {
         frame: DemoFrame,
     ) -> anyhow::Result<Option<Vec<DemoFrame>>> {
         if index == 0 {
-            self.uploads.remove(&demo_id);
-            self.uploads
-                .insert(demo_id, (DemoWriter::create(dir, demo_id)?, Vec::new()));
+            self.abandon(demo_id);
+            while self.uploads.len() >= MAX_UPLOADS {
+                let Some(oldest) = self
+                    .uploads
+                    .iter()
+                    .min_by_key(|(_, u)| u.last_frame)
+                    .map(|(id, _)| *id)
+                else {
+                    break;
+                };
+                tracing::warn!(
+                    demo = oldest,
+                    "matcher: abandoning an unfinished demo upload ({MAX_UPLOADS} at once)"
+                );
+                self.abandon(oldest);
+            }
+            self.uploads.insert(
+                demo_id,
+                Upload {
+                    writer: DemoWriter::create(dir, demo_id)?,
+                    frames: Vec::new(),
+                    last_frame: Instant::now(),
+                },
+            );
         }
-        let (writer, frames) = self
+        let upload = self
             .uploads
             .get_mut(&demo_id)
             .with_context(|| format!("frame {index} of demo {demo_id} before its frame 0"))?;
-        writer.append(&frame)?;
-        frames.push(frame);
+        upload.writer.append(&frame)?;
+        upload.frames.push(frame);
+        upload.last_frame = Instant::now();
         if !last {
             return Ok(None);
         }
-        let (writer, frames) = self
+        let upload = self
             .uploads
             .remove(&demo_id)
             .context("demo writer vanished")?;
-        writer.finish()?;
-        Ok(Some(frames))
+        upload.writer.finish()?;
+        Ok(Some(upload.frames))
     }
 
     /// Frames of demo `demo_id` received so far, while it is uploading.
     pub fn received(&self, demo_id: u64) -> Option<usize> {
-        self.uploads.get(&demo_id).map(|(_, frames)| frames.len())
+        self.uploads.get(&demo_id).map(|u| u.frames.len())
     }
+
+    /// Abandons every upload whose last frame came more than [`UPLOAD_TIMEOUT`] before `now`;
+    /// returns how many.
+    pub fn expire(&mut self, now: Instant) -> usize {
+        let stale: Vec<u64> = self
+            .uploads
+            .iter()
+            .filter(|(_, u)| now.saturating_duration_since(u.last_frame) > UPLOAD_TIMEOUT)
+            .map(|(id, _)| *id)
+            .collect();
+        for id in &stale {
+            tracing::warn!(demo = id, "matcher: abandoning a demo upload that stopped");
+            self.abandon(*id);
+        }
+        stale.len()
+    }
+
+    /// Drops upload `demo_id` and its partial file.
+    fn abandon(&mut self, demo_id: u64) {
+        if let Some(upload) = self.uploads.remove(&demo_id) {
+            upload.writer.abandon();
+        }
+    }
+}
+
+/// Removes the partial files of uploads a previous process left unfinished under `dir`; returns
+/// how many.
+pub fn remove_partials(dir: &Path) -> usize {
+    let Ok(entries) = std::fs::read_dir(dir) else {
+        return 0;
+    };
+    entries
+        .flatten()
+        .map(|e| e.path())
+        .filter(|p| p.to_str().is_some_and(|n| n.ends_with(".mcap.partial")))
+        .filter(|p| std::fs::remove_file(p).is_ok())
+        .count()
 }
 
 /// Reads a persisted demo.
@@ -337,5 +420,61 @@ mod tests {
         assert_eq!(back[1].points, frame.points);
         assert_eq!(back[0].world_from_gripper, frame.world_from_gripper);
         assert!(decode(&encode(&frame)[..10]).is_err());
+    }
+
+    #[test]
+    fn unfinished_uploads_are_capped_timed_out_and_their_files_removed() {
+        let dir = tempfile::tempdir().unwrap();
+        let frame = DemoFrame {
+            stamp_nanos: 1,
+            world_from_gripper: [0.0, 0.0, 0.3, 0.0, 0.0, 0.0, 1.0],
+            gripper_closed: false,
+            cameras: Vec::new(),
+            points: Vec::new(),
+            anchor_points: 0,
+        };
+        let partials = || {
+            std::fs::read_dir(dir.path())
+                .unwrap()
+                .filter(|e| {
+                    e.as_ref()
+                        .unwrap()
+                        .path()
+                        .to_string_lossy()
+                        .ends_with(".partial")
+                })
+                .count()
+        };
+        let mut uploads = DemoUploads::default();
+        for id in 0..MAX_UPLOADS as u64 + 1 {
+            assert!(
+                uploads
+                    .append(dir.path(), id, 0, false, frame.clone())
+                    .unwrap()
+                    .is_none()
+            );
+        }
+        // The first, which waited longest, gave way to the last.
+        assert_eq!(uploads.received(0), None);
+        assert_eq!(partials(), MAX_UPLOADS);
+        assert!(
+            uploads
+                .append(dir.path(), 0, 1, true, frame.clone())
+                .is_err()
+        );
+        // A finished demo is persisted; stopped ones expire with their files.
+        let done = uploads
+            .append(dir.path(), 4, 1, true, frame.clone())
+            .unwrap();
+        assert_eq!(done.map(|f| f.len()), Some(2));
+        assert_eq!(uploads.expire(Instant::now()), 0);
+        let later = Instant::now() + UPLOAD_TIMEOUT + std::time::Duration::from_secs(1);
+        assert_eq!(uploads.expire(later), MAX_UPLOADS - 1);
+        assert_eq!(partials(), 0);
+        assert_eq!(list_demos(dir.path()).unwrap().len(), 1);
+        // Orphans of an earlier process are removed at start.
+        std::fs::write(dir.path().join("demo-0000000009.mcap.partial"), b"half").unwrap();
+        assert_eq!(remove_partials(dir.path()), 1);
+        assert_eq!(partials(), 0);
     }
 }

@@ -116,8 +116,12 @@ fn record_frame(ch: &Channels, h: &SceneFrameHeader, points: &[CloudPoint]) {
         .min(ch.clouds.len())];
     let mut transforms = vec![transform(t, "gripper", &h.world_from_gripper)];
     for (c, cam) in cameras.iter().enumerate() {
-        let n = (cam.width * cam.height) as usize;
-        let Some(view) = points.get(cam.first_point as usize..cam.first_point as usize + n) else {
+        // Crafted sizes must not overflow: a camera whose points are not there is skipped.
+        let n = cam.width as usize * cam.height as usize;
+        let Some(view) = (cam.first_point as usize)
+            .checked_add(n)
+            .and_then(|end| points.get(cam.first_point as usize..end))
+        else {
             continue;
         };
         let name = format!("camera_{c}");
@@ -129,7 +133,7 @@ fn record_frame(ch: &Channels, h: &SceneFrameHeader, points: &[CloudPoint]) {
                 width: cam.width,
                 height: cam.height,
                 encoding: "rgb8".into(),
-                step: cam.width * 3,
+                step: cam.width.saturating_mul(3),
                 data: view.iter().flat_map(|p| p.rgb).collect::<Vec<u8>>().into(),
             },
             t,

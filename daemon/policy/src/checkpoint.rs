@@ -170,6 +170,33 @@ pub fn from_bytes(buffer: &[u8], name: &str) -> Result<Checkpoint, CheckpointErr
         .ok_or_else(|| meta_err(format!("no {KEY_NETWORK:?} metadata (the network config)")))?;
     let config: NetConfig = serde_json::from_str(&config_json)
         .map_err(|e| meta_err(format!("network config {config_json:?}: {e}")))?;
+    config.validate().map_err(|e| meta_err(e.to_string()))?;
+    // Sizes are checked against the file before the network is built: a header that asks for
+    // more parameters than the file holds is refused, not allocated (and aborted on).
+    let floats = buffer.len() / 4;
+    let c = &config;
+    let product = |factors: &[usize]| factors.iter().try_fold(1usize, |n, f| n.checked_mul(*f));
+    for (what, needs) in [
+        ("width² × blocks", product(&[c.width, c.width, c.blocks])),
+        (
+            "width × mlp-hidden × blocks",
+            product(&[c.width, c.mlp_hidden, c.blocks]),
+        ),
+        (
+            "encoder.width × width",
+            product(&[c.encoder.width, c.width]),
+        ),
+        (
+            "encoder.hidden × encoder.width",
+            product(&[c.encoder.hidden, c.encoder.width]),
+        ),
+    ] {
+        if needs.is_none_or(|n| n > floats) {
+            return Err(mismatch(format!(
+                "its config needs at least {what} parameters, more than the file's {floats} values"
+            )));
+        }
+    }
     let mut network = Network::new(config, 0).map_err(|e| meta_err(e.to_string()))?;
     let expected = network.params.entries.len();
     if tensors.len() != expected {
@@ -349,6 +376,25 @@ mod tests {
         let err = from_bytes(&mismatched, "m").unwrap_err();
         assert!(matches!(err, CheckpointError::Mismatch { .. }), "{err}");
         assert!(err.to_string().contains("shape"), "{err}");
+
+        // A config far larger than its file is refused before anything is allocated.
+        let mut huge = meta.clone();
+        let mut wide = small();
+        wide.width = 1 << 40;
+        wide.heads = 1;
+        huge.insert(
+            KEY_NETWORK.to_owned(),
+            serde_json::to_string(&wide).expect("json"),
+        );
+        let err = from_bytes(
+            &safetensors::serialize(views.clone(), Some(huge)).expect("ser"),
+            "h",
+        )
+        .unwrap_err();
+        assert!(
+            matches!(err, CheckpointError::Mismatch { .. }) && err.to_string().contains("width²"),
+            "{err}"
+        );
 
         // A newer format version.
         let mut newer = meta;

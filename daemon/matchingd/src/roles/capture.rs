@@ -58,7 +58,7 @@ pub fn run(config: &Config) -> anyhow::Result<()> {
     let mut failure: Option<anyhow::Error> = None;
     loop {
         let frame = frames[index];
-        let due = started + (frame.stamp_nanos - frames[0].stamp_nanos);
+        let due = started.saturating_add(frame.stamp_nanos.saturating_sub(frames[0].stamp_nanos));
         let now = monotonic_nanos();
         let result = waitset.wait_and_process_once_with_timeout(
             |id| {

@@ -22,7 +22,7 @@ use matching_ipc_schema::{
 use crate::{
     codec::keypoint_graph,
     config::{Config, SimClock},
-    demo_store::{DemoUploads, list_demos, read_demo},
+    demo_store::{DemoUploads, list_demos, read_demo, remove_partials},
     episode_store::{self, ActiveEpisode},
     heartbeat::{HEARTBEAT_PERIOD, Heart},
     roles::{SliceInbox, event_loop},
@@ -163,6 +163,13 @@ pub fn run(config: &Config) -> anyhow::Result<()> {
     // In lockstep the simulator waits for an answer to every frame: a frame without a graph
     // gets an empty one.
     let answer_every_frame = config.sim.clock == SimClock::Lockstep;
+    let orphans = remove_partials(&demo_dir);
+    if orphans > 0 {
+        tracing::warn!(
+            orphans,
+            "matcher: removed unfinished demo uploads of an earlier run"
+        );
+    }
     let mut session = load_session(config, &demo_dir)?;
     // Restarted mid-episode: the episode goes on, matched again on its next frame.
     if let Some(active) = episode_store::load(&config.data_dir) {
@@ -355,6 +362,7 @@ pub fn run(config: &Config) -> anyhow::Result<()> {
             })?;
         }
         if id.has_event_from(&heart_guard) {
+            uploads.expire(std::time::Instant::now());
             heart.set(
                 session.episode().unwrap_or(0),
                 session.demo_count() as u32,
