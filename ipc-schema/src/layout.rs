@@ -181,7 +181,9 @@ pub fn wire_layouts() -> Vec<TypeLayout> {
             dropped,
             episode_id,
             flag,
-            detail
+            detail,
+            restarts,
+            dropped_by_reason
         }),
     ]
 }
@@ -202,6 +204,7 @@ pub fn constants() -> Vec<(&'static str, u64)> {
         ("MAX_JOINTS", MAX_JOINTS as u64),
         ("NO_ANCHOR", u64::from(NO_ANCHOR)),
         ("DEMO_LAST_FRAME", u64::from(DEMO_LAST_FRAME)),
+        ("DROP_REASONS", DROP_REASONS as u64),
     ]
 }
 

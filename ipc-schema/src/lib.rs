@@ -382,10 +382,51 @@ pub mod role {
     pub const PLANNER: u32 = 5;
 }
 
+/// Why a role dropped a message: the index into [`Heartbeat::dropped_by_reason`].
+pub mod drop_reason {
+    /// Another schema version.
+    pub const UNKNOWN_VERSION: usize = 0;
+    /// A NaN or infinite value.
+    pub const NON_FINITE: usize = 1;
+    /// A quaternion that is not unit length.
+    pub const NOT_NORMALISED: usize = 2;
+    /// A count over its capacity.
+    pub const OVER_CAPACITY: usize = 3;
+    /// Counts that disagree.
+    pub const COUNT_MISMATCH: usize = 4;
+    /// An enumerated field with an unknown code.
+    pub const UNKNOWN_CODE: usize = 5;
+    /// Stamped in the future.
+    pub const FUTURE_STAMP: usize = 6;
+    /// Arrived past its deadline.
+    pub const LATE: usize = 7;
+    /// Valid, but the stage's library refused it (no chunk for a graph, a demo that does not
+    /// load, a frame it cannot read).
+    pub const REFUSED: usize = 8;
+    /// Not for this role now (another episode's, an unknown command).
+    pub const OTHER: usize = 9;
+    /// Each reason's name, by index.
+    pub const NAMES: [&str; super::DROP_REASONS] = [
+        "unknown-version",
+        "non-finite",
+        "not-normalised",
+        "over-capacity",
+        "count-mismatch",
+        "unknown-code",
+        "future-stamp",
+        "late",
+        "refused",
+        "other",
+    ];
+}
+
+/// Reasons a drop is counted under ([`drop_reason`]).
+pub const DROP_REASONS: usize = 10;
+
 /// A role's periodic sign of life and its counters.
 #[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
 #[repr(C)]
-#[type_name("matchingd/HeartbeatV1")]
+#[type_name("matchingd/HeartbeatV2")]
 pub struct Heartbeat {
     /// Common header.
     pub header: MessageHeader,
@@ -395,7 +436,7 @@ pub struct Heartbeat {
     pub pid: u32,
     /// Messages processed.
     pub processed: u64,
-    /// Messages dropped (bad schema, NaN points, malformed).
+    /// Messages dropped (bad schema, NaN points, malformed, late; by reason below).
     pub dropped: u64,
     /// The episode the role works on (0 for none).
     pub episode_id: u64,
@@ -405,6 +446,10 @@ pub struct Heartbeat {
     /// Role-specific: with the lockstep clock, the simulator's simulated milliseconds from the
     /// episode's start to its success (or to now); zero otherwise.
     pub detail: u32,
+    /// Times the supervisor restarted this role before this process.
+    pub restarts: u32,
+    /// `dropped`, by [`drop_reason`].
+    pub dropped_by_reason: [u32; DROP_REASONS],
 }
 
 /// Service names under one daemon instance.

@@ -36,7 +36,7 @@ fn sizes_and_alignments_are_pinned() {
     pin!(DemoAck, 48, 8);
     pin!(EpisodeControl, 56, 8);
     pin!(EpisodeAck, 40, 8);
-    pin!(Heartbeat, 64, 8);
+    pin!(Heartbeat, 112, 8);
 }
 
 #[test]

@@ -37,6 +37,21 @@ NO_ANCHOR = 0xFFFF_FFFF
 """``CloudPoint.anchor`` of a point without a ground-truth anchor."""
 DEMO_LAST_FRAME = 1
 """``DemoFrameHeader.flags`` of a demo's last frame."""
+DROP_REASONS = 10
+"""Reasons a drop is counted under (``Heartbeat.dropped_by_reason``)."""
+DROP_REASON_NAMES = (
+    "unknown-version",
+    "non-finite",
+    "not-normalised",
+    "over-capacity",
+    "count-mismatch",
+    "unknown-code",
+    "future-stamp",
+    "late",
+    "refused",
+    "other",
+)
+"""Each drop reason's name, by index (``drop_reason::NAMES`` in ipc-schema)."""
 
 OBJECT_ID_NONE = 0
 """``CloudPoint.object_id`` of background pixels."""
@@ -281,7 +296,7 @@ class EpisodeAck(_Wire):
 class Heartbeat(_Wire):
     """A role's periodic sign of life and its counters."""
 
-    _type_name = "matchingd/HeartbeatV1"
+    _type_name = "matchingd/HeartbeatV2"
     _fields_ = [
         ("header", MessageHeader),
         ("role", U32),
@@ -291,6 +306,8 @@ class Heartbeat(_Wire):
         ("episode_id", U64),
         ("flag", U32),
         ("detail", U32),
+        ("restarts", U32),
+        ("dropped_by_reason", U32 * DROP_REASONS),
     ]
 
 

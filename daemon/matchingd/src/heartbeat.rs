@@ -1,18 +1,58 @@
-//! Every role's heartbeat: a periodic `Heartbeat` with its counters.
+//! Every role's heartbeat: a periodic `Heartbeat` with its counters, its drops by reason and the
+//! times the supervisor restarted it.
+
+use std::time::{Duration, Instant};
 
 use matching_client::{
     ClientError, monotonic_nanos,
     services::{Sender, Services},
 };
-use matching_ipc_schema::{Heartbeat, MessageHeader, services as names};
+use matching_ipc_schema::{DROP_REASONS, Heartbeat, MessageHeader, drop_reason, services as names};
+
+use crate::codec::Rejection;
 
 /// How often roles send a heartbeat.
-pub const HEARTBEAT_PERIOD: std::time::Duration = std::time::Duration::from_millis(100);
+pub const HEARTBEAT_PERIOD: Duration = Duration::from_millis(100);
+
+/// The environment variable in which the supervisor tells a role how often it restarted it.
+pub const RESTARTS_ENV: &str = "MATCHINGD_RESTARTS";
+
+/// Drops counted by reason ([`drop_reason`]), each reason logged at most once a second.
+#[derive(Debug, Default)]
+pub struct DropCounts {
+    counts: [u32; DROP_REASONS],
+    logged: [Option<Instant>; DROP_REASONS],
+}
+
+impl DropCounts {
+    /// Counts one drop of `reason` (an unknown reason counts as `OTHER`) at `now`; whether to
+    /// log it (true at most once a second per reason).
+    pub fn count(&mut self, reason: usize, now: Instant) -> bool {
+        let reason = if reason < DROP_REASONS {
+            reason
+        } else {
+            drop_reason::OTHER
+        };
+        self.counts[reason] = self.counts[reason].saturating_add(1);
+        let log = self.logged[reason]
+            .is_none_or(|at| now.saturating_duration_since(at) >= Duration::from_secs(1));
+        if log {
+            self.logged[reason] = Some(now);
+        }
+        log
+    }
+
+    /// Drops of each reason so far.
+    pub fn by_reason(&self) -> [u32; DROP_REASONS] {
+        self.counts
+    }
+}
 
 /// A role's heartbeat sender and counters, and the process that started the role.
 pub struct Heart {
     sender: Sender<Heartbeat>,
     beat: Heartbeat,
+    drops: DropCounts,
     parent: Option<rustix::process::Pid>,
 }
 
@@ -24,8 +64,13 @@ impl Heart {
             beat: Heartbeat {
                 role,
                 pid: std::process::id(),
+                restarts: std::env::var(RESTARTS_ENV)
+                    .ok()
+                    .and_then(|r| r.parse().ok())
+                    .unwrap_or(0),
                 ..Heartbeat::default()
             },
+            drops: DropCounts::default(),
             parent: rustix::process::getppid(),
         })
     }
@@ -35,18 +80,34 @@ impl Heart {
         self.beat.processed += 1;
     }
 
-    /// Counts one message as processed (`true`) or dropped.
-    pub fn count(&mut self, processed: bool) {
+    /// Counts one message as processed (`true`) or dropped for `reason`.
+    pub fn count(&mut self, processed: bool, reason: usize) {
         if processed {
             self.processed();
         } else {
-            self.dropped();
+            self.dropped(reason);
         }
     }
 
-    /// Counts one dropped message.
-    pub fn dropped(&mut self) {
+    /// Counts one message dropped for `reason` (a [`drop_reason`]); the caller says why in
+    /// its log.
+    pub fn dropped(&mut self, reason: usize) {
         self.beat.dropped += 1;
+        self.drops.count(reason, Instant::now());
+    }
+
+    /// Counts a message of `service` that failed decoding, logging it unless its reason was
+    /// logged in the last second (never once per frame).
+    pub fn reject(&mut self, service: &str, rejection: &Rejection) {
+        self.beat.dropped += 1;
+        if self.drops.count(rejection.code(), Instant::now()) {
+            tracing::warn!(
+                service,
+                reason = rejection.reason(),
+                total = self.drops.by_reason()[rejection.code()],
+                "dropped a message: {rejection}"
+            );
+        }
     }
 
     /// Sets the episode and the role's flag and detail (see `Heartbeat`).
@@ -68,6 +129,28 @@ impl Heart {
             );
         }
         self.beat.header = MessageHeader::new(self.beat.header.sequence + 1, monotonic_nanos());
+        self.beat.dropped_by_reason = self.drops.by_reason();
         Ok(self.sender.send(self.beat)?)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn drops_are_counted_per_reason_and_each_reason_logged_once_a_second() {
+        let mut drops = DropCounts::default();
+        let t0 = Instant::now();
+        assert!(drops.count(drop_reason::NON_FINITE, t0));
+        assert!(!drops.count(drop_reason::NON_FINITE, t0 + Duration::from_millis(500)));
+        assert!(drops.count(drop_reason::FUTURE_STAMP, t0 + Duration::from_millis(500)));
+        assert!(drops.count(drop_reason::NON_FINITE, t0 + Duration::from_millis(1500)));
+        assert!(drops.count(99, t0));
+        let counts = drops.by_reason();
+        assert_eq!(counts[drop_reason::NON_FINITE], 3);
+        assert_eq!(counts[drop_reason::FUTURE_STAMP], 1);
+        assert_eq!(counts[drop_reason::OTHER], 1);
+        assert_eq!(counts.iter().sum::<u32>(), 5);
     }
 }

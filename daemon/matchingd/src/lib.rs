@@ -16,4 +16,5 @@ pub mod logging;
 pub mod recorder;
 pub mod roles;
 pub mod scene;
+pub mod status_cmd;
 pub mod supervisor;

@@ -87,6 +87,24 @@ enum Command {
         #[arg(long, default_value = "out/bench")]
         out: PathBuf,
     },
+    /// The running daemon's roles: pid, restarts, episode, messages processed and dropped (by
+    /// reason), the age of each role's last heartbeat and of the last arm command. Exits 1 when
+    /// no role answers.
+    Status {
+        /// The daemon's config file (default: the embedded default's instance).
+        #[arg(long)]
+        config: Option<PathBuf>,
+    },
+    /// Stops a daemon started with `matchingd run` (SIGTERM to its supervisor, whose pid is in
+    /// the config's data-dir), and waits for it to end.
+    Stop {
+        /// The daemon's config file.
+        #[arg(long)]
+        config: PathBuf,
+        /// Seconds to wait for it to end.
+        #[arg(long, default_value_t = 15)]
+        timeout_s: u64,
+    },
     /// Run one role (the supervisor starts these).
     Role {
         /// The role.
@@ -140,6 +158,24 @@ fn main() -> std::process::ExitCode {
             }),
         Command::Run { config, record } => matchingd::config::Config::load(&config)
             .and_then(|c| matchingd::supervisor::run(&c, &config, record.as_deref())),
+        Command::Status { config } => config
+            .map_or_else(
+                || Ok(matchingd::config::Config::default()),
+                |p| matchingd::config::Config::load(&p),
+            )
+            .and_then(|c| matchingd::status_cmd::status(&c))
+            .and_then(|up| {
+                if up {
+                    Ok(())
+                } else {
+                    Err(anyhow::anyhow!("the daemon is not running"))
+                }
+            }),
+        Command::Stop { config, timeout_s } => {
+            matchingd::config::Config::load(&config).and_then(|c| {
+                matchingd::status_cmd::stop(&c, std::time::Duration::from_secs(timeout_s))
+            })
+        }
         Command::Role { name, config } => {
             matchingd::config::Config::load(&config).and_then(|c| matchingd::roles::run(name, &c))
         }

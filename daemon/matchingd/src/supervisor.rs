@@ -51,16 +51,20 @@ struct Managed {
     child: Option<Child>,
     started: Instant,
     last_beat: Option<Instant>,
+    /// Consecutive restarts (the backoff's exponent; reset after a healthy run).
     restarts: u32,
+    /// Restarts since the daemon started (what the role's heartbeat reports).
+    total_restarts: u32,
     restart_at: Option<Instant>,
 }
 
-fn spawn(name: Role, config_path: &Path) -> anyhow::Result<Child> {
+fn spawn(name: Role, config_path: &Path, restarts: u32) -> anyhow::Result<Child> {
     let exe = std::env::current_exe().context("locating the matchingd binary")?;
     Command::new(exe)
         .args(["role", &name.to_string(), "--config"])
         .arg(config_path)
         .env("RUST_LOG", crate::logging::filter())
+        .env(crate::heartbeat::RESTARTS_ENV, restarts.to_string())
         .spawn()
         .with_context(|| format!("starting role {name}"))
 }
@@ -98,6 +102,9 @@ pub fn run(config: &Config, config_path: &Path, record: Option<&Path>) -> anyhow
         .with_context(|| format!("creating data-dir {}", config.data_dir.display()))?;
     // A daemon starting afresh runs no episode (only roles restarted under it rejoin one).
     crate::episode_store::clear(&config.data_dir)?;
+    let pid_file = crate::status_cmd::pid_path(&config.data_dir);
+    std::fs::write(&pid_file, format!("{}\n", std::process::id()))
+        .with_context(|| format!("writing {}", pid_file.display()))?;
     // The supervisor handles SIGTERM/SIGINT itself (signal-hook above): its node must not
     // replace those handlers.
     let services = Services::without_signal_handling(&config.instance, "matchingd-supervisor")?;
@@ -117,10 +124,11 @@ pub fn run(config: &Config, config_path: &Path, record: Option<&Path>) -> anyhow
             role_code(name),
             Managed {
                 name,
-                child: Some(spawn(name, config_path)?),
+                child: Some(spawn(name, config_path, 0)?),
                 started: Instant::now(),
                 last_beat: None,
                 restarts: 0,
+                total_restarts: 0,
                 restart_at: None,
             },
         );
@@ -170,13 +178,14 @@ pub fn run(config: &Config, config_path: &Path, record: Option<&Path>) -> anyhow
                         .min(config.supervisor.max_restart_backoff_ms);
                     m.restart_at = Some(now + Duration::from_millis(backoff));
                     m.restarts += 1;
+                    m.total_restarts += 1;
                 } else if m.last_beat.is_some_and(|t| now - t < timeout / 4)
                     && now - m.started > Duration::from_secs(10)
                 {
                     m.restarts = 0;
                 }
             } else if m.restart_at.is_some_and(|t| now >= t) {
-                match spawn(m.name, config_path) {
+                match spawn(m.name, config_path, m.total_restarts) {
                     Ok(child) => {
                         tracing::info!(role = %m.name, restarts = m.restarts, "supervisor: role restarted");
                         m.child = Some(child);
@@ -216,6 +225,7 @@ pub fn run(config: &Config, config_path: &Path, record: Option<&Path>) -> anyhow
             terminate(child);
         }
     }
+    std::fs::remove_file(&pid_file).ok();
     if let Some(recorder) = recorder {
         match recorder.join() {
             Ok(result) => result.context("recording")?,

@@ -467,7 +467,8 @@ fn rejected_chunks_and_robot_states_never_move_the_arm() {
 #[test]
 fn the_policy_survives_a_thousand_malformed_graphs_and_counts_each() {
     use matching_ipc_schema::{
-        GRAPH_FRAMES, GROUP_POINTS, KeypointFrame, KeypointGraphHeader, SCENE_NODES, SCHEMA_VERSION,
+        GRAPH_FRAMES, GROUP_POINTS, KeypointFrame, KeypointGraphHeader, SCENE_NODES,
+        SCHEMA_VERSION, drop_reason,
     };
     let s = start_with("graphs", |config, _| {
         config.supervisor.roles = vec![Role::Policy];
@@ -571,6 +572,64 @@ fn the_policy_survives_a_thousand_malformed_graphs_and_counts_each() {
         GRAPHS,
         "each malformed graph counted once"
     );
+    // Each counted under its reason in the heartbeat.
+    let by_reason = last.dropped_by_reason;
+    assert_eq!(
+        by_reason.iter().map(|n| u64::from(*n)).sum::<u64>(),
+        last.dropped
+    );
+    for reason in [
+        drop_reason::UNKNOWN_VERSION,
+        drop_reason::OVER_CAPACITY,
+        drop_reason::COUNT_MISMATCH,
+        drop_reason::FUTURE_STAMP,
+    ] {
+        assert!(
+            by_reason[reason] > 100,
+            "{}: {by_reason:?}",
+            drop_reason::NAMES[reason]
+        );
+    }
+}
+
+#[test]
+fn status_shows_every_role_and_stop_ends_the_daemon() {
+    let s = start("status");
+    let exe = Path::new(env!("CARGO_BIN_EXE_matchingd"));
+    let config = s._dir.path().join("matchingd.toml");
+    let status = std::process::Command::new(exe)
+        .args(["status", "--config"])
+        .arg(&config)
+        .output()
+        .unwrap();
+    let text = String::from_utf8_lossy(&status.stdout);
+    assert!(status.status.success(), "{text}");
+    for name in ["sim", "matcher", "policy", "planner"] {
+        assert!(
+            text.lines().any(|l| l.starts_with(name)),
+            "{name} missing: {text}"
+        );
+    }
+    let pid_file = matchingd::status_cmd::pid_path(&s.data_dir);
+    assert!(pid_file.is_file());
+    let stop = std::process::Command::new(exe)
+        .args(["stop", "--config"])
+        .arg(&config)
+        .output()
+        .unwrap();
+    assert!(
+        stop.status.success(),
+        "{}",
+        String::from_utf8_lossy(&stop.stderr)
+    );
+    assert!(!pid_file.exists(), "the supervisor left its pid file");
+    // Nothing answers any more.
+    let after = std::process::Command::new(exe)
+        .args(["status", "--config"])
+        .arg(&config)
+        .output()
+        .unwrap();
+    assert!(!after.status.success());
 }
 
 fn client_policy_pid(client: &Client) -> Option<u32> {

@@ -2,7 +2,8 @@
 //! its wire struct, and the wire struct back to a library value that is valid (schema version
 //! checked, every float finite, counts within their capacities, stamps not in the future beyond
 //! [`FUTURE_SKEW_NANOS`], quaternions unit length). A message that fails decoding is a
-//! [`Rejection`]: the role drops it and counts it ([`RejectionCounts`]), and nothing derived
+//! [`Rejection`]: the role drops it and counts it by reason in its heartbeat
+//! (`crate::heartbeat::Heart::reject`), and nothing derived
 //! from it reaches the arm.
 
 pub mod chunk;
@@ -11,7 +12,7 @@ pub mod keypoint_graph;
 pub mod robot_state;
 
 use matching_geometry::pose::{Pose3, PoseArray, Quat, Vec3};
-use matching_ipc_schema::{MessageHeader, SCHEMA_VERSION};
+use matching_ipc_schema::{MessageHeader, SCHEMA_VERSION, drop_reason};
 
 /// How far a stamp may lie ahead of the receiver's monotonic clock (clock skew between the
 /// host's processes is nil; this covers a sender that stamps just before a receiver reads its
@@ -70,46 +71,22 @@ pub enum Rejection {
 }
 
 impl Rejection {
-    /// A short name per kind of rejection (the key of [`RejectionCounts`] and of the log).
-    pub fn reason(&self) -> &'static str {
+    /// Its [`drop_reason`] (the index a heartbeat counts it under).
+    pub fn code(&self) -> usize {
         match self {
-            Rejection::UnknownVersion(_) => "unknown-version",
-            Rejection::NonFinite(_) => "non-finite",
-            Rejection::NotNormalised(_) => "not-normalised",
-            Rejection::OverCapacity { .. } => "over-capacity",
-            Rejection::CountMismatch { .. } => "count-mismatch",
-            Rejection::UnknownCode { .. } => "unknown-code",
-            Rejection::FutureStamp { .. } => "future-stamp",
-        }
-    }
-}
-
-/// Rejections counted per reason, logged at most once per reason per second (never per frame).
-#[derive(Debug, Default)]
-pub struct RejectionCounts {
-    counts: std::collections::BTreeMap<&'static str, (u64, Option<std::time::Instant>)>,
-}
-
-impl RejectionCounts {
-    /// Counts `rejection` of a message of `service`; logs it unless this reason was logged in
-    /// the last second.
-    pub fn count(&mut self, service: &str, rejection: &Rejection) {
-        let (count, logged) = self.counts.entry(rejection.reason()).or_default();
-        *count += 1;
-        if logged.is_none_or(|at| at.elapsed() >= std::time::Duration::from_secs(1)) {
-            *logged = Some(std::time::Instant::now());
-            tracing::warn!(
-                service,
-                reason = rejection.reason(),
-                total = *count,
-                "dropped a message: {rejection}"
-            );
+            Rejection::UnknownVersion(_) => drop_reason::UNKNOWN_VERSION,
+            Rejection::NonFinite(_) => drop_reason::NON_FINITE,
+            Rejection::NotNormalised(_) => drop_reason::NOT_NORMALISED,
+            Rejection::OverCapacity { .. } => drop_reason::OVER_CAPACITY,
+            Rejection::CountMismatch { .. } => drop_reason::COUNT_MISMATCH,
+            Rejection::UnknownCode { .. } => drop_reason::UNKNOWN_CODE,
+            Rejection::FutureStamp { .. } => drop_reason::FUTURE_STAMP,
         }
     }
 
-    /// Rejections of `reason` so far.
-    pub fn of(&self, reason: &str) -> u64 {
-        self.counts.get(reason).map_or(0, |c| c.0)
+    /// A short name per kind of rejection (the heartbeat's and the log's).
+    pub fn reason(&self) -> &'static str {
+        drop_reason::NAMES[self.code()]
     }
 }
 
@@ -246,15 +223,30 @@ mod tests {
     }
 
     #[test]
-    fn rejections_are_counted_per_reason() {
-        let mut counts = RejectionCounts::default();
-        for _ in 0..3 {
-            counts.count("chunk", &Rejection::NonFinite("pose"));
-        }
-        counts.count("chunk", &Rejection::UnknownVersion(9));
-        assert_eq!(counts.of("non-finite"), 3);
-        assert_eq!(counts.of("unknown-version"), 1);
-        assert_eq!(counts.of("future-stamp"), 0);
+    fn each_rejection_has_its_own_reason() {
+        let all = [
+            Rejection::UnknownVersion(9),
+            Rejection::NonFinite("pose"),
+            Rejection::NotNormalised("pose"),
+            Rejection::OverCapacity {
+                field: "count",
+                count: 9,
+                capacity: 8,
+            },
+            Rejection::CountMismatch {
+                field: "frames",
+                count: 1,
+                expected: 2,
+            },
+            Rejection::UnknownCode {
+                field: "gripper_closed",
+                code: 7,
+            },
+            Rejection::FutureStamp { ahead_nanos: 1 },
+        ];
+        let codes: std::collections::BTreeSet<usize> = all.iter().map(Rejection::code).collect();
+        assert_eq!(codes.len(), all.len());
+        assert_eq!(all[1].reason(), "non-finite");
         assert_eq!(
             check_count(9, 8, "count"),
             Err(Rejection::OverCapacity {

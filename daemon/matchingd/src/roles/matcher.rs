@@ -16,7 +16,7 @@ use matching_correspond::{
 use matching_ipc_schema::{
     CloudPoint, DEMO_LAST_FRAME, DemoAck, DemoFrameHeader, EpisodeAck, EpisodeControl,
     KeypointFrame, KeypointGraphHeader, MAX_DEMOS, MessageHeader, SCHEMA_VERSION, SceneFrameHeader,
-    episode, role, services as names, status,
+    drop_reason, episode, role, services as names, status,
 };
 
 use crate::{
@@ -243,7 +243,7 @@ pub fn run(config: &Config) -> anyhow::Result<()> {
                     request.payload(),
                 );
                 if code != status::OK {
-                    heart.dropped();
+                    heart.dropped(drop_reason::REFUSED);
                 }
                 let ack = DemoAck {
                     header: MessageHeader::new(h.header.sequence, monotonic_nanos()),
@@ -324,7 +324,7 @@ pub fn run(config: &Config) -> anyhow::Result<()> {
                         None
                     }
                     Err(e) => {
-                        heart.dropped();
+                        heart.dropped(drop_reason::REFUSED);
                         tracing::warn!(
                             "matcher: scene frame {} dropped: {e}",
                             header.header.sequence

@@ -18,7 +18,7 @@ use matching_ipc_schema::{
 use matching_planner::controller::{Command, Controller, Hold};
 
 use crate::{
-    codec::{RejectionCounts, chunk, chunk_request, robot_state},
+    codec::{chunk, chunk_request, robot_state},
     config::{Config, SimClock},
     episode_store,
     heartbeat::{HEARTBEAT_PERIOD, Heart},
@@ -115,7 +115,6 @@ struct PlannerState {
     /// Whether stamps are checked against this process's clock (not in lockstep, where the
     /// simulator's stamps are the time).
     clock_check: bool,
-    rejections: RejectionCounts,
     episode_id: u64,
     sequence: u64,
     holding: bool,
@@ -157,8 +156,7 @@ impl PlannerState {
                     self.controller.observe(&state);
                 }
                 Err(rejection) => {
-                    heart.dropped();
-                    self.rejections.count(names::ROBOT_STATE, &rejection);
+                    heart.reject(names::ROBOT_STATE, &rejection);
                 }
             }
             Ok(())
@@ -180,8 +178,7 @@ impl PlannerState {
         let c = match chunk::decode(c, self.clock_check.then_some(now)) {
             Ok(c) => c,
             Err(rejection) => {
-                heart.dropped();
-                self.rejections.count(names::ACTION_CHUNK, &rejection);
+                heart.reject(names::ACTION_CHUNK, &rejection);
                 return;
             }
         };
@@ -251,7 +248,6 @@ pub fn run(config: &Config) -> anyhow::Result<()> {
     let mut planner = PlannerState {
         controller: Controller::new(config.controller_settings(), config.arm()?),
         clock_check: config.sim.clock == SimClock::Realtime,
-        rejections: RejectionCounts::default(),
         // Restarted mid-episode: the running one (its first command starts from the arm's
         // measured state, as at any episode's start).
         episode_id: episode_store::load(&config.data_dir).map_or(0, |e| e.episode_id),

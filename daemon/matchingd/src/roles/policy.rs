@@ -10,14 +10,13 @@ use matching_client::{
 };
 use matching_correspond::KeypointGraph;
 use matching_ipc_schema::{
-    ActionChunk, ChunkRequest, EpisodeControl, KeypointFrame, KeypointGraphHeader, episode, role,
-    services as names,
+    ActionChunk, ChunkRequest, EpisodeControl, KeypointFrame, KeypointGraphHeader, drop_reason,
+    episode, role, services as names,
 };
 use matching_policy::{Action, DiffusionPolicy, Policy, RetargetPolicy, diffusion::SamplerConfig};
 
 use crate::{
     codec::{
-        RejectionCounts,
         chunk::{self, Chunk},
         chunk_request::{self, EpisodeRequest},
         keypoint_graph,
@@ -112,7 +111,6 @@ pub fn run(config: &Config) -> anyhow::Result<()> {
     let lockstep = config.sim.clock == SimClock::Lockstep;
     // In lockstep the simulator's stamps are the time: no clock of ours to compare them with.
     let clock_check = !lockstep;
-    let mut rejections = RejectionCounts::default();
     let mut latest: Option<(KeypointGraphHeader, KeypointGraph)> = None;
     let mut waiting: Option<EpisodeRequest> = None;
     // Restarted mid-episode: the running one (else its requests say it, below).
@@ -148,8 +146,7 @@ pub fn run(config: &Config) -> anyhow::Result<()> {
                 Ok(Some(_)) if header.episode_id != episode_id => {}
                 Ok(Some(g)) => latest = Some((header, g)),
                 Err(rejection) => {
-                    heart.dropped();
-                    rejections.count(names::KEYPOINT_GRAPH, &rejection);
+                    heart.reject(names::KEYPOINT_GRAPH, &rejection);
                 }
             }
             Ok(())
@@ -159,8 +156,7 @@ pub fn run(config: &Config) -> anyhow::Result<()> {
             {
                 Ok(asked) => asked,
                 Err(rejection) => {
-                    heart.dropped();
-                    rejections.count(names::CHUNK_REQUEST, &rejection);
+                    heart.reject(names::CHUNK_REQUEST, &rejection);
                     return Ok(());
                 }
             };
@@ -176,7 +172,7 @@ pub fn run(config: &Config) -> anyhow::Result<()> {
             if asked.episode_id == episode_id && episode_id != 0 {
                 waiting = Some(asked);
             } else {
-                heart.dropped();
+                heart.dropped(drop_reason::OTHER);
             }
             Ok(())
         })?;
@@ -199,7 +195,7 @@ pub fn run(config: &Config) -> anyhow::Result<()> {
                         Err(e) => {
                             // One bad graph never ends the role: dropped, counted, and the
                             // planner asks again.
-                            heart.dropped();
+                            heart.dropped(drop_reason::REFUSED);
                             tracing::warn!(
                                 request = request.request.sequence,
                                 "policy: no chunk for this graph: {e}"

@@ -19,8 +19,8 @@ use matching_client::{
 };
 use matching_geometry::pose::{pose_from_array, pose_to_array};
 use matching_ipc_schema::{
-    ArmCommand, EpisodeControl, KeypointFrame, KeypointGraphHeader, SCHEMA_VERSION, episode, role,
-    services as names,
+    ArmCommand, EpisodeControl, KeypointFrame, KeypointGraphHeader, SCHEMA_VERSION, drop_reason,
+    episode, role, services as names,
 };
 use matching_planner::robot::Robot;
 use matching_sim::{
@@ -147,7 +147,7 @@ pub fn run(config: &Config) -> anyhow::Result<()> {
                 if id.has_event_from(&command_guard) {
                     commands.drain(|sample| {
                         let applied = sim.apply(sample.payload(), monotonic_nanos())?;
-                        heart.count(applied);
+                        heart.count(applied, drop_reason::LATE);
                         Ok(())
                     })?;
                     publish_state = true;
@@ -211,7 +211,7 @@ pub fn run(config: &Config) -> anyhow::Result<()> {
                         if clock.phase() == Phase::AwaitCommand && command.episode_id == sim.episode
                         {
                             let applied = sim.apply(command, clock.now_nanos())?;
-                            heart.count(applied);
+                            heart.count(applied, drop_reason::LATE);
                             clock.period_done(scene.spec.success(&sim.world));
                         }
                         Ok(())
