@@ -54,7 +54,7 @@ fn start_with(name: &str, adjust: impl FnOnce(&mut Config, &Path)) -> Setup {
     std::fs::write(&path, toml_of(&config).unwrap()).unwrap();
     let record = (name == "episode").then(|| dir.path().join("episode.mcap"));
     let daemon = Daemon::start(
-        Path::new(env!("CARGO_BIN_EXE_matchingd")),
+        matchingd_e2e::matchingd(),
         &path,
         record.as_deref(),
     )
@@ -595,7 +595,7 @@ fn the_policy_survives_a_thousand_malformed_graphs_and_counts_each() {
 #[test]
 fn status_shows_every_role_and_stop_ends_the_daemon() {
     let s = start("status");
-    let exe = Path::new(env!("CARGO_BIN_EXE_matchingd"));
+    let exe = matchingd_e2e::matchingd();
     let config = s._dir.path().join("matchingd.toml");
     let status = std::process::Command::new(exe)
         .args(["status", "--config"])
@@ -717,7 +717,7 @@ fn the_capture_role_replays_a_recorded_task_set_as_scene_frames() {
     );
     let path = dir.path().join("matchingd.toml");
     std::fs::write(&path, config).unwrap();
-    let _daemon = Daemon::start(Path::new(env!("CARGO_BIN_EXE_matchingd")), &path, None).unwrap();
+    let _daemon = Daemon::start(matchingd_e2e::matchingd(), &path, None).unwrap();
     let client = Client::connect(&instance).unwrap();
     let services = Services::new(&instance, "test-capture-subscriber").unwrap();
     let frames = services
@@ -790,7 +790,7 @@ fn a_configured_checkpoint_runs_the_diffusion_policy() {
 
 /// Runs `matchingd eval ARGS --out OUT` and returns its results.json.
 fn evaluate(args: &[&str], out: &Path) -> serde_json::Value {
-    let status = std::process::Command::new(env!("CARGO_BIN_EXE_matchingd"))
+    let status = std::process::Command::new(matchingd_e2e::matchingd())
         .arg("eval")
         .args(args)
         .arg("--out")
@@ -973,7 +973,7 @@ fn a_recording_that_cannot_be_written_stops_the_daemon_with_the_reason() {
     };
     let path = dir.path().join("matchingd.toml");
     std::fs::write(&path, toml_of(&config).unwrap()).unwrap();
-    let out = std::process::Command::new(env!("CARGO_BIN_EXE_matchingd"))
+    let out = std::process::Command::new(matchingd_e2e::matchingd())
         .arg("run")
         .arg("--config")
         .arg(&path)
