@@ -53,12 +53,7 @@ fn start_with(name: &str, adjust: impl FnOnce(&mut Config, &Path)) -> Setup {
     let path = dir.path().join("matchingd.toml");
     std::fs::write(&path, toml_of(&config).unwrap()).unwrap();
     let record = (name == "episode").then(|| dir.path().join("episode.mcap"));
-    let daemon = Daemon::start(
-        matchingd_e2e::matchingd(),
-        &path,
-        record.as_deref(),
-    )
-    .unwrap();
+    let daemon = Daemon::start(matchingd_e2e::matchingd(), &path, record.as_deref()).unwrap();
     let client = Client::connect(&config.instance)
         .unwrap()
         .with_timeout(Duration::from_secs(30));

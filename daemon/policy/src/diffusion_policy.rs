@@ -4,7 +4,7 @@
 
 use std::path::Path;
 
-use matching_correspond::{GraphFrame, KeypointGraph};
+use matching_graph::{GraphFrame, KeypointGraph};
 
 use crate::{
     Action, CHUNK_ACTIONS, Policy, PolicyError,
@@ -158,8 +158,8 @@ impl Policy for DiffusionPolicy {
 
 #[cfg(test)]
 mod tests {
-    use matching_correspond::{Identity, SCENE_NODES};
     use matching_geometry::pose::{Pose3, Vec3};
+    use matching_graph::{Identity, SCENE_NODES};
 
     use super::*;
     use crate::network::{EncoderConfig, NetConfig};

@@ -6,11 +6,11 @@
 //! current gripper frame); its scene nodes are the current frame's, read through its spatial
 //! edges.
 
-use matching_correspond::{GraphFrame, SCENE_NODES};
 use matching_geometry::{
     gripper::{GRIPPER_KEYPOINT_COUNT, GRIPPER_KEYPOINTS_IN_GRIPPER},
     pose::Vec3,
 };
+use matching_graph::{GraphFrame, SCENE_NODES};
 
 use crate::engine::ops::{
     Edges, NO_KEY, encoding_width, positional_encoding, positional_encodings,
@@ -98,8 +98,8 @@ pub struct Context<'a> {
     pub current: &'a GraphFrame,
 }
 
-impl<'a> From<&'a matching_correspond::KeypointGraph> for Context<'a> {
-    fn from(graph: &'a matching_correspond::KeypointGraph) -> Self {
+impl<'a> From<&'a matching_graph::KeypointGraph> for Context<'a> {
+    fn from(graph: &'a matching_graph::KeypointGraph) -> Self {
         Self {
             demos: &graph.demos,
             current: &graph.current,

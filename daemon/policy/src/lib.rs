@@ -21,11 +21,11 @@ pub mod synthetic;
 
 pub use diffusion_policy::DiffusionPolicy;
 
-use matching_correspond::{GraphFrame, KeypointGraph, SCENE_NODES};
 use matching_geometry::{
     fit::rigid_fit,
     pose::{Pose3, Quat, Vec3, normalized, rotation_angle_between},
 };
+use matching_graph::{GraphFrame, KeypointGraph, SCENE_NODES};
 
 /// Actions per chunk (K).
 pub const CHUNK_ACTIONS: usize = 8;

@@ -1,8 +1,8 @@
 //! Synthetic keypoint graphs and action nodes of a chosen shape (random positions), for
 //! benchmarks and for tests that need the network's input shape but not a scene.
 
-use matching_correspond::{GraphFrame, Identity, KeypointGraph, SCENE_NODES};
 use matching_geometry::pose::{Pose3, Vec3};
+use matching_graph::{GraphFrame, Identity, KeypointGraph, SCENE_NODES};
 
 use crate::{engine::params::Rng, input::ActionNodes};
 

@@ -3,7 +3,7 @@
 
 #![allow(clippy::expect_used)]
 
-use matching_correspond::GraphFrame;
+use matching_graph::GraphFrame;
 use matching_policy::{
     engine::params::Rng,
     input::{Batch, Context, Segment},

@@ -13,6 +13,13 @@ use matching_ipc_schema::{
 
 use super::{Rejection, check_count, check_header, decode_pose};
 
+// The wire's capacities are the graph's shape (`matching-graph` defines it; the wire cannot
+// depend on it without taking its math crates along).
+const _: () = assert!(
+    matching_ipc_schema::SCENE_NODES == SCENE_NODES
+        && GROUP_POINTS == matching_correspond::GROUP_POINTS
+);
+
 /// The wire form of one frame.
 pub fn encode_frame(frame: &GraphFrame) -> KeypointFrame {
     let mut out = KeypointFrame {
