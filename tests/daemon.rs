@@ -129,13 +129,7 @@ fn with_rgbd_matching_alone_the_baseline_succeeds_in_a_new_layout() {
 
 /// Whether process `pid` has ended (gone, or a zombie nobody reaped yet).
 fn ended(pid: u32) -> bool {
-    match std::fs::read_to_string(format!("/proc/{pid}/stat")) {
-        // The state follows the parenthesised command name.
-        Ok(stat) => stat
-            .rsplit_once(") ")
-            .is_some_and(|(_, rest)| rest.starts_with('Z') || rest.starts_with('X')),
-        Err(_) => true,
-    }
+    !matchingd::status_cmd::running(pid)
 }
 
 #[test]

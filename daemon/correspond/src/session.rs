@@ -145,27 +145,12 @@ impl MatcherDemo {
         demo_frames: usize,
         rgbd: bool,
     ) -> Result<Self, FrameError<S::Error>> {
-        let observed = frames
-            .iter()
-            .enumerate()
-            .map(|(index, f)| {
-                f.observed()
-                    .map_err(|error| FrameError::Unreadable { index, error })
-            })
-            .collect::<Result<Vec<_>, _>>()?;
+        let observed = read_each(frames, S::observed)?;
         let keep = demo_keyframes(&observed, demo_frames)?;
         let recording = rgbd
             .then(|| {
-                let frames = frames
-                    .iter()
-                    .enumerate()
-                    .map(|(index, f)| {
-                        f.rgbd()
-                            .map_err(|error| FrameError::Unreadable { index, error })
-                    })
-                    .collect::<Result<Vec<_>, _>>()?;
                 Ok::<_, FrameError<S::Error>>(DemoRecording {
-                    frames,
+                    frames: read_each(frames, S::rgbd)?,
                     keyframes: keep.clone(),
                 })
             })
@@ -175,6 +160,18 @@ impl MatcherDemo {
             recording,
         })
     }
+}
+
+/// `read` applied to each of `frames`, the first failure naming its frame's index.
+fn read_each<S: SceneSource, T>(
+    frames: &[S],
+    read: impl Fn(&S) -> Result<T, S::Error>,
+) -> Result<Vec<T>, FrameError<S::Error>> {
+    frames
+        .iter()
+        .enumerate()
+        .map(|(index, f)| read(f).map_err(|error| FrameError::Unreadable { index, error }))
+        .collect()
 }
 
 /// The active episode's correspondence state.

@@ -119,6 +119,29 @@ pub enum Role {
     Planner,
 }
 
+impl Role {
+    /// The code its heartbeats carry (`matching_ipc_schema::role`).
+    pub fn code(self) -> u32 {
+        use matching_ipc_schema::role;
+        match self {
+            Role::Sim => role::SIM,
+            Role::Capture => role::CAPTURE,
+            Role::Matcher => role::MATCHER,
+            Role::Policy => role::POLICY,
+            Role::Planner => role::PLANNER,
+        }
+    }
+
+    /// The role whose heartbeats carry `code`.
+    pub fn from_code(code: u32) -> Option<Role> {
+        use clap::ValueEnum;
+        Role::value_variants()
+            .iter()
+            .copied()
+            .find(|r| r.code() == code)
+    }
+}
+
 /// The episode's layout in the simulator (`sim.layout`).
 #[derive(Debug, Clone, Copy, Deserialize, Serialize, PartialEq, Eq, clap::ValueEnum)]
 #[serde(rename_all = "kebab-case")]

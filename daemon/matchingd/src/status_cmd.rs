@@ -9,9 +9,9 @@ use std::{
 
 use anyhow::Context;
 use matching_client::{Client, monotonic_nanos};
-use matching_ipc_schema::{DROP_REASONS, Heartbeat, drop_reason, hold, role};
+use matching_ipc_schema::{DROP_REASONS, Heartbeat, drop_reason, hold};
 
-use crate::config::Config;
+use crate::config::{Config, Role};
 
 /// How long `status` listens: several heartbeat periods.
 pub const LISTEN: Duration = Duration::from_millis(1500);
@@ -19,18 +19,6 @@ pub const LISTEN: Duration = Duration::from_millis(1500);
 /// The supervisor's pid file under `data_dir`.
 pub fn pid_path(data_dir: &Path) -> PathBuf {
     data_dir.join("matchingd.pid")
-}
-
-/// A role code's name.
-fn role_name(code: u32) -> &'static str {
-    match code {
-        role::SIM => "sim",
-        role::CAPTURE => "capture",
-        role::MATCHER => "matcher",
-        role::POLICY => "policy",
-        role::PLANNER => "planner",
-        _ => "unknown",
-    }
 }
 
 /// A hold code's name.
@@ -63,7 +51,7 @@ pub fn table(beats: &BTreeMap<u32, Heartbeat>, now_nanos: u64) -> String {
         let age_ms = now_nanos.saturating_sub(beat.header.capture_stamp_nanos) / 1_000_000;
         out += &format!(
             "{:<8} {:>8} {:>8} {:>10} {:>10} {:>8} {:>9} ms  {}\n",
-            role_name(beat.role),
+            Role::from_code(beat.role).map_or_else(|| "unknown".to_owned(), |r| r.to_string()),
             beat.pid,
             beat.restarts,
             beat.episode_id,
@@ -113,11 +101,15 @@ pub fn status(config: &Config) -> anyhow::Result<bool> {
 }
 
 /// Whether process `pid` runs: it exists and is not a zombie waiting for its parent.
-fn running(pid: rustix::process::Pid) -> bool {
-    if rustix::process::test_kill_process(pid).is_err() {
+pub fn running(pid: u32) -> bool {
+    let alive = i32::try_from(pid)
+        .ok()
+        .and_then(rustix::process::Pid::from_raw)
+        .is_some_and(|p| rustix::process::test_kill_process(p).is_ok());
+    if !alive {
         return false;
     }
-    let stat = std::fs::read_to_string(format!("/proc/{}/stat", pid.as_raw_nonzero()));
+    let stat = std::fs::read_to_string(format!("/proc/{pid}/stat"));
     // `pid (comm) state ...`: the state follows the last parenthesis.
     stat.ok()
         .and_then(|s| {
@@ -137,13 +129,15 @@ pub fn stop(config: &Config, wait: Duration) -> anyhow::Result<()> {
             path.display()
         )
     })?;
-    let raw: i32 = text
+    let raw: u32 = text
         .trim()
         .parse()
         .with_context(|| format!("{} holds {text:?}, not a pid", path.display()))?;
-    let pid = rustix::process::Pid::from_raw(raw)
+    let pid = i32::try_from(raw)
+        .ok()
+        .and_then(rustix::process::Pid::from_raw)
         .with_context(|| format!("{} holds pid {raw}", path.display()))?;
-    if !running(pid) {
+    if !running(raw) {
         std::fs::remove_file(&path).ok();
         anyhow::bail!("the daemon (pid {raw}) is not running; removed its stale pid file");
     }
@@ -151,7 +145,7 @@ pub fn stop(config: &Config, wait: Duration) -> anyhow::Result<()> {
         .with_context(|| format!("signalling the daemon (pid {raw})"))?;
     let started = Instant::now();
     while started.elapsed() < wait {
-        if !running(pid) {
+        if !running(raw) {
             println!("stopped the daemon (pid {raw})");
             return Ok(());
         }
@@ -165,6 +159,8 @@ pub fn stop(config: &Config, wait: Duration) -> anyhow::Result<()> {
 
 #[cfg(test)]
 mod tests {
+    use matching_ipc_schema::role;
+
     use super::*;
 
     #[test]

@@ -16,7 +16,7 @@ use iceoryx2::{
     prelude::CallbackProgression,
 };
 use matching_client::services::{Services, Svc, ipc};
-use matching_ipc_schema::{Heartbeat, role, services as names};
+use matching_ipc_schema::{Heartbeat, services as names};
 
 use crate::config::{Config, Role};
 
@@ -33,17 +33,6 @@ pub fn clean_stale_nodes() -> usize {
         CallbackProgression::Continue
     });
     removed
-}
-
-/// The heartbeat code of `r`.
-fn role_code(r: Role) -> u32 {
-    match r {
-        Role::Sim => role::SIM,
-        Role::Capture => role::CAPTURE,
-        Role::Matcher => role::MATCHER,
-        Role::Policy => role::POLICY,
-        Role::Planner => role::PLANNER,
-    }
 }
 
 struct Managed {
@@ -121,7 +110,7 @@ pub fn run(config: &Config, config_path: &Path, record: Option<&Path>) -> anyhow
     let mut roles: BTreeMap<u32, Managed> = BTreeMap::new();
     for &name in &config.supervisor.roles {
         roles.insert(
-            role_code(name),
+            name.code(),
             Managed {
                 name,
                 child: Some(spawn(name, config_path, 0)?),
