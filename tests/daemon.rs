@@ -174,8 +174,8 @@ fn a_killed_policy_is_restarted_and_no_command_outlives_its_deadline() {
         config.supervisor.restart_backoff_ms = 2000;
     });
     let scene_demo = matchingd::scene::record_demo(
-        &matchingd::scene::sim_scene(&s.config.sim).unwrap(),
-        &matchingd::scene::sim_renderer(&s.config.sim).unwrap(),
+        &matching_sim::scenario::Scenario::new(&s.config.sim.scenario).unwrap(),
+        &matching_sim::scenario::renderer(&s.config.sim.scenario).unwrap(),
         3,
     )
     .unwrap();
@@ -276,8 +276,8 @@ fn rejoined(client: &Client, role: u32, old: u32, episode_id: u64, wait: Duratio
 fn a_killed_matcher_or_planner_rejoins_the_running_episode_and_the_task_succeeds() {
     let mut s = start("rejoin");
     let scene_demo = matchingd::scene::record_demo(
-        &matchingd::scene::sim_scene(&s.config.sim).unwrap(),
-        &matchingd::scene::sim_renderer(&s.config.sim).unwrap(),
+        &matching_sim::scenario::Scenario::new(&s.config.sim.scenario).unwrap(),
+        &matching_sim::scenario::renderer(&s.config.sim.scenario).unwrap(),
         3,
     )
     .unwrap();
@@ -329,8 +329,8 @@ fn rejected_chunks_and_robot_states_never_move_the_arm() {
         config.supervisor.roles = vec![Role::Matcher, Role::Planner];
     });
     let demo = matchingd::scene::record_demo(
-        &matchingd::scene::sim_scene(&s.config.sim).unwrap(),
-        &matchingd::scene::sim_renderer(&s.config.sim).unwrap(),
+        &matching_sim::scenario::Scenario::new(&s.config.sim.scenario).unwrap(),
+        &matching_sim::scenario::renderer(&s.config.sim.scenario).unwrap(),
         3,
     )
     .unwrap();

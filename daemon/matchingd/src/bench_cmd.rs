@@ -29,11 +29,7 @@ use matching_ipc_schema::{
     SceneFrameHeader, services as names,
 };
 
-use crate::{
-    config::Config,
-    demo_cmd::start_on_sim,
-    scene::{record_demo, sim_renderer, sim_scene},
-};
+use crate::{config::Config, demo_cmd::start_on_sim, scene::record_demo};
 
 /// Restarts the episode of the task's expert demo every 15 s, so the arm keeps moving through a
 /// long benchmark (the baseline ends still after its demo).
@@ -45,7 +41,11 @@ pub(crate) struct EpisodeCycle {
 impl EpisodeCycle {
     /// Records the expert demo of `config`'s task and pushes it as demo 1.
     pub(crate) fn new(client: &mut Client, config: &Config) -> anyhow::Result<Self> {
-        let demo = record_demo(&sim_scene(&config.sim)?, &sim_renderer(&config.sim)?, 3)?;
+        let demo = record_demo(
+            &matching_sim::scenario::Scenario::new(&config.sim.scenario)?,
+            &matching_sim::scenario::renderer(&config.sim.scenario)?,
+            3,
+        )?;
         client.push_demo(1, &demo)?;
         Ok(Self {
             episode: 0,
@@ -109,7 +109,7 @@ pub fn measure(
         ..Config::default()
     };
     config.sim.camera_hz = case.camera_hz;
-    config.sim.cameras = case.cameras;
+    config.sim.scenario.cameras = case.cameras;
     let (_daemon, mut client) = start_on_sim(&config, None)?;
     let services = Services::new(&config.instance, "bench-pipeline")?;
     let frames = services

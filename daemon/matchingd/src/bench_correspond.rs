@@ -17,7 +17,7 @@ use matching_correspond::{
 
 use crate::{
     config::Config,
-    scene::{SimScene, matcher_demo, record_demo, rgbd_frames, sim_renderer, sim_scene},
+    scene::{matcher_demo, record_demo, rgbd_frames},
 };
 
 /// One task's demo and live stream as RGB-D recordings.
@@ -27,14 +27,10 @@ struct Episode {
 }
 
 fn episode(config: &Config) -> anyhow::Result<Episode> {
-    let scene = sim_scene(&config.sim)?;
-    let renderer = sim_renderer(&config.sim)?;
+    let scene = matching_sim::scenario::Scenario::new(&config.sim.scenario)?;
+    let renderer = matching_sim::scenario::renderer(&config.sim.scenario)?;
     let demo = record_demo(&scene, &renderer, 3)?;
-    let live_scene = SimScene {
-        spec: scene.spec.clone(),
-        reference: scene.live.clone(),
-        live: scene.live.clone(),
-    };
+    let live_scene = scene.in_live_layout();
     let live = record_demo(&live_scene, &renderer, 1)?;
     Ok(Episode {
         demo: matcher_demo(&demo, true)?
@@ -59,8 +55,8 @@ pub fn run(tasks: u64, out: &Path) -> anyhow::Result<()> {
     let mut episodes = Vec::new();
     for t in 0..tasks {
         let mut config = Config::default();
-        config.sim.task_seed += t;
-        eprintln!("recording task seed {} …", config.sim.task_seed);
+        config.sim.scenario.task_seed += t;
+        eprintln!("recording task seed {} …", config.sim.scenario.task_seed);
         episodes.push(episode(&config)?);
     }
     let mut rows = Vec::new();

@@ -4,6 +4,7 @@
 use std::path::{Path, PathBuf};
 
 use anyhow::{Context, bail};
+use matching_sim::scenario::ScenarioConfig;
 use serde::{Deserialize, Serialize};
 
 /// The whole configuration.
@@ -46,30 +47,13 @@ pub struct SupervisorConfig {
 #[derive(Debug, Clone, Deserialize, Serialize, PartialEq)]
 #[serde(deny_unknown_fields, default, rename_all = "kebab-case")]
 pub struct SimConfig {
-    /// Seed of the task set (MatchingEngine).
-    pub task_seed: u64,
-    /// The split the task set's objects come from: `train`, `shape` (held-out instances) or
-    /// `category` (a held-out category).
-    pub split: matching_sim::split::Split,
-    /// Only accept a task of this family (the first seed from `task-seed` on that draws it);
-    /// `any` (written for `None`) takes the task of `task-seed` whatever its family.
-    #[serde(with = "any_family")]
-    pub family: Option<String>,
-    /// Seed of the reference layout (where the demo is recorded).
-    pub layout_seed: u64,
-    /// The episode's layout: `reference`, `layout-easy` or `layout-hard`.
-    pub layout: SimLayout,
+    /// The simulated scenario: task set, layouts and cameras (`[sim.scenario]`).
+    pub scenario: ScenarioConfig,
     /// What the simulated arm executes: `pose` (each command's gripper pose) or `joints` (its
     /// IK joint targets, through forward kinematics of `planner.robot`).
     pub execute: Execute,
     /// Scene frames per second.
     pub camera_hz: f64,
-    /// Cameras used, of the 3 around the table (front, left, right).
-    pub cameras: u32,
-    /// Image width of each of the 3 cameras, pixels.
-    pub width: u32,
-    /// Image height, pixels.
-    pub height: u32,
     /// How the simulated world's time runs: `realtime` (it follows the monotonic clock and the
     /// pipeline keeps up or not, as on a robot) or `lockstep` (a simulated clock that advances one
     /// controller period at a time and waits for the pipeline: outcomes do not depend on machine
@@ -99,7 +83,7 @@ macro_rules! display_as_spelt {
     )*};
 }
 
-display_as_spelt!(Role, SimLayout, Execute, SimClock, Matching, PolicyKind);
+display_as_spelt!(Role, Execute, SimClock, Matching, PolicyKind);
 
 /// A role the supervisor runs as its own process (`supervisor.roles`).
 #[derive(
@@ -140,18 +124,6 @@ impl Role {
             .copied()
             .find(|r| r.code() == code)
     }
-}
-
-/// The episode's layout in the simulator (`sim.layout`).
-#[derive(Debug, Clone, Copy, Deserialize, Serialize, PartialEq, Eq, clap::ValueEnum)]
-#[serde(rename_all = "kebab-case")]
-pub enum SimLayout {
-    /// The demo's own layout.
-    Reference,
-    /// Objects moved and turned a little (METHOD.md's Layout-Easy).
-    LayoutEasy,
-    /// Objects moved and turned round (Layout-Hard).
-    LayoutHard,
 }
 
 /// What the simulated arm executes (`sim.execute`).
@@ -200,22 +172,6 @@ pub enum SimClock {
     /// planner's command (which itself waits for the policy's chunk when it asked for one); the
     /// clock stands still between episodes. Every stamp on the wire is simulated time.
     Lockstep,
-}
-
-/// `sim.family` in TOML: a family's name, or `any` for none (a missing key means the default).
-mod any_family {
-    use serde::{Deserialize, Deserializer, Serializer};
-
-    const ANY: &str = "any";
-
-    pub fn serialize<S: Serializer>(family: &Option<String>, s: S) -> Result<S::Ok, S::Error> {
-        s.serialize_str(family.as_deref().unwrap_or(ANY))
-    }
-
-    pub fn deserialize<'de, D: Deserializer<'de>>(d: D) -> Result<Option<String>, D::Error> {
-        let name = String::deserialize(d)?;
-        Ok((name != ANY).then_some(name))
-    }
 }
 
 /// The capture role.
@@ -457,16 +413,9 @@ impl Default for SupervisorConfig {
 impl Default for SimConfig {
     fn default() -> Self {
         Self {
-            task_seed: 1,
-            split: matching_sim::split::Split::Train,
-            family: Some("pick-place".into()),
-            layout_seed: 1,
-            layout: SimLayout::LayoutEasy,
+            scenario: ScenarioConfig::default(),
             execute: Execute::Pose,
             camera_hz: 10.0,
-            cameras: 3,
-            width: 160,
-            height: 120,
             clock: SimClock::Realtime,
         }
     }
@@ -596,13 +545,13 @@ impl Config {
             self.supervisor.restart_backoff_ms,
             "at least 10",
         )?;
-        if let Some(f) = &self.sim.family {
+        if let Some(f) = &self.sim.scenario.family {
             let known = matching_sim::task::TaskFamily::ALL
                 .iter()
                 .any(|x| x.name() == f);
             check(
                 known,
-                "sim.family",
+                "sim.scenario.family",
                 format!("{f:?}"),
                 "any, or a task family such as pick-place, grasp-lift, open-slider",
             )?;
@@ -620,21 +569,21 @@ impl Config {
             "within 1..=60",
         )?;
         check(
-            (1..=3).contains(&self.sim.cameras),
-            "sim.cameras",
-            self.sim.cameras,
+            (1..=3).contains(&self.sim.scenario.cameras),
+            "sim.scenario.cameras",
+            self.sim.scenario.cameras,
             "1, 2 or 3",
         )?;
         check(
-            (8..=1280).contains(&self.sim.width),
-            "sim.width",
-            self.sim.width,
+            (8..=1280).contains(&self.sim.scenario.width),
+            "sim.scenario.width",
+            self.sim.scenario.width,
             "within 8..=1280",
         )?;
         check(
-            (6..=960).contains(&self.sim.height),
-            "sim.height",
-            self.sim.height,
+            (6..=960).contains(&self.sim.scenario.height),
+            "sim.scenario.height",
+            self.sim.scenario.height,
             "within 6..=960",
         )?;
         if self.matcher.method().is_some()
@@ -783,7 +732,7 @@ mod tests {
     fn a_written_config_reads_back_the_same() {
         let mut config = Config::default();
         config.sim.execute = Execute::Joints;
-        config.sim.family = None;
+        config.sim.scenario.family = None;
         config.planner.robot = Some("generic6".into());
         config.planner.workspace_min = [0.1, -0.5, 0.02];
         config.policy.denoising_steps = 6;
@@ -792,6 +741,19 @@ mod tests {
         assert_eq!(
             Config::parse(&text).unwrap_or_else(|e| panic!("{e}\n{text}")),
             config
+        );
+    }
+
+    #[test]
+    fn the_example_config_in_deploy_shows_the_defaults() {
+        let example = Config::parse(include_str!("../../../deploy/matchingd.toml"))
+            .unwrap_or_else(|e| panic!("deploy/matchingd.toml: {e}"));
+        assert_eq!(
+            Config {
+                data_dir: Config::default().data_dir,
+                ..example
+            },
+            Config::default()
         );
     }
 
@@ -822,7 +784,10 @@ mod tests {
                 "planner.state-timeout-ms",
             ),
             ("[sim]\nexecute = \"joints\"\n", "sim.execute"),
-            ("[sim]\nfamily = \"juggling\"\n", "sim.family"),
+            (
+                "[sim.scenario]\nfamily = \"juggling\"\n",
+                "sim.scenario.family",
+            ),
         ] {
             let e = Config::parse(text).unwrap_err().to_string();
             assert!(e.contains(key), "{text}: {e}");
@@ -838,7 +803,7 @@ mod tests {
                 "`gt`, `two-stage`, `naive`",
             ),
             (
-                "[sim]\nlayout = \"sideways\"\n",
+                "[sim.scenario]\nlayout = \"sideways\"\n",
                 "`reference`, `layout-easy`, `layout-hard`",
             ),
             ("[sim]\nexecute = \"dance\"\n", "`pose` or `joints`"),

@@ -14,7 +14,7 @@ use matching_ipc_schema::role;
 
 use crate::{
     config::{Config, SimClock},
-    scene::{record_demo, sim_renderer, sim_scene},
+    scene::record_demo,
 };
 
 /// A running daemon, stopped (SIGTERM) when dropped.
@@ -105,15 +105,11 @@ pub fn run_episode_with_demos(
     timeout: Duration,
     demos: usize,
 ) -> anyhow::Result<EpisodeOutcome> {
-    let scene = sim_scene(&config.sim)?;
-    let renderer = sim_renderer(&config.sim)?;
+    let scene = matching_sim::scenario::Scenario::new(&config.sim.scenario)?;
+    let renderer = matching_sim::scenario::renderer(&config.sim.scenario)?;
     let mut demo_ids = Vec::with_capacity(demos);
     for d in 0..demos.max(1) {
-        let frames = record_demo(
-            &scene.with_demo_layout(&config.sim, d as u64)?,
-            &renderer,
-            3,
-        )?;
+        let frames = record_demo(&scene.with_demo_layout(d as u64)?, &renderer, 3)?;
         // The first demo has the episode's id; further ones above 2³².
         let demo_id = episode_id + ((d as u64) << 32);
         let ack = client.push_demo(demo_id, &frames)?;
@@ -238,7 +234,7 @@ pub fn run(config_path: Option<PathBuf>, out: PathBuf, timeout: Duration) -> any
         _ => {}
     }
     let (daemon, mut client) = start_on_sim(&config, Some(&recording))?;
-    let scene = sim_scene(&config.sim)?;
+    let scene = matching_sim::scenario::Scenario::new(&config.sim.scenario)?;
     println!(
         "task: {} with {} (demo in the reference layout, episode in {})",
         scene.spec.family,
@@ -249,7 +245,7 @@ pub fn run(config_path: Option<PathBuf>, out: PathBuf, timeout: Duration) -> any
             .map(|o| o.category.name())
             .collect::<Vec<_>>()
             .join(" and "),
-        config.sim.layout
+        config.sim.scenario.layout
     );
     let outcome = run_episode(&mut client, &config, 1, timeout)?;
     drop(daemon);

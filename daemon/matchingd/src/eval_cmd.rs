@@ -13,12 +13,11 @@ use std::{
 use anyhow::Context;
 use matching_planner::Schedule;
 use matching_plot::Bar;
-use matching_sim::split::Split;
+use matching_sim::{scenario::EpisodeLayout, split::Split};
 
 use crate::{
-    config::{Config, Matching, PolicyKind, SimClock, SimLayout},
+    config::{Config, Matching, PolicyKind, SimClock},
     demo_cmd::{run_episode_with_demos, start_on_sim},
-    scene::sim_scene,
 };
 
 /// The paper's evaluation levels (METHOD.md, "Evaluation levels").
@@ -36,10 +35,10 @@ pub enum Level {
 }
 
 impl Level {
-    fn layout(self) -> SimLayout {
+    fn layout(self) -> EpisodeLayout {
         match self {
-            Level::LayoutHard => SimLayout::LayoutHard,
-            _ => SimLayout::LayoutEasy,
+            Level::LayoutHard => EpisodeLayout::LayoutHard,
+            _ => EpisodeLayout::LayoutEasy,
         }
     }
 
@@ -242,12 +241,12 @@ fn episode_config(base: &Config, options: &EvalOptions, i: usize) -> Config {
     let mut c = base.clone();
     c.instance = format!("eval-{}-{i}", std::process::id());
     c.data_dir = options.out.join("episodes").join(format!("{i:04}"));
-    c.sim.task_seed = options.first_seed() + i as u64;
-    c.sim.layout_seed = options.first_seed() + i as u64;
+    c.sim.scenario.task_seed = options.first_seed() + i as u64;
+    c.sim.scenario.layout_seed = options.first_seed() + i as u64;
     c.sim.clock = options.clock;
-    c.sim.layout = options.level.layout();
-    c.sim.split = options.level.split();
-    c.sim.family.clone_from(&options.family);
+    c.sim.scenario.layout = options.level.layout();
+    c.sim.scenario.split = options.level.split();
+    c.sim.scenario.family.clone_from(&options.family);
     if let Some(kind) = options.policy {
         c.policy.kind = kind;
     }
@@ -384,7 +383,7 @@ impl EvalOptions {
 fn run_one(base: &Config, options: &EvalOptions, i: usize) -> anyhow::Result<EpisodeResult> {
     let config = episode_config(base, options, i);
     config.validate()?;
-    let scene = sim_scene(&config.sim)?;
+    let scene = matching_sim::scenario::Scenario::new(&config.sim.scenario)?;
     let record = options
         .replay
         .map(|_| options.out.join(format!("episode-{i:04}.mcap")));
@@ -399,8 +398,8 @@ fn run_one(base: &Config, options: &EvalOptions, i: usize) -> anyhow::Result<Epi
     drop(daemon);
     Ok(EpisodeResult {
         episode: i,
-        task_seed: config.sim.task_seed,
-        layout_seed: config.sim.layout_seed,
+        task_seed: config.sim.scenario.task_seed,
+        layout_seed: config.sim.scenario.layout_seed,
         family: scene.spec.family.name().to_owned(),
         objects: scene
             .spec
@@ -494,7 +493,7 @@ fn run_settings(
         ("level", serde_json::json!(options.level)),
         ("timeout_s", serde_json::json!(options.timeout_s)),
         ("demos", serde_json::json!(options.demos)),
-        ("family", serde_json::json!(config.sim.family)),
+        ("family", serde_json::json!(config.sim.scenario.family)),
         ("policy_kind", serde_json::json!(config.policy.kind)),
         ("checkpoint_sha256", serde_json::json!(checkpoint_sha256)),
         (
@@ -504,7 +503,10 @@ fn run_settings(
         ("planner", serde_json::json!(config.planner.schedule)),
         ("matching", serde_json::json!(config.matcher.matching)),
         ("clock", serde_json::json!(config.sim.clock)),
-        ("first_seed", serde_json::json!(config.sim.task_seed)),
+        (
+            "first_seed",
+            serde_json::json!(config.sim.scenario.task_seed),
+        ),
     ]
     .into_iter()
     .map(|(key, value)| (key.to_owned(), value))
@@ -697,7 +699,10 @@ mod tests {
         let custom = Cli::parse_from(["eval", "--seeds", "test", "--seed", "5"]).options;
         assert_eq!(custom.first_seed(), 5);
         assert_eq!(
-            episode_config(&Config::default(), &test, 3).sim.task_seed,
+            episode_config(&Config::default(), &test, 3)
+                .sim
+                .scenario
+                .task_seed,
             7_000_003
         );
     }

@@ -16,98 +16,12 @@ use matching_ipc_schema::{
     CameraInfo, CloudPoint, DEMO_FRAMES, MessageHeader, NO_ANCHOR, SCHEMA_VERSION, SceneFrameHeader,
 };
 use matching_sim::{
-    dataset::{execute_realisation, world_at_step},
     ground_truth::{DEFAULT_R_VIS_M, ObjectGroundTruth, ground_truth},
-    layout::{LayoutPerturbation, Workspace, perturb_layout, sample_layout},
-    render::{Camera, DepthNoise, OBJECT_ID_OFFSET, RenderedView, Renderer, default_cameras},
+    render::{Camera, DepthNoise, OBJECT_ID_OFFSET, RenderedView, Renderer},
     rng::SimRng,
-    task::TaskSpec,
-    world::{ObjectState, World},
+    scenario::Scenario,
+    world::World,
 };
-
-use crate::config::{SimConfig, SimLayout};
-
-/// The simulated task of a config: the task set, where its demo is recorded and where its episode
-/// starts.
-pub struct SimScene {
-    /// The task set.
-    pub spec: TaskSpec,
-    /// The layout the demo is recorded in.
-    pub reference: Vec<ObjectState>,
-    /// The layout the episode starts in.
-    pub live: Vec<ObjectState>,
-}
-
-/// Builds the task set, reference and episode layouts of `config` (deterministic).
-pub fn sim_scene(config: &SimConfig) -> anyhow::Result<SimScene> {
-    let mut seed = config.task_seed;
-    let spec = loop {
-        let spec = TaskSpec::sample(&mut SimRng::new(seed), config.split)?;
-        if config
-            .family
-            .as_deref()
-            .is_none_or(|f| spec.family.name() == f)
-        {
-            break spec;
-        }
-        seed += 1;
-        anyhow::ensure!(
-            seed < config.task_seed + 10_000,
-            "no task of family {:?} near seed {}",
-            config.family,
-            config.task_seed
-        );
-    };
-    let mut rng = SimRng::new(config.layout_seed);
-    let reference = sample_layout(&spec, &Workspace::default(), &mut rng)?;
-    let live = match config.layout {
-        SimLayout::LayoutEasy => perturb_layout(
-            &spec,
-            &reference,
-            &LayoutPerturbation::LAYOUT_EASY,
-            &mut rng,
-        )?,
-        SimLayout::LayoutHard => perturb_layout(
-            &spec,
-            &reference,
-            &LayoutPerturbation::LAYOUT_HARD,
-            &mut rng,
-        )?,
-        SimLayout::Reference => reference.clone(),
-    };
-    Ok(SimScene {
-        spec,
-        reference,
-        live,
-    })
-}
-
-impl SimScene {
-    /// The same task set with the demo recorded in another layout (the `index`-th extra demo;
-    /// index 0 is the scene itself).
-    pub fn with_demo_layout(&self, config: &SimConfig, index: u64) -> anyhow::Result<SimScene> {
-        if index == 0 {
-            return Ok(SimScene {
-                spec: self.spec.clone(),
-                reference: self.reference.clone(),
-                live: self.live.clone(),
-            });
-        }
-        let mut rng = SimRng::new(config.layout_seed ^ (0xDE30_0000 + index));
-        Ok(SimScene {
-            spec: self.spec.clone(),
-            reference: sample_layout(&self.spec, &Workspace::default(), &mut rng)?,
-            live: self.live.clone(),
-        })
-    }
-}
-
-/// The simulator's cameras: 3 around the table.
-pub fn sim_renderer(config: &SimConfig) -> anyhow::Result<Renderer> {
-    let mut cameras = default_cameras(config.width, config.height)?;
-    cameras.truncate(config.cameras as usize);
-    Ok(Renderer::new(cameras)?)
-}
 
 /// One set of camera views with its ground truth, ready to be written point by point.
 pub struct Snapshot<'a> {
@@ -224,41 +138,33 @@ impl<'a> Snapshot<'a> {
     }
 }
 
-/// Records the expert's demo of `scene` in its reference layout: every `stride`-th step, every
-/// gripper change and the last step.
+/// The expert's demo of `scenario` (every `stride`-th step, every gripper change and the last
+/// step, [`Scenario::expert_demo`]) rendered by `renderer` as demo frames.
 pub fn record_demo(
-    scene: &SimScene,
+    scenario: &Scenario,
     renderer: &Renderer,
     stride: usize,
 ) -> anyhow::Result<Vec<DemoFrame>> {
-    let realisation =
-        execute_realisation(&scene.spec, &scene.reference, 0, 10).context("running the expert")?;
-    anyhow::ensure!(
-        realisation.record.success_at_end,
-        "the expert's demo does not succeed"
-    );
-    let steps = &realisation.record.steps;
     let mut rng = SimRng::new(0);
-    let mut frames = Vec::new();
-    for (k, step) in steps.iter().enumerate() {
-        let change = k > 0 && steps[k - 1].closed != step.closed;
-        if k % stride.max(1) != 0 && !change && k + 1 != steps.len() {
-            continue;
-        }
-        let world = world_at_step(&scene.spec, step)?;
-        let snapshot = Snapshot::render(&world, renderer, &mut rng);
-        frames.push(DemoFrame {
-            stamp_nanos: k as u64 * matching_sim::dataset::format::STEP_NANOS,
-            world_from_gripper: step.world_from_gripper,
-            gripper_closed: step.closed,
-            cameras: snapshot.cameras(),
-            points: (0..snapshot.cloud_points() + snapshot.anchor_points())
-                .map(|i| snapshot.point(i))
-                .collect(),
-            anchor_points: snapshot.anchor_points() as u32,
-        });
-    }
-    Ok(frames)
+    let frames = scenario
+        .expert_demo(stride)
+        .context("recording the expert's demo")?;
+    Ok(frames
+        .iter()
+        .map(|frame| {
+            let snapshot = Snapshot::render(&frame.world, renderer, &mut rng);
+            DemoFrame {
+                stamp_nanos: frame.step as u64 * matching_sim::dataset::format::STEP_NANOS,
+                world_from_gripper: pose_to_array(&frame.world_from_gripper),
+                gripper_closed: frame.gripper_closed,
+                cameras: snapshot.cameras(),
+                points: (0..snapshot.cloud_points() + snapshot.anchor_points())
+                    .map(|i| snapshot.point(i))
+                    .collect(),
+                anchor_points: snapshot.anchor_points() as u32,
+            }
+        })
+        .collect())
 }
 
 /// Refuses frames of another schema version, with non-finite values or inconsistent counts.
@@ -523,9 +429,9 @@ mod tests {
 
     #[test]
     fn rgbd_views_of_a_rendered_frame_carry_its_depth_colour_and_labels() {
-        let config = SimConfig::default();
-        let scene = sim_scene(&config).unwrap();
-        let renderer = sim_renderer(&config).unwrap();
+        let config = matching_sim::scenario::ScenarioConfig::default();
+        let scene = Scenario::new(&config).unwrap();
+        let renderer = matching_sim::scenario::renderer(&config).unwrap();
         let world = World::new(scene.spec.objects.clone(), scene.live.clone()).unwrap();
         let views = renderer.render(&world, &DepthNoise::default(), &mut SimRng::new(0));
         let snapshot = Snapshot::from_views(renderer.cameras(), views.clone(), Vec::new());

@@ -29,6 +29,7 @@ pub mod layout;
 pub mod object;
 pub mod render;
 pub mod rng;
+pub mod scenario;
 pub mod split;
 pub mod surface;
 pub mod task;

@@ -390,7 +390,7 @@ mod tests {
     use matching_ipc_schema::NO_ANCHOR;
 
     use super::*;
-    use crate::scene::{SimScene, record_demo, rgbd_frames, sim_renderer, sim_scene};
+    use crate::scene::{record_demo, rgbd_frames};
 
     /// The ground-truth anchors a frame carries: (object, anchor) → observed position.
     fn anchors(frame: &DemoFrame) -> HashMap<(u8, u32), Vec3> {
@@ -442,14 +442,10 @@ mod tests {
     #[test]
     fn rgbd_matching_and_tracking_follow_the_ground_truth_anchors() {
         let config = Config::default();
-        let scene = sim_scene(&config.sim).unwrap();
-        let renderer = sim_renderer(&config.sim).unwrap();
+        let scene = matching_sim::scenario::Scenario::new(&config.sim.scenario).unwrap();
+        let renderer = matching_sim::scenario::renderer(&config.sim.scenario).unwrap();
         let demo = record_demo(&scene, &renderer, 3).unwrap();
-        let live_scene = SimScene {
-            spec: scene.spec.clone(),
-            reference: scene.live.clone(),
-            live: scene.live.clone(),
-        };
+        let live_scene = scene.in_live_layout();
         let live: Vec<DemoFrame> = record_demo(&live_scene, &renderer, 1)
             .unwrap()
             .into_iter()

@@ -33,7 +33,7 @@ use crate::{
     heartbeat::{HEARTBEAT_PERIOD, Heart},
     lockstep::{LockstepClock, Phase, Publish},
     roles::{CameraPublisher, MessageInbox, SliceInbox, event_loop},
-    scene::{Snapshot, sim_renderer, sim_scene},
+    scene::Snapshot,
 };
 
 /// The simulated arm: the world and how it executes commands.
@@ -108,10 +108,10 @@ fn publish_state(
 
 /// Runs the sim role until SIGTERM.
 pub fn run(config: &Config) -> anyhow::Result<()> {
-    let scene = sim_scene(&config.sim)?;
-    let renderer = sim_renderer(&config.sim)?;
+    let scene = matching_sim::scenario::Scenario::new(&config.sim.scenario)?;
+    let renderer = matching_sim::scenario::renderer(&config.sim.scenario)?;
     let mut sim = SimArm {
-        world: World::new(scene.spec.objects.clone(), scene.live.clone())?,
+        world: scene.live_world()?,
         arm: if config.sim.execute == Execute::Joints {
             config.arm()?
         } else {
@@ -134,7 +134,7 @@ pub fn run(config: &Config) -> anyhow::Result<()> {
     let heart_guard = waitset
         .attach_interval(HEARTBEAT_PERIOD)
         .map_err(|e| ipc("heartbeat timer")(&e))?;
-    let mut rng = SimRng::new(config.sim.layout_seed ^ 0x51);
+    let mut rng = SimRng::new(config.sim.scenario.layout_seed ^ 0x51);
     let mut render = |world: &World| Snapshot::render(world, &renderer, &mut rng);
 
     let result = match config.sim.clock {
