@@ -124,7 +124,7 @@ pub enum EpisodeError {
 /// What a scene frame gave.
 #[derive(Debug)]
 pub enum FrameGraph {
-    /// No episode is active (the frame was read and checked).
+    /// No episode is active (the frame is not read).
     NoEpisode,
     /// The frame shares too little with the demos for a graph.
     NoGraph(CorrespondError),
@@ -284,7 +284,6 @@ impl MatcherSession {
     pub fn graph<S: SceneSource>(&mut self, frame: &S) -> Result<FrameGraph, FrameError<S::Error>> {
         let unreadable = |error| FrameError::Unreadable { index: 0, error };
         let Some(episode) = &mut self.episode else {
-            frame.observed().map_err(unreadable)?;
             return Ok(FrameGraph::NoEpisode);
         };
         let (prepared, current) = match &mut episode.state {

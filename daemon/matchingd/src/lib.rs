@@ -13,6 +13,7 @@ pub mod eval_cmd;
 pub mod heartbeat;
 pub mod lockstep;
 pub mod logging;
+pub mod matcher_stage;
 pub mod recorder;
 pub mod roles;
 pub mod scene;

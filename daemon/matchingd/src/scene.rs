@@ -1,19 +1,13 @@
-//! Scenes on the wire: the simulator's renders as scene-frame points, and scene frames (or demo
-//! frames) back into observations for the matcher, with the checks that drop bad frames.
+//! The simulator's cameras on the wire: a render as scene-frame points ([`Snapshot`]), the
+//! expert's demo as demo frames ([`record_demo`]), and recorded demo frames as the matcher
+//! session reads them ([`matcher_demo`]), through the scene-frame codec.
 
 use anyhow::Context;
 use matching_client::DemoFrame;
-use matching_correspond::{
-    Identity, ObservedFrame, ObservedPoint,
-    rgbd::{RgbdFrame, RgbdView},
-    session::{FrameError, MatcherDemo, SceneSource},
-};
-use matching_geometry::{
-    camera::PinholeIntrinsics,
-    pose::{Vec3, pose_from_array, pose_to_array},
-};
+use matching_correspond::{rgbd::RgbdFrame, session::MatcherDemo};
+use matching_geometry::pose::pose_to_array;
 use matching_ipc_schema::{
-    CameraInfo, CloudPoint, DEMO_FRAMES, MessageHeader, NO_ANCHOR, SCHEMA_VERSION, SceneFrameHeader,
+    CameraInfo, CloudPoint, DEMO_FRAMES, MessageHeader, NO_ANCHOR, SceneFrameHeader,
 };
 use matching_sim::{
     ground_truth::{DEFAULT_R_VIS_M, ObjectGroundTruth, ground_truth},
@@ -22,6 +16,8 @@ use matching_sim::{
     scenario::Scenario,
     world::World,
 };
+
+use crate::codec::scene_frame::{self, SceneFrame};
 
 /// One set of camera views with its ground truth, ready to be written point by point.
 pub struct Snapshot<'a> {
@@ -167,171 +163,6 @@ pub fn record_demo(
         .collect())
 }
 
-/// Refuses frames of another schema version, with non-finite values or inconsistent counts.
-fn check_frame(header: &SceneFrameHeader, points: &[CloudPoint]) -> Result<(), FrameProblem> {
-    if header.header.schema_version != SCHEMA_VERSION {
-        return Err(FrameProblem::Schema(header.header.schema_version));
-    }
-    if !header.world_from_gripper.iter().all(|v| v.is_finite()) {
-        return Err(FrameProblem::NonFinite);
-    }
-    let anchors = header.anchor_points as usize;
-    if anchors > points.len() || header.camera_count as usize > header.cameras.len() {
-        return Err(FrameProblem::Malformed(format!(
-            "{anchors} anchor points and {} cameras in a frame of {} points",
-            header.camera_count,
-            points.len()
-        )));
-    }
-    if points
-        .iter()
-        .any(|p| p.valid == 1 && !p.position_in_world.iter().all(|v| v.is_finite()))
-    {
-        return Err(FrameProblem::NonFinite);
-    }
-    Ok(())
-}
-
-/// The RGB-D views of a scene frame (its organized points, camera after camera): depth along
-/// each camera's optical axis, colour, and the source's object labels when it has any (a source
-/// without segmentation leaves `object_id` 0 on every valid point). Frames `observe` refuses,
-/// and cameras whose points do not fit the frame, are refused.
-pub fn rgbd_frame(
-    header: &SceneFrameHeader,
-    points: &[CloudPoint],
-) -> Result<RgbdFrame, FrameProblem> {
-    check_frame(header, points)?;
-    let cloud = &points[..points.len() - header.anchor_points as usize];
-    let views = header.cameras[..header.camera_count as usize]
-        .iter()
-        .enumerate()
-        .map(|(c, info)| {
-            let n = info.width as usize * info.height as usize;
-            let first = info.first_point as usize;
-            let camera_points = cloud.get(first..first + n).ok_or_else(|| {
-                FrameProblem::Malformed(format!(
-                    "camera {c} ({}x{} from point {first}) overruns the {} organized points",
-                    info.width,
-                    info.height,
-                    cloud.len()
-                ))
-            })?;
-            let world_from_camera = pose_from_array(&info.world_from_camera);
-            let camera_from_world = world_from_camera.inverse();
-            let depth_m = camera_points
-                .iter()
-                .map(|p| {
-                    if p.valid == 1 {
-                        (camera_from_world * Vec3::from(p.position_in_world))
-                            .z
-                            .max(0.0)
-                    } else {
-                        0.0
-                    }
-                })
-                .collect();
-            let labelled = camera_points
-                .iter()
-                .any(|p| p.valid == 1 && p.object_id != 0);
-            let intrinsics = PinholeIntrinsics::from_k(info.width, info.height, info.k);
-            RgbdView::new(
-                intrinsics,
-                world_from_camera,
-                depth_m,
-                camera_points.iter().map(|p| p.rgb).collect(),
-                labelled.then(|| camera_points.iter().map(|p| p.object_id).collect()),
-            )
-            .map_err(|e| FrameProblem::Malformed(format!("camera {c}: {e}")))
-        })
-        .collect::<Result<Vec<_>, _>>()?;
-    Ok(RgbdFrame {
-        world_from_gripper: pose_from_array(&header.world_from_gripper),
-        gripper_closed: header.gripper_closed != 0,
-        stamp_nanos: header.header.capture_stamp_nanos,
-        views,
-    })
-}
-
-/// Why a frame was dropped.
-#[derive(Debug, PartialEq, Eq)]
-pub enum FrameProblem {
-    /// Another schema version.
-    Schema(u32),
-    /// A valid point or the gripper pose is not finite.
-    NonFinite,
-    /// Counts that do not fit the points.
-    Malformed(String),
-}
-
-impl std::fmt::Display for FrameProblem {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        match self {
-            FrameProblem::Schema(v) => write!(f, "schema version {v}, expected {SCHEMA_VERSION}"),
-            FrameProblem::NonFinite => write!(f, "a point or the gripper pose is NaN or infinite"),
-            FrameProblem::Malformed(why) => write!(f, "malformed: {why}"),
-        }
-    }
-}
-
-impl std::error::Error for FrameProblem {}
-
-/// The observation of a scene frame: its object points and identified anchor points. Frames of
-/// another schema version, with non-finite values or inconsistent counts are refused.
-pub fn observe(
-    header: &SceneFrameHeader,
-    points: &[CloudPoint],
-) -> Result<ObservedFrame, FrameProblem> {
-    check_frame(header, points)?;
-    let anchors = header.anchor_points as usize;
-    let cloud = &points[..points.len() - anchors];
-    let mut observed = Vec::with_capacity(cloud.len() / 8 + anchors);
-    for p in cloud {
-        if p.valid == 1 && p.object_id >= OBJECT_ID_OFFSET {
-            observed.push(ObservedPoint {
-                p_in_world: p.position_in_world.into(),
-                identity: None,
-            });
-        }
-    }
-    for p in &points[points.len() - anchors..] {
-        if p.valid == 1 && p.anchor != NO_ANCHOR {
-            observed.push(ObservedPoint {
-                p_in_world: p.position_in_world.into(),
-                identity: Some(Identity {
-                    object: p.object_id,
-                    anchor: p.anchor,
-                }),
-            });
-        }
-    }
-    Ok(ObservedFrame {
-        world_from_gripper: pose_from_array(&header.world_from_gripper),
-        gripper_closed: header.gripper_closed != 0,
-        stamp_nanos: header.header.capture_stamp_nanos,
-        points: observed,
-    })
-}
-
-/// A scene frame (on the wire, or a stored demo frame) as the matcher session reads it.
-pub struct WireFrame<'a> {
-    /// Its header.
-    pub header: &'a SceneFrameHeader,
-    /// Its points: organized clouds camera after camera, then the anchor points.
-    pub points: &'a [CloudPoint],
-}
-
-impl SceneSource for WireFrame<'_> {
-    type Error = FrameProblem;
-
-    fn observed(&self) -> Result<ObservedFrame, FrameProblem> {
-        observe(self.header, self.points)
-    }
-
-    fn rgbd(&self) -> Result<RgbdFrame, FrameProblem> {
-        rgbd_frame(self.header, self.points)
-    }
-}
-
 /// Each demo frame's scene header (sequence: the frame's index).
 fn demo_headers(frames: &[DemoFrame]) -> Vec<SceneFrameHeader> {
     frames
@@ -342,90 +173,40 @@ fn demo_headers(frames: &[DemoFrame]) -> Vec<SceneFrameHeader> {
 }
 
 /// A recorded demo as the matcher session keeps it: its L demo frames and, with `rgbd`, its
-/// RGB-D recording.
-pub fn matcher_demo(
-    frames: &[DemoFrame],
-    rgbd: bool,
-) -> Result<MatcherDemo, FrameError<FrameProblem>> {
+/// RGB-D recording. A frame the scene-frame codec refuses is named.
+pub fn matcher_demo(frames: &[DemoFrame], rgbd: bool) -> anyhow::Result<MatcherDemo> {
     let headers = demo_headers(frames);
-    let sources: Vec<WireFrame> = headers
-        .iter()
-        .zip(frames)
-        .map(|(header, f)| WireFrame {
-            header,
-            points: &f.points,
-        })
-        .collect();
-    MatcherDemo::new(&sources, DEMO_FRAMES, rgbd)
+    let sources = decode_all(&headers, frames)?;
+    Ok(MatcherDemo::new(&sources, DEMO_FRAMES, rgbd)?)
 }
 
 /// The RGB-D views of each recorded frame.
-pub fn rgbd_frames(frames: &[DemoFrame]) -> Result<Vec<RgbdFrame>, FrameProblem> {
-    demo_headers(frames)
+pub fn rgbd_frames(frames: &[DemoFrame]) -> anyhow::Result<Vec<RgbdFrame>> {
+    let headers = demo_headers(frames);
+    decode_all(&headers, frames)?
+        .iter()
+        .map(|f| Ok(f.rgbd_frame()?))
+        .collect()
+}
+
+/// Each recorded frame decoded (no clock check: a recording's stamps are its own).
+fn decode_all<'a>(
+    headers: &'a [SceneFrameHeader],
+    frames: &'a [DemoFrame],
+) -> anyhow::Result<Vec<SceneFrame<'a>>> {
+    headers
         .iter()
         .zip(frames)
-        .map(|(header, f)| rgbd_frame(header, &f.points))
+        .enumerate()
+        .map(|(i, (header, f))| {
+            scene_frame::decode(header, &f.points, None).with_context(|| format!("demo frame {i}"))
+        })
         .collect()
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
-
-    fn frame() -> (SceneFrameHeader, Vec<CloudPoint>) {
-        let header = SceneFrameHeader {
-            header: MessageHeader::new(1, 5),
-            world_from_gripper: [0.0, 0.0, 0.3, 0.0, 0.0, 0.0, 1.0],
-            anchor_points: 1,
-            ..SceneFrameHeader::default()
-        };
-        let cloud = CloudPoint {
-            position_in_world: [0.5, 0.0, 0.0],
-            valid: 1,
-            object_id: OBJECT_ID_OFFSET,
-            anchor: NO_ANCHOR,
-            ..CloudPoint::default()
-        };
-        let anchor = CloudPoint { anchor: 7, ..cloud };
-        (header, vec![cloud, cloud, anchor])
-    }
-
-    #[test]
-    fn observes_points_and_identities() {
-        let (header, points) = frame();
-        let o = observe(&header, &points).unwrap();
-        assert_eq!(o.points.len(), 3);
-        assert_eq!(
-            o.points[2].identity,
-            Some(Identity {
-                object: OBJECT_ID_OFFSET,
-                anchor: 7
-            })
-        );
-        assert_eq!(o.stamp_nanos, 5);
-    }
-
-    #[test]
-    fn drops_nan_points_wrong_schema_and_bad_counts() {
-        let (header, mut points) = frame();
-        points[0].position_in_world[1] = f32::NAN;
-        assert_eq!(
-            observe(&header, &points).unwrap_err(),
-            FrameProblem::NonFinite
-        );
-        let (mut header, points) = frame();
-        header.header.schema_version = 99;
-        assert_eq!(
-            observe(&header, &points).unwrap_err(),
-            FrameProblem::Schema(99)
-        );
-        let (mut header, points) = frame();
-        header.anchor_points = 9;
-        assert!(matches!(
-            observe(&header, &points).unwrap_err(),
-            FrameProblem::Malformed(_)
-        ));
-    }
 
     #[test]
     fn rgbd_views_of_a_rendered_frame_carry_its_depth_colour_and_labels() {
@@ -445,7 +226,10 @@ mod tests {
         let points: Vec<CloudPoint> = (0..snapshot.cloud_points())
             .map(|i| snapshot.point(i))
             .collect();
-        let frame = rgbd_frame(&header, &points).unwrap();
+        let frame = scene_frame::decode(&header, &points, None)
+            .unwrap()
+            .rgbd_frame()
+            .unwrap();
         assert_eq!(frame.views.len(), 3);
         for (rgbd, rendered) in frame.views.iter().zip(&views) {
             for (a, b) in rgbd.depth_m.iter().zip(&rendered.depth_m) {
@@ -459,10 +243,5 @@ mod tests {
                 }
             }
         }
-        header.cameras[2].first_point += 10;
-        assert!(matches!(
-            rgbd_frame(&header, &points).unwrap_err(),
-            FrameProblem::Malformed(why) if why.contains("camera 2")
-        ));
     }
 }

@@ -185,6 +185,18 @@ pub struct Handovers {
     pub retried: u64,
 }
 
+impl Handovers {
+    /// The `q`-quantile (0..=1, nearest rank) of the margins, seconds; `None` before the first
+    /// handover.
+    pub fn margin_quantile_s(&self, q: f32) -> Option<f32> {
+        let mut margins = self.margins_s.clone();
+        margins.sort_by(f32::total_cmp);
+        margins
+            .get(((margins.len() as f32 - 1.0) * q.clamp(0.0, 1.0)).round() as usize)
+            .copied()
+    }
+}
+
 /// Counters of the episode.
 #[derive(Debug, Clone, Copy, Default, PartialEq)]
 pub struct Counters {
@@ -602,6 +614,19 @@ impl Controller {
 
 #[cfg(test)]
 mod tests {
+    #[test]
+    fn margin_quantiles_take_the_nearest_rank() {
+        let none = Handovers::default();
+        assert_eq!(none.margin_quantile_s(0.5), None);
+        let h = Handovers {
+            margins_s: vec![0.3, -0.1, 0.2, 0.1],
+            ..Handovers::default()
+        };
+        assert_eq!(h.margin_quantile_s(0.0), Some(-0.1));
+        assert_eq!(h.margin_quantile_s(0.5), Some(0.2));
+        assert_eq!(h.margin_quantile_s(1.0), Some(0.3));
+    }
+
     use super::*;
     use matching_geometry::pose::Quat;
     use proptest::prelude::*;

@@ -6,10 +6,14 @@
 //! (`crate::heartbeat::Heart::reject`), and nothing derived
 //! from it reaches the arm.
 
+pub mod arm_command;
 pub mod chunk;
 pub mod chunk_request;
+pub mod demo;
+pub mod episode;
 pub mod keypoint_graph;
 pub mod robot_state;
+pub mod scene_frame;
 
 use matching_geometry::pose::{Pose3, PoseArray, Quat, Vec3};
 use matching_ipc_schema::{MessageHeader, SCHEMA_VERSION, drop_reason};
@@ -133,6 +137,21 @@ pub fn check_count(count: u32, capacity: usize, field: &'static str) -> Result<u
         });
     }
     Ok(n)
+}
+
+/// The first `count` of `slots` (joint positions or targets, rad or m) as f64, refused when
+/// `count` exceeds the slots (`count_field`) or a value is not finite (`what`).
+pub fn decode_joints(
+    count: u32,
+    slots: &[f32],
+    count_field: &'static str,
+    what: &'static str,
+) -> Result<Vec<f64>, Rejection> {
+    let joints = &slots[..check_count(count, slots.len(), count_field)?];
+    if joints.iter().any(|q| !q.is_finite()) {
+        return Err(Rejection::NonFinite(what));
+    }
+    Ok(joints.iter().map(|q| f64::from(*q)).collect())
 }
 
 #[cfg(test)]

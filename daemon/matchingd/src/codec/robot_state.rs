@@ -5,7 +5,7 @@ use matching_geometry::pose::pose_to_array;
 use matching_ipc_schema::{MAX_JOINTS, MessageHeader, RobotState};
 use matching_planner::controller::RobotObservation;
 
-use super::{Rejection, check_count, check_header, decode_pose};
+use super::{Rejection, check_header, decode_joints, decode_pose};
 
 /// The wire message of `state`, sequence number `sequence` (joints past [`MAX_JOINTS`] are
 /// cut).
@@ -27,15 +27,16 @@ pub fn encode(state: &RobotObservation, sequence: u64) -> RobotState {
 /// [`check_header`]).
 pub fn decode(wire: &RobotState, now_nanos: Option<u64>) -> Result<RobotObservation, Rejection> {
     check_header(&wire.header, now_nanos)?;
-    let n = check_count(wire.joint_count, MAX_JOINTS, "joint_count")?;
-    let joints = &wire.joints[..n];
-    if joints.iter().any(|q| !q.is_finite()) {
-        return Err(Rejection::NonFinite("joint position"));
-    }
+    let joints = decode_joints(
+        wire.joint_count,
+        &wire.joints,
+        "joint_count",
+        "joint position",
+    )?;
     Ok(RobotObservation {
         world_from_gripper: decode_pose(&wire.world_from_gripper, "world_from_gripper")?,
         gripper_closed: wire.gripper_closed != 0,
-        joints: joints.iter().map(|q| f64::from(*q)).collect(),
+        joints,
         stamp_nanos: wire.header.capture_stamp_nanos,
     })
 }

@@ -22,7 +22,14 @@ use matching_ipc_schema::{
     CloudPoint, MessageHeader, RobotState, SceneFrameHeader, services as names,
 };
 
-use crate::{config::Role, scene::Snapshot};
+use matching_geometry::pose::pose_from_array;
+use matching_planner::controller::RobotObservation;
+
+use crate::{
+    codec::{robot_state, scene_frame},
+    config::Role,
+    scene::Snapshot,
+};
 
 /// Publishes scene frames (written point by point into loaned samples) and robot states: the
 /// camera side of the sim and capture roles.
@@ -66,13 +73,13 @@ impl CameraPublisher {
             .loan_slice_uninit(total)
             .map_err(|e| ipc("loaning a scene frame")(&e))?;
         self.sequence += 1;
-        let header = sample.user_header_mut();
-        header.header = MessageHeader::new(self.sequence, stamp_nanos);
-        header.camera_count = cameras.len() as u32;
-        header.cameras[..cameras.len()].copy_from_slice(&cameras);
-        header.gripper_closed = u32::from(gripper_closed);
-        header.world_from_gripper = world_from_gripper;
-        header.anchor_points = snapshot.anchor_points() as u32;
+        *sample.user_header_mut() = scene_frame::encode_header(
+            MessageHeader::new(self.sequence, stamp_nanos),
+            &cameras,
+            &pose_from_array(&world_from_gripper),
+            gripper_closed,
+            snapshot.anchor_points(),
+        );
         sample
             .write_from_fn(|i| snapshot.point(i))
             .send()
@@ -92,16 +99,15 @@ impl CameraPublisher {
         stamp_nanos: u64,
     ) -> Result<(), ClientError> {
         self.sequence += 1;
-        let mut state = RobotState {
-            header: MessageHeader::new(self.sequence, stamp_nanos),
-            world_from_gripper,
-            gripper_closed: u32::from(gripper_closed),
-            joint_count: joints.len().min(matching_ipc_schema::MAX_JOINTS) as u32,
-            ..RobotState::default()
-        };
-        for (slot, q) in state.joints.iter_mut().zip(joints) {
-            *slot = *q;
-        }
+        let state = robot_state::encode(
+            &RobotObservation {
+                world_from_gripper: pose_from_array(&world_from_gripper),
+                gripper_closed,
+                joints: joints.iter().map(|q| f64::from(*q)).collect(),
+                stamp_nanos,
+            },
+            self.sequence,
+        );
         self.states.send(state)
     }
 }

@@ -10,74 +10,30 @@ use matching_client::{
     monotonic_nanos,
     services::{Services, Svc, ipc},
 };
-use matching_geometry::pose::pose_to_array;
 use matching_ipc_schema::{
-    ActionChunk, ArmCommand, ChunkRequest, EpisodeControl, MessageHeader, RobotState, episode,
-    hold, role, services as names,
+    ActionChunk, ArmCommand, ChunkRequest, EpisodeControl, RobotState, role, services as names,
 };
-use matching_planner::controller::{Command, Controller, Hold};
+use matching_planner::controller::{Controller, Hold};
 
 use crate::{
-    codec::{chunk, chunk_request, robot_state},
+    codec::{arm_command, chunk, chunk_request, episode, robot_state},
     config::{Config, SimClock},
     episode_store,
     heartbeat::{HEARTBEAT_PERIOD, Heart},
     roles::{MessageInbox, event_loop},
 };
 
-/// The wire code of a hold reason.
-fn hold_code(h: Hold) -> u32 {
-    match h {
-        Hold::Moving => hold::MOVING,
-        Hold::NoChunk => hold::NO_CHUNK,
-        Hold::StaleState => hold::STALE_STATE,
-        Hold::Unreachable => hold::UNREACHABLE,
-    }
-}
-
-fn command_message(c: &Command, episode_id: u64, sequence: u64, now: u64) -> ArmCommand {
-    let mut command = ArmCommand {
-        // Stamped with the capture time of the scene behind the chunk (latency is measured from it).
-        header: MessageHeader::new(
-            sequence,
-            if c.capture_nanos > 0 {
-                c.capture_nanos
-            } else {
-                now
-            },
-        ),
-        episode_id,
-        world_from_gripper: pose_to_array(&c.world_from_gripper),
-        gripper_close: u32::from(c.gripper_closed),
-        hold: hold_code(c.hold),
-        deadline_nanos: c.deadline_nanos,
-        joint_count: c.joints.len().min(matching_ipc_schema::MAX_JOINTS) as u32,
-        ..ArmCommand::default()
-    };
-    for (slot, v) in command.joint_targets.iter_mut().zip(&c.joints) {
-        *slot = *v as f32;
-    }
-    command
-}
-
 /// Logs what the episode's handovers and holds came to.
 fn report(controller: &Controller, episode_id: u64) {
     let h = controller.handovers();
-    let mut margins = h.margins_s.clone();
-    margins.sort_by(f32::total_cmp);
-    let at = |q: f32| {
-        margins
-            .get(((margins.len() as f32 - 1.0) * q).round() as usize)
-            .copied()
-    };
     let c = controller.counters();
     tracing::info!(
         episode = episode_id,
-        handovers = margins.len(),
+        handovers = h.margins_s.len(),
         late = h.late,
         retried = h.retried,
-        margin_min_ms = at(0.0).map(|m| m * 1e3),
-        margin_p50_ms = at(0.5).map(|m| m * 1e3),
+        margin_min_ms = h.margin_quantile_s(0.0).map(|m| m * 1e3),
+        margin_p50_ms = h.margin_quantile_s(0.5).map(|m| m * 1e3),
         ik_failures = c.ik_failures,
         branch_jumps = c.branch_jumps,
         clamped = c.clamped,
@@ -123,17 +79,23 @@ struct PlannerState {
 
 impl PlannerState {
     /// Takes the episode states that have arrived (a new episode resets the controller).
-    fn take_episodes(&mut self, episodes: &MessageInbox<EpisodeControl>) -> anyhow::Result<()> {
+    fn take_episodes(
+        &mut self,
+        episodes: &MessageInbox<EpisodeControl>,
+        heart: &mut Heart,
+    ) -> anyhow::Result<()> {
         episodes.drain(|s| {
-            let e = *s.payload();
+            let command = match episode::decode(s.payload(), None) {
+                Ok(command) => command,
+                Err(rejection) => {
+                    heart.reject(names::EPISODE_STATE, &rejection);
+                    return Ok(());
+                }
+            };
             if self.episode_id != 0 {
                 report(&self.controller, self.episode_id);
             }
-            self.episode_id = if e.command == episode::START {
-                e.episode_id
-            } else {
-                0
-            };
+            self.episode_id = command.started().unwrap_or(0);
             self.controller.reset();
             self.ik_failures = 0;
             tracing::info!(episode = self.episode_id, "planner: episode changed");
@@ -227,7 +189,7 @@ impl PlannerState {
         self.sequence += 1;
         Some((
             request,
-            command_message(c, self.episode_id, self.sequence, now),
+            arm_command::encode(c, self.episode_id, self.sequence, now),
         ))
     }
 }
@@ -282,7 +244,7 @@ pub fn run(config: &Config) -> anyhow::Result<()> {
                 .map_err(|e| ipc("controller timer")(&e))?;
             event_loop(&waitset, |id| {
                 if id.has_event_from(&tick_guard) {
-                    planner.take_episodes(&episodes)?;
+                    planner.take_episodes(&episodes, &mut heart)?;
                     planner.take_states(&states, &mut heart)?;
                     let now = monotonic_nanos();
                     chunks.drain(|s| {
@@ -311,7 +273,7 @@ pub fn run(config: &Config) -> anyhow::Result<()> {
             let mut held: Option<(u64, u64, ArmCommand, Instant)> = None;
             let mut last_now = 0u64;
             event_loop(&waitset, |id| {
-                planner.take_episodes(&episodes)?;
+                planner.take_episodes(&episodes, &mut heart)?;
                 chunks.drain(|s| {
                     let c = s.payload();
                     match held {

@@ -11,7 +11,7 @@ use matching_client::{
 use matching_correspond::KeypointGraph;
 use matching_ipc_schema::{
     ActionChunk, ChunkRequest, EpisodeControl, KeypointFrame, KeypointGraphHeader, drop_reason,
-    episode, role, services as names,
+    role, services as names,
 };
 use matching_policy::{Action, DiffusionPolicy, Policy, RetargetPolicy, diffusion::SamplerConfig};
 
@@ -19,7 +19,7 @@ use crate::{
     codec::{
         chunk::{self, Chunk},
         chunk_request::{self, EpisodeRequest},
-        keypoint_graph,
+        episode, keypoint_graph,
     },
     config::{Config, SimClock},
     episode_store,
@@ -121,12 +121,13 @@ pub fn run(config: &Config) -> anyhow::Result<()> {
         // order they were sent (an episode, then its frames' graphs, then requests on them), so
         // a request is answered on the newest graph of its episode whichever event woke us.
         episodes.drain(|s| {
-            let e = s.payload();
-            episode_id = if e.command == episode::START {
-                e.episode_id
-            } else {
-                0
-            };
+            match episode::decode(s.payload(), None) {
+                Ok(command) => episode_id = command.started().unwrap_or(0),
+                Err(rejection) => {
+                    heart.reject(names::EPISODE_STATE, &rejection);
+                    return Ok(());
+                }
+            }
             policy.reset();
             latest = None;
             waiting = None;

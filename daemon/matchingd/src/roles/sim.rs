@@ -17,10 +17,10 @@ use matching_client::{
     monotonic_nanos,
     services::{Services, Svc, ipc},
 };
-use matching_geometry::pose::{pose_from_array, pose_to_array};
+use matching_geometry::pose::pose_to_array;
 use matching_ipc_schema::{
-    ArmCommand, EpisodeControl, KeypointFrame, KeypointGraphHeader, SCHEMA_VERSION, drop_reason,
-    episode, role, services as names,
+    ArmCommand, EpisodeControl, KeypointFrame, KeypointGraphHeader, drop_reason, role,
+    services as names,
 };
 use matching_planner::robot::Robot;
 use matching_sim::{
@@ -29,6 +29,7 @@ use matching_sim::{
 };
 
 use crate::{
+    codec::{arm_command, episode},
     config::{Config, Execute, SimClock},
     heartbeat::{HEARTBEAT_PERIOD, Heart},
     lockstep::{LockstepClock, Phase, Publish},
@@ -47,14 +48,27 @@ struct SimArm {
 }
 
 impl SimArm {
-    /// Applies `command` at time `now_nanos` (its stamps' clock); false when it is ignored
-    /// (another schema, past its deadline, joint targets without a pose).
-    fn apply(&mut self, command: &ArmCommand, now_nanos: u64) -> anyhow::Result<bool> {
-        if command.header.schema_version != SCHEMA_VERSION {
-            return Ok(false);
-        }
+    /// Applies `wire` at time `now_nanos` (its stamps' clock, checked against it when
+    /// `check_clock`): false when it is refused by the arm-command codec (counted in `heart`) or
+    /// ignored (past its deadline, joint targets without a pose).
+    fn apply(
+        &mut self,
+        wire: &ArmCommand,
+        now_nanos: u64,
+        check_clock: bool,
+        heart: &mut Heart,
+    ) -> anyhow::Result<bool> {
+        let (episode_id, command) =
+            match arm_command::decode(wire, check_clock.then_some(now_nanos)) {
+                Ok(decoded) => decoded,
+                Err(rejection) => {
+                    heart.reject(names::ARM_COMMAND, &rejection);
+                    return Ok(false);
+                }
+            };
         if now_nanos > command.deadline_nanos {
             self.late += 1;
+            heart.dropped(drop_reason::LATE);
             tracing::warn!(
                 late = self.late,
                 "sim: arm command past its deadline ignored"
@@ -62,30 +76,25 @@ impl SimArm {
             return Ok(false);
         }
         let world_from_gripper = match &self.arm {
-            None => pose_from_array(&command.world_from_gripper),
-            Some(arm) => {
-                let n = (command.joint_count as usize).min(command.joint_targets.len());
-                let q: Vec<f64> = command.joint_targets[..n]
-                    .iter()
-                    .map(|v| f64::from(*v))
-                    .collect();
-                match arm.forward_pose(&q) {
-                    Ok(pose) => {
-                        self.joints = command.joint_targets[..n].to_vec();
-                        pose
-                    }
-                    Err(e) => {
-                        tracing::warn!("sim: a command without usable joint targets ignored: {e}");
-                        return Ok(false);
-                    }
+            None => command.world_from_gripper,
+            Some(arm) => match arm.forward_pose(&command.joints) {
+                Ok(pose) => {
+                    self.joints = command.joints.iter().map(|q| *q as f32).collect();
+                    pose
                 }
-            }
+                Err(e) => {
+                    heart.dropped(drop_reason::REFUSED);
+                    tracing::warn!("sim: a command without usable joint targets ignored: {e}");
+                    return Ok(false);
+                }
+            },
         };
-        self.episode = command.episode_id;
+        self.episode = episode_id;
         self.world.step(&GripperCommand {
             world_from_gripper,
-            close: command.gripper_close != 0,
+            close: command.gripper_closed,
         })?;
+        heart.processed();
         Ok(true)
     }
 
@@ -146,8 +155,7 @@ pub fn run(config: &Config) -> anyhow::Result<()> {
                 let mut publish_state = false;
                 if id.has_event_from(&command_guard) {
                     commands.drain(|sample| {
-                        let applied = sim.apply(sample.payload(), monotonic_nanos())?;
-                        heart.count(applied, drop_reason::LATE);
+                        sim.apply(sample.payload(), monotonic_nanos(), true, &mut heart)?;
                         Ok(())
                     })?;
                     publish_state = true;
@@ -187,12 +195,15 @@ pub fn run(config: &Config) -> anyhow::Result<()> {
             event_loop(&waitset, |id| {
                 if id.has_event_from(&episode_guard) {
                     episodes.drain(|s| {
-                        let e = s.payload();
-                        if e.command == episode::START {
-                            sim.episode = e.episode_id;
-                            clock.start_episode();
-                        } else {
-                            clock.stop();
+                        match episode::decode(s.payload(), None) {
+                            Ok(command) => match command.started() {
+                                Some(id) => {
+                                    sim.episode = id;
+                                    clock.start_episode();
+                                }
+                                None => clock.stop(),
+                            },
+                            Err(rejection) => heart.reject(names::EPISODE_STATE, &rejection),
                         }
                         Ok(())
                     })?;
@@ -210,8 +221,7 @@ pub fn run(config: &Config) -> anyhow::Result<()> {
                         let command = sample.payload();
                         if clock.phase() == Phase::AwaitCommand && command.episode_id == sim.episode
                         {
-                            let applied = sim.apply(command, clock.now_nanos())?;
-                            heart.count(applied, drop_reason::LATE);
+                            sim.apply(command, clock.now_nanos(), false, &mut heart)?;
                             clock.period_done(scene.spec.success(&sim.world));
                         }
                         Ok(())

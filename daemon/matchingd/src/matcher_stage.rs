@@ -1,0 +1,349 @@
+//! The matcher's stage, IPC-free: its [`MatcherSession`] with the demos persisted under the
+//! data dir, the demo-upload protocol (a demo is persisted before its last frame is
+//! acknowledged), episode commands (recorded in the data dir so a restarted matcher rejoins the
+//! episode), and scene frame → keypoint graph. The matcher role (`roles::matcher`) hands it the
+//! decoded messages and publishes what it answers.
+
+use std::path::PathBuf;
+
+use anyhow::Context;
+use matching_correspond::{
+    GraphConfig, KeypointGraph,
+    session::{EpisodeError, FrameGraph, MatcherSession},
+};
+use matching_ipc_schema::status;
+
+use crate::{
+    codec::{Rejection, demo::DemoFramePush, episode::EpisodeCommand, scene_frame::SceneFrame},
+    config::Config,
+    demo_store::{DemoUploads, list_demos, read_demo, remove_partials},
+    episode_store::{self, ActiveEpisode},
+    scene::matcher_demo,
+};
+
+/// The matcher's session and the state of its uploads.
+pub struct MatcherStage {
+    session: MatcherSession,
+    uploads: DemoUploads,
+    demo_dir: PathBuf,
+    data_dir: PathBuf,
+}
+
+/// What the stage answers to one pushed demo frame.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct DemoAnswer {
+    /// The acknowledgement's `status` code.
+    pub status: u32,
+    /// Whether the demo is now persisted (its last frame, stored and loaded).
+    pub persisted: bool,
+    /// Frames of the demo received so far.
+    pub frames_received: u32,
+}
+
+impl MatcherStage {
+    /// The stage of `config`: unfinished uploads of an earlier run removed, the persisted demos
+    /// loaded (one that does not load is skipped with an error), and the episode a previous
+    /// matcher left running rejoined.
+    pub fn open(config: &Config) -> anyhow::Result<Self> {
+        let demo_dir = config.data_dir.join("demos");
+        let orphans = remove_partials(&demo_dir);
+        if orphans > 0 {
+            tracing::warn!(
+                orphans,
+                "matcher: removed unfinished demo uploads of an earlier run"
+            );
+        }
+        let mut session = MatcherSession::new(
+            config
+                .matcher
+                .correspondences()
+                .context("matcher descriptor")?,
+            GraphConfig::default(),
+        );
+        for (id, path) in list_demos(&demo_dir)? {
+            match read_demo(&path).and_then(|f| matcher_demo(&f, session.wants_recordings())) {
+                Ok(demo) => session.add_demo(id, demo),
+                Err(e) => tracing::error!("matcher: skipping demo {}: {e:#}", path.display()),
+            }
+        }
+        tracing::info!(
+            demos = session.demo_count(),
+            dir = %demo_dir.display(),
+            matching = %config.matcher.matching,
+            "matcher: demos loaded"
+        );
+        // Restarted mid-episode: the episode goes on, matched again on its next frame.
+        if let Some(active) = episode_store::load(&config.data_dir) {
+            match session.start_episode(active.episode_id, &active.demo_ids) {
+                Ok(()) => tracing::info!(
+                    episode = active.episode_id,
+                    "matcher: rejoining the running episode"
+                ),
+                Err(e) => {
+                    tracing::error!("matcher: cannot rejoin episode {}: {e}", active.episode_id)
+                }
+            }
+        }
+        Ok(Self {
+            session,
+            uploads: DemoUploads::default(),
+            demo_dir,
+            data_dir: config.data_dir.clone(),
+        })
+    }
+
+    /// The running episode.
+    pub fn episode(&self) -> Option<u64> {
+        self.session.episode()
+    }
+
+    /// Demos the session holds.
+    pub fn demo_count(&self) -> usize {
+        self.session.demo_count()
+    }
+
+    /// Drops uploads that stalled (see [`DemoUploads::expire`]).
+    pub fn expire_uploads(&mut self, now: std::time::Instant) {
+        self.uploads.expire(now);
+    }
+
+    /// Takes one pushed demo frame (`Err`: the codec refused it); on the demo's last frame
+    /// persists the demo and adds it to the session.
+    pub fn demo_frame(&mut self, push: Result<DemoFramePush, Rejection>) -> DemoAnswer {
+        let push = match push {
+            Ok(push) => push,
+            Err(rejection) => {
+                return DemoAnswer {
+                    status: match rejection {
+                        Rejection::UnknownVersion(_) => status::BAD_SCHEMA,
+                        _ => status::BAD_MESSAGE,
+                    },
+                    persisted: false,
+                    frames_received: 0,
+                };
+            }
+        };
+        let (demo_id, index) = (push.demo_id, push.frame_index);
+        let stored = self
+            .uploads
+            .append(&self.demo_dir, demo_id, index, push.last, push.frame);
+        let answer = |status, persisted| DemoAnswer {
+            status,
+            persisted,
+            frames_received: self
+                .uploads
+                .received(demo_id)
+                .map_or(index.saturating_add(1), |n| n as u32),
+        };
+        let frames = match stored {
+            Ok(None) => return answer(status::OK, false),
+            Ok(Some(frames)) => frames,
+            Err(e) => {
+                tracing::error!("matcher: storing demo {demo_id}: {e:#}");
+                return answer(status::STORAGE_FAILED, false);
+            }
+        };
+        match matcher_demo(&frames, self.session.wants_recordings()) {
+            Ok(demo) => {
+                self.session.add_demo(demo_id, demo);
+                tracing::info!(
+                    demo = demo_id,
+                    frames = frames.len(),
+                    "matcher: demo persisted"
+                );
+                answer(status::OK, true)
+            }
+            Err(e) => {
+                tracing::error!("matcher: demo {demo_id}: {e:#}");
+                answer(status::BAD_MESSAGE, false)
+            }
+        }
+    }
+
+    /// Applies an episode command (`Err`: the codec refused it) and records the active episode
+    /// for a restarted matcher; returns the acknowledgement's status.
+    pub fn episode_command(&mut self, command: &Result<EpisodeCommand, Rejection>) -> u32 {
+        match command {
+            Err(Rejection::UnknownVersion(_)) => status::BAD_SCHEMA,
+            Err(_) => status::BAD_MESSAGE,
+            Ok(EpisodeCommand::Start {
+                episode_id,
+                demo_ids,
+            }) => match self.session.start_episode(*episode_id, demo_ids) {
+                Ok(()) => {
+                    let active = ActiveEpisode {
+                        episode_id: *episode_id,
+                        demo_ids: demo_ids.clone(),
+                    };
+                    if let Err(e) = episode_store::persist(&self.data_dir, &active) {
+                        tracing::error!(
+                            "matcher: episode {episode_id} runs, but a restarted role cannot rejoin it: {e:#}"
+                        );
+                    }
+                    status::OK
+                }
+                Err(e @ (EpisodeError::NoDemo | EpisodeError::UnknownDemo(_))) => {
+                    tracing::warn!("matcher: episode {episode_id} not started: {e}");
+                    status::UNKNOWN
+                }
+                Err(e @ EpisodeError::NoRecording(_)) => {
+                    tracing::error!("matcher: episode {episode_id} not started: {e}");
+                    status::BAD_MESSAGE
+                }
+            },
+            Ok(EpisodeCommand::Stop { .. }) => {
+                self.session.stop_episode();
+                if let Err(e) = episode_store::clear(&self.data_dir) {
+                    tracing::error!("matcher: {e:#}");
+                }
+                status::OK
+            }
+        }
+    }
+
+    /// The keypoint graph of a checked scene frame and its stamp, or `Ok(None)` when there is
+    /// none for it (no episode, or the frame shares too little with the demos); `Err` when the
+    /// matching library refuses the frame.
+    pub fn graph(
+        &mut self,
+        frame: &SceneFrame,
+    ) -> anyhow::Result<Option<(Box<KeypointGraph>, u64)>> {
+        match self.session.graph(frame)? {
+            FrameGraph::Graph { graph, stamp_nanos } => Ok(Some((graph, stamp_nanos))),
+            FrameGraph::NoEpisode => Ok(None),
+            FrameGraph::NoGraph(e) => {
+                tracing::debug!("matcher: no graph: {e}");
+                Ok(None)
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use std::collections::HashMap;
+
+    use matching_correspond::{
+        Identity, ObservedFrame,
+        dense_match::MatchingMethod,
+        descriptor::BuiltinDescriptor,
+        real::{RealConfig, RealCorrespondence, lucas_kanade_factory},
+        track::LucasKanadeConfig,
+    };
+    use matching_geometry::pose::Vec3;
+    use matching_ipc_schema::NO_ANCHOR;
+
+    use matching_client::DemoFrame;
+
+    use super::*;
+    use crate::scene::{matcher_demo, record_demo, rgbd_frames};
+
+    /// The ground-truth anchors a frame carries: (object, anchor) → observed position.
+    fn anchors(frame: &DemoFrame) -> HashMap<(u8, u32), Vec3> {
+        frame.points[frame.points.len() - frame.anchor_points as usize..]
+            .iter()
+            .filter(|p| p.valid == 1 && p.anchor != NO_ANCHOR)
+            .map(|p| ((p.object_id, p.anchor), Vec3::from(p.position_in_world)))
+            .collect()
+    }
+
+    /// The ground-truth anchor nearest each identified point of `observed` (within 1 cm).
+    fn nearest_anchor(
+        observed: &ObservedFrame,
+        truth: &HashMap<(u8, u32), Vec3>,
+    ) -> HashMap<Identity, (u8, u32)> {
+        observed
+            .points
+            .iter()
+            .filter_map(|p| {
+                let id = p.identity?;
+                let (key, d) = truth
+                    .iter()
+                    .map(|(k, q)| (*k, (*q - p.p_in_world).length()))
+                    .min_by(|a, b| a.1.total_cmp(&b.1))?;
+                (d < 0.01).then_some((id, key))
+            })
+            .collect()
+    }
+
+    /// Share of `observed`'s identified points within 2 cm of the ground-truth anchor their
+    /// identity stands for (`stands_for`), among those whose anchor `truth` sees.
+    fn share_right(
+        observed: &ObservedFrame,
+        stands_for: &HashMap<Identity, (u8, u32)>,
+        truth: &HashMap<(u8, u32), Vec3>,
+    ) -> (f32, usize) {
+        let (mut right, mut scored) = (0usize, 0usize);
+        for p in &observed.points {
+            let Some(anchor) = p.identity.and_then(|id| stands_for.get(&id)) else {
+                continue;
+            };
+            let Some(q) = truth.get(anchor) else { continue };
+            scored += 1;
+            right += usize::from((*q - p.p_in_world).length() < 0.02);
+        }
+        (right as f32 / scored.max(1) as f32, scored)
+    }
+
+    #[test]
+    fn rgbd_matching_and_tracking_follow_the_ground_truth_anchors() {
+        let config = Config::default();
+        let scene = matching_sim::scenario::Scenario::new(&config.sim.scenario).unwrap();
+        let renderer = matching_sim::scenario::renderer(&config.sim.scenario).unwrap();
+        let demo = record_demo(&scene, &renderer, 3).unwrap();
+        let live_scene = scene.in_live_layout();
+        let live: Vec<DemoFrame> = record_demo(&live_scene, &renderer, 1)
+            .unwrap()
+            .into_iter()
+            .collect();
+        let recording = matcher_demo(&demo, true).unwrap().recording.unwrap();
+        let keyframes = recording.keyframes.clone();
+        let live_rgbd = rgbd_frames(&live).unwrap();
+        let mut real = RealCorrespondence::new(
+            RealConfig {
+                method: MatchingMethod::TwoStage,
+                ..RealConfig::default()
+            },
+            std::sync::Arc::new(BuiltinDescriptor::embedded().unwrap()),
+            lucas_kanade_factory(LucasKanadeConfig::default()),
+        );
+        let start = real.start(&[recording], &live_rgbd[0]).unwrap();
+        assert!(start.matches[0] > 200, "matches {:?}", start.matches);
+        // Each identity stands for the anchor nearest its scene point at the start.
+        let stands_for = nearest_anchor(&start.current, &anchors(&live[0]));
+        assert!(
+            stands_for.len() > 100,
+            "{} identities near anchors",
+            stands_for.len()
+        );
+        // Inter-scene: the demo's first frame against the scene.
+        let (matched, scored) = share_right(&start.demos[0][0], &stands_for, &anchors(&demo[0]));
+        eprintln!("episode start: {matched:.3} of {scored} matches within 2 cm");
+        assert!(scored > 100 && matched > 0.4, "{matched} of {scored}");
+        // Intra-scene, demo side: each tracked point against the demo anchor it started on.
+        let demo_stands_for = nearest_anchor(&start.demos[0][0], &anchors(&demo[0]));
+        for (k, observed) in start.demos[0].iter().enumerate().skip(1) {
+            let (share, scored) =
+                share_right(observed, &demo_stands_for, &anchors(&demo[keyframes[k]]));
+            eprintln!(
+                "demo frame {k} (recorded frame {}): {share:.3} of {scored} tracked points within 2 cm",
+                keyframes[k]
+            );
+            assert!(
+                scored < 100 || share > 0.75,
+                "demo frame {k}: {share} of {scored}"
+            );
+        }
+        // Intra-scene, scene side: tracked through the live frames.
+        let mut last = start.current;
+        for frame in &live_rgbd[1..] {
+            last = real.observe(frame).unwrap();
+        }
+        let (tracked, scored) = share_right(&last, &stands_for, &anchors(&live[live.len() - 1]));
+        eprintln!(
+            "after {} live frames: {tracked:.3} of {scored} tracked points within 2 cm",
+            live.len() - 1
+        );
+        assert!(scored > 100 && tracked > 0.7, "{tracked} of {scored}");
+    }
+}
