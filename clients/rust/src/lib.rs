@@ -21,7 +21,7 @@ use matching_ipc_schema::{
     EpisodeAck, EpisodeControl, Heartbeat, MAX_CAMERAS, MessageHeader, RobotState,
     SceneFrameHeader, episode, services as names, status,
 };
-use services::{SLICE_ALLOCATION, Services, Svc, ipc};
+use services::{SLICE_ALLOCATION, Services, Svc, ipc, loan_error};
 
 /// What went wrong talking to the daemon.
 #[derive(Debug, thiserror::Error)]
@@ -31,6 +31,8 @@ pub enum ClientError {
     Ipc {
         /// What was attempted.
         what: String,
+        /// What kind of failure: whether the port can go on.
+        failure: IpcFailure,
         /// iceoryx2's error.
         detail: String,
     },
@@ -55,6 +57,39 @@ pub enum ClientError {
     /// The request itself is invalid.
     #[error("invalid request: {0}")]
     Invalid(String),
+}
+
+/// What kind of failure an iceoryx2 operation had: whether only this message is lost and the
+/// port goes on ([`IpcFailure::is_transient`]), or the port or its service is unusable.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum IpcFailure {
+    /// Every sample the port may loan is in use (receivers hold them, or the port has loaned its
+    /// maximum): this message cannot be written; the next one may.
+    PoolExhausted,
+    /// Not every receiver could take the message (its buffer is full and it keeps what it has):
+    /// the others got it.
+    Undelivered,
+    /// The message is larger than the port can ever loan.
+    TooLarge,
+    /// The counterpart port or the connection is gone, or the shared memory is corrupted.
+    Disconnected,
+    /// Creating, opening or attaching a node, service or port failed, or iceoryx2 failed
+    /// internally.
+    Setup,
+}
+
+impl IpcFailure {
+    /// Whether only the message at hand is lost: a role drops it, counts it and goes on.
+    pub fn is_transient(self) -> bool {
+        matches!(self, IpcFailure::PoolExhausted | IpcFailure::Undelivered)
+    }
+}
+
+impl ClientError {
+    /// Whether only the message at hand was lost (see [`IpcFailure::is_transient`]).
+    pub fn is_transient(&self) -> bool {
+        matches!(self, ClientError::Ipc { failure, .. } if failure.is_transient())
+    }
 }
 
 /// Nanoseconds of the monotonic clock (CLOCK_MONOTONIC), the time base of every message.
@@ -161,7 +196,7 @@ impl Client {
             let mut request = self
                 .demo
                 .loan_slice_uninit(frame.points.len())
-                .map_err(|e| ipc("loaning a demo frame")(&e))?;
+                .map_err(loan_error("loaning a demo frame"))?;
             let header = self.next_header(frame.stamp_nanos);
             let user = request.user_header_mut();
             user.header = header;

@@ -4,13 +4,16 @@ use core::fmt::Debug;
 
 use iceoryx2::{
     node::Node,
-    port::{listener::Listener, notifier::Notifier, publisher::Publisher, subscriber::Subscriber},
+    port::{
+        LoanError, SendError, listener::Listener, notifier::Notifier, publisher::Publisher,
+        subscriber::Subscriber,
+    },
     prelude::{AllocationStrategy, NodeBuilder, SignalHandlingMode, ZeroCopySend},
     service::{ipc, port_factory},
 };
 use matching_ipc_schema::services::name;
 
-use crate::ClientError;
+use crate::{ClientError, IpcFailure};
 
 /// The iceoryx2 service flavour matchingd uses (inter-process, shared memory).
 pub type Svc = ipc::Service;
@@ -24,6 +27,7 @@ pub type ReqRes<Req, ReqH, Res> =
 fn ipc_error(what: String) -> impl FnOnce(&dyn Debug) -> ClientError {
     move |e| ClientError::Ipc {
         what,
+        failure: IpcFailure::Setup,
         detail: format!("{e:?}"),
     }
 }
@@ -254,10 +258,10 @@ impl<T: Debug + ZeroCopySend + 'static> Sender<T> {
         let what = |step: &str| format!("{step} on `{}`", self.service);
         self.publisher
             .loan_uninit()
-            .map_err(|e| ipc_error(what("loaning a sample"))(&e))?
+            .map_err(|e| loan_error(&what("loaning a sample"))(e))?
             .write_payload(value)
             .send()
-            .map_err(|e| ipc_error(what("sending"))(&e))?;
+            .map_err(|e| send_error(&what("sending"))(e))?;
         self.notifier
             .notify()
             .map_err(|e| ipc_error(what("notifying"))(&e))?;
@@ -268,10 +272,84 @@ impl<T: Debug + ZeroCopySend + 'static> Sender<T> {
 /// Allocation strategy of slice publishers: start small, grow by powers of two.
 pub const SLICE_ALLOCATION: AllocationStrategy = AllocationStrategy::PowerOfTwo;
 
-/// Maps any iceoryx2 error into a [`ClientError`] naming what was attempted.
+/// Maps an iceoryx2 error of setting up (a node, service, port or attachment) into a
+/// [`ClientError`] naming what was attempted ([`IpcFailure::Setup`]).
 pub fn ipc(what: &str) -> impl FnOnce(&dyn Debug) -> ClientError + '_ {
+    move |e| ipc_error(what.to_string())(e)
+}
+
+/// The kind of a failed loan.
+pub fn loan_failure(e: &LoanError) -> IpcFailure {
+    match e {
+        LoanError::OutOfMemory | LoanError::ExceedsMaxLoans => IpcFailure::PoolExhausted,
+        LoanError::ExceedsMaxLoanSize => IpcFailure::TooLarge,
+        LoanError::InternalFailure => IpcFailure::Setup,
+    }
+}
+
+/// The kind of a failed send.
+pub fn send_failure(e: &SendError) -> IpcFailure {
+    match e {
+        SendError::LoanError(loan) => loan_failure(loan),
+        SendError::UnableToDeliver => IpcFailure::Undelivered,
+        SendError::ConnectionBrokenSinceSenderNoLongerExists
+        | SendError::ConnectionCorrupted
+        | SendError::ConnectionError(_) => IpcFailure::Disconnected,
+        SendError::InternalError => IpcFailure::Setup,
+    }
+}
+
+/// Maps a failed loan into a [`ClientError`] naming what was attempted, with its kind.
+pub fn loan_error(what: &str) -> impl FnOnce(LoanError) -> ClientError + '_ {
     move |e| ClientError::Ipc {
         what: what.to_string(),
+        failure: loan_failure(&e),
         detail: format!("{e:?}"),
+    }
+}
+
+/// Maps a failed send into a [`ClientError`] naming what was attempted, with its kind.
+pub fn send_error(what: &str) -> impl FnOnce(SendError) -> ClientError + '_ {
+    move |e| ClientError::Ipc {
+        what: what.to_string(),
+        failure: send_failure(&e),
+        detail: format!("{e:?}"),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_full_loan_pool_is_transient_and_a_lost_connection_is_not() {
+        let instance = format!("loan-test-{}", std::process::id());
+        let services = Services::new(&instance, "loan-test").unwrap();
+        let publisher = services
+            .pubsub::<u64, ()>("pool", 2)
+            .unwrap()
+            .publisher_builder()
+            .max_loaned_samples(1)
+            .create()
+            .unwrap();
+        let held = publisher.loan_uninit().unwrap();
+        let refused = publisher
+            .loan_uninit()
+            .map(|_| ())
+            .map_err(loan_error("loaning a second sample"))
+            .unwrap_err();
+        assert!(refused.is_transient(), "{refused}");
+        assert!(refused.to_string().contains("loaning a second sample"));
+        drop(held);
+        assert!(publisher.loan_uninit().is_ok(), "the pool frees again");
+
+        assert!(!send_failure(&SendError::ConnectionCorrupted).is_transient());
+        assert_eq!(
+            send_failure(&SendError::LoanError(LoanError::ExceedsMaxLoanSize)),
+            IpcFailure::TooLarge
+        );
+        assert!(send_failure(&SendError::UnableToDeliver).is_transient());
+        let setup = ipc("opening a service")(&"no such service");
+        assert!(!setup.is_transient());
     }
 }

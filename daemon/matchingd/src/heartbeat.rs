@@ -110,6 +110,24 @@ impl Heart {
         }
     }
 
+    /// A data-path send's outcome: a transient failure ([`ClientError::is_transient`]: a full
+    /// loan pool, a receiver's full buffer) loses only this message — counted as dropped
+    /// (`OTHER`), logged at most once a second — and gives `Ok(None)`; any other failure is
+    /// returned, to end the role.
+    pub fn sent<T>(&mut self, result: Result<T, ClientError>) -> Result<Option<T>, ClientError> {
+        match result {
+            Ok(value) => Ok(Some(value)),
+            Err(e) if e.is_transient() => {
+                self.beat.dropped += 1;
+                if self.drops.count(drop_reason::OTHER, Instant::now()) {
+                    tracing::warn!("a message not sent, the role goes on: {e}");
+                }
+                Ok(None)
+            }
+            Err(e) => Err(e),
+        }
+    }
+
     /// Sets the episode and the role's flag and detail (see `Heartbeat`).
     pub fn set(&mut self, episode_id: u64, flag: u32, detail: u32) {
         self.beat.episode_id = episode_id;

@@ -6,8 +6,8 @@
 use anyhow::Context;
 use iceoryx2::{port::publisher::Publisher, prelude::WaitSetBuilder};
 use matching_client::{
-    monotonic_nanos,
-    services::{SLICE_ALLOCATION, Services, Svc, ipc},
+    ClientError, monotonic_nanos,
+    services::{SLICE_ALLOCATION, Services, Svc, ipc, loan_error, send_error},
 };
 use matching_correspond::KeypointGraph;
 use matching_ipc_schema::{
@@ -53,14 +53,14 @@ impl GraphPublisher {
         graph: Option<(&KeypointGraph, u64)>,
         episode_id: u64,
         scene: &MessageHeader,
-    ) -> anyhow::Result<()> {
+    ) -> Result<(), ClientError> {
         let frames = graph
             .map(|(g, _)| keypoint_graph::frames_of(g))
             .unwrap_or_default();
         let mut sample = self
             .publisher
             .loan_slice_uninit(frames.len())
-            .map_err(|e| ipc("loaning a keypoint graph")(&e))?;
+            .map_err(loan_error("loaning a keypoint graph"))?;
         self.sequence += 1;
         let stamp = graph.map_or(scene.capture_stamp_nanos, |(_, stamp)| stamp);
         *sample.user_header_mut() = keypoint_graph::encode_header(
@@ -72,7 +72,7 @@ impl GraphPublisher {
         sample
             .write_from_fn(|i| keypoint_graph::encode_frame(frames[i]))
             .send()
-            .map_err(|e| ipc("sending a keypoint graph")(&e))?;
+            .map_err(send_error("sending a keypoint graph"))?;
         self.notifier
             .notify()
             .map_err(|e| ipc("notifying a keypoint graph")(&e))?;
@@ -218,7 +218,7 @@ pub fn run(config: &Config) -> anyhow::Result<()> {
                 };
                 if graph.is_some() || lockstep {
                     let episode_id = stage.episode().unwrap_or(0);
-                    graphs.publish(graph.as_ref().map(|(g, s)| (g.as_ref(), *s)), episode_id, &header.header)?;
+                    heart.sent(graphs.publish(graph.as_ref().map(|(g, s)| (g.as_ref(), *s)), episode_id, &header.header))?;
                 }
                 Ok(())
             })?;

@@ -16,7 +16,7 @@ use iceoryx2::{
 };
 use matching_client::{
     ClientError,
-    services::{SLICE_ALLOCATION, Sender, Services, Svc, ipc},
+    services::{SLICE_ALLOCATION, Sender, Services, Svc, ipc, loan_error, send_error},
 };
 use matching_ipc_schema::{
     CloudPoint, MessageHeader, RobotState, SceneFrameHeader, services as names,
@@ -71,7 +71,7 @@ impl CameraPublisher {
         let mut sample = self
             .frames
             .loan_slice_uninit(total)
-            .map_err(|e| ipc("loaning a scene frame")(&e))?;
+            .map_err(loan_error("loaning a scene frame"))?;
         self.sequence += 1;
         *sample.user_header_mut() = scene_frame::encode_header(
             MessageHeader::new(self.sequence, stamp_nanos),
@@ -83,7 +83,7 @@ impl CameraPublisher {
         sample
             .write_from_fn(|i| snapshot.point(i))
             .send()
-            .map_err(|e| ipc("sending a scene frame")(&e))?;
+            .map_err(send_error("sending a scene frame"))?;
         self.frame_notifier
             .notify()
             .map_err(|e| ipc("notifying a scene frame")(&e))?;

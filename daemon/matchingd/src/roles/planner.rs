@@ -253,9 +253,9 @@ pub fn run(config: &Config) -> anyhow::Result<()> {
                     })?;
                     if let Some((request, command)) = planner.tick(now) {
                         if let Some(r) = request {
-                            requests.send(r)?;
+                            heart.sent(requests.send(r))?;
                         }
-                        commands.send(command)?;
+                        heart.sent(commands.send(command))?;
                         heart.processed();
                     }
                 }
@@ -279,7 +279,7 @@ pub fn run(config: &Config) -> anyhow::Result<()> {
                     match held {
                         Some((asked, at, command, _)) if c.request_sequence == asked => {
                             planner.offer(c, at, &mut heart);
-                            commands.send(command)?;
+                            heart.sent(commands.send(command))?;
                             heart.processed();
                             held = None;
                         }
@@ -295,11 +295,11 @@ pub fn run(config: &Config) -> anyhow::Result<()> {
                     last_now = now;
                     match request {
                         Some(r) => {
-                            requests.send(r)?;
+                            heart.sent(requests.send(r))?;
                             held = Some((r.header.sequence, now, command, Instant::now()));
                         }
                         None => {
-                            commands.send(command)?;
+                            heart.sent(commands.send(command))?;
                             heart.processed();
                         }
                     }
@@ -312,7 +312,7 @@ pub fn run(config: &Config) -> anyhow::Result<()> {
                             request = asked,
                             "planner: no answer from the policy; the command goes out without it"
                         );
-                        commands.send(command)?;
+                        heart.sent(commands.send(command))?;
                         held = None;
                     }
                     beat(&planner, &mut heart)?;

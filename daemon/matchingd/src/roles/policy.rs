@@ -213,7 +213,7 @@ pub fn run(config: &Config) -> anyhow::Result<()> {
                 }
             };
             if let Some(answer) = answer {
-                chunks.send(chunk::encode(&answer, sequence))?;
+                heart.sent(chunks.send(chunk::encode(&answer, sequence)))?;
                 sequence += 1;
                 heart.processed();
             }

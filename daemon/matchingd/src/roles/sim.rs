@@ -103,15 +103,19 @@ impl SimArm {
     }
 }
 
-/// Publishes the robot state at the lockstep clock's time and waits for the planner.
+/// Publishes the robot state at the lockstep clock's time and waits for the planner (a state
+/// not sent is tried again at the next wake-up).
 fn publish_state(
     camera: &mut CameraPublisher,
     sim: &SimArm,
     clock: &mut LockstepClock,
+    heart: &mut Heart,
 ) -> anyhow::Result<()> {
     let closed = sim.world.gripper.closed;
-    camera.state(sim.pose(), closed, &sim.joints, clock.now_nanos())?;
-    clock.state_published();
+    let state = camera.state(sim.pose(), closed, &sim.joints, clock.now_nanos());
+    if heart.sent(state)?.is_some() {
+        clock.state_published();
+    }
     Ok(())
 }
 
@@ -163,12 +167,12 @@ pub fn run(config: &Config) -> anyhow::Result<()> {
                 if id.has_event_from(&camera_guard) {
                     let snapshot = render(&sim.world);
                     let closed = sim.world.gripper.closed;
-                    camera.frame(&snapshot, sim.pose(), closed, monotonic_nanos())?;
+                    heart.sent(camera.frame(&snapshot, sim.pose(), closed, monotonic_nanos()))?;
                     publish_state = true;
                 }
                 if publish_state {
                     let closed = sim.world.gripper.closed;
-                    camera.state(sim.pose(), closed, &sim.joints, monotonic_nanos())?;
+                    heart.sent(camera.state(sim.pose(), closed, &sim.joints, monotonic_nanos()))?;
                 }
                 if id.has_event_from(&heart_guard) {
                     heart.set(sim.episode, u32::from(scene.spec.success(&sim.world)), 0);
@@ -211,7 +215,7 @@ pub fn run(config: &Config) -> anyhow::Result<()> {
                 if id.has_event_from(&graph_guard) {
                     graphs.drain(|g| {
                         if clock.graph_answered(g.user_header().scene_sequence) {
-                            publish_state(&mut camera, &sim, &mut clock)?;
+                            publish_state(&mut camera, &sim, &mut clock, &mut heart)?;
                         }
                         Ok(())
                     })?;
@@ -236,7 +240,7 @@ pub fn run(config: &Config) -> anyhow::Result<()> {
                         );
                         match clock.phase() {
                             Phase::AwaitGraph { .. } => {
-                                publish_state(&mut camera, &sim, &mut clock)?
+                                publish_state(&mut camera, &sim, &mut clock, &mut heart)?
                             }
                             _ => clock.period_done(scene.spec.success(&sim.world)),
                         }
@@ -252,11 +256,15 @@ pub fn run(config: &Config) -> anyhow::Result<()> {
                     Some(Publish::Frame) => {
                         let snapshot = render(&sim.world);
                         let closed = sim.world.gripper.closed;
-                        let sequence =
-                            camera.frame(&snapshot, sim.pose(), closed, clock.now_nanos())?;
-                        clock.frame_published(sequence);
+                        // A frame not sent is tried again at the next wake-up.
+                        let frame = camera.frame(&snapshot, sim.pose(), closed, clock.now_nanos());
+                        if let Some(sequence) = heart.sent(frame)? {
+                            clock.frame_published(sequence);
+                        }
                     }
-                    Some(Publish::State) => publish_state(&mut camera, &sim, &mut clock)?,
+                    Some(Publish::State) => {
+                        publish_state(&mut camera, &sim, &mut clock, &mut heart)?
+                    }
                     None => {}
                 }
                 Ok(())
