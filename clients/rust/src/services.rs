@@ -239,6 +239,27 @@ impl Services {
         })
     }
 
+    /// A slice publisher on service `service` (keeping `buffer` samples, first sized for
+    /// `initial_len` elements and grown as needed) with the notifier of its paired event.
+    pub fn slice_sender<T: Debug + ZeroCopySend + 'static, H: Debug + ZeroCopySend + 'static>(
+        &self,
+        service: &str,
+        buffer: usize,
+        initial_len: usize,
+    ) -> Result<SliceSender<T, H>, ClientError> {
+        Ok(SliceSender {
+            publisher: self
+                .pubsub_slice::<T, H>(service, buffer)?
+                .publisher_builder()
+                .initial_max_slice_len(initial_len)
+                .allocation_strategy(SLICE_ALLOCATION)
+                .create()
+                .map_err(|e| ipc_error(format!("publisher of `{service}`"))(&e))?,
+            notifier: self.notifier(service)?,
+            service: service.to_string(),
+        })
+    }
+
     /// The notifier of the event service paired with `service`.
     pub fn notifier(&self, service: &str) -> Result<Notifier<Svc>, ClientError> {
         Ok(self.event(service)?.0)
@@ -262,11 +283,48 @@ impl<T: Debug + ZeroCopySend + 'static> Sender<T> {
             .write_payload(value)
             .send()
             .map_err(|e| send_error(&what("sending"))(e))?;
-        self.notifier
-            .notify()
-            .map_err(|e| ipc_error(what("notifying"))(&e))?;
-        Ok(())
+        notify(&self.notifier, &self.service)
     }
+}
+
+/// A slice publisher (payload `[T]`, header `H`) with the notifier of its paired event.
+pub struct SliceSender<T: Debug + ZeroCopySend + 'static, H: Debug + ZeroCopySend + 'static> {
+    publisher: Publisher<Svc, [T], H>,
+    notifier: Notifier<Svc>,
+    service: String,
+}
+
+impl<T: Debug + ZeroCopySend + 'static, H: Debug + Default + ZeroCopySend + 'static>
+    SliceSender<T, H>
+{
+    /// Loans `len` elements, writes `header` and element `i` as `element(i)`, sends and
+    /// notifies.
+    pub fn send(
+        &self,
+        len: usize,
+        header: H,
+        element: impl FnMut(usize) -> T,
+    ) -> Result<(), ClientError> {
+        let what = |step: &str| format!("{step} on `{}`", self.service);
+        let mut sample = self
+            .publisher
+            .loan_slice_uninit(len)
+            .map_err(|e| loan_error(&what("loaning a sample"))(e))?;
+        *sample.user_header_mut() = header;
+        sample
+            .write_from_fn(element)
+            .send()
+            .map_err(|e| send_error(&what("sending"))(e))?;
+        notify(&self.notifier, &self.service)
+    }
+}
+
+/// Wakes the subscribers of `service` after a send.
+fn notify(notifier: &Notifier<Svc>, service: &str) -> Result<(), ClientError> {
+    notifier
+        .notify()
+        .map(|_| ())
+        .map_err(|e| ipc_error(format!("notifying on `{service}`"))(&e))
 }
 
 /// Allocation strategy of slice publishers: start small, grow by powers of two.

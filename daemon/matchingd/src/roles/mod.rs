@@ -9,14 +9,14 @@ pub mod sim;
 use core::fmt::Debug;
 
 use iceoryx2::{
-    port::{listener::Listener, notifier::Notifier, publisher::Publisher, subscriber::Subscriber},
+    port::{listener::Listener, subscriber::Subscriber},
     prelude::{CallbackProgression, WaitSet, WaitSetAttachmentId, ZeroCopySend},
     sample::Sample,
     waitset::{WaitSetGuard, WaitSetRunError, WaitSetRunResult},
 };
 use matching_client::{
     ClientError,
-    services::{SLICE_ALLOCATION, Sender, Services, Svc, ipc, loan_error, send_error},
+    services::{Sender, Services, SliceSender, Svc, ipc, loan_error, send_error},
 };
 use matching_ipc_schema::{
     CloudPoint, MessageHeader, RobotState, SceneFrameHeader, services as names,
@@ -34,8 +34,7 @@ use crate::{
 /// Publishes scene frames (written point by point into loaned samples) and robot states: the
 /// camera side of the sim and capture roles.
 pub struct CameraPublisher {
-    frames: Publisher<Svc, [CloudPoint], SceneFrameHeader>,
-    frame_notifier: Notifier<Svc>,
+    frames: SliceSender<CloudPoint, SceneFrameHeader>,
     states: Sender<RobotState>,
     sequence: u64,
 }
@@ -44,14 +43,7 @@ impl CameraPublisher {
     /// Opens the scene-frame and robot-state services.
     pub fn new(services: &Services) -> Result<Self, ClientError> {
         Ok(Self {
-            frames: services
-                .pubsub_slice::<CloudPoint, SceneFrameHeader>(names::SCENE_FRAME, 2)?
-                .publisher_builder()
-                .initial_max_slice_len(4096)
-                .allocation_strategy(SLICE_ALLOCATION)
-                .create()
-                .map_err(|e| ipc("scene frame publisher")(&e))?,
-            frame_notifier: services.notifier(names::SCENE_FRAME)?,
+            frames: services.slice_sender(names::SCENE_FRAME, 2, 4096)?,
             states: services.sender(names::ROBOT_STATE, 4)?,
             sequence: 0,
         })
@@ -66,27 +58,16 @@ impl CameraPublisher {
         gripper_closed: bool,
         stamp_nanos: u64,
     ) -> Result<u64, ClientError> {
-        let cameras = snapshot.cameras();
-        let total = snapshot.cloud_points() + snapshot.anchor_points();
-        let mut sample = self
-            .frames
-            .loan_slice_uninit(total)
-            .map_err(loan_error("loaning a scene frame"))?;
         self.sequence += 1;
-        *sample.user_header_mut() = scene_frame::encode_header(
+        let header = scene_frame::encode_header(
             MessageHeader::new(self.sequence, stamp_nanos),
-            &cameras,
+            &snapshot.cameras(),
             &pose_from_array(&world_from_gripper),
             gripper_closed,
             snapshot.anchor_points(),
         );
-        sample
-            .write_from_fn(|i| snapshot.point(i))
-            .send()
-            .map_err(send_error("sending a scene frame"))?;
-        self.frame_notifier
-            .notify()
-            .map_err(|e| ipc("notifying a scene frame")(&e))?;
+        let total = snapshot.cloud_points() + snapshot.anchor_points();
+        self.frames.send(total, header, |i| snapshot.point(i))?;
         Ok(self.sequence)
     }
 
@@ -112,10 +93,11 @@ impl CameraPublisher {
     }
 }
 
-/// A role's typed inbox: a service's subscriber `S` and the listener of its paired event, so a
-/// role attaches one thing to its WaitSet and drains one thing when it fires.
+/// A role's typed inbox: a service's receiving port `S` (a subscriber, or a request-response
+/// server) and the listener of its paired event, so a role attaches one thing to its WaitSet
+/// and drains (or serves) one thing when it fires.
 pub struct Inbox<S> {
-    subscriber: S,
+    port: S,
     listener: Listener<Svc>,
     receiving: String,
 }
@@ -126,11 +108,11 @@ pub type MessageInbox<T> = Inbox<Subscriber<Svc, T, ()>>;
 pub type SliceInbox<T, H> = Inbox<Subscriber<Svc, [T], H>>;
 
 impl<S> Inbox<S> {
-    fn new(subscriber: S, services: &Services, service: &str) -> Result<Self, ClientError> {
+    fn new(port: S, services: &Services, service: &str) -> Result<Self, ClientError> {
         Ok(Self {
-            subscriber,
+            port,
             listener: services.event(service)?.1,
-            receiving: format!("receiving from `{service}`"),
+            receiving: format!("receiving on `{service}`"),
         })
     }
 
@@ -158,7 +140,7 @@ macro_rules! drain_inbox {
     ($inbox:expr, $each:expr) => {{
         $inbox.clear_events()?;
         while let Some(sample) = $inbox
-            .subscriber
+            .port
             .receive()
             .map_err(|e| ipc(&$inbox.receiving)(&e))?
         {
@@ -204,6 +186,81 @@ impl<T: Debug + ZeroCopySend + 'static, H: Debug + ZeroCopySend + 'static> Slice
         mut each: impl FnMut(&Sample<Svc, [T], H>) -> anyhow::Result<()>,
     ) -> anyhow::Result<()> {
         drain_inbox!(self, each)
+    }
+}
+
+/// The inbox of a server of fixed-size requests `Req` answered with `Res` (the matcher's
+/// episode control).
+pub type MessageServer<Req, Res> = Inbox<iceoryx2::port::server::Server<Svc, Req, (), Res, ()>>;
+/// The inbox of a server of slice requests (payload `[Req]`, header `H`) answered with `Res`
+/// (the matcher's demo upload).
+pub type SliceServer<Req, H, Res> = Inbox<iceoryx2::port::server::Server<Svc, [Req], H, Res, ()>>;
+
+/// Serves a server: clears its event, then answers every request that has arrived, oldest
+/// first, with what `answer` gives for its header and payload (one body for both kinds of
+/// server, whose `receive`s are distinct).
+macro_rules! serve_requests {
+    ($server:expr, $answer:expr) => {{
+        $server.clear_events()?;
+        while let Some(request) = $server
+            .port
+            .receive()
+            .map_err(|e| ipc(&$server.receiving)(&e))?
+        {
+            let response = $answer(request.user_header(), request.payload())?;
+            request
+                .loan_uninit()
+                .map_err(|e| loan_error(&$server.receiving)(e))?
+                .write_payload(response)
+                .send()
+                .map_err(|e| send_error(&$server.receiving)(e))?;
+        }
+        Ok(())
+    }};
+}
+
+impl<Req: Debug + ZeroCopySend + 'static, Res: Debug + ZeroCopySend + 'static>
+    MessageServer<Req, Res>
+{
+    /// The server of fixed-size request-response service `service`.
+    pub fn open(services: &Services, service: &str) -> Result<Self, ClientError> {
+        let server = services
+            .reqres::<Req, Res>(service)?
+            .server_builder()
+            .create()
+            .map_err(|e| ipc("creating a server")(&e))?;
+        Self::new(server, services, service)
+    }
+
+    /// Answers every request that has arrived with `answer` (and clears the event).
+    pub fn serve(&self, mut answer: impl FnMut(&Req) -> anyhow::Result<Res>) -> anyhow::Result<()> {
+        serve_requests!(self, |_: &(), request: &Req| answer(request))
+    }
+}
+
+impl<
+    Req: Debug + ZeroCopySend + 'static,
+    H: Debug + ZeroCopySend + 'static,
+    Res: Debug + ZeroCopySend + 'static,
+> SliceServer<Req, H, Res>
+{
+    /// The server of slice request-response service `service`.
+    pub fn open(services: &Services, service: &str) -> Result<Self, ClientError> {
+        let server = services
+            .reqres_slice::<Req, H, Res>(service)?
+            .server_builder()
+            .create()
+            .map_err(|e| ipc("creating a server")(&e))?;
+        Self::new(server, services, service)
+    }
+
+    /// Answers every request that has arrived with `answer` of its header and payload (and
+    /// clears the event).
+    pub fn serve(
+        &self,
+        mut answer: impl FnMut(&H, &[Req]) -> anyhow::Result<Res>,
+    ) -> anyhow::Result<()> {
+        serve_requests!(self, |h: &H, payload: &[Req]| answer(h, payload))
     }
 }
 

@@ -17,16 +17,11 @@ use matching_client::{
     monotonic_nanos,
     services::{Services, Svc, ipc},
 };
-use matching_geometry::pose::pose_to_array;
 use matching_ipc_schema::{
     ArmCommand, EpisodeControl, KeypointFrame, KeypointGraphHeader, drop_reason, role,
     services as names,
 };
-use matching_planner::robot::Robot;
-use matching_sim::{
-    rng::SimRng,
-    world::{GripperCommand, World},
-};
+use matching_sim::{rng::SimRng, world::World};
 
 use crate::{
     codec::{arm_command, episode},
@@ -35,72 +30,44 @@ use crate::{
     lockstep::{LockstepClock, Phase, Publish},
     roles::{CameraPublisher, MessageInbox, SliceInbox, event_loop},
     scene::Snapshot,
+    sim_stage::{Applied, SimArm},
 };
 
-/// The simulated arm: the world and how it executes commands.
-struct SimArm {
-    world: World,
-    /// Joint mode: the arm executes the joint targets; its pose is their forward kinematics.
-    arm: Option<Robot>,
-    joints: Vec<f32>,
-    late: u64,
-    episode: u64,
-}
-
-impl SimArm {
-    /// Applies `wire` at time `now_nanos` (its stamps' clock, checked against it when
-    /// `check_clock`): false when it is refused by the arm-command codec (counted in `heart`) or
-    /// ignored (past its deadline, joint targets without a pose).
-    fn apply(
-        &mut self,
-        wire: &ArmCommand,
-        now_nanos: u64,
-        check_clock: bool,
-        heart: &mut Heart,
-    ) -> anyhow::Result<bool> {
-        let (episode_id, command) =
-            match arm_command::decode(wire, check_clock.then_some(now_nanos)) {
-                Ok(decoded) => decoded,
-                Err(rejection) => {
-                    heart.reject(names::ARM_COMMAND, &rejection);
-                    return Ok(false);
-                }
-            };
-        if now_nanos > command.deadline_nanos {
-            self.late += 1;
-            heart.dropped(drop_reason::LATE);
-            tracing::warn!(
-                late = self.late,
-                "sim: arm command past its deadline ignored"
-            );
+/// Decodes `wire` (its stamp checked against `now_nanos` when `check_clock`) and applies it
+/// at `now_nanos`: false when the codec refuses it or the arm ignores it (each counted in
+/// `heart`).
+fn apply(
+    sim: &mut SimArm,
+    wire: &ArmCommand,
+    now_nanos: u64,
+    check_clock: bool,
+    heart: &mut Heart,
+) -> anyhow::Result<bool> {
+    let (episode_id, command) = match arm_command::decode(wire, check_clock.then_some(now_nanos)) {
+        Ok(decoded) => decoded,
+        Err(rejection) => {
+            heart.reject(names::ARM_COMMAND, &rejection);
             return Ok(false);
         }
-        let world_from_gripper = match &self.arm {
-            None => command.world_from_gripper,
-            Some(arm) => match arm.forward_pose(&command.joints) {
-                Ok(pose) => {
-                    self.joints = command.joints.iter().map(|q| *q as f32).collect();
-                    pose
-                }
-                Err(e) => {
-                    heart.dropped(drop_reason::REFUSED);
-                    tracing::warn!("sim: a command without usable joint targets ignored: {e}");
-                    return Ok(false);
-                }
-            },
-        };
-        self.episode = episode_id;
-        self.world.step(&GripperCommand {
-            world_from_gripper,
-            close: command.gripper_closed,
-        })?;
-        heart.processed();
-        Ok(true)
+    };
+    match sim.apply(episode_id, &command, now_nanos)? {
+        Applied::Moved => {
+            heart.processed();
+            return Ok(true);
+        }
+        Applied::Late => {
+            heart.dropped(drop_reason::LATE);
+            tracing::warn!(
+                late = sim.late(),
+                "sim: arm command past its deadline ignored"
+            );
+        }
+        Applied::Unusable(e) => {
+            heart.dropped(drop_reason::REFUSED);
+            tracing::warn!("sim: a command without usable joint targets ignored: {e}");
+        }
     }
-
-    fn pose(&self) -> [f32; 7] {
-        pose_to_array(&self.world.gripper.world_from_gripper)
-    }
+    Ok(false)
 }
 
 /// Publishes the robot state at the lockstep clock's time and waits for the planner (a state
@@ -111,8 +78,8 @@ fn publish_state(
     clock: &mut LockstepClock,
     heart: &mut Heart,
 ) -> anyhow::Result<()> {
-    let closed = sim.world.gripper.closed;
-    let state = camera.state(sim.pose(), closed, &sim.joints, clock.now_nanos());
+    let closed = sim.closed();
+    let state = camera.state(sim.pose(), closed, sim.joints(), clock.now_nanos());
     if heart.sent(state)?.is_some() {
         clock.state_published();
     }
@@ -123,17 +90,11 @@ fn publish_state(
 pub fn run(config: &Config) -> anyhow::Result<()> {
     let scene = matching_sim::scenario::Scenario::new(&config.sim.scenario)?;
     let renderer = matching_sim::scenario::renderer(&config.sim.scenario)?;
-    let mut sim = SimArm {
-        world: scene.live_world()?,
-        arm: if config.sim.execute == Execute::Joints {
-            config.arm()?
-        } else {
-            None
-        },
-        joints: Vec::new(),
-        late: 0,
-        episode: 0,
+    let arm = match config.sim.execute {
+        Execute::Joints => config.arm()?,
+        Execute::Pose => None,
     };
+    let mut sim = SimArm::new(scene.live_world()?, arm);
     tracing::info!(family = %scene.spec.family, objects = scene.spec.objects.len(), clock = ?config.sim.clock, "sim: task set ready");
 
     let services = Services::new(&config.instance, "matchingd-sim")?;
@@ -159,23 +120,34 @@ pub fn run(config: &Config) -> anyhow::Result<()> {
                 let mut publish_state = false;
                 if id.has_event_from(&command_guard) {
                     commands.drain(|sample| {
-                        sim.apply(sample.payload(), monotonic_nanos(), true, &mut heart)?;
+                        apply(
+                            &mut sim,
+                            sample.payload(),
+                            monotonic_nanos(),
+                            true,
+                            &mut heart,
+                        )?;
                         Ok(())
                     })?;
                     publish_state = true;
                 }
                 if id.has_event_from(&camera_guard) {
-                    let snapshot = render(&sim.world);
-                    let closed = sim.world.gripper.closed;
+                    let snapshot = render(sim.world());
+                    let closed = sim.closed();
                     heart.sent(camera.frame(&snapshot, sim.pose(), closed, monotonic_nanos()))?;
                     publish_state = true;
                 }
                 if publish_state {
-                    let closed = sim.world.gripper.closed;
-                    heart.sent(camera.state(sim.pose(), closed, &sim.joints, monotonic_nanos()))?;
+                    let closed = sim.closed();
+                    heart.sent(camera.state(
+                        sim.pose(),
+                        closed,
+                        sim.joints(),
+                        monotonic_nanos(),
+                    ))?;
                 }
                 if id.has_event_from(&heart_guard) {
-                    heart.set(sim.episode, u32::from(scene.spec.success(&sim.world)), 0);
+                    heart.set(sim.episode(), u32::from(scene.spec.success(sim.world())), 0);
                     heart.beat()?;
                 }
                 Ok(())
@@ -202,7 +174,7 @@ pub fn run(config: &Config) -> anyhow::Result<()> {
                         match episode::decode(s.payload(), None) {
                             Ok(command) => match command.started() {
                                 Some(id) => {
-                                    sim.episode = id;
+                                    sim.set_episode(id);
                                     clock.start_episode();
                                 }
                                 None => clock.stop(),
@@ -223,10 +195,11 @@ pub fn run(config: &Config) -> anyhow::Result<()> {
                 if id.has_event_from(&command_guard) {
                     commands.drain(|sample| {
                         let command = sample.payload();
-                        if clock.phase() == Phase::AwaitCommand && command.episode_id == sim.episode
+                        if clock.phase() == Phase::AwaitCommand
+                            && command.episode_id == sim.episode()
                         {
-                            sim.apply(command, clock.now_nanos(), false, &mut heart)?;
-                            clock.period_done(scene.spec.success(&sim.world));
+                            apply(&mut sim, command, clock.now_nanos(), false, &mut heart)?;
+                            clock.period_done(scene.spec.success(sim.world()));
                         }
                         Ok(())
                     })?;
@@ -242,11 +215,11 @@ pub fn run(config: &Config) -> anyhow::Result<()> {
                             Phase::AwaitGraph { .. } => {
                                 publish_state(&mut camera, &sim, &mut clock, &mut heart)?
                             }
-                            _ => clock.period_done(scene.spec.success(&sim.world)),
+                            _ => clock.period_done(scene.spec.success(sim.world())),
                         }
                     }
                     heart.set(
-                        sim.episode,
+                        sim.episode(),
                         u32::from(clock.succeeded()),
                         clock.episode_ms(),
                     );
@@ -254,8 +227,8 @@ pub fn run(config: &Config) -> anyhow::Result<()> {
                 }
                 match clock.begin_period() {
                     Some(Publish::Frame) => {
-                        let snapshot = render(&sim.world);
-                        let closed = sim.world.gripper.closed;
+                        let snapshot = render(sim.world());
+                        let closed = sim.closed();
                         // A frame not sent is tried again at the next wake-up.
                         let frame = camera.frame(&snapshot, sim.pose(), closed, clock.now_nanos());
                         if let Some(sequence) = heart.sent(frame)? {
@@ -271,6 +244,6 @@ pub fn run(config: &Config) -> anyhow::Result<()> {
             })
         }
     };
-    tracing::info!(late = sim.late, "sim: stopping");
+    tracing::info!(late = sim.late(), "sim: stopping");
     result.context("sim role")
 }

@@ -1,0 +1,188 @@
+//! The planner's stage, IPC-free: the [`Controller`] of the running episode fed with decoded
+//! robot states and chunks; each tick gives the arm command (and chunk request) to publish. The
+//! planner role (`roles::planner`) receives, calls it and publishes.
+
+use matching_ipc_schema::{ArmCommand, ChunkRequest};
+use matching_planner::controller::{Controller, Hold, RobotObservation};
+
+use crate::codec::{arm_command, chunk::Chunk, chunk_request, episode::EpisodeCommand};
+
+/// Logs what the episode's handovers and holds came to.
+fn report(controller: &Controller, episode_id: u64) {
+    let h = controller.handovers();
+    let c = controller.counters();
+    tracing::info!(
+        episode = episode_id,
+        handovers = h.margins_s.len(),
+        late = h.late,
+        retried = h.retried,
+        margin_min_ms = h.margin_quantile_s(0.0).map(|m| m * 1e3),
+        margin_p50_ms = h.margin_quantile_s(0.5).map(|m| m * 1e3),
+        ik_failures = c.ik_failures,
+        branch_jumps = c.branch_jumps,
+        clamped = c.clamped,
+        stale_ticks = c.stale,
+        "planner: episode summary (margin: plan left when the next chunk arrived)"
+    );
+}
+
+/// The planner's episode and controller.
+pub struct PlannerStage {
+    controller: Controller,
+    episode_id: u64,
+    sequence: u64,
+    holding: bool,
+    ik_failures: u64,
+}
+
+impl PlannerStage {
+    /// The stage of `controller` in episode `episode_id` (0: none; a restarted planner's first
+    /// command of a running episode starts from the arm's measured state, as at any start).
+    pub fn new(controller: Controller, episode_id: u64) -> Self {
+        Self {
+            controller,
+            episode_id,
+            sequence: 0,
+            holding: true,
+            ik_failures: 0,
+        }
+    }
+
+    /// The running episode (0: none).
+    pub fn episode(&self) -> u64 {
+        self.episode_id
+    }
+
+    /// Whether the last command held the arm.
+    pub fn holding(&self) -> bool {
+        self.holding
+    }
+
+    /// An episode starts or stops: the last one's summary is logged and the controller reset.
+    pub fn episode_command(&mut self, command: &EpisodeCommand) {
+        if self.episode_id != 0 {
+            report(&self.controller, self.episode_id);
+        }
+        self.episode_id = command.started().unwrap_or(0);
+        self.controller.reset();
+        self.ik_failures = 0;
+        tracing::info!(episode = self.episode_id, "planner: episode changed");
+    }
+
+    /// A robot state (the newest wins).
+    pub fn observe(&mut self, state: &RobotObservation) {
+        self.controller.observe(state);
+    }
+
+    /// Offers chunk `c` (received at `now`) to the controller, unless it is another episode's.
+    /// A chunk that answers no outstanding request (late, or for a request sent again) is never
+    /// executed.
+    pub fn offer(&mut self, c: &Chunk, now: u64) {
+        if c.episode_id != self.episode_id || self.episode_id == 0 {
+            return;
+        }
+        let actions: Vec<_> = c
+            .actions
+            .iter()
+            .map(|a| (a.current_from_action, a.gripper_closed))
+            .collect();
+        self.controller.offer_chunk(
+            c.request_sequence,
+            c.world_from_current,
+            &actions,
+            c.capture_nanos,
+            now,
+        );
+    }
+
+    /// One controller period at `now`: the chunk request to send (if one is due) and the arm
+    /// command; nothing between episodes or before the first robot state.
+    pub fn tick(&mut self, now: u64) -> Option<(Option<ChunkRequest>, ArmCommand)> {
+        if self.episode_id == 0 {
+            return None;
+        }
+        let _span =
+            tracing::debug_span!("command", sequence = self.sequence + 1, now_ns = now).entered();
+        let tick = self.controller.tick(now)?;
+        let request = tick
+            .request
+            .as_ref()
+            .map(|r| chunk_request::encode(r, self.episode_id, now));
+        let c = &tick.command;
+        self.holding = c.hold != Hold::Moving;
+        if self.controller.counters().ik_failures > self.ik_failures {
+            self.ik_failures = self.controller.counters().ik_failures;
+            if self.ik_failures.is_power_of_two() {
+                tracing::warn!(
+                    failures = self.ik_failures,
+                    target = ?c.world_from_gripper,
+                    "planner: holding the last reachable pose: {}",
+                    self.controller.last_ik_failure().map(ToString::to_string).unwrap_or_default()
+                );
+            }
+        }
+        self.sequence += 1;
+        Some((
+            request,
+            arm_command::encode(c, self.episode_id, self.sequence, now),
+        ))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use matching_geometry::pose::{Pose3, Vec3};
+    use matching_ipc_schema::hold;
+
+    use super::*;
+    use crate::config::Config;
+
+    fn stage() -> PlannerStage {
+        let config = Config::default();
+        PlannerStage::new(
+            Controller::new(config.controller_settings(), config.arm().unwrap()),
+            0,
+        )
+    }
+
+    fn state(stamp_nanos: u64) -> RobotObservation {
+        RobotObservation {
+            world_from_gripper: Pose3::from_translation(Vec3::new(0.4, 0.0, 0.3)),
+            gripper_closed: false,
+            joints: Vec::new(),
+            stamp_nanos,
+        }
+    }
+
+    #[test]
+    fn no_command_between_episodes_and_a_held_one_asking_for_a_chunk_at_the_start() {
+        let mut s = stage();
+        s.observe(&state(1_000));
+        assert!(s.tick(1_000).is_none(), "no episode");
+        s.episode_command(&EpisodeCommand::Start {
+            episode_id: 4,
+            demo_ids: vec![1],
+        });
+        s.observe(&state(2_000));
+        let (request, command) = s.tick(2_000).unwrap();
+        let request = request.expect("the first tick asks for a chunk");
+        assert_eq!((request.episode_id, command.episode_id), (4, 4));
+        assert_eq!(command.hold, hold::NO_CHUNK);
+        assert!(s.holding());
+        // Another episode's chunk is never offered.
+        s.offer(
+            &Chunk {
+                episode_id: 5,
+                request_sequence: request.header.sequence,
+                world_from_current: Pose3::IDENTITY,
+                actions: Vec::new(),
+                capture_nanos: 2_000,
+            },
+            2_100,
+        );
+        let (_, command) = s.tick(12_000_000).unwrap();
+        assert_eq!(command.hold, hold::NO_CHUNK);
+        s.episode_command(&EpisodeCommand::Stop { episode_id: 4 });
+        assert!(s.tick(13_000_000).is_none());
+    }
+}

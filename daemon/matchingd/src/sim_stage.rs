@@ -1,0 +1,173 @@
+//! The simulated arm, IPC-free: the scenario's world and how it executes decoded arm commands —
+//! their gripper pose, or in joint mode their joint targets through the arm's forward
+//! kinematics. The sim role (`roles::sim`) decodes the commands, hands them over and publishes
+//! the world's frames and robot states.
+
+use matching_geometry::pose::pose_to_array;
+use matching_planner::{
+    controller::Command,
+    robot::{Robot, RobotError},
+};
+use matching_sim::{
+    SimError,
+    world::{GripperCommand, World},
+};
+
+/// What became of one command.
+#[derive(Debug)]
+pub enum Applied {
+    /// The world stepped to it.
+    Moved,
+    /// It arrived past its deadline: ignored.
+    Late,
+    /// Joint mode, and its joint targets have no pose (too few, or outside the arm's model).
+    Unusable(RobotError),
+}
+
+/// The simulated arm: the world and how it executes commands.
+pub struct SimArm {
+    world: World,
+    /// Joint mode: the arm executes the joint targets; its pose is their forward kinematics.
+    arm: Option<Robot>,
+    joints: Vec<f32>,
+    late: u64,
+    episode: u64,
+}
+
+impl SimArm {
+    /// The arm in `world`; `arm`: joint mode, with that arm's kinematics.
+    pub fn new(world: World, arm: Option<Robot>) -> Self {
+        Self {
+            world,
+            arm,
+            joints: Vec::new(),
+            late: 0,
+            episode: 0,
+        }
+    }
+
+    /// Applies `command` of episode `episode_id` at time `now_nanos` (its deadline's clock).
+    pub fn apply(
+        &mut self,
+        episode_id: u64,
+        command: &Command,
+        now_nanos: u64,
+    ) -> Result<Applied, SimError> {
+        if now_nanos > command.deadline_nanos {
+            self.late += 1;
+            return Ok(Applied::Late);
+        }
+        let world_from_gripper = match &self.arm {
+            None => command.world_from_gripper,
+            Some(arm) => match arm.forward_pose(&command.joints) {
+                Ok(pose) => {
+                    self.joints = command.joints.iter().map(|q| *q as f32).collect();
+                    pose
+                }
+                Err(e) => return Ok(Applied::Unusable(e)),
+            },
+        };
+        self.episode = episode_id;
+        self.world.step(&GripperCommand {
+            world_from_gripper,
+            close: command.gripper_closed,
+        })?;
+        Ok(Applied::Moved)
+    }
+
+    /// The world.
+    pub fn world(&self) -> &World {
+        &self.world
+    }
+
+    /// The gripper's pose, wire layout.
+    pub fn pose(&self) -> [f32; 7] {
+        pose_to_array(&self.world.gripper.world_from_gripper)
+    }
+
+    /// Whether the gripper is closed.
+    pub fn closed(&self) -> bool {
+        self.world.gripper.closed
+    }
+
+    /// The joints of the last executed joint targets (empty in pose mode).
+    pub fn joints(&self) -> &[f32] {
+        &self.joints
+    }
+
+    /// Commands ignored for arriving past their deadline.
+    pub fn late(&self) -> u64 {
+        self.late
+    }
+
+    /// The episode of the last executed command (or the one set by [`SimArm::set_episode`]).
+    pub fn episode(&self) -> u64 {
+        self.episode
+    }
+
+    /// Sets the running episode (lockstep: from the episode state).
+    pub fn set_episode(&mut self, episode_id: u64) {
+        self.episode = episode_id;
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use matching_geometry::pose::{Pose3, Vec3};
+    use matching_planner::controller::Hold;
+    use matching_sim::scenario::{Scenario, ScenarioConfig};
+
+    use super::*;
+
+    fn command(deadline_nanos: u64, joints: Vec<f64>) -> Command {
+        Command {
+            world_from_gripper: Pose3::from_translation(Vec3::new(0.45, 0.05, 0.3)),
+            gripper_closed: true,
+            joints,
+            hold: Hold::Moving,
+            deadline_nanos,
+            capture_nanos: 0,
+        }
+    }
+
+    #[test]
+    fn a_command_moves_the_gripper_unless_it_is_late_or_its_joints_have_no_pose() {
+        let world = Scenario::new(&ScenarioConfig::default())
+            .unwrap()
+            .live_world()
+            .unwrap();
+        let mut sim = SimArm::new(world.clone(), None);
+        assert!(matches!(
+            sim.apply(3, &command(10, vec![]), 20),
+            Ok(Applied::Late)
+        ));
+        assert_eq!((sim.late(), sim.episode()), (1, 0));
+        assert!(matches!(
+            sim.apply(3, &command(30, vec![]), 20),
+            Ok(Applied::Moved)
+        ));
+        assert_eq!(sim.episode(), 3);
+        assert!(sim.closed());
+        assert!((sim.pose()[0] - 0.45).abs() < 1e-3, "{:?}", sim.pose());
+
+        let arm = crate::config::Config {
+            planner: crate::config::PlannerConfig {
+                robot: Some("generic6".into()),
+                ..Default::default()
+            },
+            ..Default::default()
+        }
+        .arm()
+        .unwrap();
+        let mut joints = SimArm::new(world, arm);
+        assert!(matches!(
+            joints.apply(1, &command(30, vec![0.1]), 20),
+            Ok(Applied::Unusable(_))
+        ));
+        assert!(matches!(
+            joints.apply(1, &command(30, vec![0.0, -0.5, 0.8, 0.0, 0.6, 0.0]), 20),
+            Ok(Applied::Moved)
+        ));
+        assert_eq!(joints.joints().len(), 6);
+    }
+}
