@@ -979,3 +979,85 @@ fn a_recording_that_cannot_be_written_stops_the_daemon_with_the_reason() {
     // Nothing was overwritten.
     assert_eq!(std::fs::read(&taken).unwrap(), b"someone else's recording");
 }
+
+/// The messages the supervisor sends to a fake systemd notify socket until `until` holds of them
+/// or `wait` runs out.
+fn notifications(
+    socket: &std::os::unix::net::UnixDatagram,
+    wait: Duration,
+    mut until: impl FnMut(&[String]) -> bool,
+) -> Vec<String> {
+    let started = Instant::now();
+    let mut got = Vec::new();
+    let mut buffer = [0u8; 512];
+    while started.elapsed() < wait && !until(&got) {
+        if let Ok(n) = socket.recv(&mut buffer) {
+            got.extend(
+                String::from_utf8_lossy(&buffer[..n])
+                    .lines()
+                    .map(str::to_string),
+            );
+        }
+    }
+    got
+}
+
+#[test]
+fn under_systemd_the_supervisor_signals_ready_pets_the_watchdog_and_says_when_it_stops() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut config = Config {
+        instance: format!("test-notify-{}", std::process::id()),
+        data_dir: dir.path().join("data"),
+        ..Config::default()
+    };
+    config.policy.kind = PolicyKind::Retarget;
+    let path = dir.path().join("matchingd.toml");
+    std::fs::write(&path, toml_of(&config).unwrap()).unwrap();
+    // What systemd gives a Type=notify unit with WatchdogSec=1.
+    let socket_path = dir.path().join("notify.sock");
+    let socket = std::os::unix::net::UnixDatagram::bind(&socket_path).unwrap();
+    socket
+        .set_read_timeout(Some(Duration::from_millis(200)))
+        .unwrap();
+    let mut child = std::process::Command::new(matchingd_e2e::matchingd())
+        .args(["run", "--config"])
+        .arg(&path)
+        .env("NOTIFY_SOCKET", &socket_path)
+        .env("WATCHDOG_USEC", "1000000")
+        .spawn()
+        .unwrap();
+
+    let ready = |got: &[String]| got.iter().any(|m| m == "READY=1");
+    let before_ready = notifications(&socket, Duration::from_secs(120), ready);
+    assert!(ready(&before_ready), "no READY=1: {before_ready:?}");
+    assert!(
+        !before_ready.iter().any(|m| m == "WATCHDOG=1"),
+        "the watchdog is petted only once every role is up: {before_ready:?}"
+    );
+    // Pets at half the watchdog period: at least 3 in 2.5 s.
+    let started = Instant::now();
+    let pets = |got: &[String]| got.iter().filter(|m| *m == "WATCHDOG=1").count() >= 3;
+    let petted = notifications(&socket, Duration::from_secs(5), pets);
+    assert!(pets(&petted), "{petted:?}");
+    assert!(
+        started.elapsed() < Duration::from_millis(2_500),
+        "{:?}",
+        started.elapsed()
+    );
+
+    let stop = std::process::Command::new(matchingd_e2e::matchingd())
+        .args(["stop", "--config"])
+        .arg(&path)
+        .output()
+        .unwrap();
+    assert!(
+        stop.status.success(),
+        "{}",
+        String::from_utf8_lossy(&stop.stderr)
+    );
+    let stopping = |got: &[String]| got.iter().any(|m| m == "STOPPING=1");
+    let last = notifications(&socket, Duration::from_secs(10), stopping);
+    assert!(stopping(&last), "no STOPPING=1: {last:?}");
+    let status = child.wait().unwrap();
+    assert!(status.success(), "{status:?}");
+}
