@@ -295,6 +295,9 @@ pub mod status {
     pub const STORAGE_FAILED: u32 = 3;
     /// Unknown demo or episode.
     pub const UNKNOWN: u32 = 4;
+    /// Over a limit of the matcher's (frames in one demo, `matcher.max-demo-frames`): the upload
+    /// is abandoned.
+    pub const TOO_LARGE: u32 = 5;
 }
 
 /// The matcher's answer to a demo frame; `persisted` is 1 once the whole demo is on disk (fsync).

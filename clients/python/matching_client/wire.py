@@ -350,8 +350,16 @@ class Status:
     BAD_MESSAGE = 2
     STORAGE_FAILED = 3
     UNKNOWN = 4
+    TOO_LARGE = 5  # over a limit of the matcher's (matcher.max-demo-frames)
 
-    NAMES = {0: "ok", 1: "bad schema", 2: "bad message", 3: "storage failed", 4: "unknown"}
+    NAMES = {
+        0: "ok",
+        1: "bad schema",
+        2: "bad message",
+        3: "storage failed",
+        4: "unknown",
+        5: "too large",
+    }
 
 
 class Hold:

@@ -212,20 +212,41 @@ pub struct MatcherConfig {
     pub onnx_model: Option<PathBuf>,
     /// The ONNX network's input width and height, pixels.
     pub onnx_input_size: [usize; 2],
+    /// Demos uploading at once; a further one abandons the one that has waited longest. Each
+    /// upload holds its frames' clouds in memory until it is persisted.
+    pub max_uploads: usize,
+    /// Frames in one demo (a demo frame of 3 cameras at 160×120 holds about 1.4 MB of points);
+    /// a frame past it is refused (`status::TOO_LARGE`) and the upload abandoned.
+    pub max_demo_frames: usize,
+    /// An upload without a new frame for this long is abandoned, seconds.
+    pub upload_timeout_s: f64,
 }
 
 impl Default for MatcherConfig {
     fn default() -> Self {
+        let limits = crate::demo_store::UploadLimits::default();
         Self {
             matching: Matching::Gt,
             descriptor: None,
             onnx_model: None,
             onnx_input_size: [224, 224],
+            max_uploads: limits.max_uploads,
+            max_demo_frames: limits.max_frames,
+            upload_timeout_s: limits.timeout.as_secs_f64(),
         }
     }
 }
 
 impl MatcherConfig {
+    /// The limits on demo uploads.
+    pub fn upload_limits(&self) -> crate::demo_store::UploadLimits {
+        crate::demo_store::UploadLimits {
+            max_uploads: self.max_uploads,
+            max_frames: self.max_demo_frames,
+            timeout: std::time::Duration::from_secs_f64(self.upload_timeout_s),
+        }
+    }
+
     /// The matching method of a real-matching setting, `None` for `gt`.
     pub fn method(&self) -> Option<matching_correspond::dense_match::MatchingMethod> {
         use matching_correspond::dense_match::MatchingMethod;
@@ -586,6 +607,24 @@ impl Config {
             self.sim.scenario.height,
             "within 6..=960",
         )?;
+        check(
+            (1..=64).contains(&self.matcher.max_uploads),
+            "matcher.max-uploads",
+            self.matcher.max_uploads,
+            "within 1..=64",
+        )?;
+        check(
+            (1..=100_000).contains(&self.matcher.max_demo_frames),
+            "matcher.max-demo-frames",
+            self.matcher.max_demo_frames,
+            "within 1..=100000",
+        )?;
+        check(
+            (1.0..=86_400.0).contains(&self.matcher.upload_timeout_s),
+            "matcher.upload-timeout-s",
+            self.matcher.upload_timeout_s,
+            "within 1..=86400 seconds",
+        )?;
         if self.matcher.method().is_some()
             && let Err(e) = self.matcher.load_descriptor()
         {
@@ -784,6 +823,11 @@ mod tests {
                 "planner.state-timeout-ms",
             ),
             ("[sim]\nexecute = \"joints\"\n", "sim.execute"),
+            ("[matcher]\nmax-uploads = 0\n", "matcher.max-uploads"),
+            (
+                "[matcher]\nupload-timeout-s = -1.0\n",
+                "matcher.upload-timeout-s",
+            ),
             (
                 "[sim.scenario]\nfamily = \"juggling\"\n",
                 "sim.scenario.family",

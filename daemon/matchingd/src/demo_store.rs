@@ -218,11 +218,53 @@ impl DemoWriter {
     }
 }
 
-/// Demos uploading at once; a further one abandons the one that has waited longest.
-pub const MAX_UPLOADS: usize = 4;
+/// The limits on demos being uploaded (`[matcher]` `max-uploads`, `max-demo-frames`,
+/// `upload-timeout-s`).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct UploadLimits {
+    /// Demos uploading at once; a further one abandons the one that has waited longest.
+    pub max_uploads: usize,
+    /// Frames in one demo; a frame past it abandons the upload.
+    pub max_frames: usize,
+    /// An upload without a new frame for this long is abandoned.
+    pub timeout: std::time::Duration,
+}
 
-/// An upload without a new frame for this long is abandoned.
-pub const UPLOAD_TIMEOUT: std::time::Duration = std::time::Duration::from_secs(60);
+impl Default for UploadLimits {
+    fn default() -> Self {
+        Self {
+            max_uploads: 4,
+            max_frames: 1_000,
+            timeout: std::time::Duration::from_secs(60),
+        }
+    }
+}
+
+/// Why a demo frame was not stored.
+#[derive(Debug, thiserror::Error)]
+pub enum UploadError {
+    /// The demo has more frames than [`UploadLimits::max_frames`]: its upload is abandoned.
+    #[error(
+        "demo {demo_id} has more than {max_frames} frames (matcher.max-demo-frames): upload abandoned"
+    )]
+    TooManyFrames {
+        /// The demo.
+        demo_id: u64,
+        /// The limit.
+        max_frames: usize,
+    },
+    /// A frame other than 0 of a demo that is not uploading.
+    #[error("frame {index} of demo {demo_id} before its frame 0")]
+    NotStarted {
+        /// The demo.
+        demo_id: u64,
+        /// The frame.
+        index: u32,
+    },
+    /// The demo's file could not be written.
+    #[error(transparent)]
+    Storage(#[from] anyhow::Error),
+}
 
 /// One demo being uploaded: its file, its frames so far, when its last frame came.
 struct Upload {
@@ -231,15 +273,25 @@ struct Upload {
     last_frame: Instant,
 }
 
-/// Demos being uploaded, each one's file written frame by frame beside its frames so far: at
-/// most [`MAX_UPLOADS`], each abandoned (its partial file removed) after [`UPLOAD_TIMEOUT`]
-/// without a frame, so a client that gives up mid-demo costs neither memory nor disk.
+/// Demos being uploaded, each one's file written frame by frame beside its frames so far,
+/// within [`UploadLimits`]: an upload is abandoned (its partial file removed) when it passes
+/// the frame limit or its timeout, so a client that gives up mid-demo, or sends without end,
+/// costs neither memory nor disk beyond the limits.
 #[derive(Default)]
 pub struct DemoUploads {
     uploads: BTreeMap<u64, Upload>,
+    limits: UploadLimits,
 }
 
 impl DemoUploads {
+    /// No uploads yet, within `limits`.
+    pub fn new(limits: UploadLimits) -> Self {
+        Self {
+            uploads: BTreeMap::new(),
+            limits,
+        }
+    }
+
     /// Appends frame `index` of demo `demo_id` to its file under `dir` (frame 0 starts the demo
     /// over); on its `last` frame, persists the file and returns the whole demo.
     pub fn append(
@@ -249,10 +301,10 @@ impl DemoUploads {
         index: u32,
         last: bool,
         frame: DemoFrame,
-    ) -> anyhow::Result<Option<Vec<DemoFrame>>> {
+    ) -> Result<Option<Vec<DemoFrame>>, UploadError> {
         if index == 0 {
             self.abandon(demo_id);
-            while self.uploads.len() >= MAX_UPLOADS {
+            while self.uploads.len() >= self.limits.max_uploads.max(1) {
                 let Some(oldest) = self
                     .uploads
                     .iter()
@@ -263,7 +315,8 @@ impl DemoUploads {
                 };
                 tracing::warn!(
                     demo = oldest,
-                    "matcher: abandoning an unfinished demo upload ({MAX_UPLOADS} at once)"
+                    max_uploads = self.limits.max_uploads,
+                    "matcher: abandoning an unfinished demo upload (matcher.max-uploads at once)"
                 );
                 self.abandon(oldest);
             }
@@ -276,10 +329,18 @@ impl DemoUploads {
                 },
             );
         }
+        let max_frames = self.limits.max_frames;
         let upload = self
             .uploads
             .get_mut(&demo_id)
-            .with_context(|| format!("frame {index} of demo {demo_id} before its frame 0"))?;
+            .ok_or(UploadError::NotStarted { demo_id, index })?;
+        if upload.frames.len() >= max_frames {
+            self.abandon(demo_id);
+            return Err(UploadError::TooManyFrames {
+                demo_id,
+                max_frames,
+            });
+        }
         upload.writer.append(&frame)?;
         upload.frames.push(frame);
         upload.last_frame = Instant::now();
@@ -299,13 +360,13 @@ impl DemoUploads {
         self.uploads.get(&demo_id).map(|u| u.frames.len())
     }
 
-    /// Abandons every upload whose last frame came more than [`UPLOAD_TIMEOUT`] before `now`;
-    /// returns how many.
+    /// Abandons every upload whose last frame came more than the timeout before `now`; returns
+    /// how many.
     pub fn expire(&mut self, now: Instant) -> usize {
         let stale: Vec<u64> = self
             .uploads
             .iter()
-            .filter(|(_, u)| now.saturating_duration_since(u.last_frame) > UPLOAD_TIMEOUT)
+            .filter(|(_, u)| now.saturating_duration_since(u.last_frame) > self.limits.timeout)
             .map(|(id, _)| *id)
             .collect();
         for id in &stale {
@@ -445,8 +506,12 @@ mod tests {
                 })
                 .count()
         };
-        let mut uploads = DemoUploads::default();
-        for id in 0..MAX_UPLOADS as u64 + 1 {
+        let limits = UploadLimits {
+            max_frames: 3,
+            ..UploadLimits::default()
+        };
+        let mut uploads = DemoUploads::new(limits);
+        for id in 0..limits.max_uploads as u64 + 1 {
             assert!(
                 uploads
                     .append(dir.path(), id, 0, false, frame.clone())
@@ -456,7 +521,7 @@ mod tests {
         }
         // The first, which waited longest, gave way to the last.
         assert_eq!(uploads.received(0), None);
-        assert_eq!(partials(), MAX_UPLOADS);
+        assert_eq!(partials(), limits.max_uploads);
         assert!(
             uploads
                 .append(dir.path(), 0, 1, true, frame.clone())
@@ -468,10 +533,34 @@ mod tests {
             .unwrap();
         assert_eq!(done.map(|f| f.len()), Some(2));
         assert_eq!(uploads.expire(Instant::now()), 0);
-        let later = Instant::now() + UPLOAD_TIMEOUT + std::time::Duration::from_secs(1);
-        assert_eq!(uploads.expire(later), MAX_UPLOADS - 1);
+        let later = Instant::now() + limits.timeout + std::time::Duration::from_secs(1);
+        assert_eq!(uploads.expire(later), limits.max_uploads - 1);
         assert_eq!(partials(), 0);
         assert_eq!(list_demos(dir.path()).unwrap().len(), 1);
+        // A demo past the frame limit is refused and its upload abandoned.
+        for index in 0..3 {
+            assert!(
+                uploads
+                    .append(dir.path(), 7, index, false, frame.clone())
+                    .unwrap()
+                    .is_none()
+            );
+        }
+        let refused = uploads
+            .append(dir.path(), 7, 3, false, frame.clone())
+            .unwrap_err();
+        assert!(
+            matches!(
+                refused,
+                UploadError::TooManyFrames {
+                    demo_id: 7,
+                    max_frames: 3
+                }
+            ),
+            "{refused}"
+        );
+        assert!(refused.to_string().contains("matcher.max-demo-frames"));
+        assert_eq!((uploads.received(7), partials()), (None, 0));
         // Orphans of an earlier process are removed at start.
         std::fs::write(dir.path().join("demo-0000000009.mcap.partial"), b"half").unwrap();
         assert_eq!(remove_partials(dir.path()), 1);

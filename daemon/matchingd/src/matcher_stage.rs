@@ -16,7 +16,7 @@ use matching_ipc_schema::status;
 use crate::{
     codec::{Rejection, demo::DemoFramePush, episode::EpisodeCommand, scene_frame::SceneFrame},
     config::Config,
-    demo_store::{DemoUploads, list_demos, read_demo, remove_partials},
+    demo_store::{DemoUploads, UploadError, list_demos, read_demo, remove_partials},
     episode_store::{self, ActiveEpisode},
     scene::matcher_demo,
 };
@@ -86,7 +86,7 @@ impl MatcherStage {
         }
         Ok(Self {
             session,
-            uploads: DemoUploads::default(),
+            uploads: DemoUploads::new(config.matcher.upload_limits()),
             demo_dir,
             data_dir: config.data_dir.clone(),
         })
@@ -138,6 +138,14 @@ impl MatcherStage {
         let frames = match stored {
             Ok(None) => return answer(status::OK, false),
             Ok(Some(frames)) => frames,
+            Err(e @ UploadError::TooManyFrames { .. }) => {
+                tracing::error!("matcher: {e}");
+                return answer(status::TOO_LARGE, false);
+            }
+            Err(e @ UploadError::NotStarted { .. }) => {
+                tracing::warn!("matcher: {e}");
+                return answer(status::BAD_MESSAGE, false);
+            }
             Err(e) => {
                 tracing::error!("matcher: storing demo {demo_id}: {e:#}");
                 return answer(status::STORAGE_FAILED, false);
