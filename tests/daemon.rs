@@ -13,7 +13,7 @@ use matching_client::{
     services::{Services, ipc},
 };
 use matching_ipc_schema::{
-    CloudPoint, MessageHeader, NO_ANCHOR, SceneFrameHeader, role, services as names,
+    CloudPoint, MessageHeader, NO_ANCHOR, SceneFrameHeader, hold, role, services as names,
 };
 use matchingd::{
     config::{Config, Execute, Matching, PolicyKind, Role},
@@ -201,13 +201,15 @@ fn a_killed_policy_is_restarted_and_no_command_outlives_its_deadline() {
     let started = Instant::now();
     let mut restarted = None;
     let mut held: Vec<[f32; 7]> = Vec::new();
+    let mut upstream_down = 0;
     while started.elapsed() < Duration::from_secs(20) && restarted.is_none() {
         restarted = client_policy_pid(&s.client).filter(|pid| *pid != policy_pid);
         while let Some(c) = commands.receive().unwrap() {
             let c = c.payload();
             assert!(c.deadline_nanos > c.header.capture_stamp_nanos);
-            if restarted.is_none() && c.hold == matching_ipc_schema::hold::NO_CHUNK {
+            if restarted.is_none() && matches!(c.hold, hold::NO_CHUNK | hold::UPSTREAM_DOWN) {
                 held.push(c.world_from_gripper);
+                upstream_down += usize::from(c.hold == hold::UPSTREAM_DOWN);
             }
         }
         std::thread::sleep(Duration::from_millis(5));
@@ -215,6 +217,12 @@ fn a_killed_policy_is_restarted_and_no_command_outlives_its_deadline() {
     assert!(
         restarted.is_some(),
         "the supervisor did not restart the policy"
+    );
+    // Down for the 2 s of backoff and its start: the planner says so (after 1 s of silence).
+    assert!(
+        upstream_down > 20,
+        "only {upstream_down} of {} held commands say the policy is down",
+        held.len()
     );
     assert!(
         held.len() > 50,
@@ -322,7 +330,7 @@ fn a_killed_matcher_or_planner_rejoins_the_running_episode_and_the_task_succeeds
 #[test]
 fn rejected_chunks_and_robot_states_never_move_the_arm() {
     use matching_ipc_schema::{
-        Action, ActionChunk, ArmCommand, ChunkRequest, RobotState, SCHEMA_VERSION, hold,
+        Action, ActionChunk, ArmCommand, ChunkRequest, RobotState, SCHEMA_VERSION,
     };
     // The test plays the robot driver and the policy; the daemon runs the matcher and planner.
     let mut s = start_with("reject", |config, _| {

@@ -329,6 +329,9 @@ pub mod hold {
     pub const STALE_STATE: u32 = 2;
     /// Inverse kinematics cannot reach the pose: the joints hold the last reachable target.
     pub const UNREACHABLE: u32 = 3;
+    /// At rest with no chunk to execute while a role upstream (the camera source, the matcher
+    /// or the policy) is down: its heartbeats stopped. Moving resumes once it is back.
+    pub const UPSTREAM_DOWN: u32 = 4;
 }
 
 /// Episode commands.

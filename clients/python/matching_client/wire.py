@@ -369,8 +369,15 @@ class Hold:
     NO_CHUNK = 1  # at rest, nothing to execute
     STALE_STATE = 2
     UNREACHABLE = 3
+    UPSTREAM_DOWN = 4  # at rest, nothing to execute, and the camera, matcher or policy is down
 
-    NAMES = {0: "moving", 1: "no chunk", 2: "stale robot state", 3: "unreachable"}
+    NAMES = {
+        0: "moving",
+        1: "no chunk",
+        2: "stale robot state",
+        3: "unreachable",
+        4: "upstream down",
+    }
 
 
 class EpisodeCommand:

@@ -116,6 +116,22 @@ impl Role {
         }
     }
 
+    /// Its name as the config spells it.
+    pub fn name(self) -> &'static str {
+        match self {
+            Role::Sim => "sim",
+            Role::Capture => "capture",
+            Role::Matcher => "matcher",
+            Role::Policy => "policy",
+            Role::Planner => "planner",
+        }
+    }
+
+    /// Whether the planner's chunks depend on it (a camera source, the matcher, the policy).
+    pub fn is_upstream_of_planner(self) -> bool {
+        self != Role::Planner
+    }
+
     /// The role whose heartbeats carry `code`.
     pub fn from_code(code: u32) -> Option<Role> {
         use clap::ValueEnum;

@@ -2,6 +2,8 @@
 //! robot states and chunks; each tick gives the arm command (and chunk request) to publish. The
 //! planner role (`roles::planner`) receives, calls it and publishes.
 
+use std::time::{Duration, Instant};
+
 use matching_ipc_schema::{ArmCommand, ChunkRequest};
 use matching_planner::controller::{Controller, Hold, RobotObservation};
 
@@ -26,6 +28,50 @@ fn report(controller: &Controller, episode_id: u64) {
     );
 }
 
+/// The roles upstream of the planner (camera source, matcher, policy) and when each last beat:
+/// a role silent for longer than the threshold (or never heard from since the watch began) is
+/// down.
+#[derive(Debug, Clone)]
+pub struct UpstreamWatch {
+    /// (role code, its name, its last heartbeat).
+    roles: Vec<(u32, &'static str, Option<Instant>)>,
+    since: Instant,
+    threshold: Duration,
+}
+
+impl UpstreamWatch {
+    /// Watches `roles` (code and name) from `now`, down after `threshold` of silence.
+    pub fn new(roles: &[(u32, &'static str)], threshold: Duration, now: Instant) -> Self {
+        Self {
+            roles: roles
+                .iter()
+                .map(|(code, name)| (*code, *name, None))
+                .collect(),
+            since: now,
+            threshold,
+        }
+    }
+
+    /// A heartbeat of `role` at `now`.
+    pub fn beat(&mut self, role: u32, now: Instant) {
+        for (code, _, last) in &mut self.roles {
+            if *code == role {
+                *last = Some(now);
+            }
+        }
+    }
+
+    /// The first watched role that is down at `now`.
+    pub fn down(&self, now: Instant) -> Option<&'static str> {
+        self.roles
+            .iter()
+            .find(|(_, _, last)| {
+                now.saturating_duration_since(last.unwrap_or(self.since)) > self.threshold
+            })
+            .map(|(_, name, _)| *name)
+    }
+}
+
 /// The planner's episode and controller.
 pub struct PlannerStage {
     controller: Controller,
@@ -33,6 +79,7 @@ pub struct PlannerStage {
     sequence: u64,
     holding: bool,
     ik_failures: u64,
+    upstream_down: Option<&'static str>,
 }
 
 impl PlannerStage {
@@ -45,7 +92,20 @@ impl PlannerStage {
             sequence: 0,
             holding: true,
             ik_failures: 0,
+            upstream_down: None,
         }
+    }
+
+    /// Which role upstream is down (`None`: all up). While one is, a command that holds for
+    /// want of a chunk says [`Hold::UpstreamDown`] instead.
+    pub fn set_upstream_down(&mut self, role: Option<&'static str>) {
+        if role != self.upstream_down {
+            match role {
+                Some(name) => tracing::warn!(role = name, "planner: upstream role down"),
+                None => tracing::info!("planner: every upstream role is up again"),
+            }
+        }
+        self.upstream_down = role;
     }
 
     /// The running episode (0: none).
@@ -108,7 +168,11 @@ impl PlannerStage {
             .request
             .as_ref()
             .map(|r| chunk_request::encode(r, self.episode_id, now));
-        let c = &tick.command;
+        let mut command = tick.command;
+        if command.hold == Hold::NoChunk && self.upstream_down.is_some() {
+            command.hold = Hold::UpstreamDown;
+        }
+        let c = &command;
         self.holding = c.hold != Hold::Moving;
         if self.controller.counters().ik_failures > self.ik_failures {
             self.ik_failures = self.controller.counters().ik_failures;
@@ -182,7 +246,28 @@ mod tests {
         );
         let (_, command) = s.tick(12_000_000).unwrap();
         assert_eq!(command.hold, hold::NO_CHUNK);
+        s.set_upstream_down(Some("policy"));
+        let (_, command) = s.tick(14_000_000).unwrap();
+        assert_eq!(command.hold, hold::UPSTREAM_DOWN, "holding, and saying why");
+        s.set_upstream_down(None);
+        let (_, command) = s.tick(15_000_000).unwrap();
+        assert_eq!(command.hold, hold::NO_CHUNK);
         s.episode_command(&EpisodeCommand::Stop { episode_id: 4 });
-        assert!(s.tick(13_000_000).is_none());
+        assert!(s.tick(16_000_000).is_none());
+    }
+
+    #[test]
+    fn a_role_is_down_when_its_heartbeats_stop_or_never_come() {
+        let t0 = Instant::now();
+        let ms = Duration::from_millis;
+        let mut watch = UpstreamWatch::new(&[(1, "matcher"), (2, "policy")], ms(500), t0);
+        assert_eq!(watch.down(t0 + ms(100)), None, "within the start's grace");
+        watch.beat(1, t0 + ms(400));
+        assert_eq!(watch.down(t0 + ms(600)), Some("policy"), "never heard from");
+        watch.beat(2, t0 + ms(600));
+        assert_eq!(watch.down(t0 + ms(800)), None);
+        assert_eq!(watch.down(t0 + ms(1_000)), Some("matcher"), "silent 600 ms");
+        watch.beat(9, t0 + ms(1_000));
+        assert_eq!(watch.down(t0 + ms(1_000)), Some("matcher"), "not watched");
     }
 }

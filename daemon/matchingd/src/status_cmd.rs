@@ -28,6 +28,7 @@ fn hold_name(code: u32) -> &'static str {
         hold::NO_CHUNK => "no-chunk",
         hold::STALE_STATE => "stale-state",
         hold::UNREACHABLE => "unreachable",
+        hold::UPSTREAM_DOWN => "upstream-down",
         _ => "unknown",
     }
 }

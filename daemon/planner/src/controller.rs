@@ -51,6 +51,20 @@ pub enum Hold {
     StaleState,
     /// IK cannot reach the pose: the joints hold the last reachable target.
     Unreachable,
+    /// At rest with no chunk to execute while a stage upstream is down (set by the daemon's
+    /// planner in place of [`Hold::NoChunk`]; the controller itself never gives it).
+    UpstreamDown,
+}
+
+impl Hold {
+    /// Every hold reason.
+    pub const ALL: [Hold; 5] = [
+        Hold::Moving,
+        Hold::NoChunk,
+        Hold::StaleState,
+        Hold::Unreachable,
+        Hold::UpstreamDown,
+    ];
 }
 
 /// An axis-aligned box in the world frame that commanded positions stay inside, metres.

@@ -16,19 +16,13 @@ pub fn hold_code(h: Hold) -> u32 {
         Hold::NoChunk => hold::NO_CHUNK,
         Hold::StaleState => hold::STALE_STATE,
         Hold::Unreachable => hold::UNREACHABLE,
+        Hold::UpstreamDown => hold::UPSTREAM_DOWN,
     }
 }
 
 /// The hold reason of a wire code.
 pub fn hold_of(code: u32) -> Option<Hold> {
-    [
-        Hold::Moving,
-        Hold::NoChunk,
-        Hold::StaleState,
-        Hold::Unreachable,
-    ]
-    .into_iter()
-    .find(|h| hold_code(*h) == code)
+    Hold::ALL.into_iter().find(|h| hold_code(*h) == code)
 }
 
 /// The wire message of `command` in episode `episode_id`, sequence `sequence`, sent at
@@ -99,12 +93,7 @@ mod tests {
     use crate::codec::strategies::{pose, same_pose};
 
     fn hold_strategy() -> impl Strategy<Value = Hold> {
-        prop_oneof![
-            Just(Hold::Moving),
-            Just(Hold::NoChunk),
-            Just(Hold::StaleState),
-            Just(Hold::Unreachable)
-        ]
+        prop::sample::select(Hold::ALL.to_vec())
     }
 
     proptest! {

@@ -12,7 +12,8 @@ use matching_client::{
     services::{Services, Svc, ipc},
 };
 use matching_ipc_schema::{
-    ActionChunk, ArmCommand, ChunkRequest, EpisodeControl, RobotState, role, services as names,
+    ActionChunk, ArmCommand, ChunkRequest, EpisodeControl, Heartbeat, RobotState, role,
+    services as names,
 };
 use matching_planner::controller::Controller;
 
@@ -21,7 +22,7 @@ use crate::{
     config::{Config, SimClock},
     episode_store,
     heartbeat::{HEARTBEAT_PERIOD, Heart},
-    planner_stage::PlannerStage,
+    planner_stage::{PlannerStage, UpstreamWatch},
     roles::{MessageInbox, event_loop},
 };
 
@@ -47,6 +48,10 @@ fn set_realtime_priority(priority: u8) {
         );
     }
 }
+
+/// How long an upstream role may be silent before the planner holds saying it is down (10
+/// heartbeat periods).
+const UPSTREAM_SILENCE: Duration = Duration::from_secs(1);
 
 /// How long a lockstep tick waits for the policy's answer before its command goes out anyway.
 const LOCKSTEP_CHUNK_WAIT: Duration = Duration::from_secs(2);
@@ -76,7 +81,16 @@ pub fn run(config: &Config) -> anyhow::Result<()> {
     let states = MessageInbox::<RobotState>::open(&services, names::ROBOT_STATE, 4)?;
     let requests = services.sender::<ChunkRequest>(names::CHUNK_REQUEST, 8)?;
     let commands = services.sender::<ArmCommand>(names::ARM_COMMAND, 64)?;
+    let beats = MessageInbox::<Heartbeat>::open(&services, names::HEARTBEAT, 64)?;
     let mut heart = Heart::new(&services, role::PLANNER)?;
+    let upstream: Vec<(u32, &'static str)> = config
+        .supervisor
+        .roles
+        .iter()
+        .filter(|r| r.is_upstream_of_planner())
+        .map(|r| (r.code(), r.name()))
+        .collect();
+    let mut watch = UpstreamWatch::new(&upstream, UPSTREAM_SILENCE, Instant::now());
 
     let waitset = WaitSetBuilder::new()
         .create::<Svc>()
@@ -85,8 +99,14 @@ pub fn run(config: &Config) -> anyhow::Result<()> {
         .attach_interval(HEARTBEAT_PERIOD)
         .map_err(|e| ipc("heartbeat timer")(&e))?;
 
-    // Receiving: each message through its codec to the stage, a rejected one counted.
-    let take_episodes = |planner: &mut PlannerStage, heart: &mut Heart| {
+    // Receiving: each message through its codec to the stage, a rejected one counted. Episode
+    // states first, with the upstream roles' heartbeats.
+    let mut take_episodes = |planner: &mut PlannerStage, heart: &mut Heart| {
+        beats.drain(|s| {
+            watch.beat(s.payload().role, Instant::now());
+            Ok(())
+        })?;
+        planner.set_upstream_down(watch.down(Instant::now()));
         episodes.drain(|s| {
             match episode::decode(s.payload(), None) {
                 Ok(command) => planner.episode_command(&command),
