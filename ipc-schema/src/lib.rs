@@ -42,6 +42,7 @@ pub const NO_ANCHOR: u32 = u32::MAX;
 
 /// Opens every message: schema version, sequence number and capture time.
 #[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
+#[cfg_attr(feature = "any-bit-pattern", derive(bytemuck::Pod, bytemuck::Zeroable))]
 #[repr(C)]
 #[type_name("matchingd/MessageHeaderV1")]
 pub struct MessageHeader {
@@ -69,6 +70,7 @@ impl MessageHeader {
 
 /// One camera of a scene frame.
 #[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
+#[cfg_attr(feature = "any-bit-pattern", derive(bytemuck::Pod, bytemuck::Zeroable))]
 #[repr(C)]
 #[type_name("matchingd/CameraInfoV1")]
 pub struct CameraInfo {
@@ -86,6 +88,7 @@ pub struct CameraInfo {
 
 /// One point of an organized cloud.
 #[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
+#[cfg_attr(feature = "any-bit-pattern", derive(bytemuck::Pod, bytemuck::Zeroable))]
 #[repr(C)]
 #[type_name("matchingd/CloudPointV1")]
 pub struct CloudPoint {
@@ -107,6 +110,7 @@ pub struct CloudPoint {
 
 /// Header of a scene frame; the points follow as the sample's slice.
 #[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
+#[cfg_attr(feature = "any-bit-pattern", derive(bytemuck::Pod, bytemuck::Zeroable))]
 #[repr(C)]
 #[type_name("matchingd/SceneFrameHeaderV1")]
 pub struct SceneFrameHeader {
@@ -127,6 +131,7 @@ pub struct SceneFrameHeader {
 
 /// The robot's state.
 #[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
+#[cfg_attr(feature = "any-bit-pattern", derive(bytemuck::Pod, bytemuck::Zeroable))]
 #[repr(C)]
 #[type_name("matchingd/RobotStateV1")]
 pub struct RobotState {
@@ -146,6 +151,7 @@ pub struct RobotState {
 
 /// One frame of a keypoint graph, in that frame's gripper frame.
 #[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
+#[cfg_attr(feature = "any-bit-pattern", derive(bytemuck::Pod, bytemuck::Zeroable))]
 #[repr(C)]
 #[type_name("matchingd/KeypointFrameV1")]
 pub struct KeypointFrame {
@@ -171,6 +177,7 @@ pub struct KeypointFrame {
 /// Header of a keypoint graph; the frames follow as the sample's slice (demo 0's frames, demo 1's,
 /// then the current frame).
 #[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
+#[cfg_attr(feature = "any-bit-pattern", derive(bytemuck::AnyBitPattern))]
 #[repr(C)]
 #[type_name("matchingd/KeypointGraphHeaderV2")]
 pub struct KeypointGraphHeader {
@@ -195,6 +202,7 @@ pub struct KeypointGraphHeader {
 
 /// One action: a gripper pose relative to the current gripper frame and a gripper command.
 #[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
+#[cfg_attr(feature = "any-bit-pattern", derive(bytemuck::Pod, bytemuck::Zeroable))]
 #[repr(C)]
 #[type_name("matchingd/ActionV1")]
 pub struct Action {
@@ -206,6 +214,7 @@ pub struct Action {
 
 /// The planner asks the policy for the next chunk, seeded with the previous chunk's unexecuted half.
 #[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
+#[cfg_attr(feature = "any-bit-pattern", derive(bytemuck::Pod, bytemuck::Zeroable))]
 #[repr(C)]
 #[type_name("matchingd/ChunkRequestV1")]
 pub struct ChunkRequest {
@@ -223,6 +232,7 @@ pub struct ChunkRequest {
 
 /// The policy's answer: K actions relative to the gripper pose of the graph's current frame.
 #[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
+#[cfg_attr(feature = "any-bit-pattern", derive(bytemuck::Pod, bytemuck::Zeroable))]
 #[repr(C)]
 #[type_name("matchingd/ActionChunkV1")]
 pub struct ActionChunk {
@@ -242,6 +252,7 @@ pub struct ActionChunk {
 
 /// A command to the arm, valid until its deadline.
 #[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
+#[cfg_attr(feature = "any-bit-pattern", derive(bytemuck::Pod, bytemuck::Zeroable))]
 #[repr(C)]
 #[type_name("matchingd/ArmCommandV1")]
 pub struct ArmCommand {
@@ -268,6 +279,7 @@ pub const DEMO_LAST_FRAME: u32 = 1;
 
 /// One frame of a demo upload (request user header; the points follow as the request's slice).
 #[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
+#[cfg_attr(feature = "any-bit-pattern", derive(bytemuck::Pod, bytemuck::Zeroable))]
 #[repr(C)]
 #[type_name("matchingd/DemoFrameHeaderV1")]
 pub struct DemoFrameHeader {
@@ -302,6 +314,7 @@ pub mod status {
 
 /// The matcher's answer to a demo frame; `persisted` is 1 once the whole demo is on disk (fsync).
 #[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
+#[cfg_attr(feature = "any-bit-pattern", derive(bytemuck::Pod, bytemuck::Zeroable))]
 #[repr(C)]
 #[type_name("matchingd/DemoAckV1")]
 pub struct DemoAck {
@@ -344,6 +357,7 @@ pub mod episode {
 
 /// Starts or stops an episode.
 #[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
+#[cfg_attr(feature = "any-bit-pattern", derive(bytemuck::Pod, bytemuck::Zeroable))]
 #[repr(C)]
 #[type_name("matchingd/EpisodeControlV1")]
 pub struct EpisodeControl {
@@ -361,6 +375,7 @@ pub struct EpisodeControl {
 
 /// The answer to an episode command.
 #[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
+#[cfg_attr(feature = "any-bit-pattern", derive(bytemuck::Pod, bytemuck::Zeroable))]
 #[repr(C)]
 #[type_name("matchingd/EpisodeAckV1")]
 pub struct EpisodeAck {
@@ -431,6 +446,7 @@ pub const DROP_REASONS: usize = 10;
 
 /// A role's periodic sign of life and its counters.
 #[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
+#[cfg_attr(feature = "any-bit-pattern", derive(bytemuck::AnyBitPattern))]
 #[repr(C)]
 #[type_name("matchingd/HeartbeatV2")]
 pub struct Heartbeat {

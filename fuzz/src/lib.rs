@@ -1,0 +1,459 @@
+//! Fuzzing on the stable toolchain. Each [`Target`] is a decoder that takes bytes from outside
+//! the process — a wire message as a role receives it, the config file, a demo frame record, a
+//! policy checkpoint — with seed inputs that decode. [`fuzz`] mutates the seeds (bit flips,
+//! interesting bytes and floats, copied and removed runs, truncation), runs the decoder on each
+//! input, and keeps every input that panicked. A decoder must refuse bad input with an error,
+//! never panic (an allocation abort ends the fuzzer itself and is as visible).
+//!
+//! ```no_run
+//! let target = matchingd_fuzz::targets().into_iter().find(|t| t.name == "chunk").unwrap();
+//! let report = matchingd_fuzz::fuzz(&target, std::time::Duration::from_secs(5), 1);
+//! assert!(report.crashes.is_empty());
+//! ```
+
+use std::{
+    panic::{AssertUnwindSafe, catch_unwind},
+    time::{Duration, Instant},
+};
+
+use bytemuck::AnyBitPattern;
+use matching_client::{DemoFrame, monotonic_nanos};
+use matching_geometry::pose::{Pose3, Vec3};
+use matching_ipc_schema::{
+    ActionChunk, ArmCommand, CameraInfo, ChunkRequest, CloudPoint, DemoFrameHeader, EpisodeControl,
+    KeypointFrame, KeypointGraphHeader, MessageHeader, NO_ANCHOR, RobotState, SceneFrameHeader,
+};
+use matching_planner::controller::{Command, Hold, Request, RobotObservation};
+use matching_policy::Action;
+use matchingd::codec::{
+    arm_command, chunk, chunk_request, demo, episode, keypoint_graph, robot_state, scene_frame,
+};
+
+/// One decoder under fuzzing.
+pub struct Target {
+    /// Its name (the command line's).
+    pub name: &'static str,
+    /// Inputs that decode: where mutation starts.
+    pub seeds: fn() -> Vec<Vec<u8>>,
+    /// Runs the decoder (and what a role does with its value) on one input.
+    pub run: fn(&[u8]),
+    /// Whether an input may change length (a fixed-size wire struct may not).
+    pub variable_length: bool,
+}
+
+/// What a run found.
+#[derive(Debug, Default)]
+pub struct Report {
+    /// Inputs tried.
+    pub executions: u64,
+    /// Each input that panicked, with the panic's message.
+    pub crashes: Vec<(Vec<u8>, String)>,
+}
+
+/// A small deterministic generator (SplitMix64).
+pub struct Rng(u64);
+
+impl Rng {
+    /// The generator of `seed`.
+    pub fn new(seed: u64) -> Self {
+        Self(seed)
+    }
+
+    /// The next 64 random bits.
+    pub fn next_u64(&mut self) -> u64 {
+        self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
+        let mut z = self.0;
+        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+        z ^ (z >> 31)
+    }
+
+    /// A number below `n` (0 for `n` = 0).
+    pub fn below(&mut self, n: usize) -> usize {
+        if n == 0 {
+            0
+        } else {
+            (self.next_u64() % n as u64) as usize
+        }
+    }
+}
+
+/// 4-byte values that find edge cases: NaN, infinities, huge and tiny floats, counts at and past
+/// the wire's capacities, all bits set.
+const INTERESTING_WORDS: [u32; 12] = [
+    0x7FC0_0000, // NaN
+    0x7F80_0000, // +inf
+    0xFF80_0000, // -inf
+    0x7F7F_FFFF, // f32::MAX
+    0x8000_0000, // -0.0
+    0x3F80_0000, // 1.0
+    0,
+    1,
+    2,
+    16,
+    0xFFFF_FFFF,
+    0x7FFF_FFFF,
+];
+
+/// Applies 1 to 4 random mutations to `input` (its length kept unless `variable_length`).
+pub fn mutate(input: &mut Vec<u8>, rng: &mut Rng, variable_length: bool) {
+    for _ in 0..1 + rng.below(4) {
+        let len = input.len();
+        match rng.below(if variable_length { 7 } else { 4 }) {
+            0 if len > 0 => {
+                let i = rng.below(len);
+                input[i] ^= 1 << rng.below(8);
+            }
+            1 if len > 0 => {
+                let i = rng.below(len);
+                input[i] = [0, 1, 0x7F, 0x80, 0xFF][rng.below(5)];
+            }
+            2 if len >= 4 => {
+                let i = rng.below(len / 4) * 4;
+                let word = INTERESTING_WORDS[rng.below(INTERESTING_WORDS.len())];
+                input[i..i + 4].copy_from_slice(&word.to_le_bytes());
+            }
+            3 if len >= 8 => {
+                let n = 1 + rng.below(len.min(64) / 2);
+                let from = rng.below(len - n);
+                let to = rng.below(len - n);
+                input.copy_within(from..from + n, to);
+            }
+            4 => input.truncate(rng.below(len + 1)),
+            5 if len > 0 => {
+                let n = 1 + rng.below(len.min(256));
+                let at = rng.below(len - n + 1);
+                input.drain(at..at + n);
+            }
+            6 if len > 0 => {
+                let n = 1 + rng.below(len.min(256));
+                let from = rng.below(len - n + 1);
+                let run: Vec<u8> = input[from..from + n].to_vec();
+                let at = rng.below(len + 1);
+                input.splice(at..at, run);
+            }
+            _ => {}
+        }
+    }
+}
+
+/// Fuzzes `target` for `duration` from generator seed `seed`: every seed input first, then
+/// mutations of them and of inputs before.
+pub fn fuzz(target: &Target, duration: Duration, seed: u64) -> Report {
+    let mut rng = Rng::new(seed);
+    let seeds = (target.seeds)();
+    let mut report = Report::default();
+    let started = Instant::now();
+    let mut pool = seeds.clone();
+    let quiet = std::panic::take_hook();
+    std::panic::set_hook(Box::new(|_| {}));
+    let mut next = 0usize;
+    while started.elapsed() < duration || next < seeds.len() {
+        let input = if next < seeds.len() {
+            seeds[next].clone()
+        } else {
+            let mut input = pool[rng.below(pool.len())].clone();
+            mutate(&mut input, &mut rng, target.variable_length);
+            input
+        };
+        next += 1;
+        report.executions += 1;
+        if let Err(panic) = catch_unwind(AssertUnwindSafe(|| (target.run)(&input))) {
+            let message = panic
+                .downcast_ref::<String>()
+                .cloned()
+                .or_else(|| panic.downcast_ref::<&str>().map(|s| (*s).to_string()))
+                .unwrap_or_default();
+            report.crashes.push((input.clone(), message));
+        }
+        // Keep some mutants as new starting points, the pool bounded.
+        if rng.below(8) == 0 {
+            if pool.len() < 256 {
+                pool.push(input);
+            } else {
+                let i = rng.below(pool.len());
+                pool[i] = input;
+            }
+        }
+    }
+    std::panic::set_hook(quiet);
+    report
+}
+
+/// A wire struct's bytes.
+fn bytes_of<T: bytemuck::NoUninit>(value: &T) -> Vec<u8> {
+    bytemuck::bytes_of(value).to_vec()
+}
+
+/// A wire struct from the start of `bytes` (zero-filled when short).
+fn read<T: AnyBitPattern>(bytes: &[u8]) -> T {
+    let mut buffer = vec![0u8; size_of::<T>()];
+    let n = bytes.len().min(buffer.len());
+    buffer[..n].copy_from_slice(&bytes[..n]);
+    bytemuck::pod_read_unaligned(&buffer)
+}
+
+/// A header `H` followed by elements `T`: the message of a slice service.
+fn read_slice<H: AnyBitPattern, T: AnyBitPattern>(bytes: &[u8]) -> (H, Vec<T>) {
+    let header = read::<H>(bytes);
+    let rest = bytes.get(size_of::<H>()..).unwrap_or_default();
+    let elements = rest
+        .chunks_exact(size_of::<T>())
+        .map(bytemuck::pod_read_unaligned)
+        .collect();
+    (header, elements)
+}
+
+/// A header's bytes followed by its elements'.
+fn slice_bytes<T: bytemuck::NoUninit>(header: Vec<u8>, elements: &[T]) -> Vec<u8> {
+    let mut out = header;
+    out.extend_from_slice(bytemuck::cast_slice(elements));
+    out
+}
+
+fn now() -> Option<u64> {
+    Some(monotonic_nanos())
+}
+
+fn camera(width: u32, height: u32) -> CameraInfo {
+    CameraInfo {
+        width,
+        height,
+        k: [100.0, 100.0, width as f32 / 2.0, height as f32 / 2.0],
+        world_from_camera: [0.0, 0.0, 1.0, 1.0, 0.0, 0.0, 0.0],
+        first_point: 0,
+    }
+}
+
+fn cloud(n: usize, anchors: usize) -> Vec<CloudPoint> {
+    (0..n + anchors)
+        .map(|i| CloudPoint {
+            position_in_world: [0.4 + i as f32 * 0.01, 0.0, 0.0],
+            rgb: [10, 20, 30],
+            valid: 1,
+            object_id: 2,
+            part_id: 0,
+            reserved: [0; 2],
+            anchor: if i >= n { i as u32 } else { NO_ANCHOR },
+        })
+        .collect()
+}
+
+fn scene_frame_seeds() -> Vec<Vec<u8>> {
+    let points = cloud(6, 2);
+    let header = scene_frame::encode_header(
+        MessageHeader::new(1, monotonic_nanos()),
+        &[camera(3, 2)],
+        &Pose3::from_translation(Vec3::new(0.4, 0.0, 0.3)),
+        false,
+        2,
+    );
+    vec![slice_bytes(bytes_of(&header), &points)]
+}
+
+fn run_scene_frame(bytes: &[u8]) {
+    let (header, points) = read_slice::<SceneFrameHeader, CloudPoint>(bytes);
+    if let Ok(frame) = scene_frame::decode(&header, &points, now()) {
+        frame.observe();
+        let _ = frame.rgbd_frame();
+    }
+}
+
+fn demo_frame_seeds() -> Vec<Vec<u8>> {
+    let points = cloud(6, 2);
+    let push = demo::DemoFramePush {
+        demo_id: 1,
+        frame_index: 0,
+        last: true,
+        frame: DemoFrame {
+            stamp_nanos: 5,
+            world_from_gripper: [0.4, 0.0, 0.3, 0.0, 0.0, 0.0, 1.0],
+            gripper_closed: false,
+            cameras: vec![camera(3, 2)],
+            points: points.clone(),
+            anchor_points: 2,
+        },
+    };
+    vec![slice_bytes(
+        bytes_of(&demo::encode(&push, MessageHeader::new(1, 5))),
+        &points,
+    )]
+}
+
+fn run_demo_frame(bytes: &[u8]) {
+    let (header, points) = read_slice::<DemoFrameHeader, CloudPoint>(bytes);
+    let _ = demo::decode(&header, &points);
+}
+
+fn keypoint_graph_seeds() -> Vec<Vec<u8>> {
+    // The header has padding: its bytes are its message header's, the rest zero (no graph).
+    let mut header = vec![0u8; size_of::<KeypointGraphHeader>()];
+    let message = MessageHeader::new(1, monotonic_nanos());
+    header[..size_of::<MessageHeader>()].copy_from_slice(bytemuck::bytes_of(&message));
+    vec![slice_bytes(header, &[KeypointFrame::default(); 2])]
+}
+
+fn run_keypoint_graph(bytes: &[u8]) {
+    let (header, frames) = read_slice::<KeypointGraphHeader, KeypointFrame>(bytes);
+    let _ = keypoint_graph::decode(&header, &frames, now());
+}
+
+fn action(x: f32, closed: bool) -> Action {
+    Action {
+        current_from_action: Pose3::from_translation(Vec3::new(x, 0.0, 0.0)),
+        gripper_closed: closed,
+    }
+}
+
+fn chunk_seeds() -> Vec<Vec<u8>> {
+    let c = chunk::Chunk {
+        episode_id: 1,
+        request_sequence: 2,
+        world_from_current: Pose3::IDENTITY,
+        actions: (0..8).map(|i| action(i as f32 * 0.01, i > 4)).collect(),
+        capture_nanos: monotonic_nanos(),
+    };
+    vec![bytes_of(&chunk::encode(&c, 3))]
+}
+
+fn run_chunk(bytes: &[u8]) {
+    let _ = chunk::decode(&read::<ActionChunk>(bytes), now());
+}
+
+fn chunk_request_seeds() -> Vec<Vec<u8>> {
+    let request = Request {
+        sequence: 4,
+        world_from_current: Pose3::IDENTITY,
+        seed: vec![(Pose3::IDENTITY, false); 3],
+    };
+    vec![bytes_of(&chunk_request::encode(
+        &request,
+        1,
+        monotonic_nanos(),
+    ))]
+}
+
+fn run_chunk_request(bytes: &[u8]) {
+    let _ = chunk_request::decode(&read::<ChunkRequest>(bytes), now());
+}
+
+fn robot_state_seeds() -> Vec<Vec<u8>> {
+    let state = RobotObservation {
+        world_from_gripper: Pose3::IDENTITY,
+        gripper_closed: true,
+        joints: vec![0.1; 6],
+        stamp_nanos: monotonic_nanos(),
+    };
+    vec![bytes_of(&robot_state::encode(&state, 1))]
+}
+
+fn run_robot_state(bytes: &[u8]) {
+    let _ = robot_state::decode(&read::<RobotState>(bytes), now());
+}
+
+fn arm_command_seeds() -> Vec<Vec<u8>> {
+    let command = Command {
+        world_from_gripper: Pose3::IDENTITY,
+        gripper_closed: false,
+        joints: vec![0.2; 6],
+        hold: Hold::Moving,
+        deadline_nanos: u64::MAX,
+        capture_nanos: monotonic_nanos(),
+    };
+    vec![bytes_of(&arm_command::encode(
+        &command,
+        1,
+        1,
+        monotonic_nanos(),
+    ))]
+}
+
+fn run_arm_command(bytes: &[u8]) {
+    let _ = arm_command::decode(&read::<ArmCommand>(bytes), now());
+}
+
+fn episode_seeds() -> Vec<Vec<u8>> {
+    let header = MessageHeader::new(1, monotonic_nanos());
+    [
+        episode::EpisodeCommand::Start {
+            episode_id: 3,
+            demo_ids: vec![1, 2],
+        },
+        episode::EpisodeCommand::Stop { episode_id: 3 },
+    ]
+    .iter()
+    .map(|c| bytes_of(&episode::encode(c, header)))
+    .collect()
+}
+
+fn run_episode(bytes: &[u8]) {
+    let _ = episode::decode(&read::<EpisodeControl>(bytes), now());
+}
+
+fn config_seeds() -> Vec<Vec<u8>> {
+    vec![
+        include_bytes!("../../deploy/matchingd.toml").to_vec(),
+        b"[planner]\nschedule = \"whole\"\n[sim.scenario]\nlayout = \"layout-hard\"\n".to_vec(),
+    ]
+}
+
+fn run_config(bytes: &[u8]) {
+    let _ = matchingd::config::Config::parse(&String::from_utf8_lossy(bytes));
+}
+
+fn demo_record_seeds() -> Vec<Vec<u8>> {
+    let frame = DemoFrame {
+        stamp_nanos: 5,
+        world_from_gripper: [0.4, 0.0, 0.3, 0.0, 0.0, 0.0, 1.0],
+        gripper_closed: true,
+        cameras: vec![camera(3, 2)],
+        points: cloud(6, 2),
+        anchor_points: 2,
+    };
+    vec![matchingd::demo_store::encode(&frame)]
+}
+
+fn run_demo_record(bytes: &[u8]) {
+    let _ = matchingd::demo_store::decode(bytes);
+}
+
+fn checkpoint_seeds() -> Vec<Vec<u8>> {
+    vec![include_bytes!("../../models/default/policy.safetensors").to_vec()]
+}
+
+fn run_checkpoint(bytes: &[u8]) {
+    let _ = matching_policy::checkpoint::from_bytes(bytes, "fuzz input");
+}
+
+/// Every target.
+pub fn targets() -> Vec<Target> {
+    let fixed = |name, seeds, run| Target {
+        name,
+        seeds,
+        run,
+        variable_length: false,
+    };
+    let variable = |name, seeds, run| Target {
+        name,
+        seeds,
+        run,
+        variable_length: true,
+    };
+    vec![
+        variable(
+            "scene-frame",
+            scene_frame_seeds as fn() -> Vec<Vec<u8>>,
+            run_scene_frame as fn(&[u8]),
+        ),
+        variable("demo-frame", demo_frame_seeds, run_demo_frame),
+        variable("keypoint-graph", keypoint_graph_seeds, run_keypoint_graph),
+        fixed("chunk", chunk_seeds, run_chunk),
+        fixed("chunk-request", chunk_request_seeds, run_chunk_request),
+        fixed("robot-state", robot_state_seeds, run_robot_state),
+        fixed("arm-command", arm_command_seeds, run_arm_command),
+        fixed("episode", episode_seeds, run_episode),
+        variable("config", config_seeds, run_config),
+        variable("demo-record", demo_record_seeds, run_demo_record),
+        variable("checkpoint", checkpoint_seeds, run_checkpoint),
+    ]
+}
