@@ -328,6 +328,45 @@ fn a_killed_matcher_or_planner_rejoins_the_running_episode_and_the_task_succeeds
 }
 
 #[test]
+fn a_killed_simulator_ends_its_episode_instead_of_leaving_it_hanging() {
+    let mut s = start("simkill");
+    let scene_demo = matchingd::scene::record_demo(
+        &matching_sim::scenario::Scenario::new(&s.config.sim.scenario).unwrap(),
+        &matching_sim::scenario::renderer(&s.config.sim.scenario).unwrap(),
+        3,
+    )
+    .unwrap();
+    s.client.push_demo(6, &scene_demo).unwrap();
+    s.client.start_episode(6, &[6]).unwrap();
+    std::thread::sleep(Duration::from_millis(1500));
+    let sim = beats_of(&s.client, role::SIM, Duration::from_millis(300))
+        .last()
+        .unwrap()
+        .pid;
+    rustix::process::kill_process(
+        rustix::process::Pid::from_raw(sim as i32).unwrap(),
+        rustix::process::Signal::KILL,
+    )
+    .unwrap();
+    // The restarted simulator's world is reset: it stops the episode, and every role leaves it.
+    assert!(
+        rejoined(&s.client, role::SIM, sim, 0, Duration::from_secs(20)).is_some(),
+        "no restarted simulator"
+    );
+    let started = Instant::now();
+    let mut left = false;
+    while started.elapsed() < Duration::from_secs(20) && !left {
+        let beats = s.client.status().unwrap();
+        left = [role::MATCHER, role::PLANNER, role::POLICY]
+            .iter()
+            .all(|r| beats.iter().any(|b| b.role == *r && b.episode_id == 0));
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    assert!(left, "the interrupted episode was not ended");
+    assert_eq!(matchingd::episode_store::load(&s.data_dir), None);
+}
+
+#[test]
 fn rejected_chunks_and_robot_states_never_move_the_arm() {
     use matching_ipc_schema::{
         Action, ActionChunk, ArmCommand, ChunkRequest, RobotState, SCHEMA_VERSION,

@@ -26,6 +26,7 @@ use matching_sim::{rng::SimRng, world::World};
 use crate::{
     codec::{arm_command, episode},
     config::{Config, Execute, SimClock},
+    episode_store,
     heartbeat::{HEARTBEAT_PERIOD, Heart},
     lockstep::{LockstepClock, Phase, Publish},
     roles::{CameraPublisher, MessageInbox, SliceInbox, event_loop},
@@ -86,6 +87,32 @@ fn publish_state(
     Ok(())
 }
 
+/// A simulator restarted during an episode has reset its world: the episode cannot go on, so it
+/// is stopped through the matcher (as a client would stop it), which clears it for every role;
+/// the planner holds and the client sees the episode end (the matcher's and planner's heartbeats
+/// leave it) rather than a task that never moves again.
+fn end_interrupted_episode(config: &Config) {
+    let Some(active) = episode_store::load(&config.data_dir) else {
+        return;
+    };
+    tracing::error!(
+        episode = active.episode_id,
+        "sim: restarted during episode {}: its world was reset, so the episode is stopped",
+        active.episode_id
+    );
+    let stopped = matching_client::Client::connect(&config.instance).and_then(|client| {
+        client
+            .with_timeout(Duration::from_secs(5))
+            .stop_episode(active.episode_id)
+    });
+    if let Err(e) = stopped {
+        tracing::error!(
+            episode = active.episode_id,
+            "sim: could not stop the interrupted episode: {e}"
+        );
+    }
+}
+
 /// Runs the sim role until SIGTERM.
 pub fn run(config: &Config) -> anyhow::Result<()> {
     let scene = matching_sim::scenario::Scenario::new(&config.sim.scenario)?;
@@ -96,6 +123,7 @@ pub fn run(config: &Config) -> anyhow::Result<()> {
     };
     let mut sim = SimArm::new(scene.live_world()?, arm);
     tracing::info!(family = %scene.spec.family, objects = scene.spec.objects.len(), clock = ?config.sim.clock, "sim: task set ready");
+    end_interrupted_episode(config);
 
     let services = Services::new(&config.instance, "matchingd-sim")?;
     let mut camera = CameraPublisher::new(&services)?;
