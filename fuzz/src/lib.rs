@@ -12,6 +12,7 @@
 //! ```
 
 use std::{
+    mem::offset_of,
     panic::{AssertUnwindSafe, catch_unwind},
     time::{Duration, Instant},
 };
@@ -19,9 +20,11 @@ use std::{
 use bytemuck::AnyBitPattern;
 use matching_client::{DemoFrame, monotonic_nanos};
 use matching_geometry::pose::{Pose3, Vec3};
+use matching_graph::{GraphFrame, Identity, KeypointGraph};
 use matching_ipc_schema::{
-    ActionChunk, ArmCommand, CameraInfo, ChunkRequest, CloudPoint, DemoFrameHeader, EpisodeControl,
-    KeypointFrame, KeypointGraphHeader, MessageHeader, NO_ANCHOR, RobotState, SceneFrameHeader,
+    ActionChunk, ArmCommand, CameraInfo, ChunkRequest, CloudPoint, DEMO_FRAMES, DemoFrameHeader,
+    EpisodeControl, KeypointFrame, KeypointGraphHeader, MessageHeader, NO_ANCHOR, RobotState,
+    SceneFrameHeader,
 };
 use matching_planner::controller::{Command, Hold, Request, RobotObservation};
 use matching_policy::Action;
@@ -35,8 +38,9 @@ pub struct Target {
     pub name: &'static str,
     /// Inputs that decode: where mutation starts.
     pub seeds: fn() -> Vec<Vec<u8>>,
-    /// Runs the decoder (and what a role does with its value) on one input.
-    pub run: fn(&[u8]),
+    /// Runs the decoder (and what a role does with its value) on one input; whether it accepted
+    /// the input.
+    pub run: fn(&[u8]) -> bool,
     /// Whether an input may change length (a fixed-size wire struct may not).
     pub variable_length: bool,
 }
@@ -46,6 +50,8 @@ pub struct Target {
 pub struct Report {
     /// Inputs tried.
     pub executions: u64,
+    /// Inputs the decoder accepted (the rest it refused with an error).
+    pub accepted: u64,
     /// Each input that panicked, with the panic's message.
     pub crashes: Vec<(Vec<u8>, String)>,
 }
@@ -158,7 +164,9 @@ pub fn fuzz(target: &Target, duration: Duration, seed: u64) -> Report {
         };
         next += 1;
         report.executions += 1;
-        if let Err(panic) = catch_unwind(AssertUnwindSafe(|| (target.run)(&input))) {
+        let outcome = catch_unwind(AssertUnwindSafe(|| (target.run)(&input)));
+        report.accepted += u64::from(matches!(outcome, Ok(true)));
+        if let Err(panic) = outcome {
             let message = panic
                 .downcast_ref::<String>()
                 .cloned()
@@ -251,12 +259,14 @@ fn scene_frame_seeds() -> Vec<Vec<u8>> {
     vec![slice_bytes(bytes_of(&header), &points)]
 }
 
-fn run_scene_frame(bytes: &[u8]) {
+fn run_scene_frame(bytes: &[u8]) -> bool {
     let (header, points) = read_slice::<SceneFrameHeader, CloudPoint>(bytes);
-    if let Ok(frame) = scene_frame::decode(&header, &points, now()) {
-        frame.observe();
-        let _ = frame.rgbd_frame();
-    }
+    let Ok(frame) = scene_frame::decode(&header, &points, now()) else {
+        return false;
+    };
+    frame.observe();
+    let _ = frame.rgbd_frame();
+    true
 }
 
 fn demo_frame_seeds() -> Vec<Vec<u8>> {
@@ -280,22 +290,85 @@ fn demo_frame_seeds() -> Vec<Vec<u8>> {
     )]
 }
 
-fn run_demo_frame(bytes: &[u8]) {
+fn run_demo_frame(bytes: &[u8]) -> bool {
     let (header, points) = read_slice::<DemoFrameHeader, CloudPoint>(bytes);
-    let _ = demo::decode(&header, &points);
+    demo::decode(&header, &points).is_ok()
 }
 
 fn keypoint_graph_seeds() -> Vec<Vec<u8>> {
-    // The header has padding: its bytes are its message header's, the rest zero (no graph).
-    let mut header = vec![0u8; size_of::<KeypointGraphHeader>()];
-    let message = MessageHeader::new(1, monotonic_nanos());
-    header[..size_of::<MessageHeader>()].copy_from_slice(bytemuck::bytes_of(&message));
-    vec![slice_bytes(header, &[KeypointFrame::default(); 2])]
+    let frame = |i: usize| GraphFrame {
+        world_from_gripper: Pose3::from_translation(Vec3::new(0.4, 0.0, 0.3 + i as f32 * 0.01)),
+        gripper_closed: i.is_multiple_of(3),
+        nodes: std::array::from_fn(|n| (n < 6).then(|| Vec3::new(n as f32 * 0.01, 0.0, -0.2))),
+        node_object: std::array::from_fn(|n| 2 + (n % 2) as u8),
+        groups: std::array::from_fn(|n| {
+            if n < 6 {
+                vec![Vec3::new(0.001, 0.0, 0.0); 4]
+            } else {
+                Vec::new()
+            }
+        }),
+    };
+    let graph = KeypointGraph {
+        demos: vec![(0..DEMO_FRAMES).map(frame).collect()],
+        current: frame(DEMO_FRAMES),
+        identities: (0..6)
+            .map(|n| Identity {
+                object: 2 + (n % 2) as u8,
+                anchor: n,
+            })
+            .collect(),
+    };
+    let header =
+        keypoint_graph::encode_header(Some(&graph), 1, 1, MessageHeader::new(1, monotonic_nanos()));
+    let frames: Vec<KeypointFrame> = keypoint_graph::frames_of(&graph)
+        .into_iter()
+        .map(keypoint_graph::encode_frame)
+        .collect();
+    vec![slice_bytes(graph_header_bytes(&header), &frames)]
 }
 
-fn run_keypoint_graph(bytes: &[u8]) {
+/// The keypoint-graph header's bytes, field by field (it has padding, left zero).
+fn graph_header_bytes(h: &KeypointGraphHeader) -> Vec<u8> {
+    let mut out = vec![0u8; size_of::<KeypointGraphHeader>()];
+    let mut put = |offset: usize, bytes: &[u8]| {
+        out[offset..offset + bytes.len()].copy_from_slice(bytes);
+    };
+    put(
+        offset_of!(KeypointGraphHeader, header),
+        bytemuck::bytes_of(&h.header),
+    );
+    put(
+        offset_of!(KeypointGraphHeader, episode_id),
+        &h.episode_id.to_ne_bytes(),
+    );
+    put(
+        offset_of!(KeypointGraphHeader, scene_sequence),
+        &h.scene_sequence.to_ne_bytes(),
+    );
+    put(
+        offset_of!(KeypointGraphHeader, demo_count),
+        &h.demo_count.to_ne_bytes(),
+    );
+    put(
+        offset_of!(KeypointGraphHeader, frames_per_demo),
+        &h.frames_per_demo.to_ne_bytes(),
+    );
+    put(
+        offset_of!(KeypointGraphHeader, node_count),
+        &h.node_count.to_ne_bytes(),
+    );
+    put(
+        offset_of!(KeypointGraphHeader, node_anchor),
+        bytemuck::cast_slice(&h.node_anchor),
+    );
+    put(offset_of!(KeypointGraphHeader, node_object), &h.node_object);
+    out
+}
+
+fn run_keypoint_graph(bytes: &[u8]) -> bool {
     let (header, frames) = read_slice::<KeypointGraphHeader, KeypointFrame>(bytes);
-    let _ = keypoint_graph::decode(&header, &frames, now());
+    keypoint_graph::decode(&header, &frames, now()).is_ok()
 }
 
 fn action(x: f32, closed: bool) -> Action {
@@ -316,8 +389,8 @@ fn chunk_seeds() -> Vec<Vec<u8>> {
     vec![bytes_of(&chunk::encode(&c, 3))]
 }
 
-fn run_chunk(bytes: &[u8]) {
-    let _ = chunk::decode(&read::<ActionChunk>(bytes), now());
+fn run_chunk(bytes: &[u8]) -> bool {
+    chunk::decode(&read::<ActionChunk>(bytes), now()).is_ok()
 }
 
 fn chunk_request_seeds() -> Vec<Vec<u8>> {
@@ -333,8 +406,8 @@ fn chunk_request_seeds() -> Vec<Vec<u8>> {
     ))]
 }
 
-fn run_chunk_request(bytes: &[u8]) {
-    let _ = chunk_request::decode(&read::<ChunkRequest>(bytes), now());
+fn run_chunk_request(bytes: &[u8]) -> bool {
+    chunk_request::decode(&read::<ChunkRequest>(bytes), now()).is_ok()
 }
 
 fn robot_state_seeds() -> Vec<Vec<u8>> {
@@ -347,8 +420,8 @@ fn robot_state_seeds() -> Vec<Vec<u8>> {
     vec![bytes_of(&robot_state::encode(&state, 1))]
 }
 
-fn run_robot_state(bytes: &[u8]) {
-    let _ = robot_state::decode(&read::<RobotState>(bytes), now());
+fn run_robot_state(bytes: &[u8]) -> bool {
+    robot_state::decode(&read::<RobotState>(bytes), now()).is_ok()
 }
 
 fn arm_command_seeds() -> Vec<Vec<u8>> {
@@ -368,8 +441,8 @@ fn arm_command_seeds() -> Vec<Vec<u8>> {
     ))]
 }
 
-fn run_arm_command(bytes: &[u8]) {
-    let _ = arm_command::decode(&read::<ArmCommand>(bytes), now());
+fn run_arm_command(bytes: &[u8]) -> bool {
+    arm_command::decode(&read::<ArmCommand>(bytes), now()).is_ok()
 }
 
 fn episode_seeds() -> Vec<Vec<u8>> {
@@ -386,8 +459,8 @@ fn episode_seeds() -> Vec<Vec<u8>> {
     .collect()
 }
 
-fn run_episode(bytes: &[u8]) {
-    let _ = episode::decode(&read::<EpisodeControl>(bytes), now());
+fn run_episode(bytes: &[u8]) -> bool {
+    episode::decode(&read::<EpisodeControl>(bytes), now()).is_ok()
 }
 
 fn config_seeds() -> Vec<Vec<u8>> {
@@ -397,8 +470,8 @@ fn config_seeds() -> Vec<Vec<u8>> {
     ]
 }
 
-fn run_config(bytes: &[u8]) {
-    let _ = matchingd::config::Config::parse(&String::from_utf8_lossy(bytes));
+fn run_config(bytes: &[u8]) -> bool {
+    matchingd::config::Config::parse(&String::from_utf8_lossy(bytes)).is_ok()
 }
 
 fn demo_record_seeds() -> Vec<Vec<u8>> {
@@ -413,16 +486,16 @@ fn demo_record_seeds() -> Vec<Vec<u8>> {
     vec![matchingd::demo_store::encode(&frame)]
 }
 
-fn run_demo_record(bytes: &[u8]) {
-    let _ = matchingd::demo_store::decode(bytes);
+fn run_demo_record(bytes: &[u8]) -> bool {
+    matchingd::demo_store::decode(bytes).is_ok()
 }
 
 fn checkpoint_seeds() -> Vec<Vec<u8>> {
     vec![include_bytes!("../../models/default/policy.safetensors").to_vec()]
 }
 
-fn run_checkpoint(bytes: &[u8]) {
-    let _ = matching_policy::checkpoint::from_bytes(bytes, "fuzz input");
+fn run_checkpoint(bytes: &[u8]) -> bool {
+    matching_policy::checkpoint::from_bytes(bytes, "fuzz input").is_ok()
 }
 
 /// Every target.
@@ -443,7 +516,7 @@ pub fn targets() -> Vec<Target> {
         variable(
             "scene-frame",
             scene_frame_seeds as fn() -> Vec<Vec<u8>>,
-            run_scene_frame as fn(&[u8]),
+            run_scene_frame as fn(&[u8]) -> bool,
         ),
         variable("demo-frame", demo_frame_seeds, run_demo_frame),
         variable("keypoint-graph", keypoint_graph_seeds, run_keypoint_graph),

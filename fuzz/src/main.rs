@@ -34,7 +34,7 @@ fn main() -> anyhow::Result<ExitCode> {
             all.iter().map(|t| t.name).collect::<Vec<_>>().join(", ")
         );
     }
-    println!("| target | executions | per second | crashes |\n|---|---|---|---|");
+    println!("| target | executions | per second | accepted | crashes |\n|---|---|---|---|---|");
     let mut crashed = false;
     for target in all
         .iter()
@@ -42,10 +42,11 @@ fn main() -> anyhow::Result<ExitCode> {
     {
         let report = matchingd_fuzz::fuzz(target, Duration::from_secs_f64(args.seconds), args.seed);
         println!(
-            "| {} | {} | {:.0} | {} |",
+            "| {} | {} | {:.0} | {:.1} % | {} |",
             target.name,
             report.executions,
             report.executions as f64 / args.seconds.max(1e-3),
+            100.0 * report.accepted as f64 / report.executions.max(1) as f64,
             report.crashes.len()
         );
         for (i, (input, message)) in report.crashes.iter().enumerate() {

@@ -8,8 +8,18 @@ fn each_target_runs_a_second_without_a_panic() {
     for target in matchingd_fuzz::targets() {
         let seeds = (target.seeds)();
         assert!(!seeds.is_empty(), "{}", target.name);
+        for (i, seed) in seeds.iter().enumerate() {
+            assert!((target.run)(seed), "{}: seed {i} is refused", target.name);
+        }
         let report = matchingd_fuzz::fuzz(&target, Duration::from_secs(1), 7);
         assert!(report.executions > seeds.len() as u64, "{}", target.name);
+        assert!(
+            report.accepted >= seeds.len() as u64 && report.accepted < report.executions,
+            "{}: {} of {} accepted",
+            target.name,
+            report.accepted,
+            report.executions
+        );
         assert!(
             report.crashes.is_empty(),
             "{}: {} inputs panicked, the first: {}",
