@@ -144,7 +144,7 @@ pub fn mutate(input: &mut Vec<u8>, rng: &mut Rng, variable_length: bool) {
 }
 
 /// Fuzzes `target` for `duration` from generator seed `seed`: every seed input first, then
-/// mutations of them and of inputs before.
+/// mutations of them and of accepted inputs before.
 pub fn fuzz(target: &Target, duration: Duration, seed: u64) -> Report {
     let mut rng = Rng::new(seed);
     let seeds = (target.seeds)();
@@ -165,7 +165,8 @@ pub fn fuzz(target: &Target, duration: Duration, seed: u64) -> Report {
         next += 1;
         report.executions += 1;
         let outcome = catch_unwind(AssertUnwindSafe(|| (target.run)(&input)));
-        report.accepted += u64::from(matches!(outcome, Ok(true)));
+        let accepted = matches!(outcome, Ok(true));
+        report.accepted += u64::from(accepted);
         if let Err(panic) = outcome {
             let message = panic
                 .downcast_ref::<String>()
@@ -174,8 +175,9 @@ pub fn fuzz(target: &Target, duration: Duration, seed: u64) -> Report {
                 .unwrap_or_default();
             report.crashes.push((input.clone(), message));
         }
-        // Keep some mutants as new starting points, the pool bounded.
-        if rng.below(8) == 0 {
+        // Keep some accepted mutants as new starting points (an input the decoder refuses
+        // explores nothing further in it), the pool bounded.
+        if accepted && rng.below(4) == 0 {
             if pool.len() < 256 {
                 pool.push(input);
             } else {
