@@ -158,7 +158,12 @@ pub fn fuzz(target: &Target, duration: Duration, seed: u64) -> Report {
         let input = if next < seeds.len() {
             seeds[next].clone()
         } else {
-            let mut input = pool[rng.below(pool.len())].clone();
+            // A seed a quarter of the time, so the pool never narrows to a few inputs.
+            let mut input = if rng.below(4) == 0 {
+                seeds[rng.below(seeds.len())].clone()
+            } else {
+                pool[rng.below(pool.len())].clone()
+            };
             mutate(&mut input, &mut rng, target.variable_length);
             input
         };
@@ -177,7 +182,8 @@ pub fn fuzz(target: &Target, duration: Duration, seed: u64) -> Report {
         }
         // Keep some accepted mutants as new starting points (an input the decoder refuses
         // explores nothing further in it), the pool bounded.
-        if accepted && rng.below(4) == 0 {
+        // (An empty input, which a config accepts, leads nowhere: mutation cannot grow it.)
+        if accepted && !input.is_empty() && rng.below(4) == 0 {
             if pool.len() < 256 {
                 pool.push(input);
             } else {
