@@ -56,31 +56,15 @@ pub struct Report {
     pub crashes: Vec<(Vec<u8>, String)>,
 }
 
-/// A small deterministic generator (SplitMix64).
-pub struct Rng(u64);
+/// The deterministic generator of the policy crate (SplitMix64).
+pub use matching_policy::engine::params::Rng;
 
-impl Rng {
-    /// The generator of `seed`.
-    pub fn new(seed: u64) -> Self {
-        Self(seed)
-    }
-
-    /// The next 64 random bits.
-    pub fn next_u64(&mut self) -> u64 {
-        self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
-        let mut z = self.0;
-        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-        z ^ (z >> 31)
-    }
-
-    /// A number below `n` (0 for `n` = 0).
-    pub fn below(&mut self, n: usize) -> usize {
-        if n == 0 {
-            0
-        } else {
-            (self.next_u64() % n as u64) as usize
-        }
+/// A number below `n` from `rng` (0 for `n` = 0).
+fn below(rng: &mut Rng, n: usize) -> usize {
+    if n == 0 {
+        0
+    } else {
+        (rng.next_u64() % n as u64) as usize
     }
 }
 
@@ -103,39 +87,39 @@ const INTERESTING_WORDS: [u32; 12] = [
 
 /// Applies 1 to 4 random mutations to `input` (its length kept unless `variable_length`).
 pub fn mutate(input: &mut Vec<u8>, rng: &mut Rng, variable_length: bool) {
-    for _ in 0..1 + rng.below(4) {
+    for _ in 0..1 + below(rng, 4) {
         let len = input.len();
-        match rng.below(if variable_length { 7 } else { 4 }) {
+        match below(rng, if variable_length { 7 } else { 4 }) {
             0 if len > 0 => {
-                let i = rng.below(len);
-                input[i] ^= 1 << rng.below(8);
+                let i = below(rng, len);
+                input[i] ^= 1 << below(rng, 8);
             }
             1 if len > 0 => {
-                let i = rng.below(len);
-                input[i] = [0, 1, 0x7F, 0x80, 0xFF][rng.below(5)];
+                let i = below(rng, len);
+                input[i] = [0, 1, 0x7F, 0x80, 0xFF][below(rng, 5)];
             }
             2 if len >= 4 => {
-                let i = rng.below(len / 4) * 4;
-                let word = INTERESTING_WORDS[rng.below(INTERESTING_WORDS.len())];
+                let i = below(rng, len / 4) * 4;
+                let word = INTERESTING_WORDS[below(rng, INTERESTING_WORDS.len())];
                 input[i..i + 4].copy_from_slice(&word.to_le_bytes());
             }
             3 if len >= 8 => {
-                let n = 1 + rng.below(len.min(64) / 2);
-                let from = rng.below(len - n);
-                let to = rng.below(len - n);
+                let n = 1 + below(rng, len.min(64) / 2);
+                let from = below(rng, len - n);
+                let to = below(rng, len - n);
                 input.copy_within(from..from + n, to);
             }
-            4 => input.truncate(rng.below(len + 1)),
+            4 => input.truncate(below(rng, len + 1)),
             5 if len > 0 => {
-                let n = 1 + rng.below(len.min(256));
-                let at = rng.below(len - n + 1);
+                let n = 1 + below(rng, len.min(256));
+                let at = below(rng, len - n + 1);
                 input.drain(at..at + n);
             }
             6 if len > 0 => {
-                let n = 1 + rng.below(len.min(256));
-                let from = rng.below(len - n + 1);
+                let n = 1 + below(rng, len.min(256));
+                let from = below(rng, len - n + 1);
                 let run: Vec<u8> = input[from..from + n].to_vec();
-                let at = rng.below(len + 1);
+                let at = below(rng, len + 1);
                 input.splice(at..at, run);
             }
             _ => {}
@@ -146,7 +130,7 @@ pub fn mutate(input: &mut Vec<u8>, rng: &mut Rng, variable_length: bool) {
 /// Fuzzes `target` for `duration` from generator seed `seed`: every seed input first, then
 /// mutations of them and of accepted inputs before.
 pub fn fuzz(target: &Target, duration: Duration, seed: u64) -> Report {
-    let mut rng = Rng::new(seed);
+    let rng = &mut Rng::new(seed);
     let seeds = (target.seeds)();
     let mut report = Report::default();
     let started = Instant::now();
@@ -159,12 +143,12 @@ pub fn fuzz(target: &Target, duration: Duration, seed: u64) -> Report {
             seeds[next].clone()
         } else {
             // A seed a quarter of the time, so the pool never narrows to a few inputs.
-            let mut input = if rng.below(4) == 0 {
-                seeds[rng.below(seeds.len())].clone()
+            let mut input = if below(rng, 4) == 0 {
+                seeds[below(rng, seeds.len())].clone()
             } else {
-                pool[rng.below(pool.len())].clone()
+                pool[below(rng, pool.len())].clone()
             };
-            mutate(&mut input, &mut rng, target.variable_length);
+            mutate(&mut input, rng, target.variable_length);
             input
         };
         next += 1;
@@ -183,11 +167,11 @@ pub fn fuzz(target: &Target, duration: Duration, seed: u64) -> Report {
         // Keep some accepted mutants as new starting points (an input the decoder refuses
         // explores nothing further in it), the pool bounded.
         // (An empty input, which a config accepts, leads nowhere: mutation cannot grow it.)
-        if accepted && !input.is_empty() && rng.below(4) == 0 {
+        if accepted && !input.is_empty() && below(rng, 4) == 0 {
             if pool.len() < 256 {
                 pool.push(input);
             } else {
-                let i = rng.below(pool.len());
+                let i = below(rng, pool.len());
                 pool[i] = input;
             }
         }

@@ -84,11 +84,16 @@ pub fn run(config: &Config) -> anyhow::Result<()> {
         if id.has_event_from(&demo_guard) {
             demo_server.serve(|h, points| {
                 let push = demo::decode(h, points);
-                if let Err(rejection) = &push {
-                    heart.reject(names::DEMO, rejection);
-                }
+                let decoded = match &push {
+                    Ok(_) => true,
+                    Err(rejection) => {
+                        heart.reject(names::DEMO, rejection);
+                        false
+                    }
+                };
                 let answer = stage.demo_frame(push);
-                if answer.status != status::OK {
+                // A frame the codec refused is counted once, under its reason, above.
+                if decoded && answer.status != status::OK {
                     heart.dropped(drop_reason::REFUSED);
                 }
                 Ok(DemoAck {
