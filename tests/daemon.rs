@@ -31,6 +31,16 @@ struct Setup {
     client: Client,
 }
 
+/// The expert's demo of `config`'s scenario, as `matchingd demo` records it (every third step).
+fn expert_demo(config: &Config) -> Vec<matching_client::DemoFrame> {
+    matchingd::scene::record_demo(
+        &matching_sim::scenario::Scenario::new(&config.sim.scenario).unwrap(),
+        &matching_sim::scenario::renderer(&config.sim.scenario).unwrap(),
+        3,
+    )
+    .unwrap()
+}
+
 fn start(name: &str) -> Setup {
     start_with(name, |_, _| {})
 }
@@ -173,12 +183,7 @@ fn a_killed_policy_is_restarted_and_no_command_outlives_its_deadline() {
     let mut s = start_with("kill", |config, _| {
         config.supervisor.restart_backoff_ms = 2000;
     });
-    let scene_demo = matchingd::scene::record_demo(
-        &matching_sim::scenario::Scenario::new(&s.config.sim.scenario).unwrap(),
-        &matching_sim::scenario::renderer(&s.config.sim.scenario).unwrap(),
-        3,
-    )
-    .unwrap();
+    let scene_demo = expert_demo(&s.config);
     s.client.push_demo(1, &scene_demo).unwrap();
     s.client.start_episode(1, &[1]).unwrap();
     let commands = s.client.arm_commands().unwrap();
@@ -283,12 +288,7 @@ fn rejoined(client: &Client, role: u32, old: u32, episode_id: u64, wait: Duratio
 #[test]
 fn a_killed_matcher_or_planner_rejoins_the_running_episode_and_the_task_succeeds() {
     let mut s = start("rejoin");
-    let scene_demo = matchingd::scene::record_demo(
-        &matching_sim::scenario::Scenario::new(&s.config.sim.scenario).unwrap(),
-        &matching_sim::scenario::renderer(&s.config.sim.scenario).unwrap(),
-        3,
-    )
-    .unwrap();
+    let scene_demo = expert_demo(&s.config);
     s.client.push_demo(4, &scene_demo).unwrap();
     s.client.start_episode(4, &[4]).unwrap();
     let started = Instant::now();
@@ -330,12 +330,7 @@ fn a_killed_matcher_or_planner_rejoins_the_running_episode_and_the_task_succeeds
 #[test]
 fn a_killed_simulator_ends_its_episode_instead_of_leaving_it_hanging() {
     let mut s = start("simkill");
-    let scene_demo = matchingd::scene::record_demo(
-        &matching_sim::scenario::Scenario::new(&s.config.sim.scenario).unwrap(),
-        &matching_sim::scenario::renderer(&s.config.sim.scenario).unwrap(),
-        3,
-    )
-    .unwrap();
+    let scene_demo = expert_demo(&s.config);
     s.client.push_demo(6, &scene_demo).unwrap();
     s.client.start_episode(6, &[6]).unwrap();
     std::thread::sleep(Duration::from_millis(1500));
@@ -375,12 +370,7 @@ fn rejected_chunks_and_robot_states_never_move_the_arm() {
     let mut s = start_with("reject", |config, _| {
         config.supervisor.roles = vec![Role::Matcher, Role::Planner];
     });
-    let demo = matchingd::scene::record_demo(
-        &matching_sim::scenario::Scenario::new(&s.config.sim.scenario).unwrap(),
-        &matching_sim::scenario::renderer(&s.config.sim.scenario).unwrap(),
-        3,
-    )
-    .unwrap();
+    let demo = expert_demo(&s.config);
     s.client.push_demo(1, &demo).unwrap();
     let services = Services::new(&s.config.instance, "test-driver").unwrap();
     let states = services
