@@ -655,7 +655,69 @@ fn status_shows_every_role_and_stop_ends_the_daemon() {
         .arg(&config)
         .output()
         .unwrap();
-    assert!(!after.status.success());
+    assert_eq!(after.status.code(), Some(3), "status of a stopped daemon");
+}
+
+#[test]
+fn without_a_config_run_status_stop_and_config_take_the_embedded_default() {
+    if Path::new(matchingd::config::SYSTEM_CONFIG).exists() {
+        eprintln!(
+            "skipped: {} exists, so it is what run reads",
+            matchingd::config::SYSTEM_CONFIG
+        );
+        return;
+    }
+    let home = tempfile::tempdir().unwrap();
+    let exe = matchingd_e2e::matchingd();
+    let command = |args: &[&str]| {
+        let mut c = std::process::Command::new(exe);
+        c.args(args)
+            .env("HOME", home.path())
+            .env_remove("XDG_STATE_HOME");
+        c
+    };
+    /// Ends the daemon when the test fails before `stop`.
+    struct Running(std::process::Child);
+    impl Drop for Running {
+        fn drop(&mut self) {
+            let _ = self.0.kill();
+            let _ = self.0.wait();
+        }
+    }
+    let mut daemon = Running(
+        command(&["run"])
+            .stdout(std::process::Stdio::null())
+            .stderr(std::process::Stdio::null())
+            .spawn()
+            .unwrap(),
+    );
+    let client = Client::connect(&Config::default().instance)
+        .unwrap()
+        .with_timeout(Duration::from_secs(30));
+    wait_for_roles(&client, &ROLES, Duration::from_secs(90)).unwrap();
+    let state = home.path().join(".local/state/matchingd");
+    let written = Config::load(&state.join("matchingd.toml")).unwrap();
+    assert_eq!(written.data_dir, state);
+    let status = command(&["status"]).output().unwrap();
+    assert!(
+        status.status.success(),
+        "{}",
+        String::from_utf8_lossy(&status.stderr)
+    );
+    let printed = command(&["config"]).output().unwrap();
+    let text = String::from_utf8(printed.stdout).unwrap();
+    assert!(
+        text.starts_with("# matchingd config: the embedded default"),
+        "{text}"
+    );
+    assert_eq!(Config::parse(&text).unwrap(), written);
+    let stop = command(&["stop"]).output().unwrap();
+    assert!(
+        stop.status.success(),
+        "{}",
+        String::from_utf8_lossy(&stop.stderr)
+    );
+    assert!(daemon.0.wait().unwrap().success());
 }
 
 fn client_policy_pid(client: &Client) -> Option<u32> {

@@ -4,11 +4,51 @@
 use std::path::{Path, PathBuf};
 
 use anyhow::{Context, bail};
+use clap::ValueEnum;
 use matching_sim::scenario::ScenarioConfig;
+use schemars::JsonSchema;
 use serde::{Deserialize, Serialize};
 
+/// The config file `matchingd run`, `status`, `stop` and `config` read when given no `--config`
+/// and it exists (the package installs it).
+pub const SYSTEM_CONFIG: &str = "/etc/matchingd/matchingd.toml";
+
+/// Where a command's config came from ([`Config::resolve`]).
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum ConfigSource {
+    /// A file: `--config`'s, or [`SYSTEM_CONFIG`].
+    File(PathBuf),
+    /// The embedded default ([`Config::embedded`]).
+    Embedded,
+}
+
+impl std::fmt::Display for ConfigSource {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            Self::File(path) => write!(f, "{}", path.display()),
+            Self::Embedded => f.write_str("the embedded default"),
+        }
+    }
+}
+
+/// matchingd's directory under the user's state directory (XDG): `$XDG_STATE_HOME/matchingd`
+/// when that is an absolute path, else `$HOME/.local/state/matchingd`.
+pub fn user_state_dir(
+    xdg_state_home: Option<std::ffi::OsString>,
+    home: Option<std::ffi::OsString>,
+) -> anyhow::Result<PathBuf> {
+    match (xdg_state_home.map(PathBuf::from), home.map(PathBuf::from)) {
+        (Some(xdg), _) if xdg.is_absolute() => Ok(xdg.join("matchingd")),
+        (_, Some(home)) if home.is_absolute() => Ok(home.join(".local/state/matchingd")),
+        _ => bail!(
+            "no state directory for the embedded default's data: neither XDG_STATE_HOME nor HOME \
+             is an absolute path (set one, or pass --config with a data-dir)"
+        ),
+    }
+}
+
 /// The whole configuration.
-#[derive(Debug, Clone, Deserialize, Serialize, PartialEq)]
+#[derive(Debug, Clone, Deserialize, Serialize, PartialEq, JsonSchema)]
 #[serde(deny_unknown_fields, default, rename_all = "kebab-case")]
 pub struct Config {
     /// Prefix of every iceoryx2 service (`matchingd/<instance>/...`): one per daemon on a host.
@@ -30,7 +70,7 @@ pub struct Config {
 }
 
 /// Supervisor settings.
-#[derive(Debug, Clone, Deserialize, Serialize, PartialEq)]
+#[derive(Debug, Clone, Deserialize, Serialize, PartialEq, JsonSchema)]
 #[serde(deny_unknown_fields, default, rename_all = "kebab-case")]
 pub struct SupervisorConfig {
     /// The roles to run, each as its own process.
@@ -44,7 +84,7 @@ pub struct SupervisorConfig {
 }
 
 /// The simulator.
-#[derive(Debug, Clone, Deserialize, Serialize, PartialEq)]
+#[derive(Debug, Clone, Deserialize, Serialize, PartialEq, JsonSchema)]
 #[serde(deny_unknown_fields, default, rename_all = "kebab-case")]
 pub struct SimConfig {
     /// The simulated scenario: task set, layouts and cameras (`[sim.scenario]`).
@@ -62,10 +102,7 @@ pub struct SimConfig {
 }
 
 /// A choice's name as the config and the command line spell it.
-fn choice_name<T: clap::ValueEnum>(
-    choice: &T,
-    f: &mut std::fmt::Formatter<'_>,
-) -> std::fmt::Result {
+fn choice_name<T: ValueEnum>(choice: &T, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
     match choice.to_possible_value() {
         Some(value) => f.write_str(value.get_name()),
         None => Ok(()),
@@ -87,7 +124,17 @@ display_as_spelt!(Role, Execute, SimClock, Matching, PolicyKind);
 
 /// A role the supervisor runs as its own process (`supervisor.roles`).
 #[derive(
-    Debug, Clone, Copy, Deserialize, Serialize, PartialEq, Eq, PartialOrd, Ord, clap::ValueEnum,
+    Debug,
+    Clone,
+    Copy,
+    Deserialize,
+    Serialize,
+    PartialEq,
+    Eq,
+    PartialOrd,
+    Ord,
+    ValueEnum,
+    JsonSchema,
 )]
 #[serde(rename_all = "kebab-case")]
 pub enum Role {
@@ -134,7 +181,6 @@ impl Role {
 
     /// The role whose heartbeats carry `code`.
     pub fn from_code(code: u32) -> Option<Role> {
-        use clap::ValueEnum;
         Role::value_variants()
             .iter()
             .copied()
@@ -143,7 +189,7 @@ impl Role {
 }
 
 /// What the simulated arm executes (`sim.execute`).
-#[derive(Debug, Clone, Copy, Deserialize, Serialize, PartialEq, Eq, clap::ValueEnum)]
+#[derive(Debug, Clone, Copy, Deserialize, Serialize, PartialEq, Eq, ValueEnum, JsonSchema)]
 #[serde(rename_all = "kebab-case")]
 pub enum Execute {
     /// Each command's gripper pose.
@@ -153,7 +199,7 @@ pub enum Execute {
 }
 
 /// Where the matcher's correspondences come from (`matcher.matching`).
-#[derive(Debug, Clone, Copy, Deserialize, Serialize, PartialEq, Eq, clap::ValueEnum)]
+#[derive(Debug, Clone, Copy, Deserialize, Serialize, PartialEq, Eq, ValueEnum, JsonSchema)]
 #[serde(rename_all = "kebab-case")]
 pub enum Matching {
     /// The simulator's ground-truth anchors.
@@ -165,7 +211,9 @@ pub enum Matching {
 }
 
 /// Which policy answers chunk requests (`policy.kind`).
-#[derive(Debug, Clone, Copy, Deserialize, Serialize, PartialEq, Eq, Default, clap::ValueEnum)]
+#[derive(
+    Debug, Clone, Copy, Deserialize, Serialize, PartialEq, Eq, Default, ValueEnum, JsonSchema,
+)]
 #[serde(rename_all = "kebab-case")]
 pub enum PolicyKind {
     /// The diffusion policy on `policy.checkpoint`.
@@ -176,7 +224,9 @@ pub enum PolicyKind {
 }
 
 /// How the simulator's time runs (`sim.clock`).
-#[derive(Debug, Clone, Copy, Deserialize, Serialize, PartialEq, Eq, Default, clap::ValueEnum)]
+#[derive(
+    Debug, Clone, Copy, Deserialize, Serialize, PartialEq, Eq, Default, ValueEnum, JsonSchema,
+)]
 #[serde(rename_all = "kebab-case")]
 pub enum SimClock {
     /// The monotonic clock: frames at `sim.camera-hz`, commands applied as they arrive, every
@@ -191,7 +241,7 @@ pub enum SimClock {
 }
 
 /// The capture role.
-#[derive(Debug, Clone, Deserialize, Serialize, PartialEq)]
+#[derive(Debug, Clone, Deserialize, Serialize, PartialEq, JsonSchema)]
 #[serde(deny_unknown_fields, default, rename_all = "kebab-case")]
 pub struct CaptureConfig {
     /// A MatchingEngine task-set MCAP file to replay as the camera source.
@@ -213,7 +263,7 @@ impl Default for CaptureConfig {
 }
 
 /// The matcher.
-#[derive(Debug, Clone, Deserialize, Serialize, PartialEq)]
+#[derive(Debug, Clone, Deserialize, Serialize, PartialEq, JsonSchema)]
 #[serde(deny_unknown_fields, default, rename_all = "kebab-case")]
 pub struct MatcherConfig {
     /// Where correspondences come from: `gt` (the simulator's ground-truth anchors),
@@ -352,7 +402,7 @@ impl PolicyConfig {
 }
 
 /// The policy.
-#[derive(Debug, Clone, Deserialize, Serialize, PartialEq)]
+#[derive(Debug, Clone, Deserialize, Serialize, PartialEq, JsonSchema)]
 #[serde(deny_unknown_fields, default, rename_all = "kebab-case")]
 pub struct PolicyConfig {
     /// Which policy answers chunk requests: `learned` (the diffusion policy on `checkpoint`) or
@@ -379,7 +429,7 @@ impl Default for PolicyConfig {
 }
 
 /// The planner.
-#[derive(Debug, Clone, Deserialize, Serialize, PartialEq)]
+#[derive(Debug, Clone, Deserialize, Serialize, PartialEq, JsonSchema)]
 #[serde(deny_unknown_fields, default, rename_all = "kebab-case")]
 pub struct PlannerConfig {
     /// `overlap`, `half` or `whole`.
@@ -503,6 +553,25 @@ impl Config {
         let config: Config = toml::from_str(text).map_err(|e| anyhow::anyhow!("{e}"))?;
         config.validate()?;
         Ok(config)
+    }
+
+    /// The embedded default as a command runs it without a config file: [`Config::default`] with
+    /// `data-dir` under the user's state directory ([`user_state_dir`]).
+    pub fn embedded() -> anyhow::Result<Self> {
+        Ok(Self {
+            data_dir: user_state_dir(std::env::var_os("XDG_STATE_HOME"), std::env::var_os("HOME"))?,
+            ..Self::default()
+        })
+    }
+
+    /// The config of a command given `explicit` (its `--config`): that file; else `system` (the
+    /// package's [`SYSTEM_CONFIG`]) when it exists; else [`Config::embedded`].
+    pub fn resolve(explicit: Option<&Path>, system: &Path) -> anyhow::Result<(Self, ConfigSource)> {
+        match explicit {
+            Some(path) => Ok((Self::load(path)?, ConfigSource::File(path.to_owned()))),
+            None if system.exists() => Ok((Self::load(system)?, ConfigSource::File(system.into()))),
+            None => Ok((Self::embedded()?, ConfigSource::Embedded)),
+        }
     }
 
     /// The arm of `planner.robot`, when set.
@@ -797,6 +866,50 @@ mod tests {
             Config::parse(&text).unwrap_or_else(|e| panic!("{e}\n{text}")),
             config
         );
+    }
+
+    #[test]
+    fn without_a_config_file_the_system_one_is_read_when_it_exists_else_the_embedded_default() {
+        let dir = tempfile::tempdir().unwrap();
+        let system = dir.path().join("matchingd.toml");
+        let (config, source) = Config::resolve(None, &system).unwrap();
+        assert_eq!(source, ConfigSource::Embedded);
+        assert_eq!(config.instance, Config::default().instance);
+        assert!(config.data_dir.ends_with("matchingd") && config.data_dir.is_absolute());
+        std::fs::write(&system, "instance = \"robot\"\n").unwrap();
+        let (config, source) = Config::resolve(None, &system).unwrap();
+        assert_eq!(
+            (config.instance.as_str(), source),
+            ("robot", ConfigSource::File(system.clone()))
+        );
+        let explicit = dir.path().join("other.toml");
+        std::fs::write(&explicit, "instance = \"bench\"\n").unwrap();
+        let (config, _) = Config::resolve(Some(&explicit), &system).unwrap();
+        assert_eq!(config.instance, "bench");
+        std::fs::write(&system, "instance = 3\n").unwrap();
+        let bad = Config::resolve(None, &system).unwrap_err();
+        assert!(format!("{bad:#}").contains("matchingd.toml"), "{bad:#}");
+    }
+
+    #[test]
+    fn the_state_directory_follows_xdg() {
+        let dir = |xdg: Option<&str>, home: Option<&str>| {
+            user_state_dir(xdg.map(Into::into), home.map(Into::into))
+        };
+        assert_eq!(
+            dir(Some("/s"), Some("/h")).unwrap(),
+            PathBuf::from("/s/matchingd")
+        );
+        assert_eq!(
+            dir(Some("relative"), Some("/h")).unwrap(),
+            PathBuf::from("/h/.local/state/matchingd")
+        );
+        assert_eq!(
+            dir(None, Some("/h")).unwrap(),
+            PathBuf::from("/h/.local/state/matchingd")
+        );
+        let none = dir(None, None).unwrap_err().to_string();
+        assert!(none.contains("HOME") && none.contains("--config"), "{none}");
     }
 
     #[test]

@@ -6,6 +6,7 @@ pub mod bench_correspond;
 pub mod bench_stream;
 pub mod codec;
 pub mod config;
+pub mod config_doc;
 pub mod demo_cmd;
 pub mod demo_store;
 pub mod episode_store;

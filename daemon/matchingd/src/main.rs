@@ -9,7 +9,13 @@ use clap::{Parser, Subcommand};
 /// The MatchingPolicy runtime: learn a manipulation task from one or two demonstrations and perform
 /// it in a new scene.
 #[derive(Debug, Parser)]
-#[command(name = "matchingd", version, about)]
+#[command(
+    name = "matchingd",
+    version,
+    about,
+    after_help = "Exit status: 0 done; 1 an error (printed on stderr); 2 a command-line error; \
+                  3 no daemon answered (status); 4 the task did not succeed (demo)."
+)]
 struct Cli {
     /// More log output: -v debug (with each stage's time per message), -vv trace. RUST_LOG,
     /// when set, overrides both flags.
@@ -39,9 +45,10 @@ enum Command {
     },
     /// Run the daemon: the supervisor and its roles.
     Run {
-        /// The config file.
+        /// The config file (default: /etc/matchingd/matchingd.toml when it exists, else the
+        /// embedded default with its data under the user's state directory).
         #[arg(long)]
-        config: PathBuf,
+        config: Option<PathBuf>,
         /// Record point clouds, images, calibrations, transforms and arm commands to this MCAP
         /// file (Foxglove's schemas).
         #[arg(long)]
@@ -88,19 +95,26 @@ enum Command {
         out: PathBuf,
     },
     /// The running daemon's roles: pid, restarts, episode, messages processed and dropped (by
-    /// reason), the age of each role's last heartbeat and of the last arm command. Exits 1 when
+    /// reason), the age of each role's last heartbeat and of the last arm command. Exits 3 when
     /// no role answers.
     Status {
-        /// The daemon's config file (default: the embedded default's instance).
+        /// The daemon's config file (default: as `run` chooses it).
+        #[arg(long)]
+        config: Option<PathBuf>,
+    },
+    /// Prints the effective config (as `run` would read it) as TOML: every key under its doc
+    /// line, with its default where the value differs.
+    Config {
+        /// The config file (default: as `run` chooses it).
         #[arg(long)]
         config: Option<PathBuf>,
     },
     /// Stops a daemon started with `matchingd run` (SIGTERM to its supervisor, whose pid is in
     /// the config's data-dir), and waits for it to end.
     Stop {
-        /// The daemon's config file.
+        /// The daemon's config file (default: as `run` chooses it).
         #[arg(long)]
-        config: PathBuf,
+        config: Option<PathBuf>,
         /// Seconds to wait for it to end.
         #[arg(long, default_value_t = 15)]
         timeout_s: u64,
@@ -124,67 +138,127 @@ enum Command {
     },
 }
 
+/// How a command ended, as its exit status.
+enum Outcome {
+    /// Done (0).
+    Done,
+    /// The command ran but the task did not succeed (`demo`), 4.
+    TaskFailed,
+    /// No daemon answered (`status`), 3.
+    NotRunning,
+}
+
+/// The exit status of an error (bad config, I/O, a role that failed), printed on stderr. Clap
+/// exits 2 on a command-line error.
+const EXIT_ERROR: u8 = 1;
+
+/// The config of a command given its `--config` ([`matchingd::config::Config::resolve`]).
+fn config_of(
+    explicit: Option<&std::path::Path>,
+) -> anyhow::Result<(matchingd::config::Config, matchingd::config::ConfigSource)> {
+    matchingd::config::Config::resolve(
+        explicit,
+        std::path::Path::new(matchingd::config::SYSTEM_CONFIG),
+    )
+}
+
+/// `matchingd run`: the supervisor on the resolved config. The embedded default is written to
+/// `<data-dir>/matchingd.toml` first, for the roles to read.
+fn run_daemon(explicit: Option<PathBuf>, record: Option<PathBuf>) -> anyhow::Result<()> {
+    use anyhow::Context;
+    let (config, source) = config_of(explicit.as_deref())?;
+    let path = match source {
+        matchingd::config::ConfigSource::File(path) => path,
+        matchingd::config::ConfigSource::Embedded => {
+            let path = config.data_dir.join("matchingd.toml");
+            std::fs::create_dir_all(&config.data_dir)
+                .with_context(|| format!("creating {}", config.data_dir.display()))?;
+            std::fs::write(&path, matchingd::demo_cmd::toml_of(&config)?)
+                .with_context(|| format!("writing {}", path.display()))?;
+            tracing::info!(
+                "no config file (no --config, no {}): the embedded default, data in {}",
+                matchingd::config::SYSTEM_CONFIG,
+                config.data_dir.display()
+            );
+            path
+        }
+    };
+    matchingd::supervisor::run(&config, &path, record.as_deref())
+}
+
 fn main() -> std::process::ExitCode {
     let cli = Cli::parse();
     matchingd::logging::init(cli.verbose.min(8) as i8 - cli.quiet.min(8) as i8);
     // iceoryx2 warns on stderr that it runs on its default config; that is our intent.
     iceoryx2::prelude::set_log_level(iceoryx2::prelude::LogLevel::Error);
     let result = match cli.command {
-        Command::Dataset { command } => dataset_cmd::run(command),
-        Command::Eval(options) => matchingd::eval_cmd::run(&options).map(|_| ()),
+        Command::Dataset { command } => dataset_cmd::run(command).map(|()| Outcome::Done),
+        Command::Eval(options) => matchingd::eval_cmd::run(&options).map(|_| Outcome::Done),
         Command::BenchPipeline {
             seconds,
             out,
             quick,
-        } => matchingd::bench_cmd::run(seconds, out, quick),
+        } => matchingd::bench_cmd::run(seconds, out, quick).map(|()| Outcome::Done),
         Command::BenchStream {
             hz,
             seconds,
             realtime_priority,
             out,
-        } => matchingd::bench_stream::run(hz, realtime_priority, seconds, &out),
-        Command::BenchCorrespond { tasks, out } => matchingd::bench_correspond::run(tasks, &out),
+        } => matchingd::bench_stream::run(hz, realtime_priority, seconds, &out)
+            .map(|()| Outcome::Done),
+        Command::BenchCorrespond { tasks, out } => {
+            matchingd::bench_correspond::run(tasks, &out).map(|()| Outcome::Done)
+        }
         Command::Demo {
             config,
             out,
             timeout_s,
-        } => matchingd::demo_cmd::run(config, out, std::time::Duration::from_secs(timeout_s))
-            .and_then(|ok| {
+        } => matchingd::demo_cmd::run(config, out, std::time::Duration::from_secs(timeout_s)).map(
+            |ok| {
                 if ok {
-                    Ok(())
+                    Outcome::Done
                 } else {
-                    Err(anyhow::anyhow!("the task did not succeed"))
+                    Outcome::TaskFailed
                 }
-            }),
-        Command::Run { config, record } => matchingd::config::Config::load(&config)
-            .and_then(|c| matchingd::supervisor::run(&c, &config, record.as_deref())),
-        Command::Status { config } => config
-            .map_or_else(
-                || Ok(matchingd::config::Config::default()),
-                |p| matchingd::config::Config::load(&p),
-            )
-            .and_then(|c| matchingd::status_cmd::status(&c))
-            .and_then(|up| {
+            },
+        ),
+        Command::Run { config, record } => run_daemon(config, record).map(|()| Outcome::Done),
+        Command::Status { config } => config_of(config.as_deref())
+            .and_then(|(c, _)| matchingd::status_cmd::status(&c))
+            .map(|up| {
                 if up {
-                    Ok(())
+                    Outcome::Done
                 } else {
-                    Err(anyhow::anyhow!("the daemon is not running"))
+                    Outcome::NotRunning
                 }
             }),
-        Command::Stop { config, timeout_s } => {
-            matchingd::config::Config::load(&config).and_then(|c| {
+        Command::Config { config } => config_of(config.as_deref()).and_then(|(c, source)| {
+            println!("# matchingd config: {source}");
+            print!("{}", matchingd::config_doc::annotated(&c)?);
+            Ok(Outcome::Done)
+        }),
+        Command::Stop { config, timeout_s } => config_of(config.as_deref())
+            .and_then(|(c, _)| {
                 matchingd::status_cmd::stop(&c, std::time::Duration::from_secs(timeout_s))
             })
-        }
-        Command::Role { name, config } => {
-            matchingd::config::Config::load(&config).and_then(|c| matchingd::roles::run(name, &c))
-        }
+            .map(|()| Outcome::Done),
+        Command::Role { name, config } => matchingd::config::Config::load(&config)
+            .and_then(|c| matchingd::roles::run(name, &c))
+            .map(|()| Outcome::Done),
     };
     match result {
-        Ok(()) => std::process::ExitCode::SUCCESS,
+        Ok(Outcome::Done) => std::process::ExitCode::SUCCESS,
+        Ok(Outcome::NotRunning) => {
+            eprintln!("the daemon is not running: no role answered");
+            std::process::ExitCode::from(3)
+        }
+        Ok(Outcome::TaskFailed) => {
+            eprintln!("the task did not succeed");
+            std::process::ExitCode::from(4)
+        }
         Err(e) => {
             eprintln!("error: {e:#}");
-            std::process::ExitCode::FAILURE
+            std::process::ExitCode::from(EXIT_ERROR)
         }
     }
 }

@@ -22,6 +22,7 @@ use std::collections::VecDeque;
 use matching_geometry::pose::{Pose3, Vec3, normalized, rotation_angle_between};
 
 /// Which part of a chunk is executed (spelt `overlap`, `half`, `whole` in a config).
+#[cfg_attr(feature = "schema", derive(schemars::JsonSchema))]
 #[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Deserialize, serde::Serialize)]
 #[serde(rename_all = "kebab-case")]
 pub enum Schedule {

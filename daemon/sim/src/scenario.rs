@@ -31,6 +31,7 @@ use crate::{
 const FAMILY_SEARCH: u64 = 10_000;
 
 /// The episode's layout relative to the demo's (`sim.scenario.layout`).
+#[cfg_attr(feature = "schema", derive(schemars::JsonSchema))]
 #[derive(Debug, Clone, Copy, Deserialize, Serialize, PartialEq, Eq, Hash)]
 #[serde(rename_all = "kebab-case")]
 pub enum EpisodeLayout {
@@ -67,6 +68,7 @@ impl std::fmt::Display for EpisodeLayout {
 }
 
 /// What a scenario is made of: which task set, which layouts, which cameras.
+#[cfg_attr(feature = "schema", derive(schemars::JsonSchema))]
 #[derive(Debug, Clone, Deserialize, Serialize, PartialEq)]
 #[serde(deny_unknown_fields, default, rename_all = "kebab-case")]
 pub struct ScenarioConfig {
@@ -79,6 +81,7 @@ pub struct ScenarioConfig {
     /// whose task cannot be built passed over);
     /// `any` (written for `None`) takes the task of `task-seed` whatever its family.
     #[serde(with = "any_family")]
+    #[cfg_attr(feature = "schema", schemars(with = "String"))]
     pub family: Option<String>,
     /// Seed of the reference layout (where the demo is recorded) and of the episode's
     /// perturbation of it.
