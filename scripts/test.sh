@@ -1,8 +1,8 @@
 #!/usr/bin/env bash
 # The test command of the README: format check, clippy with warnings denied, the Rust tests, the
-# docs, and the Python client's tests against the daemon. Needs a Rust toolchain (rustup, with
-# rustfmt and clippy) and python3 with venv; installs cargo-nextest, the Python client's venv and
-# Mesa's EGL when they are missing.
+# docs, the Python client's tests against the daemon, and the Debian package's check. Needs a Rust
+# toolchain (rustup, with rustfmt and clippy) and python3 with venv; installs cargo-nextest,
+# cargo-deb, lintian, the Python client's venv and Mesa's EGL when they are missing.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 . scripts/require-toolchain.sh
@@ -49,3 +49,5 @@ cargo build -q -p matchingd --locked
 target_dir="$(cargo metadata --format-version 1 --no-deps | "$PY" -c 'import json, sys; print(json.load(sys.stdin)["target_directory"])')"
 "$PY" -m mypy --ignore-missing-imports clients/python/matching_client
 MATCHINGD="$target_dir/debug/matchingd" NO_COLOR=1 "$PY" -m pytest -q clients/python/tests
+echo "== Debian package (scripts/package.sh --debug: lintian, install, run, remove, purge)"
+bash scripts/package.sh --debug
