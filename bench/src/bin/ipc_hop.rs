@@ -248,20 +248,34 @@ fn cdf_chart(name: &str, line: &serde_json::Map<String, serde_json::Value>) -> L
     LineChart::latency_cdf(&format!("one hop: {name}"), "latency (us)", series)
 }
 
+/// One IPC hop, iceoryx2 beside a Unix socket and TCP over loopback.
+#[derive(clap::Parser)]
+struct Args {
+    /// Fewer messages per payload.
+    #[arg(long)]
+    quick: bool,
+    /// Where the JSON and the plots go.
+    #[arg(long, default_value = "out/bench")]
+    out: PathBuf,
+    /// The consumer process this benchmark starts (transport, bytes, messages, endpoint).
+    #[arg(long, hide = true, num_args = 4)]
+    consumer: Option<Vec<String>>,
+}
+
 fn main() -> anyhow::Result<()> {
     iceoryx2::prelude::set_log_level(iceoryx2::prelude::LogLevel::Error);
-    let args: Vec<String> = std::env::args().collect();
-    if args.get(1).map(String::as_str) == Some("--consumer") {
-        let (transport, bytes, messages, endpoint) =
-            (&args[2], args[3].parse()?, args[4].parse()?, &args[5]);
-        return consumer(transport, bytes, messages, endpoint);
+    let Args {
+        quick,
+        out,
+        consumer: consumer_args,
+    } = clap::Parser::parse();
+    if let Some(c) = consumer_args {
+        let (bytes, messages) = (
+            c[1].parse().context("consumer bytes")?,
+            c[2].parse().context("consumer messages")?,
+        );
+        return consumer(&c[0], bytes, messages, &c[3]);
     }
-    let quick = args.iter().any(|a| a == "--quick");
-    let out = args
-        .iter()
-        .position(|a| a == "--out")
-        .and_then(|i| args.get(i + 1))
-        .map_or_else(|| PathBuf::from("out/bench"), PathBuf::from);
     std::fs::create_dir_all(&out).with_context(|| format!("creating {}", out.display()))?;
     let mut rows = Vec::new();
     let mut run = 0;

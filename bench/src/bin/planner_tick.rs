@@ -62,13 +62,16 @@ fn run_controller(arm: Option<Robot>, ticks: u64) -> anyhow::Result<Histogram<u6
     Ok(h)
 }
 
+/// The planner's tick against the bare reference step, p50 / p99 / max.
+#[derive(clap::Parser)]
+struct Args {
+    /// Ticks measured per variant.
+    #[arg(default_value_t = 200_000)]
+    ticks: u64,
+}
+
 fn main() -> anyhow::Result<()> {
-    let ticks: u64 = std::env::args()
-        .nth(1)
-        .map(|s| s.parse())
-        .transpose()
-        .context("TICKS must be an integer")?
-        .unwrap_or(200_000);
+    let Args { ticks } = clap::Parser::parse();
 
     // Baseline: the bare reference stream through the same circle.
     let start = Setpoint {

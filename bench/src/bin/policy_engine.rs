@@ -214,21 +214,26 @@ fn training_step(
     })
 }
 
+/// The policy engine's chunk and training step on this CPU, beside its bounds.
+#[derive(clap::Parser)]
+struct Args {
+    /// Fewer chunks and steps (a quick look, wider intervals).
+    #[arg(long)]
+    quick: bool,
+    /// The network's width (default: the default network's).
+    #[arg(long)]
+    width: Option<usize>,
+    /// The network's transformer blocks (default: the default network's).
+    #[arg(long)]
+    blocks: Option<usize>,
+}
+
 fn main() -> anyhow::Result<()> {
-    let args: Vec<String> = std::env::args().collect();
-    let quick = args.iter().any(|a| a == "--quick");
-    let size = |flag: &str, default: usize| -> anyhow::Result<usize> {
-        match args.iter().position(|a| a == flag) {
-            None => Ok(default),
-            Some(i) => args
-                .get(i + 1)
-                .and_then(|v| v.parse().ok())
-                .ok_or_else(|| anyhow::anyhow!("{flag} needs a positive number")),
-        }
-    };
+    let args: Args = clap::Parser::parse();
+    let quick = args.quick;
     let mut config = NetConfig::default();
-    config.width = size("--width", config.width)?;
-    config.blocks = size("--blocks", config.blocks)?;
+    config.width = args.width.unwrap_or(config.width);
+    config.blocks = args.blocks.unwrap_or(config.blocks);
     config.validate()?;
     let threads = rayon::current_num_threads();
     let peak = matmul_peak();

@@ -6,7 +6,6 @@
 
 use std::time::Instant;
 
-use anyhow::Context;
 use matching_sim::{
     dataset::{DatasetConfig, execute_realisation, generate_set, set_file_name, world_at_step},
     ground_truth::ground_truth,
@@ -16,13 +15,16 @@ use matching_sim::{
     task::TaskSpec,
 };
 
+/// MatchingEngine throughput on one core, with its parts as the baseline.
+#[derive(clap::Parser)]
+struct Args {
+    /// Task sets to generate (each one trajectory).
+    #[arg(default_value_t = 8)]
+    sets: u64,
+}
+
 fn main() -> anyhow::Result<()> {
-    let sets: u64 = std::env::args()
-        .nth(1)
-        .map(|s| s.parse())
-        .transpose()
-        .context("SETS must be an integer")?
-        .unwrap_or(8);
+    let Args { sets } = clap::Parser::parse();
     let config = DatasetConfig {
         sets,
         seed: 2026,

@@ -22,6 +22,7 @@ import numpy as np
 
 from .client import Client, Frame
 from .daemon import Daemon
+from .progress import episode_progress
 from .meta_world import (
     DEFAULT_CAMERAS,
     MetaWorldScene,
@@ -147,13 +148,16 @@ def main(argv: list[str] | None = None) -> int:
             client.push_demo(d + 1, frames)
             demo_ids.append(d + 1)
             print(f"  demo {d + 1}: variant {d}, {steps} expert steps, {len(frames)} frames pushed", flush=True)
+        started = time.monotonic()
         for i in range(args.episodes):
             record = run_episode(client, env, scene, args.task, i + 1, demo_ids, FIRST_EPISODE_VARIANT + i,
                                  args.max_steps, args.frame_every, args.step_period_ms / 1000.0)
             records.append(record)
             print(f"  episode {i + 1}/{args.episodes}: variant {record['variant']}, "
                   f"{'success' if record['success'] else 'failure'} after {record['steps']} steps "
-                  f"({record['seconds']} s)", flush=True)
+                  f"({record['seconds']} s); "
+                  f"{episode_progress(i + 1, args.episodes, sum(r['success'] for r in records), time.monotonic() - started)}",
+                  flush=True)
     scene.close()
     successes = sum(r["success"] for r in records)
     print(f"{args.task}: success {successes}/{len(records)} = {successes / len(records):.0%} ({policy})")

@@ -90,11 +90,12 @@ fn summary(h: &Histogram<u64>) -> serde_json::Value {
     })
 }
 
-/// Measures one case for `seconds` and returns its JSON.
+/// Measures one case for `seconds` and returns its JSON; `progress` counts its seconds.
 pub fn measure(
     case: Case,
     seconds: u64,
     out: &std::path::Path,
+    progress: &indicatif::ProgressBar,
 ) -> anyhow::Result<serde_json::Value> {
     let instance = format!(
         "bench-{}-{}-{}-{}",
@@ -156,7 +157,9 @@ pub fn measure(
     };
     let mut last_command_stamp = 0u64;
     let started = Instant::now();
+    let first_second = progress.position();
     while started.elapsed() < Duration::from_secs(seconds) {
+        progress.set_position(first_second + started.elapsed().as_secs());
         episodes.poll(&mut client)?;
         let mut idle = true;
         while let Some(s) = frames.receive().map_err(|e| ipc("frame")(&e))? {
@@ -274,8 +277,17 @@ pub fn run(seconds: u64, out: PathBuf, quick: bool) -> anyhow::Result<()> {
         "| camera Hz | cameras | 2nd core | frame→graph p50/p99 ms | frame→chunk p50/p99 ms | frame→chunk without the request wait p50/p99 ms | frame→first command p50/p99 ms |"
     );
     println!("|---|---|---|---|---|---|---|");
+    let progress = crate::progress::bar(cases.len() as u64 * seconds, "s");
     for case in cases {
-        let r = measure(case, seconds, &out)?;
+        progress.set_message(format!(
+            "{} Hz, {} cameras, 2nd core {}",
+            case.camera_hz,
+            case.cameras,
+            if case.loaded { "loaded" } else { "idle" }
+        ));
+        let first_second = progress.position();
+        let r = measure(case, seconds, &out, &progress)?;
+        progress.set_position(first_second + seconds);
         let cell = |k: &str| {
             format!(
                 "{:.1} / {:.1}",
@@ -295,6 +307,7 @@ pub fn run(seconds: u64, out: PathBuf, quick: bool) -> anyhow::Result<()> {
         );
         results.push(r);
     }
+    progress.finish_and_clear();
     let json = serde_json::json!({"benchmark": "pipeline", "seconds_per_case": seconds, "results": results});
     let file = out.join("pipeline.json");
     std::fs::write(&file, serde_json::to_string_pretty(&json)?)?;

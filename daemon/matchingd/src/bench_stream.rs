@@ -83,7 +83,7 @@ pub fn measure(
     };
     let mut last: Option<ArmCommand> = None;
     let started = Instant::now();
-    let mut progress = started;
+    let progress = crate::progress::bar(seconds, "s");
     while started.elapsed() < Duration::from_secs(seconds) {
         let (episode, new) = episodes.poll(&mut client)?;
         if new {
@@ -112,20 +112,21 @@ pub fn measure(
             }
             last = Some(c);
         }
-        if progress.elapsed() > Duration::from_secs(60) {
-            progress = Instant::now();
-            eprintln!(
-                "bench-stream: {:.0} s of {seconds}: {} commands, {} missed ticks, jitter p99 {:.0} µs",
-                started.elapsed().as_secs_f64(),
+        let second = started.elapsed().as_secs();
+        if second > progress.position() {
+            progress.set_position(second);
+            progress.set_message(format!(
+                "{} commands, {} missed ticks, jitter p99 {:.0} µs",
                 report.commands,
                 report.missed_ticks,
                 jitter.value_at_quantile(0.99) as f64 / 1e3
-            );
+            ));
         }
         if idle {
             std::thread::sleep(Duration::from_micros(200));
         }
     }
+    progress.finish_and_clear();
     report.seconds = started.elapsed().as_secs_f64();
     report.jitter_us = [0.5, 0.99, 0.999, 1.0].map(|q| jitter.value_at_quantile(q) as f64 / 1e3);
     report.sim_deadline_misses = client

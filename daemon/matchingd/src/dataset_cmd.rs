@@ -138,14 +138,7 @@ pub fn run(command: DatasetCommand) -> anyhow::Result<()> {
                     .unwrap_or(1)
             });
             let total = config.set_indices().count() as u64;
-            let bar = indicatif::ProgressBar::new(total);
-            bar.set_style(
-                indicatif::ProgressStyle::with_template(
-                    "{elapsed_precise} [{bar:40}] {pos}/{len} sets ({per_sec}, eta {eta})",
-                )
-                .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar())
-                .progress_chars("=> "),
-            );
+            let bar = matchingd::progress::bar(total, "sets");
             let started = std::time::Instant::now();
             let summary = generate(&config, &out, threads, &|done, _| bar.set_position(done))?;
             bar.finish();

@@ -431,13 +431,7 @@ pub fn run(options: &EvalOptions) -> anyhow::Result<Vec<EpisodeResult>> {
         Some(i) => vec![i],
         None => (0..options.episodes).collect(),
     };
-    let bar = indicatif::ProgressBar::new(episodes.len() as u64);
-    bar.set_style(
-        indicatif::ProgressStyle::with_template(
-            "{elapsed_precise} [{bar:30}] {pos}/{len} episodes, {msg}",
-        )
-        .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
-    );
+    let bar = crate::progress::bar(episodes.len() as u64, "episodes");
     let jobs = options.parallel_episodes().min(episodes.len().max(1));
     let next = std::sync::atomic::AtomicUsize::new(0);
     let done = std::sync::Mutex::new(Vec::with_capacity(episodes.len()));

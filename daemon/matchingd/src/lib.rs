@@ -17,6 +17,7 @@ pub mod logging;
 pub mod matcher_stage;
 pub mod planner_stage;
 pub mod policy_stage;
+pub mod progress;
 pub mod recorder;
 pub mod roles;
 pub mod scene;
