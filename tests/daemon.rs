@@ -1160,3 +1160,91 @@ fn under_systemd_the_supervisor_signals_ready_pets_the_watchdog_and_says_when_it
     let status = child.wait().unwrap();
     assert!(status.success(), "{status:?}");
 }
+
+/// A TCP port nothing listens on now.
+fn free_port() -> u16 {
+    std::net::TcpListener::bind("127.0.0.1:0")
+        .unwrap()
+        .local_addr()
+        .unwrap()
+        .port()
+}
+
+#[test]
+fn the_live_view_serves_every_recorded_channel_to_a_foxglove_client() {
+    use foxglove::{Decode, messages::PointCloud};
+    use tungstenite::{Message, client::IntoClientRequest};
+
+    let port = free_port();
+    let s = start_with("live", |config, _| {
+        config.live_view.enabled = true;
+        config.live_view.port = port;
+    });
+    let mut request = format!("ws://127.0.0.1:{port}")
+        .into_client_request()
+        .unwrap();
+    request
+        .headers_mut()
+        .insert("Sec-WebSocket-Protocol", "foxglove.sdk.v1".parse().unwrap());
+    let (mut socket, _) = tungstenite::connect(request).unwrap();
+    if let tungstenite::stream::MaybeTlsStream::Plain(tcp) = socket.get_mut() {
+        tcp.set_read_timeout(Some(Duration::from_secs(30))).unwrap();
+    }
+    // The server introduces itself and advertises its channels, then sends what we subscribe to.
+    let mut topics = std::collections::BTreeMap::<u64, String>::new();
+    while topics.is_empty() {
+        if let Message::Text(text) = socket.read().unwrap() {
+            let message: serde_json::Value = serde_json::from_str(&text).unwrap();
+            if message["op"] == "advertise" {
+                for channel in message["channels"].as_array().unwrap() {
+                    topics.insert(
+                        channel["id"].as_u64().unwrap(),
+                        channel["topic"].as_str().unwrap().to_owned(),
+                    );
+                }
+            }
+        }
+    }
+    let subscriptions: Vec<serde_json::Value> = topics
+        .keys()
+        .map(|id| serde_json::json!({"id": id, "channelId": id}))
+        .collect();
+    socket
+        .send(Message::Text(
+            serde_json::json!({"op": "subscribe", "subscriptions": subscriptions})
+                .to_string()
+                .into(),
+        ))
+        .unwrap();
+    let expected = [
+        "/camera_0/points",
+        "/camera_0/image",
+        "/camera_0/calibration",
+        "/tf",
+        "/ground_truth/anchors",
+    ];
+    let mut received = std::collections::BTreeSet::new();
+    let started = Instant::now();
+    while !expected.iter().all(|t| received.contains(*t)) {
+        assert!(
+            started.elapsed() < Duration::from_secs(60),
+            "received only {received:?} of {expected:?}"
+        );
+        let Message::Binary(data) = socket.read().unwrap() else {
+            continue;
+        };
+        // Message data: opcode 1, subscription id (u32 LE), log time (u64 LE), the message.
+        if data.first() != Some(&1) {
+            continue;
+        }
+        let subscription = u32::from_le_bytes(data[1..5].try_into().unwrap());
+        let topic = &topics[&u64::from(subscription)];
+        if topic == "/camera_0/points" {
+            let cloud = PointCloud::decode(&data[13..]).unwrap();
+            assert_eq!(cloud.frame_id, "world");
+            assert!(cloud.point_stride > 0 && !cloud.data.is_empty());
+        }
+        received.insert(topic.clone());
+    }
+    drop(s);
+}

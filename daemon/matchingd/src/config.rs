@@ -67,6 +67,33 @@ pub struct Config {
     pub policy: PolicyConfig,
     /// The planner.
     pub planner: PlannerConfig,
+    /// The live view (`[live-view]`).
+    pub live_view: LiveViewConfig,
+}
+
+/// The live view: a Foxglove WebSocket server showing the recording's channels (clouds, images,
+/// calibrations, transforms, anchors, arm command targets) while the daemon runs; open it in
+/// Foxglove with "Open connection" → "Foxglove WebSocket" → `ws://ADDRESS:PORT`.
+#[derive(Debug, Clone, Deserialize, Serialize, PartialEq, JsonSchema)]
+#[serde(deny_unknown_fields, default, rename_all = "kebab-case")]
+pub struct LiveViewConfig {
+    /// Serve the live view.
+    pub enabled: bool,
+    /// The address the server listens on: localhost unless set (the stream is not
+    /// authenticated; reach it from another machine through an SSH tunnel).
+    pub address: String,
+    /// Its TCP port (Foxglove's default 8765).
+    pub port: u16,
+}
+
+impl Default for LiveViewConfig {
+    fn default() -> Self {
+        Self {
+            enabled: false,
+            address: "127.0.0.1".into(),
+            port: 8765,
+        }
+    }
 }
 
 /// Supervisor settings.
@@ -482,6 +509,7 @@ impl Default for Config {
             matcher: MatcherConfig::default(),
             policy: PolicyConfig::default(),
             planner: PlannerConfig::default(),
+            live_view: LiveViewConfig::default(),
         }
     }
 }
@@ -603,6 +631,14 @@ impl Config {
             "instance",
             format!("{:?}", self.instance),
             "letters, digits, - and _ only",
+        )?;
+        let address = &self.live_view.address;
+        check(
+            !address.is_empty() && !address.contains(['/', ' ', ':'])
+                || address.parse::<std::net::IpAddr>().is_ok(),
+            "live-view.address",
+            format!("{address:?}"),
+            "a host name or an IP address",
         )?;
         let roles = &self.supervisor.roles;
         let distinct: std::collections::BTreeSet<&Role> = roles.iter().collect();
@@ -946,6 +982,10 @@ mod tests {
             (
                 "[planner]\nworkspace-min = [0.0, 0.0, 2.0]\n",
                 "planner.workspace-min",
+            ),
+            (
+                "[live-view]\naddress = \"ws://host\"\n",
+                "live-view.address",
             ),
             (
                 "[planner]\nstate-timeout-ms = 1\n",

@@ -1,11 +1,12 @@
-//! `matchingd run --record FILE`: records the daemon's traffic to MCAP with Foxglove's well-known
-//! schemas, so the file opens in Foxglove as it is: per camera a `PointCloud` (world frame), a
+//! `matchingd run --record FILE` and the live view (`[live-view]`): the daemon's traffic with
+//! Foxglove's well-known schemas, to an MCAP file that opens in Foxglove as it is and to a
+//! Foxglove WebSocket server, through one Foxglove context whose channels log to both sinks: per camera a `PointCloud` (world frame), a
 //! `RawImage` (rgb8) and a `CameraCalibration`; `FrameTransforms` for the cameras and the gripper;
 //! the ground-truth anchors as a `PointCloud`; arm command targets as `PosesInFrame`. Log times are
 //! the messages' monotonic capture times.
 
 use std::{
-    path::Path,
+    path::PathBuf,
     sync::{
         Arc,
         atomic::{AtomicBool, Ordering},
@@ -164,13 +165,61 @@ fn record_frame(ch: &Channels, h: &SceneFrameHeader, points: &[CloudPoint]) {
     ch.tf.log_with_time(&FrameTransforms { transforms }, t);
 }
 
-/// Records until `stop` is set; writes `path` (through the Foxglove SDK's MCAP writer).
-pub fn record(instance: &str, path: &Path, stop: Arc<AtomicBool>) -> anyhow::Result<()> {
+/// Where the traffic goes: a recording, the live view, or both.
+#[derive(Debug, Clone, Default)]
+pub struct Sinks {
+    /// The MCAP file to write.
+    pub file: Option<PathBuf>,
+    /// The live view's address and port.
+    pub live: Option<(String, u16)>,
+}
+
+impl Sinks {
+    /// Whether anything is asked for.
+    pub fn any(&self) -> bool {
+        self.file.is_some() || self.live.is_some()
+    }
+}
+
+/// Records until `stop` is set: writes `sinks.file` (through the Foxglove SDK's MCAP writer) and
+/// serves the live view. `bound` is sent the live view's port once it listens.
+pub fn record(
+    instance: &str,
+    sinks: &Sinks,
+    stop: Arc<AtomicBool>,
+    bound: Option<std::sync::mpsc::Sender<u16>>,
+) -> anyhow::Result<()> {
     let context = Context::new();
-    let writer = context
-        .mcap_writer()
-        .create_new_buffered_file(path)
-        .with_context(|| format!("creating the recording {}", path.display()))?;
+    let writer = sinks
+        .file
+        .as_deref()
+        .map(|path| {
+            context
+                .mcap_writer()
+                .create_new_buffered_file(path)
+                .with_context(|| format!("creating the recording {}", path.display()))
+        })
+        .transpose()?;
+    let server = sinks
+        .live
+        .as_ref()
+        .map(|(address, port)| {
+            let server = foxglove::WebSocketServer::new()
+                .name(format!("matchingd {instance}"))
+                .context(&context)
+                .bind(address.clone(), *port)
+                .start_blocking()
+                .with_context(|| format!("starting the live view on {address}:{port}"))?;
+            tracing::info!(
+                "live view on ws://{address}:{} (Foxglove: Open connection → Foxglove WebSocket)",
+                server.port()
+            );
+            if let Some(bound) = &bound {
+                let _ = bound.send(server.port());
+            }
+            anyhow::Ok(server)
+        })
+        .transpose()?;
     let channels = Channels {
         clouds: (0..matching_ipc_schema::MAX_CAMERAS)
             .map(|c| {
@@ -281,8 +330,13 @@ pub fn record(instance: &str, path: &Path, stop: Arc<AtomicBool>) -> anyhow::Res
             break;
         }
     }
-    writer
-        .close()
-        .map_err(|e| anyhow::anyhow!("closing the recording {}: {e}", path.display()))?;
+    if let Some(server) = server {
+        server.stop().wait_blocking();
+    }
+    if let (Some(writer), Some(path)) = (writer, &sinks.file) {
+        writer
+            .close()
+            .map_err(|e| anyhow::anyhow!("closing the recording {}: {e}", path.display()))?;
+    }
     Ok(())
 }

@@ -98,14 +98,19 @@ pub fn run(config: &Config, config_path: &Path, record: Option<&Path>) -> anyhow
     // replace those handlers.
     let services = Services::without_signal_handling(&config.instance, "matchingd-supervisor")?;
     let beats = services.subscriber::<Heartbeat>(names::HEARTBEAT, 64)?;
-    let recorder = record.map(|path| {
-        let (instance, path, stop) = (
-            config.instance.clone(),
-            path.to_path_buf(),
-            Arc::clone(&stop),
-        );
-        tracing::info!(file = %path.display(), "supervisor: recording");
-        std::thread::spawn(move || crate::recorder::record(&instance, &path, stop))
+    let sinks = crate::recorder::Sinks {
+        file: record.map(Path::to_path_buf),
+        live: config
+            .live_view
+            .enabled
+            .then(|| (config.live_view.address.clone(), config.live_view.port)),
+    };
+    let recorder = sinks.any().then(|| {
+        let (instance, stop) = (config.instance.clone(), Arc::clone(&stop));
+        if let Some(file) = &sinks.file {
+            tracing::info!(file = %file.display(), "supervisor: recording");
+        }
+        std::thread::spawn(move || crate::recorder::record(&instance, &sinks, stop, None))
     });
     let mut roles: BTreeMap<u32, Managed> = BTreeMap::new();
     for &name in &config.supervisor.roles {
