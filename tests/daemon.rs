@@ -98,29 +98,80 @@ fn a_demo_is_persisted_before_its_ack_and_the_baseline_succeeds_in_a_new_layout(
         "the task did not succeed within {:.0} s",
         outcome.seconds
     );
-    // The recording holds Foxglove's well-known schemas once the daemon has stopped.
+    // Once the daemon has stopped, every channel of the recording decodes with its schema, log
+    // times are wall-clock and monotone per channel, and the metadata holds the config.
     let recording = s.data_dir.parent().unwrap().join("episode.mcap");
     drop(s.daemon);
-    let bytes = std::fs::read(&recording).unwrap();
-    let mut schemas = std::collections::BTreeSet::new();
-    for message in mcap::MessageStream::new(&bytes).unwrap() {
+    check_recording(&std::fs::read(&recording).unwrap(), &s.config);
+}
+
+/// Checks a `run --record` file (see the caller).
+fn check_recording(bytes: &[u8], config: &Config) {
+    use foxglove::{
+        Decode,
+        messages::{CameraCalibration, FrameTransforms, PointCloud, PosesInFrame, RawImage},
+    };
+    let started_after = 1_700_000_000_000_000_000u64; // 2023-11: a wall-clock time, not uptime
+    let mut last_log = std::collections::BTreeMap::<String, u64>::new();
+    for message in mcap::MessageStream::new(bytes).unwrap() {
         let message = message.unwrap();
-        if let Some(schema) = &message.channel.schema {
-            schemas.insert(schema.name.clone());
-        }
+        let topic = message.channel.topic.clone();
+        let schema = message.channel.schema.as_ref().map(|s| s.name.clone());
+        let data = &message.data[..];
+        let decoded = match schema.as_deref().unwrap_or("") {
+            "foxglove.PointCloud" => PointCloud::decode(data).is_ok(),
+            "foxglove.RawImage" => RawImage::decode(data).is_ok(),
+            "foxglove.CameraCalibration" => CameraCalibration::decode(data).is_ok(),
+            "foxglove.FrameTransforms" => FrameTransforms::decode(data).is_ok(),
+            "foxglove.PosesInFrame" => PosesInFrame::decode(data).is_ok(),
+            _ => {
+                message.channel.message_encoding == "json"
+                    && serde_json::from_slice::<serde_json::Value>(data).is_ok()
+            }
+        };
+        assert!(decoded, "{topic} ({schema:?}) does not decode");
+        assert!(
+            message.log_time > started_after,
+            "{topic}: log time {}",
+            message.log_time
+        );
+        let last = last_log.entry(topic.clone()).or_insert(0);
+        assert!(
+            message.log_time >= *last,
+            "{topic}: log time went backwards"
+        );
+        *last = message.log_time;
     }
     for expected in [
-        "foxglove.PointCloud",
-        "foxglove.RawImage",
-        "foxglove.CameraCalibration",
-        "foxglove.FrameTransforms",
-        "foxglove.PosesInFrame",
+        "/camera_0/points",
+        "/camera_0/image",
+        "/camera_0/calibration",
+        "/tf",
+        "/ground_truth/anchors",
+        "/arm_command/target",
+        "/arm_command",
+        "/robot_state",
+        "/keypoint_graph/nodes",
+        "/action_chunk/poses",
     ] {
         assert!(
-            schemas.contains(expected),
-            "{expected} missing from {schemas:?}"
+            last_log.contains_key(expected),
+            "{expected} missing from {:?}",
+            last_log.keys()
         );
     }
+    let summary = mcap::Summary::read(bytes).unwrap().unwrap();
+    let index = summary
+        .metadata_indexes
+        .iter()
+        .find(|m| m.name == "matchingd")
+        .expect("the matchingd metadata record");
+    let record = mcap::read::metadata(bytes, index).unwrap();
+    assert_eq!(
+        Config::parse(&record.metadata["config"]).unwrap(),
+        *config,
+        "the recorded config"
+    );
 }
 
 #[test]

@@ -1,11 +1,20 @@
 //! `matchingd run --record FILE` and the live view (`[live-view]`): the daemon's traffic with
 //! Foxglove's well-known schemas, to an MCAP file that opens in Foxglove as it is and to a
-//! Foxglove WebSocket server, through one Foxglove context whose channels log to both sinks: per camera a `PointCloud` (world frame), a
+//! Foxglove WebSocket server, through one Foxglove context whose channels log to both sinks.
+//! Log times are wall-clock (Unix) times of logging, never going backwards; each message's own
+//! timestamp is its capture stamp moved onto the wall clock. The recording's metadata record
+//! `matchingd` holds the version, the instance and the config (seeds included). Channels: per camera a `PointCloud` (world frame), a
 //! `RawImage` (rgb8) and a `CameraCalibration`; `FrameTransforms` for the cameras and the gripper;
-//! the ground-truth anchors as a `PointCloud`; arm command targets as `PosesInFrame`. Log times are
-//! the messages' monotonic capture times.
+//! the ground-truth anchors as a `PointCloud`; arm command targets as `PosesInFrame`; the current
+//! keypoint graph's scene nodes (coloured by object) and gripper nodes (white) as a `PointCloud`;
+//! the policy's chunk as `PosesInFrame` in the world frame; the commanded gripper, joint targets
+//! and hold reason, and the measured gripper and joints, as JSON with their schemas. The camera
+//! transforms are logged when a camera first appears or moves, the gripper's with each robot
+//! state.
 
 use std::{
+    cell::{Cell, RefCell},
+    collections::BTreeMap,
     path::PathBuf,
     sync::{
         Arc,
@@ -25,8 +34,51 @@ use foxglove::{
 use iceoryx2::prelude::{CallbackProgression, SignalHandlingMode, WaitSetBuilder};
 use matching_client::services::{Services, Svc, ipc};
 use matching_ipc_schema::{
-    ArmCommand, CloudPoint, NO_ANCHOR, RobotState, SceneFrameHeader, services as names,
+    ActionChunk, ArmCommand, CloudPoint, GRIPPER_NODES, KeypointFrame, KeypointGraphHeader,
+    MAX_JOINTS, NO_ANCHOR, RobotState, SCENE_NODES, SceneFrameHeader, services as names,
 };
+use serde::Serialize;
+
+use crate::config::Config;
+
+/// The recording's clock: capture stamps (monotonic) moved onto the wall clock, and log times
+/// (the wall clock when a message is logged) that never go backwards, per channel and overall.
+struct Clock {
+    /// Unix time minus monotonic time when the recorder started, nanoseconds.
+    wall_minus_monotonic: i128,
+    /// The last log time handed out.
+    last_log: Cell<u64>,
+}
+
+impl Clock {
+    fn new() -> Self {
+        let wall = unix_nanos();
+        Self {
+            wall_minus_monotonic: i128::from(wall) - i128::from(matching_client::monotonic_nanos()),
+            last_log: Cell::new(wall),
+        }
+    }
+
+    /// Monotonic `nanos` as Unix time.
+    fn wall(&self, nanos: u64) -> Timestamp {
+        let unix = (i128::from(nanos) + self.wall_minus_monotonic).clamp(0, i128::from(u64::MAX));
+        stamp(unix as u64)
+    }
+
+    /// The log time of a message logged now.
+    fn log_time(&self) -> u64 {
+        let now = unix_nanos().max(self.last_log.get());
+        self.last_log.set(now);
+        now
+    }
+}
+
+/// The wall clock, Unix nanoseconds.
+fn unix_nanos() -> u64 {
+    std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map_or(0, |d| d.as_nanos() as u64)
+}
 
 fn stamp(nanos: u64) -> Timestamp {
     Timestamp::new(
@@ -51,13 +103,13 @@ fn pose(p: &[f32; 7]) -> Pose {
     }
 }
 
-fn transform(nanos: u64, child: &str, p: &[f32; 7]) -> FrameTransform {
+fn transform(time: Timestamp, child: &str, p: &[f32; 7]) -> FrameTransform {
     let Pose {
         position,
         orientation,
     } = pose(p);
     FrameTransform {
-        timestamp: Some(stamp(nanos)),
+        timestamp: Some(time),
         parent_frame_id: "world".into(),
         child_frame_id: child.into(),
         translation: position,
@@ -74,17 +126,31 @@ fn field(name: &str, offset: u32, kind: NumericType) -> PackedElementField {
 }
 
 /// A world-frame cloud of the valid points, xyz f32 and rgb u8 (16-byte stride).
-fn cloud(nanos: u64, points: &[CloudPoint]) -> PointCloud {
-    let mut data = Vec::with_capacity(points.len() * 16);
-    for p in points.iter().filter(|p| p.valid == 1) {
-        for v in p.position_in_world {
+fn cloud(time: Timestamp, points: &[CloudPoint]) -> PointCloud {
+    coloured_cloud(
+        time,
+        points
+            .iter()
+            .filter(|p| p.valid == 1)
+            .map(|p| (p.position_in_world, p.rgb)),
+    )
+}
+
+/// A world-frame cloud of `points` (position, colour), xyz f32 and rgba u8 (16-byte stride).
+fn coloured_cloud(
+    time: Timestamp,
+    points: impl Iterator<Item = ([f32; 3], [u8; 3])>,
+) -> PointCloud {
+    let mut data = Vec::new();
+    for (position, rgb) in points {
+        for v in position {
             data.extend_from_slice(&v.to_le_bytes());
         }
-        data.extend_from_slice(&p.rgb);
+        data.extend_from_slice(&rgb);
         data.push(255);
     }
     PointCloud {
-        timestamp: Some(stamp(nanos)),
+        timestamp: Some(time),
         frame_id: "world".into(),
         pose: Some(pose(&[0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0])),
         point_stride: 16,
@@ -101,68 +167,238 @@ fn cloud(nanos: u64, points: &[CloudPoint]) -> PointCloud {
     }
 }
 
+/// Object colours of the keypoint graph's scene nodes (by object index, cycling).
+const OBJECT_COLOURS: [[u8; 3]; 6] = [
+    [230, 25, 75],
+    [60, 180, 75],
+    [0, 130, 200],
+    [245, 130, 48],
+    [145, 30, 180],
+    [255, 225, 25],
+];
+
+/// `/arm_command`: what the planner commands besides the pose (`/arm_command/target`).
+#[derive(Serialize, schemars::JsonSchema)]
+pub struct CommandedArm {
+    /// The episode the command belongs to.
+    pub episode: u64,
+    /// The gripper is commanded closed.
+    pub gripper_close: bool,
+    /// Why the arm holds (`none` when it moves to the command).
+    pub hold: String,
+    /// The IK joint targets (empty without an arm configured), rad or m.
+    pub joint_targets: Vec<f32>,
+    /// After this Unix time the command must not be executed, nanoseconds.
+    pub deadline_unix_nanos: u64,
+}
+
+/// `/robot_state`: what the arm measures besides the gripper pose (in `/tf`).
+#[derive(Serialize, schemars::JsonSchema)]
+pub struct MeasuredArm {
+    /// The gripper is closed.
+    pub gripper_closed: bool,
+    /// The joint positions (empty when the driver sends none), rad or m.
+    pub joints: Vec<f32>,
+}
+
 struct Channels {
+    clock: Clock,
     clouds: Vec<Channel<PointCloud>>,
     images: Vec<Channel<RawImage>>,
     calibrations: Vec<Channel<CameraCalibration>>,
+    /// The last camera poses logged to `/tf`, by camera.
+    camera_poses: RefCell<Vec<Option<[f32; 7]>>>,
     anchors: Channel<PointCloud>,
     tf: Channel<FrameTransforms>,
     targets: Channel<PosesInFrame>,
+    commanded: Channel<CommandedArm>,
+    measured: Channel<MeasuredArm>,
+    graph: Channel<PointCloud>,
+    chunk: Channel<PosesInFrame>,
 }
 
-fn record_frame(ch: &Channels, h: &SceneFrameHeader, points: &[CloudPoint]) {
-    let t = h.header.capture_stamp_nanos;
-    let cameras = &h.cameras[..(h.camera_count as usize)
-        .min(h.cameras.len())
-        .min(ch.clouds.len())];
-    let mut transforms = vec![transform(t, "gripper", &h.world_from_gripper)];
-    for (c, cam) in cameras.iter().enumerate() {
-        // Crafted sizes must not overflow: a camera whose points are not there is skipped.
-        let n = cam.width as usize * cam.height as usize;
-        let Some(view) = (cam.first_point as usize)
-            .checked_add(n)
-            .and_then(|end| points.get(cam.first_point as usize..end))
-        else {
-            continue;
+impl Channels {
+    fn new(context: &Arc<Context>) -> Self {
+        let per_camera = |what: &str| {
+            (0..matching_ipc_schema::MAX_CAMERAS)
+                .map(|c| format!("/camera_{c}/{what}"))
+                .collect::<Vec<_>>()
         };
-        let name = format!("camera_{c}");
-        ch.clouds[c].log_with_time(&cloud(t, view), t);
-        ch.images[c].log_with_time(
-            &RawImage {
-                timestamp: Some(stamp(t)),
-                frame_id: name.clone(),
-                width: cam.width,
-                height: cam.height,
-                encoding: "rgb8".into(),
-                step: cam.width.saturating_mul(3),
-                data: view.iter().flat_map(|p| p.rgb).collect::<Vec<u8>>().into(),
-            },
-            t,
-        );
-        let [fx, fy, cx, cy] = cam.k.map(f64::from);
-        ch.calibrations[c].log_with_time(
-            &CameraCalibration {
-                timestamp: Some(stamp(t)),
-                frame_id: name.clone(),
-                width: cam.width,
-                height: cam.height,
-                distortion_model: "plumb_bob".into(),
-                d: vec![0.0; 5],
-                k: vec![fx, 0.0, cx, 0.0, fy, cy, 0.0, 0.0, 1.0],
-                r: vec![1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0],
-                p: vec![fx, 0.0, cx, 0.0, 0.0, fy, cy, 0.0, 0.0, 0.0, 1.0, 0.0],
-            },
-            t,
-        );
-        transforms.push(transform(t, &name, &cam.world_from_camera));
+        Self {
+            clock: Clock::new(),
+            clouds: per_camera("points")
+                .into_iter()
+                .map(|t| context.channel_builder(t).build())
+                .collect(),
+            images: per_camera("image")
+                .into_iter()
+                .map(|t| context.channel_builder(t).build())
+                .collect(),
+            calibrations: per_camera("calibration")
+                .into_iter()
+                .map(|t| context.channel_builder(t).build())
+                .collect(),
+            camera_poses: RefCell::new(vec![None; matching_ipc_schema::MAX_CAMERAS]),
+            anchors: context.channel_builder("/ground_truth/anchors").build(),
+            tf: context.channel_builder("/tf").build(),
+            targets: context.channel_builder("/arm_command/target").build(),
+            commanded: context.channel_builder("/arm_command").build(),
+            measured: context.channel_builder("/robot_state").build(),
+            graph: context.channel_builder("/keypoint_graph/nodes").build(),
+            chunk: context.channel_builder("/action_chunk/poses").build(),
+        }
     }
-    let anchors: Vec<CloudPoint> = points[points.len().saturating_sub(h.anchor_points as usize)..]
-        .iter()
-        .filter(|p| p.anchor != NO_ANCHOR)
-        .copied()
-        .collect();
-    ch.anchors.log_with_time(&cloud(t, &anchors), t);
-    ch.tf.log_with_time(&FrameTransforms { transforms }, t);
+
+    fn frame(&self, h: &SceneFrameHeader, points: &[CloudPoint]) {
+        let t = self.clock.wall(h.header.capture_stamp_nanos);
+        let cameras = &h.cameras[..(h.camera_count as usize)
+            .min(h.cameras.len())
+            .min(self.clouds.len())];
+        let mut moved = Vec::new();
+        for (c, cam) in cameras.iter().enumerate() {
+            // Crafted sizes must not overflow: a camera whose points are not there is skipped.
+            let n = cam.width as usize * cam.height as usize;
+            let Some(view) = (cam.first_point as usize)
+                .checked_add(n)
+                .and_then(|end| points.get(cam.first_point as usize..end))
+            else {
+                continue;
+            };
+            let name = format!("camera_{c}");
+            self.clouds[c].log_with_time(&cloud(t, view), self.clock.log_time());
+            self.images[c].log_with_time(
+                &RawImage {
+                    timestamp: Some(t),
+                    frame_id: name.clone(),
+                    width: cam.width,
+                    height: cam.height,
+                    encoding: "rgb8".into(),
+                    step: cam.width.saturating_mul(3),
+                    data: view.iter().flat_map(|p| p.rgb).collect::<Vec<u8>>().into(),
+                },
+                self.clock.log_time(),
+            );
+            let [fx, fy, cx, cy] = cam.k.map(f64::from);
+            self.calibrations[c].log_with_time(
+                &CameraCalibration {
+                    timestamp: Some(t),
+                    frame_id: name.clone(),
+                    width: cam.width,
+                    height: cam.height,
+                    distortion_model: "plumb_bob".into(),
+                    d: vec![0.0; 5],
+                    k: vec![fx, 0.0, cx, 0.0, fy, cy, 0.0, 0.0, 1.0],
+                    r: vec![1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0],
+                    p: vec![fx, 0.0, cx, 0.0, 0.0, fy, cy, 0.0, 0.0, 0.0, 1.0, 0.0],
+                },
+                self.clock.log_time(),
+            );
+            let mut poses = self.camera_poses.borrow_mut();
+            if poses[c] != Some(cam.world_from_camera) {
+                poses[c] = Some(cam.world_from_camera);
+                moved.push(transform(t, &name, &cam.world_from_camera));
+            }
+        }
+        let anchors: Vec<CloudPoint> = points
+            [points.len().saturating_sub(h.anchor_points as usize)..]
+            .iter()
+            .filter(|p| p.anchor != NO_ANCHOR)
+            .copied()
+            .collect();
+        self.anchors
+            .log_with_time(&cloud(t, &anchors), self.clock.log_time());
+        if !moved.is_empty() {
+            self.tf.log_with_time(
+                &FrameTransforms { transforms: moved },
+                self.clock.log_time(),
+            );
+        }
+    }
+
+    fn command(&self, c: &ArmCommand) {
+        let t = self.clock.wall(c.header.capture_stamp_nanos);
+        self.targets.log_with_time(
+            &PosesInFrame {
+                timestamp: Some(t),
+                frame_id: "world".into(),
+                poses: vec![pose(&c.world_from_gripper)],
+            },
+            self.clock.log_time(),
+        );
+        let deadline = self.clock.wall(c.deadline_nanos);
+        self.commanded.log_with_time(
+            &CommandedArm {
+                episode: c.episode_id,
+                gripper_close: c.gripper_close != 0,
+                hold: crate::status_cmd::hold_name(c.hold).to_owned(),
+                joint_targets: c.joint_targets[..(c.joint_count as usize).min(MAX_JOINTS)].to_vec(),
+                deadline_unix_nanos: u64::from(deadline.sec()) * 1_000_000_000
+                    + u64::from(deadline.nsec()),
+            },
+            self.clock.log_time(),
+        );
+    }
+
+    fn state(&self, s: &RobotState) {
+        let t = self.clock.wall(s.header.capture_stamp_nanos);
+        self.tf.log_with_time(
+            &FrameTransforms {
+                transforms: vec![transform(t, "gripper", &s.world_from_gripper)],
+            },
+            self.clock.log_time(),
+        );
+        self.measured.log_with_time(
+            &MeasuredArm {
+                gripper_closed: s.gripper_closed != 0,
+                joints: s.joints[..(s.joint_count as usize).min(MAX_JOINTS)].to_vec(),
+            },
+            self.clock.log_time(),
+        );
+    }
+
+    /// The current frame of a keypoint graph (its slice's last frame).
+    fn graph(&self, h: &KeypointGraphHeader, frames: &[KeypointFrame]) {
+        let Some(current) = frames.last() else {
+            return;
+        };
+        let t = self.clock.wall(h.header.capture_stamp_nanos);
+        let scene = (0..SCENE_NODES)
+            .filter(|&i| current.scene_valid[i] != 0)
+            .map(|i| {
+                let colour =
+                    OBJECT_COLOURS[current.scene_object[i] as usize % OBJECT_COLOURS.len()];
+                (current.scene_nodes[i], colour)
+            });
+        let gripper = (0..GRIPPER_NODES).map(|i| (current.gripper_nodes[i], [255, 255, 255]));
+        self.graph.log_with_time(
+            &coloured_cloud(t, scene.chain(gripper)),
+            self.clock.log_time(),
+        );
+    }
+
+    /// A chunk's actions as world-frame poses (a chunk that does not decode is not shown).
+    fn chunk(&self, wire: &ActionChunk) {
+        let Ok(chunk) = crate::codec::chunk::decode(wire, None) else {
+            return;
+        };
+        let poses = chunk
+            .actions
+            .iter()
+            .map(|a| {
+                pose(&matching_geometry::pose::pose_to_array(
+                    &(chunk.world_from_current * a.current_from_action),
+                ))
+            })
+            .collect();
+        self.chunk.log_with_time(
+            &PosesInFrame {
+                timestamp: Some(self.clock.wall(wire.header.capture_stamp_nanos)),
+                frame_id: "world".into(),
+                poses,
+            },
+            self.clock.log_time(),
+        );
+    }
 }
 
 /// Where the traffic goes: a recording, the live view, or both.
@@ -181,23 +417,37 @@ impl Sinks {
     }
 }
 
+/// The recording's `matchingd` metadata: version, instance and the config as TOML.
+pub fn metadata(config: &Config) -> anyhow::Result<BTreeMap<String, String>> {
+    Ok(BTreeMap::from([
+        ("version".to_owned(), env!("CARGO_PKG_VERSION").to_owned()),
+        ("instance".to_owned(), config.instance.clone()),
+        ("config".to_owned(), crate::demo_cmd::toml_of(config)?),
+    ]))
+}
+
 /// Records until `stop` is set: writes `sinks.file` (through the Foxglove SDK's MCAP writer) and
 /// serves the live view. `bound` is sent the live view's port once it listens.
 pub fn record(
-    instance: &str,
+    config: &Config,
     sinks: &Sinks,
     stop: Arc<AtomicBool>,
     bound: Option<std::sync::mpsc::Sender<u16>>,
 ) -> anyhow::Result<()> {
+    let instance = &config.instance;
     let context = Context::new();
     let writer = sinks
         .file
         .as_deref()
         .map(|path| {
-            context
+            let writer = context
                 .mcap_writer()
                 .create_new_buffered_file(path)
-                .with_context(|| format!("creating the recording {}", path.display()))
+                .with_context(|| format!("creating the recording {}", path.display()))?;
+            writer
+                .write_metadata("matchingd", metadata(config)?)
+                .map_err(|e| anyhow::anyhow!("writing the recording's metadata: {e}"))?;
+            anyhow::Ok(writer)
         })
         .transpose()?;
     let server = sinks
@@ -220,32 +470,7 @@ pub fn record(
             anyhow::Ok(server)
         })
         .transpose()?;
-    let channels = Channels {
-        clouds: (0..matching_ipc_schema::MAX_CAMERAS)
-            .map(|c| {
-                context
-                    .channel_builder(format!("/camera_{c}/points"))
-                    .build()
-            })
-            .collect(),
-        images: (0..matching_ipc_schema::MAX_CAMERAS)
-            .map(|c| {
-                context
-                    .channel_builder(format!("/camera_{c}/image"))
-                    .build()
-            })
-            .collect(),
-        calibrations: (0..matching_ipc_schema::MAX_CAMERAS)
-            .map(|c| {
-                context
-                    .channel_builder(format!("/camera_{c}/calibration"))
-                    .build()
-            })
-            .collect(),
-        anchors: context.channel_builder("/ground_truth/anchors").build(),
-        tf: context.channel_builder("/tf").build(),
-        targets: context.channel_builder("/arm_command/target").build(),
-    };
+    let channels = Channels::new(&context);
     // Runs inside the supervisor, which handles SIGTERM/SIGINT itself.
     let services = Services::without_signal_handling(instance, "matchingd-recorder")?;
     let frames = services
@@ -255,6 +480,12 @@ pub fn record(
         .map_err(|e| ipc("recorder scene frames")(&e))?;
     let commands = services.subscriber::<ArmCommand>(names::ARM_COMMAND, 64)?;
     let states = services.subscriber::<RobotState>(names::ROBOT_STATE, 4)?;
+    let graphs = services
+        .pubsub_slice::<KeypointFrame, KeypointGraphHeader>(names::KEYPOINT_GRAPH, 2)?
+        .subscriber_builder()
+        .create()
+        .map_err(|e| ipc("recorder keypoint graphs")(&e))?;
+    let chunks = services.subscriber::<ActionChunk>(names::ACTION_CHUNK, 16)?;
     let (_, frame_listener) = services.event(names::SCENE_FRAME)?;
     let waitset = WaitSetBuilder::new()
         .signal_handling_mode(SignalHandlingMode::Disabled)
@@ -278,7 +509,7 @@ pub fn record(
                         .receive()
                         .map_err(|e| ipc("recorder receiving frames")(&e))?
                     {
-                        record_frame(&channels, s.user_header(), s.payload());
+                        channels.frame(s.user_header(), s.payload());
                     }
                 }
                 if id.has_event_from(&tick) {
@@ -286,31 +517,25 @@ pub fn record(
                         .receive()
                         .map_err(|e| ipc("recorder receiving commands")(&e))?
                     {
-                        let c = s.payload();
-                        channels.targets.log_with_time(
-                            &PosesInFrame {
-                                timestamp: Some(stamp(c.header.capture_stamp_nanos)),
-                                frame_id: "world".into(),
-                                poses: vec![pose(&c.world_from_gripper)],
-                            },
-                            c.header.capture_stamp_nanos,
-                        );
+                        channels.command(s.payload());
                     }
                     while let Some(s) = states
                         .receive()
                         .map_err(|e| ipc("recorder receiving robot states")(&e))?
                     {
-                        let t = s.payload().header.capture_stamp_nanos;
-                        channels.tf.log_with_time(
-                            &FrameTransforms {
-                                transforms: vec![transform(
-                                    t,
-                                    "gripper",
-                                    &s.payload().world_from_gripper,
-                                )],
-                            },
-                            t,
-                        );
+                        channels.state(s.payload());
+                    }
+                    while let Some(s) = graphs
+                        .receive()
+                        .map_err(|e| ipc("recorder receiving keypoint graphs")(&e))?
+                    {
+                        channels.graph(s.user_header(), s.payload());
+                    }
+                    while let Some(s) = chunks
+                        .receive()
+                        .map_err(|e| ipc("recorder receiving chunks")(&e))?
+                    {
+                        channels.chunk(s.payload());
                     }
                 }
                 Ok(())

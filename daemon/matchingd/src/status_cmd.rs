@@ -22,7 +22,7 @@ pub fn pid_path(data_dir: &Path) -> PathBuf {
 }
 
 /// A hold code's name.
-fn hold_name(code: u32) -> &'static str {
+pub fn hold_name(code: u32) -> &'static str {
     match code {
         hold::MOVING => "moving",
         hold::NO_CHUNK => "no-chunk",

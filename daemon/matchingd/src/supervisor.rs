@@ -106,11 +106,11 @@ pub fn run(config: &Config, config_path: &Path, record: Option<&Path>) -> anyhow
             .then(|| (config.live_view.address.clone(), config.live_view.port)),
     };
     let recorder = sinks.any().then(|| {
-        let (instance, stop) = (config.instance.clone(), Arc::clone(&stop));
+        let (recorded, stop) = (config.clone(), Arc::clone(&stop));
         if let Some(file) = &sinks.file {
             tracing::info!(file = %file.display(), "supervisor: recording");
         }
-        std::thread::spawn(move || crate::recorder::record(&instance, &sinks, stop, None))
+        std::thread::spawn(move || crate::recorder::record(&recorded, &sinks, stop, None))
     });
     let mut roles: BTreeMap<u32, Managed> = BTreeMap::new();
     for &name in &config.supervisor.roles {
