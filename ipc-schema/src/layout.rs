@@ -1,5 +1,6 @@
 //! A machine-readable description of the wire types (size, alignment, iceoryx2 type name and each
-//! field's offset and size) and of the schema's constants, for mirrors in other languages: the
+//! field's offset and size), of the schema's constants, of its enumerated codes (status, hold,
+//! episode command, role) and of the drop reasons' names, for mirrors in other languages: the
 //! Python client's ctypes structs are checked against `ipc-schema/wire-layout.json`, which
 //! `cargo run -p matching-ipc-schema --example wire-layout` writes from this module.
 
@@ -208,15 +209,93 @@ pub fn constants() -> Vec<(&'static str, u64)> {
     ]
 }
 
-/// The layouts and constants as pretty-printed JSON (`wire-layout.json`).
+/// The schema's enumerated codes: each set by the name its mirrors give it (the Python client's
+/// class), with each code's name and value.
+pub fn code_sets() -> Vec<(&'static str, Vec<(&'static str, u32)>)> {
+    vec![
+        (
+            "Status",
+            vec![
+                ("OK", status::OK),
+                ("BAD_SCHEMA", status::BAD_SCHEMA),
+                ("BAD_MESSAGE", status::BAD_MESSAGE),
+                ("STORAGE_FAILED", status::STORAGE_FAILED),
+                ("UNKNOWN", status::UNKNOWN),
+                ("TOO_LARGE", status::TOO_LARGE),
+            ],
+        ),
+        (
+            "Hold",
+            vec![
+                ("MOVING", hold::MOVING),
+                ("NO_CHUNK", hold::NO_CHUNK),
+                ("STALE_STATE", hold::STALE_STATE),
+                ("UNREACHABLE", hold::UNREACHABLE),
+                ("UPSTREAM_DOWN", hold::UPSTREAM_DOWN),
+            ],
+        ),
+        (
+            "EpisodeCommand",
+            vec![("START", episode::START), ("STOP", episode::STOP)],
+        ),
+        (
+            "Role",
+            vec![
+                ("SIM", role::SIM),
+                ("CAPTURE", role::CAPTURE),
+                ("MATCHER", role::MATCHER),
+                ("POLICY", role::POLICY),
+                ("PLANNER", role::PLANNER),
+            ],
+        ),
+    ]
+}
+
+/// `entries` as the lines of a JSON object's members, `indent` spaces in.
+fn json_members(entries: &[(String, String)], indent: usize) -> String {
+    let pad = " ".repeat(indent);
+    entries
+        .iter()
+        .enumerate()
+        .map(|(i, (name, value))| {
+            let comma = if i + 1 < entries.len() { "," } else { "" };
+            format!("{pad}\"{name}\": {value}{comma}\n")
+        })
+        .collect()
+}
+
+/// The layouts, constants, codes and drop-reason names as pretty-printed JSON
+/// (`wire-layout.json`).
 pub fn wire_layout_json() -> String {
     let mut out = String::from("{\n  \"constants\": {\n");
-    let constants = constants();
-    for (i, (name, value)) in constants.iter().enumerate() {
-        let comma = if i + 1 < constants.len() { "," } else { "" };
-        out += &format!("    \"{name}\": {value}{comma}\n");
-    }
-    out += "  },\n  \"types\": [\n";
+    let constants: Vec<(String, String)> = constants()
+        .into_iter()
+        .map(|(name, value)| (name.to_owned(), value.to_string()))
+        .collect();
+    out += &json_members(&constants, 4);
+    out += "  },\n  \"codes\": {\n";
+    let sets: Vec<(String, String)> = code_sets()
+        .into_iter()
+        .map(|(set, codes)| {
+            let codes: Vec<(String, String)> = codes
+                .into_iter()
+                .map(|(name, value)| (name.to_owned(), value.to_string()))
+                .collect();
+            (
+                set.to_owned(),
+                format!("{{\n{}    }}", json_members(&codes, 6)),
+            )
+        })
+        .collect();
+    out += &json_members(&sets, 4);
+    let names: Vec<String> = drop_reason::NAMES
+        .iter()
+        .map(|n| format!("\"{n}\""))
+        .collect();
+    out += &format!(
+        "  }},\n  \"drop_reason_names\": [{}],\n  \"types\": [\n",
+        names.join(", ")
+    );
     let layouts = wire_layouts();
     for (i, t) in layouts.iter().enumerate() {
         out += &format!(

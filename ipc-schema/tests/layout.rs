@@ -61,6 +61,16 @@ fn type_names_are_versioned() {
 }
 
 #[test]
+fn every_code_set_has_distinct_names_and_values() {
+    for (set, codes) in matching_ipc_schema::layout::code_sets() {
+        let names: std::collections::BTreeSet<_> = codes.iter().map(|(n, _)| n).collect();
+        let values: std::collections::BTreeSet<_> = codes.iter().map(|(_, v)| v).collect();
+        assert_eq!(names.len(), codes.len(), "{set}: a name twice");
+        assert_eq!(values.len(), codes.len(), "{set}: a value twice");
+    }
+}
+
+#[test]
 fn the_committed_wire_layout_is_current() {
     let committed = include_str!("../wire-layout.json");
     assert!(

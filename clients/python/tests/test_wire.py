@@ -39,3 +39,14 @@ def test_cloud_point_dtype_matches_the_struct() -> None:
     points[1]["anchor"] = 7
     second = wire.CloudPoint.from_buffer_copy(points.tobytes()[24:])
     assert list(second.position_in_world) == [1.0, 2.0, 3.0] and second.anchor == 7
+
+
+def test_code_classes_match_the_schema_codes_exactly() -> None:
+    for class_name, codes in LAYOUT["codes"].items():
+        mirror = getattr(wire, class_name)
+        mirrored = {k: v for k, v in vars(mirror).items() if k.isupper() and isinstance(v, int)}
+        assert mirrored == codes, f"wire.{class_name}"
+
+
+def test_drop_reason_names_match_the_schema() -> None:
+    assert list(wire.DROP_REASON_NAMES) == LAYOUT["drop_reason_names"]
