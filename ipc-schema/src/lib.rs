@@ -129,6 +129,31 @@ pub struct SceneFrameHeader {
     pub anchor_points: u32,
 }
 
+impl SceneFrameHeader {
+    /// The header of a frame of `cameras` (the first [`MAX_CAMERAS`]; their points follow in that
+    /// order), the gripper at `world_from_gripper` (`[x, y, z, qx, qy, qz, qw]`, world frame) and
+    /// `gripper_closed`, and `anchor_points` ground-truth anchors after the cameras' points.
+    pub fn new(
+        header: MessageHeader,
+        cameras: &[CameraInfo],
+        world_from_gripper: [f32; 7],
+        gripper_closed: bool,
+        anchor_points: u32,
+    ) -> Self {
+        let n = cameras.len().min(MAX_CAMERAS);
+        let mut wire = Self {
+            header,
+            camera_count: n as u32,
+            gripper_closed: u32::from(gripper_closed),
+            world_from_gripper,
+            anchor_points,
+            ..Self::default()
+        };
+        wire.cameras[..n].copy_from_slice(&cameras[..n]);
+        wire
+    }
+}
+
 /// The robot's state.
 #[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
 #[cfg_attr(feature = "any-bit-pattern", derive(bytemuck::Pod, bytemuck::Zeroable))]

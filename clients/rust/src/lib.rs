@@ -370,14 +370,11 @@ impl Client {
 
 /// The scene-frame header of a demo frame.
 pub fn scene_header(header: MessageHeader, frame: &DemoFrame) -> SceneFrameHeader {
-    let mut scene = SceneFrameHeader {
+    SceneFrameHeader::new(
         header,
-        camera_count: frame.cameras.len() as u32,
-        gripper_closed: u32::from(frame.gripper_closed),
-        world_from_gripper: frame.world_from_gripper,
-        anchor_points: frame.anchor_points,
-        ..SceneFrameHeader::default()
-    };
-    scene.cameras[..frame.cameras.len()].copy_from_slice(&frame.cameras);
-    scene
+        &frame.cameras,
+        frame.world_from_gripper,
+        frame.gripper_closed,
+        frame.anchor_points,
+    )
 }

@@ -30,17 +30,13 @@ pub fn encode_header(
     gripper_closed: bool,
     anchor_points: usize,
 ) -> SceneFrameHeader {
-    let n = cameras.len().min(MAX_CAMERAS);
-    let mut wire = SceneFrameHeader {
+    SceneFrameHeader::new(
         header,
-        camera_count: n as u32,
-        gripper_closed: u32::from(gripper_closed),
-        world_from_gripper: pose_to_array(world_from_gripper),
-        anchor_points: anchor_points as u32,
-        ..SceneFrameHeader::default()
-    };
-    wire.cameras[..n].copy_from_slice(&cameras[..n]);
-    wire
+        cameras,
+        pose_to_array(world_from_gripper),
+        gripper_closed,
+        anchor_points as u32,
+    )
 }
 
 /// A checked scene frame: its header and points as they lie in the sample.
