@@ -974,7 +974,7 @@ fn a_tiny_evaluation_writes_a_table_and_json_that_agree() {
         table.contains("| layout-easy | retarget | pick-place |"),
         "{table}"
     );
-    assert!(out.join("results.png").exists());
+    assert!(out.join("results.svg").exists());
     // Distinct task seeds, each episode replayable from its index, in episode order.
     assert_ne!(episodes[0]["task_seed"], episodes[1]["task_seed"]);
     assert_eq!(episodes[0]["episode"], 0);

@@ -1,6 +1,6 @@
 //! A training run in a folder: `config.json`, `log.csv` (step, loss, validation loss, learning
 //! rate, samples/s), `state.safetensors` (to resume), `policy.safetensors` (the EMA weights the
-//! daemon loads) and `loss.png` (the curves).
+//! daemon loads) and `loss.svg` (the curves).
 
 use std::{
     collections::HashMap,
@@ -202,7 +202,7 @@ fn checkpoint(trainer: &Trainer, dir: &Path, log: &[LogLine]) -> Result<(), Trai
         ),
     ]);
     trainer.save_policy(&dir.join("policy.safetensors"), &info)?;
-    loss_png(log, &dir.join("loss.png"))
+    loss_chart(log, &dir.join("loss.svg"))
 }
 
 fn write_line(f: &mut std::fs::File, l: &LogLine) -> std::io::Result<()> {
@@ -215,6 +215,21 @@ fn write_line(f: &mut std::fs::File, l: &LogLine) -> std::io::Result<()> {
         l.lr,
         l.samples_per_s
     )
+}
+
+/// Draws `run_dir/loss.svg` again from `run_dir/log.csv` (a run's curves, e.g. after the chart
+/// changed); returns the log lines drawn.
+pub fn redraw_loss_chart(run_dir: &Path) -> Result<usize, TrainError> {
+    let path = run_dir.join("log.csv");
+    let log = read_log(&path, u64::MAX);
+    if log.is_empty() {
+        return Err(TrainError::io(
+            &path,
+            std::io::Error::new(std::io::ErrorKind::InvalidData, "no log lines to draw"),
+        ));
+    }
+    loss_chart(&log, &run_dir.join("loss.svg"))?;
+    Ok(log.len())
 }
 
 /// The log lines of an earlier run up to `step` (a resumed run continues its log).
@@ -238,8 +253,8 @@ fn read_log(path: &Path, step: u64) -> Vec<LogLine> {
         .collect()
 }
 
-/// Draws the training (blue) and validation (red) loss on a log scale against the step.
-pub fn loss_png(log: &[LogLine], path: &Path) -> Result<(), TrainError> {
+/// Draws the training (blue) and validation (red) loss on a log scale against the step (SVG).
+pub fn loss_chart(log: &[LogLine], path: &Path) -> Result<(), TrainError> {
     let chart = LineChart {
         title: "training loss".into(),
         x: Axis::linear("step"),
@@ -261,5 +276,9 @@ pub fn loss_png(log: &[LogLine], path: &Path) -> Result<(), TrainError> {
             ),
         ],
     };
-    chart.draw(640, 360).write_png(path).map_err(io_err(path))
+    chart
+        .draw(640, 360)
+        .map_err(|e| TrainError::io(path, std::io::Error::other(e)))?
+        .write(path)
+        .map_err(io_err(path))
 }

@@ -141,9 +141,15 @@ fn a_resumed_run_continues_exactly() {
     assert_eq!(resumed.network.params.values, a.network.params.values);
     assert_eq!(resumed.ema, a.ema);
     assert_eq!(resumed.optimizer, a.optimizer);
-    for file in ["policy.safetensors", "loss.png", "log.csv", "config.json"] {
+    for file in ["policy.safetensors", "loss.svg", "log.csv", "config.json"] {
         assert!(dir.path().join("b").join(file).exists(), "{file}");
     }
+    // The chart is drawn again from the log; a folder without a log is refused, naming it.
+    std::fs::remove_file(dir.path().join("b/loss.svg")).unwrap();
+    let lines = matching_train::run::redraw_loss_chart(&dir.path().join("b")).unwrap();
+    assert!(lines > 0 && dir.path().join("b/loss.svg").exists());
+    let none = matching_train::run::redraw_loss_chart(dir.path()).unwrap_err();
+    assert!(none.to_string().contains("log.csv"), "{none}");
     // A state from a run of another config is refused, naming what differs.
     let other = TrainConfig {
         steps: 20,

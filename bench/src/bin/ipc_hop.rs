@@ -245,7 +245,7 @@ fn cdf_chart(name: &str, line: &serde_json::Map<String, serde_json::Value>) -> L
             Series::new(t, colour, points)
         })
         .collect();
-    LineChart::latency_cdf(&format!("one hop: {name}"), "latency (us)", series)
+    LineChart::latency_cdf(&format!("one hop: {name}"), "latency (µs)", series)
 }
 
 /// One IPC hop, iceoryx2 beside a Unix socket and TCP over loopback.
@@ -307,12 +307,12 @@ fn main() -> anyhow::Result<()> {
             line["tcp-loopback"]["p99_ns"]
         );
         let plot = out.join(format!(
-            "ipc-hop-{}.png",
+            "ipc-hop-{}.svg",
             name.to_lowercase().replace([' ', '.'], "-")
         ));
         cdf_chart(name, &line)
-            .draw(480, 300)
-            .write_png(&plot)
+            .draw(480, 300)?
+            .write(&plot)
             .with_context(|| format!("writing {}", plot.display()))?;
         line.insert("plot".into(), plot.display().to_string().into());
         rows.push(serde_json::Value::Object(line));

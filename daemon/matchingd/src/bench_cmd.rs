@@ -214,14 +214,14 @@ pub fn measure(
         if case.loaded { "loaded" } else { "idle" }
     );
     cdf_chart(&name, &hist)
-        .draw(560, 320)
-        .write_png(&out.join(format!("{name}.png")))
-        .with_context(|| format!("writing {name}.png in {}", out.display()))?;
+        .draw(560, 320)?
+        .write(&out.join(format!("{name}.svg")))
+        .with_context(|| format!("writing {name}.svg in {}", out.display()))?;
     let mut result = serde_json::json!({
         "camera_hz": case.camera_hz,
         "cameras": case.cameras,
         "second_core": if case.loaded { "loaded" } else { "idle" },
-        "plot": format!("{name}.png"),
+        "plot": format!("{name}.svg"),
     });
     for ((key, _), h) in STAGES.iter().zip(&hist) {
         result[*key] = summary(h);

@@ -538,7 +538,7 @@ fn write_outputs(
     json.insert("episodes".into(), serde_json::to_value(results)?);
     std::fs::write(&json_path, serde_json::to_string_pretty(&json)?)
         .with_context(|| format!("writing {}", json_path.display()))?;
-    bar_chart(&summary(results), &options.out.join("results.png"))?;
+    bar_chart(&summary(results), &options.out.join("results.svg"))?;
     println!("{md}");
     println!("results: {} and {}", md_path.display(), json_path.display());
     Ok(())
@@ -561,8 +561,8 @@ fn family_bars(rows: &BTreeMap<String, (usize, usize, f64)>) -> Vec<Bar> {
 
 /// The success rate per family as a bar chart (see [`family_bars`]).
 fn bar_chart(rows: &BTreeMap<String, (usize, usize, f64)>, path: &Path) -> anyhow::Result<()> {
-    matching_plot::bar_chart(&family_bars(rows))
-        .write_png(path)
+    matching_plot::bar_chart(&family_bars(rows))?
+        .write(path)
         .with_context(|| format!("writing {}", path.display()))
 }
 
@@ -756,11 +756,13 @@ mod tests {
         assert!((bars[0].fraction - 0.75).abs() < 1e-9);
         assert_eq!((bars[1].above.as_str(), bars[1].fraction), ("0%", 0.0));
         let dir = tempfile::tempdir().unwrap();
-        let path = dir.path().join("chart.png");
+        let path = dir.path().join("chart.svg");
         bar_chart(&rows, &path).unwrap();
-        let decoder =
-            png::Decoder::new(std::io::BufReader::new(std::fs::File::open(&path).unwrap()));
-        let info = decoder.read_info().unwrap();
-        assert_eq!(info.info().width, 20 + 2 * matching_plot::BAR_PITCH);
+        let svg = std::fs::read_to_string(&path).unwrap();
+        assert!(svg.contains(&format!("width=\"{}\"", 20 + 2 * matching_plot::BAR_PITCH)));
+        assert!(
+            svg.contains("\nopen-hinge\n") && svg.contains("\n75%\n"),
+            "{svg}"
+        );
     }
 }

@@ -129,7 +129,7 @@ enum Command {
         config: PathBuf,
     },
     /// Closed-loop evaluation at one of the paper's levels, every episode through the real
-    /// daemon; writes results.md, results.json and results.png.
+    /// daemon; writes results.md, results.json and results.svg.
     Eval(matchingd::eval_cmd::EvalOptions),
     /// MatchingEngine: generate and inspect synthetic datasets.
     Dataset {

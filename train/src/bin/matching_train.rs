@@ -155,6 +155,11 @@ enum Command {
         #[arg(long, default_value_t = 1)]
         seed: u64,
     },
+    /// Draws a run's `loss.svg` again from its `log.csv`.
+    PlotLoss {
+        /// The run's folder (`train --out`).
+        run: PathBuf,
+    },
     /// Occupancy pre-training of the local geometry encoder on simulator meshes; writes a policy
     /// checkpoint whose encoder is trained (the rest freshly initialised) for `train --init`.
     PretrainEncoder {
@@ -500,6 +505,14 @@ fn main() -> anyhow::Result<()> {
                     }
                 }
             }
+            Ok(())
+        }
+        Command::PlotLoss { run } => {
+            let lines = matching_train::run::redraw_loss_chart(&run)?;
+            println!(
+                "{}: {lines} log lines drawn",
+                run.join("loss.svg").display()
+            );
             Ok(())
         }
         Command::PretrainEncoder {
