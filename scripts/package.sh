@@ -17,6 +17,7 @@
 # .deb's path last.
 set -euo pipefail
 cd "$(dirname "$0")/.."
+fail() { echo "package.sh: $*" >&2; exit 1; }
 . scripts/require-toolchain.sh
 require_toolchain
 
@@ -40,7 +41,10 @@ sudo=""
 [ "$(id -u)" -ne 0 ] && sudo="sudo -n"
 if ! command -v lintian >/dev/null 2>&1; then
   echo "installing lintian (apt-get install lintian)"
-  $sudo apt-get install -y -q lintian >/dev/null
+  # A fresh image may have no package lists yet: update them once when the install finds none.
+  $sudo apt-get install -y -q lintian >/dev/null 2>&1 \
+    || { $sudo apt-get update -q >/dev/null && $sudo apt-get install -y -q lintian >/dev/null; } \
+    || fail "could not install lintian (sudo apt-get install lintian)"
 fi
 
 out="$(mktemp -d)"
@@ -51,7 +55,6 @@ cleanup() {
   rm -rf "$root" "$out"
 }
 trap cleanup EXIT
-fail() { echo "package.sh: $*" >&2; exit 1; }
 
 echo "== cargo deb ($profile)"
 if [ "$profile" = dev ]; then
