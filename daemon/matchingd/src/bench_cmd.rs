@@ -278,16 +278,15 @@ pub fn run(seconds: u64, out: PathBuf, quick: bool) -> anyhow::Result<()> {
     );
     println!("|---|---|---|---|---|---|---|");
     let progress = crate::progress::bar(cases.len() as u64 * seconds, "s");
-    for case in cases {
+    for (done, case) in cases.into_iter().enumerate() {
         progress.set_message(format!(
             "{} Hz, {} cameras, 2nd core {}",
             case.camera_hz,
             case.cameras,
             if case.loaded { "loaded" } else { "idle" }
         ));
-        let first_second = progress.position();
         let r = measure(case, seconds, &out, &progress)?;
-        progress.set_position(first_second + seconds);
+        progress.set_position((done as u64 + 1) * seconds);
         let cell = |k: &str| {
             format!(
                 "{:.1} / {:.1}",

@@ -196,14 +196,21 @@ fn wait_lockstep(
 /// answer, so this only fires when it is gone).
 const LOCKSTEP_STANDSTILL: Duration = Duration::from_secs(60);
 
-/// Writes `config` to `<data-dir>/matchingd.toml`, starts this binary's `run` on it and waits
-/// until the four simulator roles report.
-pub fn start_on_sim(config: &Config, record: Option<&Path>) -> anyhow::Result<(Daemon, Client)> {
+/// Writes `config` to `<data-dir>/matchingd.toml` (created when missing), for the roles to
+/// read; that file's path.
+pub fn write_in_data_dir(config: &Config) -> anyhow::Result<std::path::PathBuf> {
     let dir = &config.data_dir;
     std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
     let written = dir.join("matchingd.toml");
     std::fs::write(&written, toml_of(config)?)
         .with_context(|| format!("writing {}", written.display()))?;
+    Ok(written)
+}
+
+/// Writes `config` to `<data-dir>/matchingd.toml`, starts this binary's `run` on it and waits
+/// until the four simulator roles report.
+pub fn start_on_sim(config: &Config, record: Option<&Path>) -> anyhow::Result<(Daemon, Client)> {
+    let written = write_in_data_dir(config)?;
     let daemon = Daemon::start(&std::env::current_exe()?, &written, record)?;
     let client = Client::connect(&config.instance)?;
     wait_for_roles(

@@ -165,16 +165,11 @@ fn config_of(
 /// `matchingd run`: the supervisor on the resolved config. The embedded default is written to
 /// `<data-dir>/matchingd.toml` first, for the roles to read.
 fn run_daemon(explicit: Option<PathBuf>, record: Option<PathBuf>) -> anyhow::Result<()> {
-    use anyhow::Context;
     let (config, source) = config_of(explicit.as_deref())?;
     let path = match source {
         matchingd::config::ConfigSource::File(path) => path,
         matchingd::config::ConfigSource::Embedded => {
-            let path = config.data_dir.join("matchingd.toml");
-            std::fs::create_dir_all(&config.data_dir)
-                .with_context(|| format!("creating {}", config.data_dir.display()))?;
-            std::fs::write(&path, matchingd::demo_cmd::toml_of(&config)?)
-                .with_context(|| format!("writing {}", path.display()))?;
+            let path = matchingd::demo_cmd::write_in_data_dir(&config)?;
             tracing::info!(
                 "no config file (no --config, no {}): the embedded default, data in {}",
                 matchingd::config::SYSTEM_CONFIG,

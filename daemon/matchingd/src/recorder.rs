@@ -37,6 +37,7 @@ use matching_ipc_schema::{
     ActionChunk, ArmCommand, CloudPoint, GRIPPER_NODES, KeypointFrame, KeypointGraphHeader,
     MAX_JOINTS, NO_ANCHOR, RobotState, SCENE_NODES, SceneFrameHeader, services as names,
 };
+use matching_plot::PALETTE;
 use serde::Serialize;
 
 use crate::config::Config;
@@ -59,10 +60,14 @@ impl Clock {
         }
     }
 
-    /// Monotonic `nanos` as Unix time.
+    /// Monotonic `nanos` as Unix nanoseconds.
+    fn unix(&self, nanos: u64) -> u64 {
+        (i128::from(nanos) + self.wall_minus_monotonic).clamp(0, i128::from(u64::MAX)) as u64
+    }
+
+    /// Monotonic `nanos` as a Unix timestamp.
     fn wall(&self, nanos: u64) -> Timestamp {
-        let unix = (i128::from(nanos) + self.wall_minus_monotonic).clamp(0, i128::from(u64::MAX));
-        stamp(unix as u64)
+        stamp(self.unix(nanos))
     }
 
     /// The log time of a message logged now.
@@ -167,16 +172,6 @@ fn coloured_cloud(
     }
 }
 
-/// Object colours of the keypoint graph's scene nodes (by object index, cycling).
-const OBJECT_COLOURS: [[u8; 3]; 6] = [
-    [230, 25, 75],
-    [60, 180, 75],
-    [0, 130, 200],
-    [245, 130, 48],
-    [145, 30, 180],
-    [255, 225, 25],
-];
-
 /// `/arm_command`: what the planner commands besides the pose (`/arm_command/target`).
 #[derive(Serialize, schemars::JsonSchema)]
 pub struct CommandedArm {
@@ -184,7 +179,7 @@ pub struct CommandedArm {
     pub episode: u64,
     /// The gripper is commanded closed.
     pub gripper_close: bool,
-    /// Why the arm holds (`none` when it moves to the command).
+    /// Why the arm holds (`moving` when it does not: see `matchingd status`).
     pub hold: String,
     /// The IK joint targets (empty without an arm configured), rad or m.
     pub joint_targets: Vec<f32>,
@@ -217,27 +212,24 @@ struct Channels {
     chunk: Channel<PosesInFrame>,
 }
 
+/// One channel per camera, `/camera_N/<what>`.
+fn per_camera<T: foxglove::Encode>(context: &Arc<Context>, what: &str) -> Vec<Channel<T>> {
+    (0..matching_ipc_schema::MAX_CAMERAS)
+        .map(|c| {
+            context
+                .channel_builder(format!("/camera_{c}/{what}"))
+                .build()
+        })
+        .collect()
+}
+
 impl Channels {
     fn new(context: &Arc<Context>) -> Self {
-        let per_camera = |what: &str| {
-            (0..matching_ipc_schema::MAX_CAMERAS)
-                .map(|c| format!("/camera_{c}/{what}"))
-                .collect::<Vec<_>>()
-        };
         Self {
             clock: Clock::new(),
-            clouds: per_camera("points")
-                .into_iter()
-                .map(|t| context.channel_builder(t).build())
-                .collect(),
-            images: per_camera("image")
-                .into_iter()
-                .map(|t| context.channel_builder(t).build())
-                .collect(),
-            calibrations: per_camera("calibration")
-                .into_iter()
-                .map(|t| context.channel_builder(t).build())
-                .collect(),
+            clouds: per_camera(context, "points"),
+            images: per_camera(context, "image"),
+            calibrations: per_camera(context, "calibration"),
             camera_poses: RefCell::new(vec![None; matching_ipc_schema::MAX_CAMERAS]),
             anchors: context.channel_builder("/ground_truth/anchors").build(),
             tf: context.channel_builder("/tf").build(),
@@ -325,15 +317,13 @@ impl Channels {
             },
             self.clock.log_time(),
         );
-        let deadline = self.clock.wall(c.deadline_nanos);
         self.commanded.log_with_time(
             &CommandedArm {
                 episode: c.episode_id,
                 gripper_close: c.gripper_close != 0,
                 hold: crate::status_cmd::hold_name(c.hold).to_owned(),
                 joint_targets: c.joint_targets[..(c.joint_count as usize).min(MAX_JOINTS)].to_vec(),
-                deadline_unix_nanos: u64::from(deadline.sec()) * 1_000_000_000
-                    + u64::from(deadline.nsec()),
+                deadline_unix_nanos: self.clock.unix(c.deadline_nanos),
             },
             self.clock.log_time(),
         );
@@ -365,8 +355,8 @@ impl Channels {
         let scene = (0..SCENE_NODES)
             .filter(|&i| current.scene_valid[i] != 0)
             .map(|i| {
-                let colour =
-                    OBJECT_COLOURS[current.scene_object[i] as usize % OBJECT_COLOURS.len()];
+                // Objects told apart by the charts' palette (by object index, cycling).
+                let colour = PALETTE[current.scene_object[i] as usize % PALETTE.len()];
                 (current.scene_nodes[i], colour)
             });
         let gripper = (0..GRIPPER_NODES).map(|i| (current.gripper_nodes[i], [255, 255, 255]));
@@ -427,13 +417,8 @@ pub fn metadata(config: &Config) -> anyhow::Result<BTreeMap<String, String>> {
 }
 
 /// Records until `stop` is set: writes `sinks.file` (through the Foxglove SDK's MCAP writer) and
-/// serves the live view. `bound` is sent the live view's port once it listens.
-pub fn record(
-    config: &Config,
-    sinks: &Sinks,
-    stop: Arc<AtomicBool>,
-    bound: Option<std::sync::mpsc::Sender<u16>>,
-) -> anyhow::Result<()> {
+/// serves the live view.
+pub fn record(config: &Config, sinks: &Sinks, stop: Arc<AtomicBool>) -> anyhow::Result<()> {
     let instance = &config.instance;
     let context = Context::new();
     let writer = sinks
@@ -464,9 +449,6 @@ pub fn record(
                 "live view on ws://{address}:{} (Foxglove: Open connection → Foxglove WebSocket)",
                 server.port()
             );
-            if let Some(bound) = &bound {
-                let _ = bound.send(server.port());
-            }
             anyhow::Ok(server)
         })
         .transpose()?;

@@ -110,7 +110,7 @@ pub fn run(config: &Config, config_path: &Path, record: Option<&Path>) -> anyhow
         if let Some(file) = &sinks.file {
             tracing::info!(file = %file.display(), "supervisor: recording");
         }
-        std::thread::spawn(move || crate::recorder::record(&recorded, &sinks, stop, None))
+        std::thread::spawn(move || crate::recorder::record(&recorded, &sinks, stop))
     });
     let mut roles: BTreeMap<u32, Managed> = BTreeMap::new();
     for &name in &config.supervisor.roles {
