@@ -927,6 +927,48 @@ fn a_configured_checkpoint_runs_the_diffusion_policy() {
     );
 }
 
+/// `policy.device = "gpu"`: `matchingd demo` succeeds with the learned policy on the first wgpu
+/// adapter (Mesa's software Vulkan in CI), or, where none exists, on the CPU with the reason
+/// logged. The lockstep clock makes the outcome independent of how slow the adapter is.
+#[test]
+fn on_the_gpu_the_learned_policy_drives_the_demo_to_success() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("matchingd.toml");
+    std::fs::write(
+        &path,
+        "[policy]\nkind = \"learned\"\ndevice = \"gpu\"\n[sim]\nclock = \"lockstep\"\n",
+    )
+    .unwrap();
+    let out = std::process::Command::new(matchingd_e2e::matchingd())
+        .arg("demo")
+        .arg("--config")
+        .arg(&path)
+        .arg("--out")
+        .arg(dir.path().join("out"))
+        .args(["--timeout-s", "300"])
+        .output()
+        .unwrap();
+    let (stdout, stderr) = (
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr),
+    );
+    assert!(out.status.success(), "{stdout}\n{stderr}");
+    assert!(stdout.contains("episode 1: SUCCESS"), "{stdout}");
+    let ready = stderr
+        .lines()
+        .find(|l| l.contains("policy: ready"))
+        .unwrap_or_else(|| panic!("no policy: ready line in\n{stderr}"));
+    if ready.contains("device=\"cpu\"") {
+        assert!(
+            stderr.contains("policy.device = \"gpu\"") && stderr.contains("runs on the CPU"),
+            "on the CPU without saying why:\n{stderr}"
+        );
+        eprintln!("no wgpu adapter here: the demo ran on the CPU fallback");
+    } else {
+        eprintln!("{ready}");
+    }
+}
+
 /// Runs `matchingd eval ARGS --out OUT` and returns its results.json.
 fn evaluate(args: &[&str], out: &Path) -> serde_json::Value {
     let status = std::process::Command::new(matchingd_e2e::matchingd())

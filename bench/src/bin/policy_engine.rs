@@ -10,8 +10,9 @@
 //! so they run from cache where the step streams from memory: the bounds are optimistic. A
 //! step at the baseline vector width (`engine::simd`) is measured beside the best one.
 //!
-//! `cargo run --release -p matching-bench --bin policy-engine [-- --quick] [--width W] [--blocks B]`
-//! (another network size than the default, to weigh a size's latency against its learning)
+//! `cargo run --release -p matching-bench --bin policy-engine [-- --quick] [--width W] [--blocks B]
+//! [--device gpu]` (another network size than the default, to weigh a size's latency against its
+//! learning; `--device gpu`: the same chunks on the first wgpu adapter, beside the CPU's)
 
 use std::time::Instant;
 
@@ -226,6 +227,43 @@ struct Args {
     /// The network's transformer blocks (default: the default network's).
     #[arg(long)]
     blocks: Option<usize>,
+    /// Where the chunk runs: `cpu`, or `gpu` (the first wgpu adapter, beside the CPU's chunk in
+    /// the same run; training stays on the CPU).
+    #[arg(long, value_enum, default_value_t = Device::Cpu)]
+    device: Device,
+}
+
+/// Where the chunk runs (`--device`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+enum Device {
+    /// The CPU engine.
+    Cpu,
+    /// The first wgpu adapter (`matching_policy_gpu`).
+    Gpu,
+}
+
+/// Chunk latencies of `policy` on `graph`: cold (every chunk a new episode) and warm (the chunks
+/// of one episode, one after another), `chunks` of each after 5 to warm up.
+fn chunk_latencies(
+    policy: &mut DiffusionPolicy,
+    graph: &KeypointGraph,
+    chunks: usize,
+) -> anyhow::Result<[Histogram<u64>; 2]> {
+    let mut cold = Histogram::<u64>::new(3)?;
+    let mut warm = Histogram::<u64>::new(3)?;
+    for (histogram, reset) in [(&mut cold, true), (&mut warm, false)] {
+        for i in 0..chunks + 5 {
+            if reset {
+                policy.reset();
+            }
+            let t = Instant::now();
+            policy.predict(graph, &[])?;
+            if i >= 5 {
+                histogram.record(t.elapsed().as_nanos() as u64)?;
+            }
+        }
+    }
+    Ok([cold, warm])
 }
 
 fn main() -> anyhow::Result<()> {
@@ -245,21 +283,28 @@ fn main() -> anyhow::Result<()> {
     let g = full_graph(&mut rng, 2);
     let mut policy = DiffusionPolicy::new(net.clone(), SamplerConfig::default());
     let chunks = if quick { 30 } else { 300 };
-    // Cold: every chunk a new episode. Warm: the chunks of one episode, one after another.
-    let mut cold = Histogram::<u64>::new(3)?;
-    let mut warm = Histogram::<u64>::new(3)?;
-    for (histogram, reset) in [(&mut cold, true), (&mut warm, false)] {
-        for i in 0..chunks + 5 {
-            if reset {
-                policy.reset();
-            }
-            let t = Instant::now();
-            policy.predict(&g, &[])?;
-            if i >= 5 {
-                histogram.record(t.elapsed().as_nanos() as u64)?;
-            }
+    let [cold, warm] = chunk_latencies(&mut policy, &g, chunks)?;
+    // The same chunks on the device, beside the CPU's.
+    let on_device = match args.device {
+        Device::Cpu => serde_json::Value::Null,
+        Device::Gpu => {
+            let forward = matching_policy_gpu::GpuForward::new(&net)?;
+            let mut policy = DiffusionPolicy::on(Box::new(forward), SamplerConfig::default());
+            let [gpu_cold, gpu_warm] = chunk_latencies(&mut policy, &g, chunks)?;
+            let p50 = |h: &Histogram<u64>| percentile_ms(h, 0.5);
+            serde_json::json!({
+                "adapter": policy.device(),
+                "cold_demo_recomputed": {
+                    "p50_ms": p50(&gpu_cold), "p99_ms": percentile_ms(&gpu_cold, 0.99),
+                    "cpu_over_gpu_at_p50": p50(&cold) / p50(&gpu_cold),
+                },
+                "warm_demo_cached": {
+                    "p50_ms": p50(&gpu_warm), "p99_ms": percentile_ms(&gpu_warm, 0.99),
+                    "cpu_over_gpu_at_p50": p50(&warm) / p50(&gpu_warm),
+                },
+            })
         }
-    }
+    };
     // FLOPs of a chunk: demo (cold only) + current + 4 × action segment.
     let mut batch = Batch::new(
         &config,
@@ -316,6 +361,7 @@ fn main() -> anyhow::Result<()> {
                 "share_of_peak_at_p50": gflops(warm_flop, percentile_ms(&warm, 0.5)) / peak,
             },
         },
+        "chunk_on_gpu": on_device,
         "training": training,
     });
     println!("{}", serde_json::to_string_pretty(&report)?);

@@ -250,6 +250,20 @@ pub enum PolicyKind {
     Retarget,
 }
 
+/// Where the learned policy's network runs (`policy.device`).
+#[derive(
+    Debug, Clone, Copy, Deserialize, Serialize, PartialEq, Eq, Default, ValueEnum, JsonSchema,
+)]
+#[serde(rename_all = "kebab-case")]
+pub enum PolicyDevice {
+    /// This machine's CPU engine.
+    #[default]
+    Cpu,
+    /// The first GPU wgpu finds (Vulkan, Metal or DX12), the demo segment cached on it; the CPU,
+    /// with a logged reason, when there is none or this build lacks the `gpu` feature.
+    Gpu,
+}
+
 /// How the simulator's time runs (`sim.clock`).
 #[derive(
     Debug, Clone, Copy, Deserialize, Serialize, PartialEq, Eq, Default, ValueEnum, JsonSchema,
@@ -438,6 +452,9 @@ pub struct PolicyConfig {
     /// The learned policy's checkpoint (safetensors, see `matching_policy::checkpoint`); the one
     /// shipped in the build (`models/default/policy.safetensors`) when unset.
     pub checkpoint: Option<PathBuf>,
+    /// Where the learned policy's network runs: `cpu`, or `gpu` (wgpu; falls back to the CPU,
+    /// with a logged reason, when no adapter is found).
+    pub device: PolicyDevice,
     /// DDIM steps per chunk (METHOD.md: 4).
     pub denoising_steps: usize,
     /// Seed of the sampler's noise (each chunk of an episode adds its index).
@@ -449,6 +466,7 @@ impl Default for PolicyConfig {
         Self {
             kind: PolicyKind::default(),
             checkpoint: None,
+            device: PolicyDevice::default(),
             denoising_steps: 4,
             seed: 0,
         }

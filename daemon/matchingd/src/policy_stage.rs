@@ -5,32 +5,58 @@
 use anyhow::Context;
 use matching_correspond::KeypointGraph;
 use matching_policy::{
-    Action, DiffusionPolicy, Policy, PolicyError, RetargetPolicy, diffusion::SamplerConfig,
+    Action, CpuForward, DiffusionPolicy, Policy, PolicyError, RetargetPolicy, SegmentForward,
+    diffusion::SamplerConfig, network::Network,
 };
 
 use crate::{
     codec::{chunk::Chunk, chunk_request::EpisodeRequest, episode::EpisodeCommand},
-    config::Config,
+    config::{Config, PolicyDevice},
     episode_store,
 };
 
-/// The policy of `config`: the diffusion policy of its checkpoint, or the retargeting baseline.
+/// The policy of `config`: the diffusion policy of its checkpoint on `policy.device`, or the
+/// retargeting baseline.
 pub fn policy_of(config: &Config) -> anyhow::Result<Box<dyn Policy>> {
     Ok(if config.policy.is_learned() {
         let checkpoint = config
             .policy
             .load_checkpoint()
             .context("loading the policy checkpoint")?;
-        Box::new(DiffusionPolicy::new(
-            checkpoint.network,
-            SamplerConfig {
-                steps: config.policy.denoising_steps,
-                seed: config.policy.seed,
-            },
-        ))
+        let sampler = SamplerConfig {
+            steps: config.policy.denoising_steps,
+            seed: config.policy.seed,
+        };
+        let forward = match config.policy.device {
+            PolicyDevice::Cpu => Box::new(CpuForward::new(checkpoint.network)),
+            PolicyDevice::Gpu => forward_on_gpu(checkpoint.network),
+        };
+        Box::new(DiffusionPolicy::on(forward, sampler))
     } else {
         Box::new(RetargetPolicy::default())
     })
+}
+
+/// `network` on the first GPU wgpu finds; on the CPU, with the reason logged, without one.
+#[cfg(feature = "gpu")]
+fn forward_on_gpu(network: Network) -> Box<dyn SegmentForward> {
+    match matching_policy_gpu::GpuForward::new(&network) {
+        Ok(forward) => Box::new(forward),
+        Err(e) => {
+            tracing::warn!("policy.device = \"gpu\": {e}; the policy runs on the CPU");
+            Box::new(CpuForward::new(network))
+        }
+    }
+}
+
+/// `network` on the CPU: this build has no GPU path (the reason is logged).
+#[cfg(not(feature = "gpu"))]
+fn forward_on_gpu(network: Network) -> Box<dyn SegmentForward> {
+    tracing::warn!(
+        "policy.device = \"gpu\": this matchingd was built without the `gpu` feature; the \
+         policy runs on the CPU"
+    );
+    Box::new(CpuForward::new(network))
 }
 
 /// The chunk that answers `asked` on `graph`, captured at `capture_nanos`: the seed brought
@@ -118,6 +144,11 @@ impl PolicyStage {
     /// The policy's name.
     pub fn name(&self) -> &'static str {
         self.policy.name()
+    }
+
+    /// Where the policy runs ("cpu", or its device adapter's name).
+    pub fn device(&self) -> String {
+        self.policy.device()
     }
 
     /// The running episode (0: none).

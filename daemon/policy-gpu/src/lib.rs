@@ -15,6 +15,7 @@
 use std::collections::HashMap;
 
 use matching_policy::{
+    PolicyError, SegmentForward,
     input::{Batch, Segment},
     network::{Network, OUTPUT_WIDTH},
 };
@@ -40,6 +41,9 @@ pub enum GpuError {
     /// Reading the result back failed.
     #[error("reading back from the GPU: {0}")]
     Readback(String),
+    /// A segment was run before the segments it reads.
+    #[error("{0}")]
+    Order(String),
 }
 
 const NONE: u32 = u32::MAX;
@@ -89,9 +93,12 @@ impl Kernel {
     }
 }
 
-/// Offsets (in f32 or u32 elements) into the arena and index buffers, bump-allocated.
+/// One segment's work: offsets (in f32 or u32 elements) into the arena, bump-allocated from
+/// `base` (where the earlier segments' values end), and into its own index buffer.
 #[derive(Debug, Default)]
 struct Plan {
+    base: usize,
+    /// The initial values of `base..arena_len` (zeros past the last initialised allocation).
     arena: Vec<f32>,
     arena_len: usize,
     index: Vec<u32>,
@@ -99,12 +106,21 @@ struct Plan {
 }
 
 impl Plan {
+    /// A plan whose allocations start at arena element `base`.
+    fn starting_at(base: usize) -> Self {
+        Self {
+            base,
+            arena_len: base,
+            ..Self::default()
+        }
+    }
+
     /// Room for `len` values, optionally initialised from `data`.
     fn alloc(&mut self, len: usize, data: Option<&[f32]>) -> u32 {
         let at = self.arena_len;
         self.arena_len += len.max(1);
         if let Some(d) = data {
-            self.arena.resize(at, 0.0);
+            self.arena.resize(at - self.base, 0.0);
             self.arena.extend_from_slice(d);
         }
         at as u32
@@ -183,6 +199,7 @@ impl Plan {
 }
 
 /// The network's weights on a device, with one compute pipeline per op.
+#[derive(Debug)]
 pub struct GpuNetwork {
     network: Network,
     device: wgpu::Device,
@@ -295,6 +312,11 @@ impl GpuNetwork {
         &self.adapter
     }
 
+    /// The network whose weights are on the device.
+    pub fn network(&self) -> &Network {
+        &self.network
+    }
+
     fn param(&self, name: &str) -> Result<u32, GpuError> {
         self.offsets
             .get(name)
@@ -340,22 +362,71 @@ impl GpuNetwork {
     /// Runs every segment of `batch` (actions set) and returns the action gripper nodes'
     /// outputs, `[action rows, 7]`, as the CPU's `Network::forward` does.
     pub fn forward(&self, batch: &Batch) -> Result<Vec<f32>, GpuError> {
-        let (plan, output, output_len) = self.plan(batch)?;
-        self.run(&plan, output, output_len)
+        let mut workspace = GpuWorkspace::default();
+        for segment in Segment::ALL {
+            self.forward_segment(&mut workspace, batch, segment)?;
+        }
+        Ok(workspace.output)
     }
 
-    fn plan(&self, batch: &Batch) -> Result<(Plan, u32, usize), GpuError> {
+    /// Runs one segment of `batch` on the values `workspace` holds of the segments before it, as
+    /// the CPU's `Network::forward_segment` does: the demo segment first (it lays the workspace out
+    /// for the batch's rows), then the current, then the action segment, each rerun as often as
+    /// its input changes. Returns the action segment's outputs, `[action rows, 7]` (empty for the
+    /// context segments).
+    pub fn forward_segment<'w>(
+        &self,
+        workspace: &'w mut GpuWorkspace,
+        batch: &Batch,
+        segment: Segment,
+    ) -> Result<&'w [f32], GpuError> {
+        let c = self.network.config;
+        let index = segment as usize;
+        if segment == Segment::Demo {
+            workspace.lay_out(c.blocks, batch.total_rows * c.width);
+        } else if workspace.total_rows != batch.total_rows {
+            return Err(GpuError::Order(format!(
+                "the {segment:?} segment of a batch of {} rows needs that batch's demo segment \
+                 first",
+                batch.total_rows
+            )));
+        }
+        workspace.total_rows = batch.total_rows;
+        let base = match index.checked_sub(1) {
+            None => workspace.kv_end,
+            Some(before) => workspace.ends[before].ok_or_else(|| {
+                GpuError::Order(format!(
+                    "the {segment:?} segment needs the {:?} segment first",
+                    Segment::ALL[before]
+                ))
+            })?,
+        };
+        let mut plan = Plan::starting_at(base);
+        let output = self.plan_segment(&mut plan, &workspace.kv, batch, segment)?;
+        workspace.ends[index] = Some(plan.arena_len);
+        for later in &mut workspace.ends[index + 1..] {
+            *later = None;
+        }
+        workspace.output.clear();
+        self.run(workspace, &plan, output)?;
+        Ok(&workspace.output)
+    }
+
+    /// Plans `segment` of `batch` into `plan`, its keys and values into `kv`; returns where the
+    /// action segment's outputs land and their length.
+    fn plan_segment(
+        &self,
+        plan: &mut Plan,
+        kv: &[[u32; 4]],
+        batch: &Batch,
+        segment: Segment,
+    ) -> Result<Option<(u32, usize)>, GpuError> {
         let c = self.network.config;
         let (w, heads, f) = (c.width, c.heads, c.mlp_hidden);
-        let total = batch.total_rows;
-        let mut plan = Plan::default();
-        let kv: Vec<[u32; 4]> = (0..c.blocks)
-            .map(|_| std::array::from_fn(|_| plan.alloc(total * w, None)))
-            .collect();
         let bias_cols = c.blocks * heads;
         let ew = c.edge_feature_width();
-        let mut output = (0, 0);
-        for segment in Segment::ALL {
+        let mut output = None;
+        {
             let seg = &batch.segments[segment as usize];
             let rows = seg.rows;
             let is_action = segment == Segment::Action;
@@ -375,9 +446,9 @@ impl GpuNetwork {
             let hidden = plan.alloc(points * eh, None);
             let act = plan.alloc(points * eh, None);
             let enc = plan.alloc(points * eo, None);
-            self.linear(&mut plan, points, pw, eh, pts, "encoder.in", hidden, false)?;
+            self.linear(plan, points, pw, eh, pts, "encoder.in", hidden, false)?;
             plan.elementwise(Kernel::Gelu, points * eh, hidden, act);
-            self.linear(&mut plan, points, eh, eo, act, "encoder.out", enc, false)?;
+            self.linear(plan, points, eh, eo, act, "encoder.out", enc, false)?;
             let groups = plan.indices(&seg.group_offsets);
             let geometry = plan.alloc(rows * eo, None);
             plan.push(
@@ -408,7 +479,7 @@ impl GpuNetwork {
             let fw = seg.features.len() / rows.max(1);
             let feats = plan.alloc(seg.features.len(), Some(&seg.features));
             let mut x = plan.alloc(rows * w, None);
-            self.linear(&mut plan, rows, fw, w, feats, "embed.features", x, false)?;
+            self.linear(plan, rows, fw, w, feats, "embed.features", x, false)?;
             let geometry_weight = self.param("embed.geometry.weight")?;
             plan.matmul(rows, eo, w, geometry, geometry_weight, x, None, true);
             let row0 = (seg.row_offset * w) as u32;
@@ -422,28 +493,18 @@ impl GpuNetwork {
                     // In the last block a context segment only leaves its identity keys.
                     let queries = a == 0 || !last || is_action;
                     let prefix = format!("blocks.{l}.{kind}");
-                    let normed =
-                        self.norm(&mut plan, rows, w, residual, &format!("{prefix}.norm"))?;
+                    let normed = self.norm(plan, rows, w, residual, &format!("{prefix}.norm"))?;
                     let (kb, vb) = (block_kv[2 * a], block_kv[2 * a + 1]);
                     for (part, dst) in [("k", kb), ("v", vb)] {
                         let name = format!("{prefix}.{part}");
-                        self.linear(&mut plan, rows, w, w, normed, &name, dst + row0, false)?;
+                        self.linear(plan, rows, w, w, normed, &name, dst + row0, false)?;
                     }
                     if !queries {
                         residual = NONE;
                         break;
                     }
                     let q = plan.alloc(rows * w, None);
-                    self.linear(
-                        &mut plan,
-                        rows,
-                        w,
-                        w,
-                        normed,
-                        &format!("{prefix}.q"),
-                        q,
-                        false,
-                    )?;
+                    self.linear(plan, rows, w, w, normed, &format!("{prefix}.q"), q, false)?;
                     let mixed = plan.alloc(rows * w, None);
                     plan.push(
                         Kernel::Attention,
@@ -465,25 +526,18 @@ impl GpuNetwork {
                         ],
                         [(rows * heads).div_ceil(64).max(1) as u32, 1],
                     );
-                    residual = self.residual(
-                        &mut plan,
-                        rows,
-                        w,
-                        w,
-                        residual,
-                        mixed,
-                        &format!("{prefix}.o"),
-                    )?;
+                    residual =
+                        self.residual(plan, rows, w, w, residual, mixed, &format!("{prefix}.o"))?;
                 }
                 if residual == NONE {
                     break;
                 }
                 let prefix = format!("blocks.{l}.mlp");
-                let normed = self.norm(&mut plan, rows, w, residual, &format!("{prefix}.norm"))?;
+                let normed = self.norm(plan, rows, w, residual, &format!("{prefix}.norm"))?;
                 let hidden = plan.alloc(rows * f, None);
                 let act = plan.alloc(rows * f, None);
                 self.linear(
-                    &mut plan,
+                    plan,
                     rows,
                     w,
                     f,
@@ -493,33 +547,16 @@ impl GpuNetwork {
                     false,
                 )?;
                 plan.elementwise(Kernel::Gelu, rows * f, hidden, act);
-                x = self.residual(
-                    &mut plan,
-                    rows,
-                    f,
-                    w,
-                    residual,
-                    act,
-                    &format!("{prefix}.down"),
-                )?;
+                x = self.residual(plan, rows, f, w, residual, act, &format!("{prefix}.down"))?;
             }
             if is_action {
-                let normed = self.norm(&mut plan, rows, w, x, "head.norm")?;
+                let normed = self.norm(plan, rows, w, x, "head.norm")?;
                 let out = plan.alloc(rows * OUTPUT_WIDTH, None);
-                self.linear(
-                    &mut plan,
-                    rows,
-                    w,
-                    OUTPUT_WIDTH,
-                    normed,
-                    "head.out",
-                    out,
-                    false,
-                )?;
-                output = (out, rows * OUTPUT_WIDTH);
+                self.linear(plan, rows, w, OUTPUT_WIDTH, normed, "head.out", out, false)?;
+                output = Some((out, rows * OUTPUT_WIDTH));
             }
         }
-        Ok((plan, output.0, output.1))
+        Ok(output)
     }
 
     /// Plans `out = residual + a · {prefix}.weight + {prefix}.bias` and returns `out`.
@@ -540,7 +577,14 @@ impl GpuNetwork {
         Ok(out)
     }
 
-    fn run(&self, plan: &Plan, output: u32, output_len: usize) -> Result<Vec<f32>, GpuError> {
+    /// Runs `plan` on `workspace`'s arena (grown when it is too small, keeping the earlier
+    /// segments' values) and reads `output` back into `workspace.output`.
+    fn run(
+        &self,
+        workspace: &mut GpuWorkspace,
+        plan: &Plan,
+        output: Option<(u32, usize)>,
+    ) -> Result<(), GpuError> {
         let limit = self.device.limits().max_storage_buffer_binding_size as usize;
         let arena_bytes = plan.arena_len * 4;
         if arena_bytes > limit {
@@ -550,16 +594,15 @@ impl GpuNetwork {
                 limit >> 20
             )));
         }
+        self.reserve(workspace, plan.arena_len, plan.base, limit / 4);
+        let arena = workspace
+            .arena
+            .as_ref()
+            .ok_or_else(|| GpuError::Device("the activation arena was not allocated".to_owned()))?;
         let mut initial = plan.arena.clone();
-        initial.resize(plan.arena_len, 0.0);
-        let usage = wgpu::BufferUsages::STORAGE | wgpu::BufferUsages::COPY_SRC;
-        let arena = self
-            .device
-            .create_buffer_init(&wgpu::util::BufferInitDescriptor {
-                label: Some("arena"),
-                contents: bytemuck::cast_slice(&initial),
-                usage,
-            });
+        initial.resize(plan.arena_len - plan.base, 0.0);
+        self.queue
+            .write_buffer(arena, plan.base as u64 * 4, bytemuck::cast_slice(&initial));
         let index = self
             .device
             .create_buffer_init(&wgpu::util::BufferInitDescriptor {
@@ -605,13 +648,6 @@ impl GpuNetwork {
                 },
             ],
         });
-        let bytes = (output_len * 4) as u64;
-        let staging = self.device.create_buffer(&wgpu::BufferDescriptor {
-            label: Some("readback"),
-            size: bytes.max(4),
-            usage: wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST,
-            mapped_at_creation: false,
-        });
         let mut encoder = self.device.create_command_encoder(&Default::default());
         {
             let mut pass = encoder.begin_compute_pass(&Default::default());
@@ -621,7 +657,18 @@ impl GpuNetwork {
                 pass.dispatch_workgroups(d.groups[0], d.groups[1], 1);
             }
         }
-        encoder.copy_buffer_to_buffer(&arena, output as u64 * 4, &staging, 0, bytes);
+        let Some((output, output_len)) = output else {
+            self.queue.submit([encoder.finish()]);
+            return Ok(());
+        };
+        let bytes = (output_len * 4) as u64;
+        let staging = self.device.create_buffer(&wgpu::BufferDescriptor {
+            label: Some("readback"),
+            size: bytes.max(4),
+            usage: wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST,
+            mapped_at_creation: false,
+        });
+        encoder.copy_buffer_to_buffer(arena, output as u64 * 4, &staging, 0, bytes);
         self.queue.submit([encoder.finish()]);
         let slice = staging.slice(..);
         let (tx, rx) = std::sync::mpsc::channel();
@@ -640,6 +687,106 @@ impl GpuNetwork {
         let view = slice
             .get_mapped_range()
             .map_err(|e| GpuError::Readback(e.to_string()))?;
-        Ok(bytemuck::cast_slice(&view[..output_len * 4]).to_vec())
+        workspace
+            .output
+            .extend_from_slice(bytemuck::cast_slice(&view[..output_len * 4]));
+        Ok(())
+    }
+
+    /// Makes `workspace`'s arena hold `len` values (at most `max_len`), copying its first `keep`
+    /// into a new one when it grows.
+    fn reserve(&self, workspace: &mut GpuWorkspace, len: usize, keep: usize, max_len: usize) {
+        if workspace.arena.is_some() && workspace.capacity >= len {
+            return;
+        }
+        let capacity = len.max(workspace.capacity * 3 / 2).min(max_len);
+        let arena = self.device.create_buffer(&wgpu::BufferDescriptor {
+            label: Some("arena"),
+            size: capacity as u64 * 4,
+            usage: wgpu::BufferUsages::STORAGE
+                | wgpu::BufferUsages::COPY_SRC
+                | wgpu::BufferUsages::COPY_DST,
+            mapped_at_creation: false,
+        });
+        if let Some(old) = &workspace.arena
+            && keep > 0
+        {
+            let mut encoder = self.device.create_command_encoder(&Default::default());
+            encoder.copy_buffer_to_buffer(old, 0, &arena, 0, keep as u64 * 4);
+            self.queue.submit([encoder.finish()]);
+        }
+        workspace.arena = Some(arena);
+        workspace.capacity = capacity;
+    }
+}
+
+/// The activations of one batch on the device, kept between calls as the CPU engine's
+/// `Workspace` keeps them: every block's keys and values (over all the batch's rows), then each
+/// segment's values after the segment before it, so that a chunk reruns only what changed (the
+/// current segment once, the action segment at each denoising step) on the demo segment of its
+/// episode.
+#[derive(Debug, Default)]
+pub struct GpuWorkspace {
+    arena: Option<wgpu::Buffer>,
+    /// The arena's size, in f32 values.
+    capacity: usize,
+    /// The rows the keys and values are laid out for.
+    total_rows: usize,
+    /// Per block: spatial keys, spatial values, identity keys, identity values (arena offsets).
+    kv: Vec<[u32; 4]>,
+    /// Where the keys and values end.
+    kv_end: usize,
+    /// Where each segment's values end once it has run.
+    ends: [Option<usize>; 3],
+    /// The action segment's outputs of the last call.
+    output: Vec<f32>,
+}
+
+impl GpuWorkspace {
+    /// Lays out `blocks` blocks' keys and values of `values` (rows × width) each; forgets the
+    /// segments run before.
+    fn lay_out(&mut self, blocks: usize, values: usize) {
+        self.kv = (0..blocks)
+            .map(|l| std::array::from_fn(|j| ((4 * l + j) * values) as u32))
+            .collect();
+        self.kv_end = 4 * blocks * values;
+        self.ends = [None; 3];
+    }
+}
+
+/// The network on a device for [`matching_policy::DiffusionPolicy`]: its weights and its
+/// workspace, so the demo segment's keys and values stay on the device across an episode's chunks
+/// and each denoising step runs only the action segment there. (The rigid fit that turns a step's
+/// outputs into x̂₀, and DDIM's update of the chunk's 8 × 7 numbers, stay on the CPU between
+/// steps: a step reads back `[action rows, 7]` values.)
+#[derive(Debug)]
+pub struct GpuForward {
+    network: GpuNetwork,
+    workspace: GpuWorkspace,
+}
+
+impl GpuForward {
+    /// `network` on the first adapter wgpu finds.
+    pub fn new(network: &Network) -> Result<Self, GpuError> {
+        Ok(Self {
+            network: GpuNetwork::new(network)?,
+            workspace: GpuWorkspace::default(),
+        })
+    }
+}
+
+impl SegmentForward for GpuForward {
+    fn network(&self) -> &Network {
+        self.network.network()
+    }
+
+    fn device(&self) -> String {
+        self.network.adapter_name().to_owned()
+    }
+
+    fn forward_segment(&mut self, batch: &Batch, segment: Segment) -> Result<&[f32], PolicyError> {
+        self.network
+            .forward_segment(&mut self.workspace, batch, segment)
+            .map_err(|e| PolicyError::Device(e.to_string()))
     }
 }

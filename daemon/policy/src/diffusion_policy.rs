@@ -1,6 +1,7 @@
 //! The learned policy: the graph network and the DDIM sampler behind the [`Policy`] trait, with
 //! the demo segment cached across the chunks of an episode and the current segment across the
-//! denoising steps of a chunk.
+//! denoising steps of a chunk. The network runs wherever its [`SegmentForward`] runs it: the CPU
+//! engine ([`CpuForward`]) or a device (`matching_policy_gpu::GpuForward`).
 
 use std::path::Path;
 
@@ -15,11 +16,54 @@ use crate::{
     network::{Network, OUTPUT_WIDTH, Workspace},
 };
 
-/// The correspondence-aware diffusion policy.
+/// Where the network's forward pass runs, one segment at a time on the values the earlier
+/// segments left (as [`Network::forward_segment`] orders them: demo, then current, then action).
+pub trait SegmentForward: Send {
+    /// The network it runs.
+    fn network(&self) -> &Network;
+    /// Where it runs, for logs ("cpu", or the adapter's name).
+    fn device(&self) -> String;
+    /// Runs `segment` of `batch`; returns the action segment's outputs, `[action rows, 7]`
+    /// (empty for the context segments).
+    fn forward_segment(&mut self, batch: &Batch, segment: Segment) -> Result<&[f32], PolicyError>;
+}
+
+/// The network on this machine's CPU engine, with its workspace.
 #[derive(Debug, Clone)]
-pub struct DiffusionPolicy {
+pub struct CpuForward {
     network: Network,
     workspace: Workspace,
+}
+
+impl CpuForward {
+    /// `network` on the CPU.
+    pub fn new(network: Network) -> Self {
+        Self {
+            network,
+            workspace: Workspace::default(),
+        }
+    }
+}
+
+impl SegmentForward for CpuForward {
+    fn network(&self) -> &Network {
+        &self.network
+    }
+
+    fn device(&self) -> String {
+        "cpu".to_owned()
+    }
+
+    fn forward_segment(&mut self, batch: &Batch, segment: Segment) -> Result<&[f32], PolicyError> {
+        Ok(self
+            .network
+            .forward_segment(&mut self.workspace, batch, segment))
+    }
+}
+
+/// The correspondence-aware diffusion policy.
+pub struct DiffusionPolicy {
+    forward: Box<dyn SegmentForward>,
     schedule: Schedule,
     sampler: SamplerConfig,
     /// The demos whose segment the batch and the workspace hold, and that batch.
@@ -29,11 +73,15 @@ pub struct DiffusionPolicy {
 }
 
 impl DiffusionPolicy {
-    /// A policy on `network`.
+    /// A policy on `network`, run on the CPU.
     pub fn new(network: Network, sampler: SamplerConfig) -> Self {
+        Self::on(Box::new(CpuForward::new(network)), sampler)
+    }
+
+    /// A policy on the network `forward` runs.
+    pub fn on(forward: Box<dyn SegmentForward>, sampler: SamplerConfig) -> Self {
         Self {
-            network,
-            workspace: Workspace::default(),
+            forward,
             schedule: Schedule::default(),
             sampler,
             cached: None,
@@ -48,7 +96,7 @@ impl DiffusionPolicy {
 
     /// The network.
     pub fn network(&self) -> &Network {
-        &self.network
+        self.forward.network()
     }
 
     /// Whether the next chunk for `graph` reuses the cached demo segment.
@@ -59,11 +107,16 @@ impl DiffusionPolicy {
     }
 
     /// Runs the demo segment of `graph` and caches it (with its demos, to recognise them).
-    fn encode_demos(&mut self, graph: &KeypointGraph) {
-        let batch = Batch::with_demos(&self.network.config, &[&graph.demos], CHUNK_ACTIONS);
-        self.network
-            .forward_segment(&mut self.workspace, &batch, Segment::Demo);
+    fn encode_demos(&mut self, graph: &KeypointGraph) -> Result<(), PolicyError> {
+        self.cached = None;
+        let batch = Batch::with_demos(
+            &self.forward.network().config,
+            &[&graph.demos],
+            CHUNK_ACTIONS,
+        );
+        self.forward.forward_segment(&batch, Segment::Demo)?;
         self.cached = Some((graph.demos.clone(), batch));
+        Ok(())
     }
 
     /// One chunk on the cached demo segment, on the calling thread.
@@ -76,8 +129,7 @@ impl DiffusionPolicy {
             return Err(PolicyError::NoDemo);
         };
         batch.set_current(&[&graph.current]);
-        self.network
-            .forward_segment(&mut self.workspace, batch, Segment::Current);
+        self.forward.forward_segment(batch, Segment::Current)?;
         let seed: Vec<ActionVector> = seed
             .iter()
             .take(CHUNK_ACTIONS)
@@ -89,7 +141,7 @@ impl DiffusionPolicy {
             ..self.sampler
         };
         self.chunks += 1;
-        let (network, workspace) = (&self.network, &mut self.workspace);
+        let forward = &mut self.forward;
         let mut failed = None;
         let x0 = diffusion::sample(&self.schedule, sampler, CHUNK_ACTIONS, &seed, |x, t| {
             let nodes: Vec<_> = x
@@ -98,22 +150,28 @@ impl DiffusionPolicy {
                 .map(|(k, a)| diffusion::action_nodes(a, k, t))
                 .collect();
             batch.set_actions(&nodes);
-            let out = network.forward_segment(workspace, batch, Segment::Action);
+            let out = match forward.forward_segment(batch, Segment::Action) {
+                Ok(out) => out,
+                Err(e) => {
+                    failed.get_or_insert(e);
+                    return x.to_vec();
+                }
+            };
             let per_action = out.len() / CHUNK_ACTIONS;
             x.iter()
                 .enumerate()
                 .map(|(k, a)| {
                     let flow = &out[k * per_action..(k + 1) * per_action];
                     diffusion::denoised(a, flow, k).unwrap_or_else(|| {
-                        failed = Some(k);
+                        failed.get_or_insert(PolicyError::NoFit(k));
                         *a
                     })
                 })
                 .collect()
         });
         debug_assert_eq!(OUTPUT_WIDTH, 7);
-        if let Some(k) = failed {
-            return Err(PolicyError::NoFit(k));
+        if let Some(e) = failed {
+            return Err(e);
         }
         Ok(x0
             .iter()
@@ -126,6 +184,10 @@ impl DiffusionPolicy {
 impl Policy for DiffusionPolicy {
     fn name(&self) -> &'static str {
         "diffusion"
+    }
+
+    fn device(&self) -> String {
+        self.forward.device()
     }
 
     /// A chunk that recomputes the demo segment runs on a rayon worker ([`ops::on_worker`]): its
@@ -144,7 +206,7 @@ impl Policy for DiffusionPolicy {
             self.denoise_chunk(graph, seed)
         } else {
             ops::on_worker(|| {
-                self.encode_demos(graph);
+                self.encode_demos(graph)?;
                 self.denoise_chunk(graph, seed)
             })
         }

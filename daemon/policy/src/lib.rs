@@ -19,7 +19,7 @@ pub mod input;
 pub mod network;
 pub mod synthetic;
 
-pub use diffusion_policy::DiffusionPolicy;
+pub use diffusion_policy::{CpuForward, DiffusionPolicy, SegmentForward};
 
 use matching_geometry::{
     fit::rigid_fit,
@@ -62,12 +62,19 @@ pub enum PolicyError {
     /// The network's output for an action gave no rigid fit (degenerate keypoints).
     #[error("the network's output for action {0} gives no rigid fit of the gripper keypoints")]
     NoFit(usize),
+    /// The device the network runs on failed (`SegmentForward`).
+    #[error("the policy network's device: {0}")]
+    Device(String),
 }
 
 /// A policy: K actions for a keypoint graph, given the previous chunk's unexecuted actions.
 pub trait Policy: Send {
     /// Its name, as the configuration spells it.
     fn name(&self) -> &'static str;
+    /// Where it runs: "cpu", or the name of the device adapter its network runs on.
+    fn device(&self) -> String {
+        "cpu".to_owned()
+    }
     /// Predicts the next actions for `graph`; `seed` holds the previous chunk's unexecuted actions
     /// re-expressed in the graph's current frame (the overlap seed).
     fn predict(

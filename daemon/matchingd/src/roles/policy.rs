@@ -24,7 +24,11 @@ use crate::{
 /// Runs the policy role until SIGTERM.
 pub fn run(config: &Config) -> anyhow::Result<()> {
     let mut stage = PolicyStage::open(config)?;
-    tracing::info!(policy = stage.name(), "policy: ready");
+    tracing::info!(
+        policy = stage.name(),
+        device = stage.device(),
+        "policy: ready"
+    );
     let services = Services::new(&config.instance, "matchingd-policy")?;
     let graphs = SliceInbox::<KeypointFrame, KeypointGraphHeader>::open(
         &services,
