@@ -781,6 +781,39 @@ fn client_policy_pid(client: &Client) -> Option<u32> {
         .map(|b| b.pid)
 }
 
+/// The CPUs process `pid` may run on, as /proc lists them ("0", "0-1", "0,2").
+fn cpus_allowed(pid: u32) -> String {
+    std::fs::read_to_string(format!("/proc/{pid}/status"))
+        .unwrap()
+        .lines()
+        .find_map(|l| l.strip_prefix("Cpus_allowed_list:"))
+        .unwrap()
+        .trim()
+        .to_owned()
+}
+
+#[test]
+fn roles_run_on_their_configured_cpus_and_wait_strategies() {
+    use matchingd::config::WaitKind;
+    let cpu = *matching_client::wait::pinned_cpus().unwrap().last().unwrap();
+    let mut s = start_with("sched", |config, _| {
+        config.scheduling.policy.wait = WaitKind::SpinThenBlock;
+        config.scheduling.policy.spin_us = 500;
+        config.scheduling.policy.cpus = vec![cpu];
+        config.scheduling.matcher.wait = WaitKind::SpinThenBlock;
+        config.scheduling.planner.cpus = vec![cpu];
+    });
+    for role in [role::POLICY, role::PLANNER] {
+        let pid = beats_of(&s.client, role, Duration::from_millis(300))
+            .last()
+            .unwrap()
+            .pid;
+        assert_eq!(cpus_allowed(pid), cpu.to_string(), "role {role}");
+    }
+    let outcome = run_episode(&mut s.client, &s.config, 5, Duration::from_secs(120)).unwrap();
+    assert!(outcome.success, "the task failed with spinning roles");
+}
+
 #[test]
 fn bad_scene_frames_are_dropped_and_counted_not_fatal() {
     let s = start("badframe");

@@ -12,6 +12,7 @@
 #![deny(missing_docs)]
 
 pub mod services;
+pub mod wait;
 
 use std::time::{Duration, Instant};
 

@@ -69,6 +69,89 @@ pub struct Config {
     pub planner: PlannerConfig,
     /// The live view (`[live-view]`).
     pub live_view: LiveViewConfig,
+    /// How each role waits for its messages and which CPUs it runs on (`[scheduling.ROLE]`).
+    pub scheduling: SchedulingConfig,
+}
+
+/// How each role waits for its messages and which CPUs it runs on.
+#[derive(Debug, Clone, Default, Deserialize, Serialize, PartialEq, JsonSchema)]
+#[serde(deny_unknown_fields, default, rename_all = "kebab-case")]
+pub struct SchedulingConfig {
+    /// The simulator.
+    pub sim: RoleScheduling,
+    /// The capture role.
+    pub capture: RoleScheduling,
+    /// The matcher.
+    pub matcher: RoleScheduling,
+    /// The policy.
+    pub policy: RoleScheduling,
+    /// The planner.
+    pub planner: RoleScheduling,
+}
+
+impl SchedulingConfig {
+    /// The settings of `role`.
+    pub fn of(&self, role: Role) -> &RoleScheduling {
+        match role {
+            Role::Sim => &self.sim,
+            Role::Capture => &self.capture,
+            Role::Matcher => &self.matcher,
+            Role::Policy => &self.policy,
+            Role::Planner => &self.planner,
+        }
+    }
+}
+
+/// How a role waits for its next message (`scheduling.ROLE.wait`).
+#[derive(
+    Debug, Clone, Copy, Deserialize, Serialize, PartialEq, Eq, Default, ValueEnum, JsonSchema,
+)]
+#[serde(rename_all = "kebab-case")]
+pub enum WaitKind {
+    /// Sleep until a message arrives: no CPU while idle; each message pays the wake-up.
+    #[default]
+    Block,
+    /// Poll without sleeping: no wake-up latency, one core at 100 % (pin the role with `cpus`).
+    Spin,
+    /// Poll for `spin-us` after each message, then sleep.
+    SpinThenBlock,
+}
+
+/// One role's scheduling.
+#[derive(Debug, Clone, Deserialize, Serialize, PartialEq, JsonSchema)]
+#[serde(deny_unknown_fields, default, rename_all = "kebab-case")]
+pub struct RoleScheduling {
+    /// `block`, `spin` or `spin-then-block` (see `bench/RESULTS.md`, "IPC hop", for what each
+    /// costs and gains).
+    pub wait: WaitKind,
+    /// How long `spin-then-block` polls after a message, microseconds.
+    pub spin_us: u64,
+    /// The CPUs the role's process runs on (`sched_setaffinity`); empty: any.
+    pub cpus: Vec<usize>,
+}
+
+impl Default for RoleScheduling {
+    fn default() -> Self {
+        Self {
+            wait: WaitKind::Block,
+            spin_us: 1000,
+            cpus: Vec::new(),
+        }
+    }
+}
+
+impl RoleScheduling {
+    /// The waiting strategy.
+    pub fn wait(&self) -> matching_client::wait::Wait {
+        use matching_client::wait::Wait;
+        match self.wait {
+            WaitKind::Block => Wait::Block,
+            WaitKind::Spin => Wait::Spin,
+            WaitKind::SpinThenBlock => Wait::SpinThenBlock {
+                spin: std::time::Duration::from_micros(self.spin_us),
+            },
+        }
+    }
 }
 
 /// The live view: a Foxglove WebSocket server showing the recording's channels (clouds, images,
@@ -147,7 +230,7 @@ macro_rules! display_as_spelt {
     )*};
 }
 
-display_as_spelt!(Role, Execute, SimClock, Matching, PolicyKind);
+display_as_spelt!(Role, Execute, SimClock, Matching, PolicyKind, WaitKind);
 
 /// A role the supervisor runs as its own process (`supervisor.roles`).
 #[derive(
@@ -528,6 +611,7 @@ impl Default for Config {
             policy: PolicyConfig::default(),
             planner: PlannerConfig::default(),
             live_view: LiveViewConfig::default(),
+            scheduling: SchedulingConfig::default(),
         }
     }
 }
@@ -587,6 +671,33 @@ fn check(ok: bool, key: &str, value: impl std::fmt::Display, expected: &str) -> 
 }
 
 impl Config {
+    /// Each role's `spin-us` in range and its `cpus` among the CPUs this process may run on.
+    fn check_scheduling(&self) -> anyhow::Result<()> {
+        let allowed = matching_client::wait::pinned_cpus().unwrap_or_default();
+        for role in [
+            Role::Sim,
+            Role::Capture,
+            Role::Matcher,
+            Role::Policy,
+            Role::Planner,
+        ] {
+            let s = self.scheduling.of(role);
+            check(
+                s.spin_us <= 1_000_000,
+                &format!("scheduling.{role}.spin-us"),
+                s.spin_us,
+                "at most 1000000 (one second)",
+            )?;
+            check(
+                allowed.is_empty() || s.cpus.iter().all(|c| allowed.contains(c)),
+                &format!("scheduling.{role}.cpus"),
+                format!("{:?}", s.cpus),
+                &format!("CPUs this process may run on: {allowed:?}"),
+            )?;
+        }
+        Ok(())
+    }
+
     /// Reads and validates a config file.
     pub fn load(path: &Path) -> anyhow::Result<Self> {
         let text = std::fs::read_to_string(path)
@@ -658,6 +769,7 @@ impl Config {
             format!("{address:?}"),
             "a host name or an IP address",
         )?;
+        self.check_scheduling()?;
         let roles = &self.supervisor.roles;
         let distinct: std::collections::BTreeSet<&Role> = roles.iter().collect();
         check(
@@ -1149,5 +1261,38 @@ mod tests {
             shipped.network.config,
             matching_policy::network::NetConfig::default()
         );
+    }
+
+    #[test]
+    fn scheduling_is_read_per_role_and_checked() {
+        let config = Config::parse(
+            "[scheduling.policy]\nwait = \"spin-then-block\"\nspin-us = 200\ncpus = [0]\n",
+        )
+        .unwrap();
+        assert_eq!(
+            config.scheduling.of(Role::Policy).wait(),
+            matching_client::wait::Wait::SpinThenBlock {
+                spin: std::time::Duration::from_micros(200)
+            }
+        );
+        assert_eq!(
+            config.scheduling.of(Role::Planner).wait(),
+            matching_client::wait::Wait::Block
+        );
+        let cpu = Config::parse("[scheduling.matcher]\ncpus = [999]\n")
+            .unwrap_err()
+            .to_string();
+        assert!(
+            cpu.contains("scheduling.matcher.cpus") && cpu.contains("999"),
+            "{cpu}"
+        );
+        let spin = Config::parse("[scheduling.planner]\nspin-us = 5000000\n")
+            .unwrap_err()
+            .to_string();
+        assert!(spin.contains("scheduling.planner.spin-us"), "{spin}");
+        let kind = Config::parse("[scheduling.planner]\nwait = \"poll\"\n")
+            .unwrap_err()
+            .to_string();
+        assert!(kind.contains("poll"), "{kind}");
     }
 }

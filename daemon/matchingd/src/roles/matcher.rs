@@ -18,7 +18,7 @@ use matching_ipc_schema::{
 
 use crate::{
     codec::{demo, episode, keypoint_graph, scene_frame},
-    config::{Config, SimClock},
+    config::{Config, Role, SimClock},
     heartbeat::{HEARTBEAT_PERIOD, Heart},
     matcher_stage::MatcherStage,
     roles::{MessageServer, SliceInbox, SliceServer, event_loop},
@@ -80,7 +80,7 @@ pub fn run(config: &Config) -> anyhow::Result<()> {
         .attach_interval(HEARTBEAT_PERIOD)
         .map_err(|e| ipc("heartbeat timer")(&e))?;
 
-    event_loop(&waitset, |id| {
+    event_loop(&waitset, config.scheduling.of(Role::Matcher).wait(), |id| {
         if id.has_event_from(&demo_guard) {
             demo_server.serve(|h, points| {
                 let push = demo::decode(h, points);

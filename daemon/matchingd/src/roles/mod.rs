@@ -8,6 +8,7 @@ pub mod sim;
 
 use core::fmt::Debug;
 
+use anyhow::Context;
 use iceoryx2::{
     port::{listener::Listener, subscriber::Subscriber},
     prelude::{CallbackProgression, WaitSet, WaitSetAttachmentId, ZeroCopySend},
@@ -17,6 +18,7 @@ use iceoryx2::{
 use matching_client::{
     ClientError,
     services::{Sender, Services, SliceSender, Svc, ipc, loan_error, send_error},
+    wait::{Wait, Waiter, pin_to_cpus},
 };
 use matching_ipc_schema::{
     CloudPoint, MessageHeader, RobotState, SceneFrameHeader, services as names,
@@ -277,15 +279,18 @@ pub fn should_stop(result: Result<WaitSetRunResult, WaitSetRunError>) -> anyhow:
     }
 }
 
-/// Runs a role's event loop: waits on `waitset` and hands every ready attachment to `handle`
-/// until SIGTERM or SIGINT (returns `Ok`) or until `handle` fails (returns its error).
+/// Runs a role's event loop: waits on `waitset` as `wait` says (`[scheduling.ROLE]`) and hands
+/// every ready attachment to `handle` until SIGTERM or SIGINT (returns `Ok`) or until `handle`
+/// fails (returns its error).
 pub fn event_loop(
     waitset: &WaitSet<Svc>,
+    wait: Wait,
     mut handle: impl FnMut(WaitSetAttachmentId<Svc>) -> anyhow::Result<()>,
 ) -> anyhow::Result<()> {
+    let mut waiter = Waiter::new(wait);
     loop {
         let mut failure = None;
-        let result = waitset.wait_and_process_once(|id| match handle(id) {
+        let result = waiter.wait_and_process_once(waitset, |id| match handle(id) {
             Ok(()) => CallbackProgression::Continue,
             Err(e) => {
                 failure = Some(e);
@@ -301,8 +306,16 @@ pub fn event_loop(
     }
 }
 
-/// Runs role `role`.
+/// Runs role `role`, on the CPUs `[scheduling.ROLE]` names.
 pub fn run(role: Role, config: &crate::config::Config) -> anyhow::Result<()> {
+    let scheduling = config.scheduling.of(role);
+    pin_to_cpus(&scheduling.cpus).with_context(|| format!("config: scheduling.{role}.cpus"))?;
+    tracing::info!(
+        role = %role,
+        wait = %scheduling.wait,
+        cpus = ?scheduling.cpus,
+        "{role}: scheduling"
+    );
     match role {
         Role::Sim => sim::run(config),
         Role::Capture => capture::run(config),

@@ -19,7 +19,7 @@ use matching_planner::controller::Controller;
 
 use crate::{
     codec::{chunk, episode, robot_state},
-    config::{Config, SimClock},
+    config::{Config, Role, SimClock},
     episode_store,
     heartbeat::{HEARTBEAT_PERIOD, Heart},
     planner_stage::{PlannerStage, UpstreamWatch},
@@ -153,7 +153,7 @@ pub fn run(config: &Config) -> anyhow::Result<()> {
             let tick_guard = waitset
                 .attach_interval(period)
                 .map_err(|e| ipc("controller timer")(&e))?;
-            event_loop(&waitset, |id| {
+            event_loop(&waitset, config.scheduling.of(Role::Planner).wait(), |id| {
                 if id.has_event_from(&tick_guard) {
                     take_episodes(&mut planner, &mut heart)?;
                     take_states(&mut planner, &mut heart)?;
@@ -183,7 +183,7 @@ pub fn run(config: &Config) -> anyhow::Result<()> {
             // The command of a tick that asked for a chunk: (request, tick time, command, since).
             let mut held: Option<(u64, u64, ArmCommand, Instant)> = None;
             let mut last_now = 0u64;
-            event_loop(&waitset, |id| {
+            event_loop(&waitset, config.scheduling.of(Role::Planner).wait(), |id| {
                 take_episodes(&mut planner, &mut heart)?;
                 chunks.drain(|s| {
                     let c = s.payload();

@@ -15,7 +15,7 @@ use matching_ipc_schema::{
 
 use crate::{
     codec::{chunk, chunk_request, episode, keypoint_graph},
-    config::{Config, SimClock},
+    config::{Config, Role, SimClock},
     heartbeat::{HEARTBEAT_PERIOD, Heart},
     policy_stage::{Answer, PolicyStage},
     roles::{MessageInbox, SliceInbox, event_loop},
@@ -53,7 +53,7 @@ pub fn run(config: &Config) -> anyhow::Result<()> {
     // In lockstep the simulator's stamps are the time: no clock of ours to compare them with.
     let clock = || (config.sim.clock == SimClock::Realtime).then(monotonic_nanos);
     let mut sequence = 0u64;
-    event_loop(&waitset, |id| {
+    event_loop(&waitset, config.scheduling.of(Role::Policy).wait(), |id| {
         // Every wake-up takes the episode states, graphs and requests that have arrived, in the
         // order they were sent (an episode, then its frames' graphs, then requests on them), so
         // a request is answered on the newest graph of its episode whichever event woke us.

@@ -25,7 +25,7 @@ use matching_sim::{rng::SimRng, world::World};
 
 use crate::{
     codec::{arm_command, episode},
-    config::{Config, Execute, SimClock},
+    config::{Config, Execute, Role, SimClock},
     episode_store,
     heartbeat::{HEARTBEAT_PERIOD, Heart},
     lockstep::{LockstepClock, Phase, Publish},
@@ -144,7 +144,7 @@ pub fn run(config: &Config) -> anyhow::Result<()> {
             let camera_guard = waitset
                 .attach_interval(Duration::from_secs_f64(1.0 / config.sim.camera_hz))
                 .map_err(|e| ipc("camera timer")(&e))?;
-            event_loop(&waitset, |id| {
+            event_loop(&waitset, config.scheduling.of(Role::Sim).wait(), |id| {
                 let mut publish_state = false;
                 if id.has_event_from(&command_guard) {
                     commands.drain(|sample| {
@@ -196,7 +196,7 @@ pub fn run(config: &Config) -> anyhow::Result<()> {
                 config.sim.camera_hz,
                 monotonic_nanos(),
             );
-            event_loop(&waitset, |id| {
+            event_loop(&waitset, config.scheduling.of(Role::Sim).wait(), |id| {
                 if id.has_event_from(&episode_guard) {
                     episodes.drain(|s| {
                         match episode::decode(s.payload(), None) {
