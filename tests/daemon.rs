@@ -795,7 +795,10 @@ fn cpus_allowed(pid: u32) -> String {
 #[test]
 fn roles_run_on_their_configured_cpus_and_wait_strategies() {
     use matchingd::config::WaitKind;
-    let cpu = *matching_client::wait::pinned_cpus().unwrap().last().unwrap();
+    let cpu = *matching_client::wait::pinned_cpus()
+        .unwrap()
+        .last()
+        .unwrap();
     let mut s = start_with("sched", |config, _| {
         config.scheduling.policy.wait = WaitKind::SpinThenBlock;
         config.scheduling.policy.spin_us = 500;

@@ -222,6 +222,19 @@ impl Services {
             .map_err(|e| ipc_error(format!("subscriber of `{service}`"))(&e))
     }
 
+    /// A subscriber of the slice service `service` (payload `[T]`, header `H`), keeping `buffer`
+    /// messages.
+    pub fn slice_subscriber<T: Debug + ZeroCopySend, H: Debug + ZeroCopySend>(
+        &self,
+        service: &str,
+        buffer: usize,
+    ) -> Result<Subscriber<Svc, [T], H>, ClientError> {
+        self.pubsub_slice::<T, H>(service, buffer)?
+            .subscriber_builder()
+            .create()
+            .map_err(|e| ipc_error(format!("subscriber of `{service}`"))(&e))
+    }
+
     /// A publisher on the fixed-size service `service` with the notifier of its paired event.
     pub fn sender<T: Debug + ZeroCopySend + 'static>(
         &self,

@@ -113,16 +113,10 @@ pub fn measure(
     config.sim.scenario.cameras = case.cameras;
     let (_daemon, mut client) = start_on_sim(&config, None)?;
     let services = Services::new(&config.instance, "bench-pipeline")?;
-    let frames = services
-        .pubsub_slice::<CloudPoint, SceneFrameHeader>(names::SCENE_FRAME, 2)?
-        .subscriber_builder()
-        .create()
-        .map_err(|e| ipc("frames")(&e))?;
+    let frames =
+        services.slice_subscriber::<CloudPoint, SceneFrameHeader>(names::SCENE_FRAME, 2)?;
     let graphs = services
-        .pubsub_slice::<KeypointFrame, KeypointGraphHeader>(names::KEYPOINT_GRAPH, 2)?
-        .subscriber_builder()
-        .create()
-        .map_err(|e| ipc("graphs")(&e))?;
+        .slice_subscriber::<KeypointFrame, KeypointGraphHeader>(names::KEYPOINT_GRAPH, 2)?;
     let requests = services.subscriber::<ChunkRequest>(names::CHUNK_REQUEST, 8)?;
     let chunks = client.action_chunks()?;
     let commands = client.arm_commands()?;

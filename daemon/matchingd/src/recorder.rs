@@ -455,18 +455,12 @@ pub fn record(config: &Config, sinks: &Sinks, stop: Arc<AtomicBool>) -> anyhow::
     let channels = Channels::new(&context);
     // Runs inside the supervisor, which handles SIGTERM/SIGINT itself.
     let services = Services::without_signal_handling(instance, "matchingd-recorder")?;
-    let frames = services
-        .pubsub_slice::<CloudPoint, SceneFrameHeader>(names::SCENE_FRAME, 2)?
-        .subscriber_builder()
-        .create()
-        .map_err(|e| ipc("recorder scene frames")(&e))?;
+    let frames =
+        services.slice_subscriber::<CloudPoint, SceneFrameHeader>(names::SCENE_FRAME, 2)?;
     let commands = services.subscriber::<ArmCommand>(names::ARM_COMMAND, 64)?;
     let states = services.subscriber::<RobotState>(names::ROBOT_STATE, 4)?;
     let graphs = services
-        .pubsub_slice::<KeypointFrame, KeypointGraphHeader>(names::KEYPOINT_GRAPH, 2)?
-        .subscriber_builder()
-        .create()
-        .map_err(|e| ipc("recorder keypoint graphs")(&e))?;
+        .slice_subscriber::<KeypointFrame, KeypointGraphHeader>(names::KEYPOINT_GRAPH, 2)?;
     let chunks = services.subscriber::<ActionChunk>(names::ACTION_CHUNK, 16)?;
     let (_, frame_listener) = services.event(names::SCENE_FRAME)?;
     let waitset = WaitSetBuilder::new()

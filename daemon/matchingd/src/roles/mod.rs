@@ -174,12 +174,11 @@ impl<T: Debug + ZeroCopySend + 'static> MessageInbox<T> {
 impl<T: Debug + ZeroCopySend + 'static, H: Debug + ZeroCopySend + 'static> SliceInbox<T, H> {
     /// The inbox of slice service `service`, keeping `buffer` messages.
     pub fn open(services: &Services, service: &str, buffer: usize) -> Result<Self, ClientError> {
-        let subscriber = services
-            .pubsub_slice::<T, H>(service, buffer)?
-            .subscriber_builder()
-            .create()
-            .map_err(|e| ipc("slice subscriber")(&e))?;
-        Self::new(subscriber, services, service)
+        Self::new(
+            services.slice_subscriber::<T, H>(service, buffer)?,
+            services,
+            service,
+        )
     }
 
     /// Hands every message that has arrived to `each`, oldest first (and clears the event).
