@@ -15,7 +15,7 @@ use matching_plot::{Axis, LineChart, PALETTE, Series};
 use crate::{
     data::{DataError, Sample, TaskSet},
     sets::{Pool, SetSource},
-    trainer::{TrainConfig, TrainError, Trainer, batch_samples},
+    trainer::{PreparedBatch, TrainConfig, TrainError, Trainer, batch_samples},
 };
 
 /// Where and how often a run writes.
@@ -106,9 +106,10 @@ pub fn run(
         batch_samples(validation, &config, 0, 0x5A11_DA7E)?
     };
 
-    // Batches are drawn on a second thread, in step order, from the window of sets that a third
-    // reads (or generates) ahead of need.
-    let (tx, rx) = mpsc::sync_channel::<Result<Vec<Sample>, TrainError>>(2);
+    // Batches are drawn and built (the graph batch, its encodings and edges, the noised actions
+    // and their targets) on a second thread, in step order, while the step before runs, from
+    // the window of sets that a third reads (or generates) ahead of need.
+    let (tx, rx) = mpsc::sync_channel::<Result<PreparedBatch, TrainError>>(2);
     let first = trainer.step;
     let producer = std::thread::spawn(move || {
         let mut pool = match Pool::starting_at(source, config.window, first) {
@@ -122,7 +123,8 @@ pub fn run(
             let batch = pool
                 .at(step)
                 .map_err(TrainError::from)
-                .and_then(|sets| batch_samples(sets, &config, step, 0));
+                .and_then(|sets| batch_samples(sets, &config, step, 0))
+                .map(|samples| Trainer::prepare_step(&config, step, &samples));
             if tx.send(batch).is_err() {
                 return;
             }
@@ -142,8 +144,8 @@ pub fn run(
     let (mut loss_sum, mut loss_n) = (0.0f64, 0u64);
     let mut since = Instant::now();
     while trainer.step < config.steps {
-        let samples = rx.recv().map_err(|_| DataError::ReaderStopped)??;
-        let report = trainer.train_step(&samples);
+        let prepared = rx.recv().map_err(|_| DataError::ReaderStopped)??;
+        let report = trainer.train_prepared(&prepared);
         loss_sum += report.loss as f64;
         loss_n += 1;
         let step = trainer.step;

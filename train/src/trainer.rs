@@ -188,6 +188,79 @@ pub fn batch_samples(
     Ok(out)
 }
 
+/// The noise of step `step` of a run seeded `seed` (`salt` tells streams apart).
+fn noise_rng(seed: u64, step: u64, salt: u64) -> Rng {
+    Rng::new(seed ^ 0xD1FF_0000 ^ salt ^ step.wrapping_mul(0xA24B_AED4_963E_E407))
+}
+
+/// √ of the rotation columns' loss weight: outputs and targets are scaled by it (and the
+/// gradient back by it), a column-weighted MSE.
+fn rotation_root(config: &TrainConfig) -> f32 {
+    config.rotation_weight.max(0.0).sqrt()
+}
+
+/// Scales the rotation columns of `rows` (`[rows, 7]`) by `root`.
+fn weight_rotation_columns(rows: &mut [f32], root: f32) {
+    for row in rows.chunks_exact_mut(OUTPUT_WIDTH) {
+        row[ROTATION_FLOW].iter_mut().for_each(|x| *x *= root);
+    }
+}
+
+/// A step's input: the batch of its samples (each distinct context once), their actions noised
+/// to a drawn level as action nodes, and the flow targets (rotation columns weighted).
+#[derive(Debug, Clone)]
+pub struct PreparedBatch {
+    batch: Batch,
+    targets: Vec<f32>,
+    step: u64,
+}
+
+impl PreparedBatch {
+    fn new(config: &TrainConfig, samples: &[Sample], rng: &mut Rng, step: u64) -> Self {
+        let mut contexts: Vec<&Arc<SampleContext>> = Vec::new();
+        let demo_of_sample: Vec<usize> = samples
+            .iter()
+            .map(|s| {
+                contexts
+                    .iter()
+                    .position(|c| Arc::ptr_eq(c, &s.context))
+                    .unwrap_or_else(|| {
+                        contexts.push(&s.context);
+                        contexts.len() - 1
+                    })
+            })
+            .collect();
+        let demos: Vec<&[Vec<GraphFrame>]> = contexts.iter().map(|c| c.demos.as_slice()).collect();
+        let mut batch =
+            Batch::with_shared_demos(&config.network, &demos, &demo_of_sample, CHUNK_ACTIONS);
+        let currents: Vec<&GraphFrame> = samples.iter().map(|s| &s.current).collect();
+        batch.set_current(&currents);
+        let schedule = Schedule::default();
+        let mut nodes = Vec::with_capacity(samples.len() * CHUNK_ACTIONS);
+        let mut targets = Vec::with_capacity(samples.len() * CHUNK_ACTIONS * 6 * OUTPUT_WIDTH);
+        for s in samples {
+            let t = rng.below(TRAIN_STEPS);
+            for (k, a) in s.actions.iter().enumerate() {
+                let x0 = diffusion::normalize(a, k);
+                let eps: [f32; 7] = std::array::from_fn(|_| rng.normal());
+                let xt = schedule.noised(&x0, &eps, t);
+                nodes.push(diffusion::action_nodes(&xt, k, t));
+                targets.extend(diffusion::flow_target(&xt, &x0, k).iter().flatten());
+            }
+        }
+        batch.set_actions(&nodes);
+        let root = rotation_root(config);
+        if root != 1.0 {
+            weight_rotation_columns(&mut targets, root);
+        }
+        Self {
+            batch,
+            targets,
+            step,
+        }
+    }
+}
+
 /// The trainer's state: weights, EMA, optimiser and step.
 #[derive(Debug, Clone)]
 pub struct Trainer {
@@ -203,7 +276,6 @@ pub struct Trainer {
     pub step: u64,
     workspace: Workspace,
     grads: Vec<f32>,
-    schedule: Schedule,
 }
 
 /// A step's loss and gradient norm.
@@ -234,70 +306,35 @@ impl Trainer {
             network,
             step: 0,
             workspace: Workspace::default(),
-            schedule: Schedule::default(),
             config,
         }
     }
 
-    /// The diffusion loss of `samples` (noise drawn from `rng`); fills the gradient when
-    /// `backward`.
-    fn loss(&mut self, samples: &[Sample], rng: &mut Rng, backward: bool) -> f32 {
-        // Each distinct context once; its samples read it.
-        let mut contexts: Vec<&Arc<SampleContext>> = Vec::new();
-        let demo_of_sample: Vec<usize> = samples
-            .iter()
-            .map(|s| {
-                contexts
-                    .iter()
-                    .position(|c| Arc::ptr_eq(c, &s.context))
-                    .unwrap_or_else(|| {
-                        contexts.push(&s.context);
-                        contexts.len() - 1
-                    })
-            })
-            .collect();
-        let demos: Vec<&[Vec<GraphFrame>]> = contexts.iter().map(|c| c.demos.as_slice()).collect();
-        let mut batch =
-            Batch::with_shared_demos(&self.network.config, &demos, &demo_of_sample, CHUNK_ACTIONS);
-        let currents: Vec<&GraphFrame> = samples.iter().map(|s| &s.current).collect();
-        batch.set_current(&currents);
-        let mut nodes = Vec::with_capacity(samples.len() * CHUNK_ACTIONS);
-        let mut targets = Vec::with_capacity(samples.len() * CHUNK_ACTIONS * 6 * OUTPUT_WIDTH);
-        for s in samples {
-            let t = rng.below(TRAIN_STEPS);
-            for (k, a) in s.actions.iter().enumerate() {
-                let x0 = diffusion::normalize(a, k);
-                let eps: [f32; 7] = std::array::from_fn(|_| rng.normal());
-                let xt = self.schedule.noised(&x0, &eps, t);
-                nodes.push(diffusion::action_nodes(&xt, k, t));
-                targets.extend(diffusion::flow_target(&xt, &x0, k).iter().flatten());
-            }
-        }
-        batch.set_actions(&nodes);
-        let mut out = self.network.forward(&mut self.workspace, &batch).to_vec();
+    /// The diffusion loss of `prepared`; fills the gradient when `backward`.
+    fn loss(&mut self, prepared: &PreparedBatch, backward: bool) -> f32 {
+        let batch = &prepared.batch;
+        let mut out = self.network.forward(&mut self.workspace, batch).to_vec();
         let rows = out.len() / OUTPUT_WIDTH;
-        // The rotation columns weighted by scaling outputs and targets by √w (and the gradient
-        // back by √w): a column-weighted MSE.
-        let root = self.config.rotation_weight.max(0.0).sqrt();
-        let rotation_columns = |v: &mut [f32]| {
-            for row in v.chunks_exact_mut(OUTPUT_WIDTH) {
-                row[ROTATION_FLOW].iter_mut().for_each(|x| *x *= root);
-            }
-        };
+        let root = rotation_root(&self.config);
         if root != 1.0 {
-            rotation_columns(&mut out);
-            rotation_columns(&mut targets);
+            weight_rotation_columns(&mut out, root);
         }
         let mut d_out = vec![0.0; out.len()];
-        let loss = ops::mse(&mut d_out, &out, &targets, &vec![1.0; rows], OUTPUT_WIDTH);
+        let loss = ops::mse(
+            &mut d_out,
+            &out,
+            &prepared.targets,
+            &vec![1.0; rows],
+            OUTPUT_WIDTH,
+        );
         if root != 1.0 {
-            rotation_columns(&mut d_out);
+            weight_rotation_columns(&mut d_out, root);
         }
         if backward {
             self.grads.fill(0.0);
             self.network.backward(
                 &mut self.workspace,
-                &batch,
+                batch,
                 &d_out,
                 &mut self.grads,
                 self.config.train_encoder,
@@ -306,14 +343,28 @@ impl Trainer {
         loss
     }
 
-    fn noise_rng(&self, step: u64, salt: u64) -> Rng {
-        Rng::new(self.config.seed ^ 0xD1FF_0000 ^ salt ^ step.wrapping_mul(0xA24B_AED4_963E_E407))
+    /// The input of step `step` on `samples`, built without the trainer (so that a data thread
+    /// can build the next step's while this one runs): [`Trainer::train_prepared`] on it is
+    /// [`Trainer::train_step`] on `samples`.
+    pub fn prepare_step(config: &TrainConfig, step: u64, samples: &[Sample]) -> PreparedBatch {
+        let mut rng = noise_rng(config.seed, step, 0);
+        PreparedBatch::new(config, samples, &mut rng, step)
     }
 
     /// One optimiser step on `samples`.
     pub fn train_step(&mut self, samples: &[Sample]) -> StepReport {
-        let mut rng = self.noise_rng(self.step, 0);
-        let loss = ops::on_worker(|| self.loss(samples, &mut rng, true));
+        let prepared = Self::prepare_step(&self.config, self.step, samples);
+        self.train_prepared(&prepared)
+    }
+
+    /// One optimiser step on `prepared`, the input [`Trainer::prepare_step`] built for this
+    /// step.
+    pub fn train_prepared(&mut self, prepared: &PreparedBatch) -> StepReport {
+        debug_assert_eq!(
+            prepared.step, self.step,
+            "a batch prepared for another step"
+        );
+        let loss = ops::on_worker(|| self.loss(prepared, true));
         if !self.config.train_encoder {
             let frozen = self.network.encoder_params();
             self.grads[frozen].fill(0.0);
@@ -341,8 +392,9 @@ impl Trainer {
     /// index, so validation curves are comparable).
     pub fn validation_loss(&mut self, samples: &[Sample]) -> f32 {
         let live = std::mem::replace(&mut self.network.params.values, self.ema.clone());
-        let mut rng = self.noise_rng(0, 0x7A11);
-        let loss = ops::on_worker(|| self.loss(samples, &mut rng, false));
+        let mut rng = noise_rng(self.config.seed, 0, 0x7A11);
+        let prepared = PreparedBatch::new(&self.config, samples, &mut rng, self.step);
+        let loss = ops::on_worker(|| self.loss(&prepared, false));
         self.network.params.values = live;
         loss
     }

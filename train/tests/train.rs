@@ -85,6 +85,30 @@ fn training_overfits_a_handful_of_samples() {
 }
 
 #[test]
+fn a_batch_prepared_on_another_thread_gives_the_same_step() {
+    let dir = tempfile::tempdir().unwrap();
+    let sets = tiny_dataset(&dir.path().join("data"));
+    let config = tiny_config();
+    let samples = batch_samples(&sets, &config, 0, 0).unwrap();
+    let mut inline = Trainer::new(config).unwrap();
+    let mut ahead = inline.clone();
+    for step in 0..3 {
+        let on_thread = std::thread::scope(|s| {
+            s.spawn(|| Trainer::prepare_step(&config, step, &samples))
+                .join()
+                .unwrap()
+        });
+        let (a, b) = (
+            inline.train_step(&samples),
+            ahead.train_prepared(&on_thread),
+        );
+        assert_eq!(a, b, "step {step}");
+    }
+    assert_eq!(inline.network.params.values, ahead.network.params.values);
+    assert_eq!(inline.ema, ahead.ema);
+}
+
+#[test]
 fn the_rotation_weight_scales_the_rotation_part_of_the_loss() {
     let dir = tempfile::tempdir().unwrap();
     let sets = tiny_dataset(&dir.path().join("data"));
