@@ -136,6 +136,22 @@ enum Command {
         #[command(subcommand)]
         command: dataset_cmd::DatasetCommand,
     },
+    /// Write the manual pages (roff: matchingd(1) and one per command, matchingd-run(1), …)
+    /// into a folder; the package ships them from deploy/man.
+    #[command(hide = true)]
+    Man {
+        /// The folder.
+        #[arg(long, default_value = "deploy/man")]
+        out: PathBuf,
+    },
+}
+
+/// Writes the manual pages into `out`, from the command line's definition.
+fn write_man_pages(out: &std::path::Path) -> anyhow::Result<()> {
+    use anyhow::Context;
+    std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
+    clap_mangen::generate_to(<Cli as clap::CommandFactory>::command(), out)
+        .with_context(|| format!("writing the manual pages into {}", out.display()))
 }
 
 /// How a command ended, as its exit status.
@@ -237,6 +253,7 @@ fn main() -> std::process::ExitCode {
                 matchingd::status_cmd::stop(&c, std::time::Duration::from_secs(timeout_s))
             })
             .map(|()| Outcome::Done),
+        Command::Man { out } => write_man_pages(&out).map(|()| Outcome::Done),
         Command::Role { name, config } => matchingd::config::Config::load(&config)
             .and_then(|c| matchingd::roles::run(name, &c))
             .map(|()| Outcome::Done),
@@ -255,5 +272,40 @@ fn main() -> std::process::ExitCode {
             eprintln!("error: {e:#}");
             std::process::ExitCode::from(EXIT_ERROR)
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    /// The pages the package ships are the ones the command line gives (regenerate them with
+    /// `matchingd man`, from the repository's root).
+    #[test]
+    fn the_shipped_manual_pages_are_current() {
+        let shipped = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../deploy/man");
+        let fresh = tempfile::tempdir().expect("tempdir");
+        super::write_man_pages(fresh.path()).expect("render");
+        let names = |dir: &std::path::Path| {
+            let mut names: Vec<_> = std::fs::read_dir(dir)
+                .expect("a folder of pages")
+                .map(|e| e.expect("entry").file_name())
+                .collect();
+            names.sort();
+            names
+        };
+        let stale =
+            "deploy/man is stale: run `cargo run -p matchingd -- man` from the repository's root";
+        assert_eq!(names(&shipped), names(fresh.path()), "{stale}");
+        for name in names(fresh.path()) {
+            let page = std::fs::read(fresh.path().join(&name)).expect("page");
+            assert!(
+                page == std::fs::read(shipped.join(&name)).expect("page"),
+                "{stale}"
+            );
+        }
+        let main = std::fs::read_to_string(fresh.path().join("matchingd.1")).expect("matchingd.1");
+        assert!(
+            main.contains(".TH matchingd 1") && main.contains("matchingd\\-run(1)"),
+            "{main}"
+        );
     }
 }
