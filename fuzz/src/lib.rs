@@ -490,6 +490,78 @@ fn run_checkpoint(bytes: &[u8]) -> bool {
     matching_policy::checkpoint::from_bytes(bytes, "fuzz input").is_ok()
 }
 
+/// A tiny MatchingEngine task-set file (2 realisations of 3 frames, 3 cameras at 32 × 24), as
+/// `matchingd dataset generate` writes it.
+fn task_set_file() -> Vec<u8> {
+    use matching_sim::{
+        dataset::{DatasetConfig, generate_set},
+        render::{Renderer, default_cameras},
+    };
+    let config = DatasetConfig {
+        sets: 1,
+        realisations: 2,
+        frames_per_trajectory: 3,
+        current_frames_per_trajectory: 1,
+        width: 32,
+        height: 24,
+        ..DatasetConfig::default()
+    };
+    let path = std::env::temp_dir().join(format!("matchingd-fuzz-{}.mcap", std::process::id()));
+    let written = default_cameras(config.width, config.height)
+        .map_err(|e| e.to_string())
+        .and_then(|cameras| Renderer::new(cameras).map_err(|e| e.to_string()))
+        .and_then(|renderer| generate_set(&config, 0, &renderer, &path).map_err(|e| e.to_string()))
+        .and_then(|()| std::fs::read(&path).map_err(|e| e.to_string()));
+    let _ = std::fs::remove_file(&path);
+    written.unwrap_or_else(|e| panic!("generating the task-set seed: {e}"))
+}
+
+fn task_set_seeds() -> Vec<Vec<u8>> {
+    vec![task_set_file()]
+}
+
+/// A task-set file as training reads it: every record, then the task rebuilt from its ids.
+fn run_task_set(bytes: &[u8]) -> bool {
+    matching_sim::dataset::TaskSetFile::from_bytes(bytes, std::path::Path::new("fuzz input"))
+        .and_then(|file| file.task_spec().map(|_| file))
+        .is_ok()
+}
+
+fn sim_frame_seeds() -> Vec<Vec<u8>> {
+    let file = matching_sim::dataset::TaskSetFile::from_bytes(
+        &task_set_file(),
+        std::path::Path::new("seed"),
+    )
+    .unwrap_or_else(|e| panic!("reading the task-set seed: {e}"));
+    file.frames.iter().take(2).map(|f| f.encode()).collect()
+}
+
+/// One frame record of a task-set file (the binary layout inside its MCAP messages).
+fn run_sim_frame(bytes: &[u8]) -> bool {
+    matching_sim::dataset::format::FrameRecord::decode(bytes).is_ok()
+}
+
+fn urdf_seeds() -> Vec<Vec<u8>> {
+    vec![matching_planner::robot::GENERIC6_URDF.as_bytes().to_vec()]
+}
+
+/// A URDF file as `planner.robot` loads it, then its chain's forward kinematics at rest and
+/// the IK back to that pose.
+fn run_urdf(bytes: &[u8]) -> bool {
+    use matching_planner::robot::Robot;
+    let Ok(text) = std::str::from_utf8(bytes) else {
+        return false;
+    };
+    let Ok(robot) = Robot::from_urdf(text, "base_link", "tool0") else {
+        return false;
+    };
+    let rest = robot.rest();
+    robot
+        .forward(&rest)
+        .and_then(|pose| robot.inverse(&pose, &rest))
+        .is_ok()
+}
+
 /// Every target.
 pub fn targets() -> Vec<Target> {
     let fixed = |name, seeds, run| Target {
@@ -520,5 +592,8 @@ pub fn targets() -> Vec<Target> {
         variable("config", config_seeds, run_config),
         variable("demo-record", demo_record_seeds, run_demo_record),
         variable("checkpoint", checkpoint_seeds, run_checkpoint),
+        variable("task-set", task_set_seeds, run_task_set),
+        variable("sim-frame", sim_frame_seeds, run_sim_frame),
+        variable("urdf", urdf_seeds, run_urdf),
     ]
 }

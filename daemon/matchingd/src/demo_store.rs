@@ -402,11 +402,9 @@ pub fn remove_partials(dir: &Path) -> usize {
 pub fn read_demo(path: &Path) -> anyhow::Result<Vec<DemoFrame>> {
     let bytes = std::fs::read(path).with_context(|| format!("reading {}", path.display()))?;
     let mut frames = Vec::new();
-    for message in mcap::MessageStream::new(&bytes)
-        .with_context(|| format!("{} is not MCAP", path.display()))?
-    {
+    for message in matching_sim::dataset::mcap_read::BoundedMessages::new(&bytes) {
         let message = message.with_context(|| format!("reading {}", path.display()))?;
-        if message.channel.topic == TOPIC {
+        if message.topic == TOPIC {
             frames.push(decode(&message.data).with_context(|| format!("{}", path.display()))?);
         }
     }

@@ -3,6 +3,7 @@
 //! truth. Deterministic for a seed and shard; shards split the set indices `i mod n`.
 
 pub mod format;
+pub mod mcap_read;
 
 use std::{
     collections::BTreeMap,
@@ -734,12 +735,12 @@ impl TaskSetFile {
         let mut set = None;
         let mut trajectories = Vec::new();
         let mut frames = Vec::new();
-        for message in Self::messages(bytes, path)? {
+        for message in mcap_read::BoundedMessages::new(bytes) {
             let message = message.map_err(|source| SimError::Mcap {
                 path: path.to_path_buf(),
                 source,
             })?;
-            match message.channel.topic.as_str() {
+            match message.topic.as_str() {
                 SET_TOPIC => set = Some(parse_set_record(&message.data, path)?),
                 TRAJECTORY_TOPIC => trajectories.push(
                     serde_json::from_slice(&message.data)
@@ -760,26 +761,17 @@ impl TaskSetFile {
     /// Only the task-set record of a file's bytes (the first message; nothing else is decoded):
     /// the quick check that a file is a MatchingEngine task set of this format version.
     pub fn record_from_bytes(bytes: &[u8], path: &Path) -> Result<TaskSetRecord, SimError> {
-        let first = Self::messages(bytes, path)?.next().transpose();
+        let first = mcap_read::BoundedMessages::new(bytes).next().transpose();
         match first.map_err(|source| SimError::Mcap {
             path: path.to_path_buf(),
             source,
         })? {
-            Some(message) if message.channel.topic == SET_TOPIC => {
-                parse_set_record(&message.data, path)
-            }
+            Some(message) if message.topic == SET_TOPIC => parse_set_record(&message.data, path),
             _ => Err(SimError::Format {
                 path: path.to_path_buf(),
                 reason: NO_SET_RECORD.into(),
             }),
         }
-    }
-
-    fn messages<'a>(bytes: &'a [u8], path: &Path) -> Result<mcap::MessageStream<'a>, SimError> {
-        mcap::MessageStream::new(bytes).map_err(|source| SimError::Mcap {
-            path: path.to_path_buf(),
-            source,
-        })
     }
 
     /// Rebuilds the set's task specification (the objects are procedural, so ids suffice).
