@@ -492,7 +492,7 @@ fn run_checkpoint(bytes: &[u8]) -> bool {
 
 /// A tiny MatchingEngine task-set file (2 realisations of 3 frames, 3 cameras at 32 × 24), as
 /// `matchingd dataset generate` writes it.
-fn task_set_file() -> Vec<u8> {
+fn task_set_file() -> Result<Vec<u8>, String> {
     use matching_sim::{
         dataset::{DatasetConfig, generate_set},
         render::{Renderer, default_cameras},
@@ -513,11 +513,19 @@ fn task_set_file() -> Vec<u8> {
         .and_then(|renderer| generate_set(&config, 0, &renderer, &path).map_err(|e| e.to_string()))
         .and_then(|()| std::fs::read(&path).map_err(|e| e.to_string()));
     let _ = std::fs::remove_file(&path);
-    written.unwrap_or_else(|e| panic!("generating the task-set seed: {e}"))
+    written
+}
+
+/// `seeds`, or none (and why, on stderr) when they could not be made.
+fn seeds_or_none(target: &str, seeds: Result<Vec<Vec<u8>>, String>) -> Vec<Vec<u8>> {
+    seeds.unwrap_or_else(|e| {
+        eprintln!("{target}: no seed inputs: {e}");
+        Vec::new()
+    })
 }
 
 fn task_set_seeds() -> Vec<Vec<u8>> {
-    vec![task_set_file()]
+    seeds_or_none("task-set", task_set_file().map(|file| vec![file]))
 }
 
 /// A task-set file as training reads it: every record, then the task rebuilt from its ids.
@@ -528,12 +536,14 @@ fn run_task_set(bytes: &[u8]) -> bool {
 }
 
 fn sim_frame_seeds() -> Vec<Vec<u8>> {
-    let file = matching_sim::dataset::TaskSetFile::from_bytes(
-        &task_set_file(),
-        std::path::Path::new("seed"),
+    let frames = task_set_file().and_then(|bytes| {
+        matching_sim::dataset::TaskSetFile::from_bytes(&bytes, std::path::Path::new("seed"))
+            .map_err(|e| e.to_string())
+    });
+    seeds_or_none(
+        "sim-frame",
+        frames.map(|file| file.frames.iter().take(2).map(|f| f.encode()).collect()),
     )
-    .unwrap_or_else(|e| panic!("reading the task-set seed: {e}"));
-    file.frames.iter().take(2).map(|f| f.encode()).collect()
 }
 
 /// One frame record of a task-set file (the binary layout inside its MCAP messages).
