@@ -383,7 +383,7 @@ impl GpuNetwork {
         let c = self.network.config;
         let index = segment as usize;
         if segment == Segment::Demo {
-            workspace.lay_out(c.blocks, batch.total_rows * c.width);
+            workspace.lay_out(c.blocks, batch.total_rows, c.width);
         } else if workspace.total_rows != batch.total_rows {
             return Err(GpuError::Order(format!(
                 "the {segment:?} segment of a batch of {} rows needs that batch's demo segment \
@@ -391,7 +391,6 @@ impl GpuNetwork {
                 batch.total_rows
             )));
         }
-        workspace.total_rows = batch.total_rows;
         let base = match index.checked_sub(1) {
             None => workspace.kv_end,
             Some(before) => workspace.ends[before].ok_or_else(|| {
@@ -425,138 +424,135 @@ impl GpuNetwork {
         let (w, heads, f) = (c.width, c.heads, c.mlp_hidden);
         let bias_cols = c.blocks * heads;
         let ew = c.edge_feature_width();
-        let mut output = None;
-        {
-            let seg = &batch.segments[segment as usize];
-            let rows = seg.rows;
-            let is_action = segment == Segment::Action;
-            for edges in [&seg.spatial, &seg.identity] {
-                if edges.slots > MAX_SLOTS {
-                    return Err(GpuError::TooLarge(format!(
-                        "{} key slots per query; the GPU kernel takes up to {MAX_SLOTS}",
-                        edges.slots
-                    )));
-                }
-            }
-            // Local geometry: the PointNet over each node's group, max-pooled.
-            let points = seg.group_offsets.last().copied().unwrap_or(0) as usize;
-            let pw = c.point_feature_width();
-            let (eh, eo) = (c.encoder.hidden, c.encoder.width);
-            let pts = plan.alloc(points * pw, Some(&seg.point_features));
-            let hidden = plan.alloc(points * eh, None);
-            let act = plan.alloc(points * eh, None);
-            let enc = plan.alloc(points * eo, None);
-            self.linear(plan, points, pw, eh, pts, "encoder.in", hidden, false)?;
-            plan.elementwise(Kernel::Gelu, points * eh, hidden, act);
-            self.linear(plan, points, eh, eo, act, "encoder.out", enc, false)?;
-            let groups = plan.indices(&seg.group_offsets);
-            let geometry = plan.alloc(rows * eo, None);
-            plan.push(
-                Kernel::MaxPool,
-                &[rows as u32, eo as u32, 0, enc, groups, geometry, 0, 0],
-                [(rows * eo).div_ceil(64).max(1) as u32, 1],
-            );
-            // Edge biases of every block at once.
-            let mut biases = [0u32; 2];
-            for (slot, (feats, name)) in [
-                (&seg.spatial_features, "edges.spatial.weight"),
-                (&seg.identity_features, "edges.identity.weight"),
-            ]
-            .into_iter()
-            .enumerate()
-            {
-                let edges = feats.len() / ew;
-                let fa = plan.alloc(feats.len(), Some(feats));
-                biases[slot] = plan.alloc(edges * bias_cols, None);
-                let weight = self.param(name)?;
-                plan.matmul(edges, ew, bias_cols, fa, weight, biases[slot], None, false);
-            }
-            let keys = [
-                plan.indices(&seg.spatial.keys),
-                plan.indices(&seg.identity.keys),
-            ];
-            // Token embedding.
-            let fw = seg.features.len() / rows.max(1);
-            let feats = plan.alloc(seg.features.len(), Some(&seg.features));
-            let mut x = plan.alloc(rows * w, None);
-            self.linear(plan, rows, fw, w, feats, "embed.features", x, false)?;
-            let geometry_weight = self.param("embed.geometry.weight")?;
-            plan.matmul(rows, eo, w, geometry, geometry_weight, x, None, true);
-            let row0 = (seg.row_offset * w) as u32;
-            for (l, block_kv) in kv.iter().enumerate() {
-                let last = l + 1 == c.blocks;
-                let mut residual = x;
-                for (a, (kind, edges)) in [("spatial", &seg.spatial), ("identity", &seg.identity)]
-                    .into_iter()
-                    .enumerate()
-                {
-                    // In the last block a context segment only leaves its identity keys.
-                    let queries = a == 0 || !last || is_action;
-                    let prefix = format!("blocks.{l}.{kind}");
-                    let normed = self.norm(plan, rows, w, residual, &format!("{prefix}.norm"))?;
-                    let (kb, vb) = (block_kv[2 * a], block_kv[2 * a + 1]);
-                    for (part, dst) in [("k", kb), ("v", vb)] {
-                        let name = format!("{prefix}.{part}");
-                        self.linear(plan, rows, w, w, normed, &name, dst + row0, false)?;
-                    }
-                    if !queries {
-                        residual = NONE;
-                        break;
-                    }
-                    let q = plan.alloc(rows * w, None);
-                    self.linear(plan, rows, w, w, normed, &format!("{prefix}.q"), q, false)?;
-                    let mixed = plan.alloc(rows * w, None);
-                    plan.push(
-                        Kernel::Attention,
-                        &[
-                            rows as u32,
-                            edges.slots as u32,
-                            w as u32,
-                            q,
-                            kb,
-                            vb,
-                            0,
-                            0,
-                            heads as u32,
-                            keys[a],
-                            biases[a],
-                            bias_cols as u32,
-                            (l * heads) as u32,
-                            mixed,
-                        ],
-                        [(rows * heads).div_ceil(64).max(1) as u32, 1],
-                    );
-                    residual =
-                        self.residual(plan, rows, w, w, residual, mixed, &format!("{prefix}.o"))?;
-                }
-                if residual == NONE {
-                    break;
-                }
-                let prefix = format!("blocks.{l}.mlp");
-                let normed = self.norm(plan, rows, w, residual, &format!("{prefix}.norm"))?;
-                let hidden = plan.alloc(rows * f, None);
-                let act = plan.alloc(rows * f, None);
-                self.linear(
-                    plan,
-                    rows,
-                    w,
-                    f,
-                    normed,
-                    &format!("{prefix}.up"),
-                    hidden,
-                    false,
-                )?;
-                plan.elementwise(Kernel::Gelu, rows * f, hidden, act);
-                x = self.residual(plan, rows, f, w, residual, act, &format!("{prefix}.down"))?;
-            }
-            if is_action {
-                let normed = self.norm(plan, rows, w, x, "head.norm")?;
-                let out = plan.alloc(rows * OUTPUT_WIDTH, None);
-                self.linear(plan, rows, w, OUTPUT_WIDTH, normed, "head.out", out, false)?;
-                output = Some((out, rows * OUTPUT_WIDTH));
+        let seg = &batch.segments[segment as usize];
+        let rows = seg.rows;
+        let is_action = segment == Segment::Action;
+        for edges in [&seg.spatial, &seg.identity] {
+            if edges.slots > MAX_SLOTS {
+                return Err(GpuError::TooLarge(format!(
+                    "{} key slots per query; the GPU kernel takes up to {MAX_SLOTS}",
+                    edges.slots
+                )));
             }
         }
-        Ok(output)
+        // Local geometry: the PointNet over each node's group, max-pooled.
+        let points = seg.group_offsets.last().copied().unwrap_or(0) as usize;
+        let pw = c.point_feature_width();
+        let (eh, eo) = (c.encoder.hidden, c.encoder.width);
+        let pts = plan.alloc(points * pw, Some(&seg.point_features));
+        let hidden = plan.alloc(points * eh, None);
+        let act = plan.alloc(points * eh, None);
+        let enc = plan.alloc(points * eo, None);
+        self.linear(plan, points, pw, eh, pts, "encoder.in", hidden, false)?;
+        plan.elementwise(Kernel::Gelu, points * eh, hidden, act);
+        self.linear(plan, points, eh, eo, act, "encoder.out", enc, false)?;
+        let groups = plan.indices(&seg.group_offsets);
+        let geometry = plan.alloc(rows * eo, None);
+        plan.push(
+            Kernel::MaxPool,
+            &[rows as u32, eo as u32, 0, enc, groups, geometry, 0, 0],
+            [(rows * eo).div_ceil(64).max(1) as u32, 1],
+        );
+        // Edge biases of every block at once.
+        let mut biases = [0u32; 2];
+        for (slot, (feats, name)) in [
+            (&seg.spatial_features, "edges.spatial.weight"),
+            (&seg.identity_features, "edges.identity.weight"),
+        ]
+        .into_iter()
+        .enumerate()
+        {
+            let edges = feats.len() / ew;
+            let fa = plan.alloc(feats.len(), Some(feats));
+            biases[slot] = plan.alloc(edges * bias_cols, None);
+            let weight = self.param(name)?;
+            plan.matmul(edges, ew, bias_cols, fa, weight, biases[slot], None, false);
+        }
+        let keys = [
+            plan.indices(&seg.spatial.keys),
+            plan.indices(&seg.identity.keys),
+        ];
+        // Token embedding.
+        let fw = seg.features.len() / rows.max(1);
+        let feats = plan.alloc(seg.features.len(), Some(&seg.features));
+        let mut x = plan.alloc(rows * w, None);
+        self.linear(plan, rows, fw, w, feats, "embed.features", x, false)?;
+        let geometry_weight = self.param("embed.geometry.weight")?;
+        plan.matmul(rows, eo, w, geometry, geometry_weight, x, None, true);
+        let row0 = (seg.row_offset * w) as u32;
+        for (l, block_kv) in kv.iter().enumerate() {
+            let last = l + 1 == c.blocks;
+            let mut residual = x;
+            for (a, (kind, edges)) in [("spatial", &seg.spatial), ("identity", &seg.identity)]
+                .into_iter()
+                .enumerate()
+            {
+                // In the last block a context segment only leaves its identity keys.
+                let queries = a == 0 || !last || is_action;
+                let prefix = format!("blocks.{l}.{kind}");
+                let normed = self.norm(plan, rows, w, residual, &format!("{prefix}.norm"))?;
+                let (kb, vb) = (block_kv[2 * a], block_kv[2 * a + 1]);
+                for (part, dst) in [("k", kb), ("v", vb)] {
+                    let name = format!("{prefix}.{part}");
+                    self.linear(plan, rows, w, w, normed, &name, dst + row0, false)?;
+                }
+                if !queries {
+                    residual = NONE;
+                    break;
+                }
+                let q = plan.alloc(rows * w, None);
+                self.linear(plan, rows, w, w, normed, &format!("{prefix}.q"), q, false)?;
+                let mixed = plan.alloc(rows * w, None);
+                plan.push(
+                    Kernel::Attention,
+                    &[
+                        rows as u32,
+                        edges.slots as u32,
+                        w as u32,
+                        q,
+                        kb,
+                        vb,
+                        0,
+                        0,
+                        heads as u32,
+                        keys[a],
+                        biases[a],
+                        bias_cols as u32,
+                        (l * heads) as u32,
+                        mixed,
+                    ],
+                    [(rows * heads).div_ceil(64).max(1) as u32, 1],
+                );
+                residual =
+                    self.residual(plan, rows, w, w, residual, mixed, &format!("{prefix}.o"))?;
+            }
+            if residual == NONE {
+                break;
+            }
+            let prefix = format!("blocks.{l}.mlp");
+            let normed = self.norm(plan, rows, w, residual, &format!("{prefix}.norm"))?;
+            let hidden = plan.alloc(rows * f, None);
+            let act = plan.alloc(rows * f, None);
+            self.linear(
+                plan,
+                rows,
+                w,
+                f,
+                normed,
+                &format!("{prefix}.up"),
+                hidden,
+                false,
+            )?;
+            plan.elementwise(Kernel::Gelu, rows * f, hidden, act);
+            x = self.residual(plan, rows, f, w, residual, act, &format!("{prefix}.down"))?;
+        }
+        if !is_action {
+            return Ok(None);
+        }
+        let normed = self.norm(plan, rows, w, x, "head.norm")?;
+        let out = plan.alloc(rows * OUTPUT_WIDTH, None);
+        self.linear(plan, rows, w, OUTPUT_WIDTH, normed, "head.out", out, false)?;
+        Ok(Some((out, rows * OUTPUT_WIDTH)))
     }
 
     /// Plans `out = residual + a · {prefix}.weight + {prefix}.bias` and returns `out`.
@@ -594,11 +590,7 @@ impl GpuNetwork {
                 limit >> 20
             )));
         }
-        self.reserve(workspace, plan.arena_len, plan.base, limit / 4);
-        let arena = workspace
-            .arena
-            .as_ref()
-            .ok_or_else(|| GpuError::Device("the activation arena was not allocated".to_owned()))?;
+        let arena = self.reserve(workspace, plan.arena_len, plan.base, limit / 4);
         let mut initial = plan.arena.clone();
         initial.resize(plan.arena_len - plan.base, 0.0);
         self.queue
@@ -693,30 +685,39 @@ impl GpuNetwork {
         Ok(())
     }
 
-    /// Makes `workspace`'s arena hold `len` values (at most `max_len`), copying its first `keep`
-    /// into a new one when it grows.
-    fn reserve(&self, workspace: &mut GpuWorkspace, len: usize, keep: usize, max_len: usize) {
-        if workspace.arena.is_some() && workspace.capacity >= len {
-            return;
-        }
-        let capacity = len.max(workspace.capacity * 3 / 2).min(max_len);
-        let arena = self.device.create_buffer(&wgpu::BufferDescriptor {
-            label: Some("arena"),
-            size: capacity as u64 * 4,
-            usage: wgpu::BufferUsages::STORAGE
-                | wgpu::BufferUsages::COPY_SRC
-                | wgpu::BufferUsages::COPY_DST,
-            mapped_at_creation: false,
-        });
-        if let Some(old) = &workspace.arena
-            && keep > 0
-        {
-            let mut encoder = self.device.create_command_encoder(&Default::default());
-            encoder.copy_buffer_to_buffer(old, 0, &arena, 0, keep as u64 * 4);
-            self.queue.submit([encoder.finish()]);
-        }
-        workspace.arena = Some(arena);
-        workspace.capacity = capacity;
+    /// `workspace`'s arena, made to hold `len` values (at most `max_len`): a new one, its first
+    /// `keep` values copied from the old, when it is too small.
+    fn reserve<'w>(
+        &self,
+        workspace: &'w mut GpuWorkspace,
+        len: usize,
+        keep: usize,
+        max_len: usize,
+    ) -> &'w wgpu::Buffer {
+        let values = |buffer: &wgpu::Buffer| (buffer.size() / 4) as usize;
+        let arena = match workspace.arena.take() {
+            Some(arena) if values(&arena) >= len => arena,
+            old => {
+                let grown = old.as_ref().map_or(0, |o| values(o) * 3 / 2);
+                let arena = self.device.create_buffer(&wgpu::BufferDescriptor {
+                    label: Some("arena"),
+                    size: len.max(grown).min(max_len) as u64 * 4,
+                    usage: wgpu::BufferUsages::STORAGE
+                        | wgpu::BufferUsages::COPY_SRC
+                        | wgpu::BufferUsages::COPY_DST,
+                    mapped_at_creation: false,
+                });
+                if let Some(old) = &old
+                    && keep > 0
+                {
+                    let mut encoder = self.device.create_command_encoder(&Default::default());
+                    encoder.copy_buffer_to_buffer(old, 0, &arena, 0, keep as u64 * 4);
+                    self.queue.submit([encoder.finish()]);
+                }
+                arena
+            }
+        };
+        workspace.arena.insert(arena)
     }
 }
 
@@ -728,8 +729,6 @@ impl GpuNetwork {
 #[derive(Debug, Default)]
 pub struct GpuWorkspace {
     arena: Option<wgpu::Buffer>,
-    /// The arena's size, in f32 values.
-    capacity: usize,
     /// The rows the keys and values are laid out for.
     total_rows: usize,
     /// Per block: spatial keys, spatial values, identity keys, identity values (arena offsets).
@@ -743,9 +742,11 @@ pub struct GpuWorkspace {
 }
 
 impl GpuWorkspace {
-    /// Lays out `blocks` blocks' keys and values of `values` (rows × width) each; forgets the
+    /// Lays out `blocks` blocks' keys and values over `rows` rows of `width`; forgets the
     /// segments run before.
-    fn lay_out(&mut self, blocks: usize, values: usize) {
+    fn lay_out(&mut self, blocks: usize, rows: usize, width: usize) {
+        let values = rows * width;
+        self.total_rows = rows;
         self.kv = (0..blocks)
             .map(|l| std::array::from_fn(|j| ((4 * l + j) * values) as u32))
             .collect();
