@@ -27,7 +27,7 @@ use iceoryx2::prelude::CallbackProgression;
 use matching_client::{
     monotonic_nanos,
     services::Services,
-    wait::{Wait, Waiter, pin_to_cpus, pinned_cpus},
+    wait::{DEFAULT_SPIN, Wait, Waiter, pin_to_cpus, pinned_cpus},
 };
 use matching_ipc_schema::MessageHeader;
 use matching_plot::{LineChart, PALETTE, Series};
@@ -45,15 +45,10 @@ fn strategy(transport: &str) -> Option<Wait> {
     match transport {
         "iceoryx2-block" => Some(Wait::Block),
         "iceoryx2-spin" => Some(Wait::Spin),
-        "iceoryx2-spin-then-block" => Some(Wait::SpinThenBlock {
-            spin: Duration::from_micros(SPIN_US),
-        }),
+        "iceoryx2-spin-then-block" => Some(Wait::SpinThenBlock { spin: DEFAULT_SPIN }),
         _ => None,
     }
 }
-
-/// `scheduling.ROLE.spin-us`'s default.
-const SPIN_US: u64 = 1000;
 
 /// This process's CPU time, seconds.
 fn cpu_seconds() -> f64 {
@@ -450,7 +445,7 @@ fn main() -> anyhow::Result<()> {
     }
     let json = serde_json::to_string_pretty(&serde_json::json!({
         "benchmark": "ipc-hop",
-        "spin_then_block_spin_us": SPIN_US,
+        "spin_then_block_spin_us": DEFAULT_SPIN.as_micros() as u64,
         "pinned": placement.consumer.map(|c| serde_json::json!({
             "producer_cpu": placement.producer, "consumer_cpu": c,
         })),

@@ -16,6 +16,10 @@ use iceoryx2::{
 
 use crate::services::Svc;
 
+/// How long [`Wait::SpinThenBlock`] polls after an event unless configured otherwise (the
+/// config's `scheduling.ROLE.spin-us` default).
+pub const DEFAULT_SPIN: Duration = Duration::from_millis(1);
+
 /// How to wait for the next event.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
 pub enum Wait {
@@ -102,15 +106,11 @@ pub fn pin_to_cpus(cpus: &[usize]) -> std::io::Result<()> {
         std::io::Error::new(
             std::io::ErrorKind::InvalidInput,
             format!(
-                "pinning to CPUs {cpus:?}: {e} (this machine has CPUs 0..{})",
-                available()
+                "pinning to CPUs {cpus:?}: {e} (this process may run on CPUs {:?})",
+                pinned_cpus().unwrap_or_default()
             ),
         )
     })
-}
-
-fn available() -> usize {
-    std::thread::available_parallelism().map_or(1, usize::from)
 }
 
 /// The CPUs the calling thread may run on.

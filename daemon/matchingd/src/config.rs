@@ -134,7 +134,7 @@ impl Default for RoleScheduling {
     fn default() -> Self {
         Self {
             wait: WaitKind::Block,
-            spin_us: 1000,
+            spin_us: matching_client::wait::DEFAULT_SPIN.as_micros() as u64,
             cpus: Vec::new(),
         }
     }
@@ -674,13 +674,7 @@ impl Config {
     /// Each role's `spin-us` in range and its `cpus` among the CPUs this process may run on.
     fn check_scheduling(&self) -> anyhow::Result<()> {
         let allowed = matching_client::wait::pinned_cpus().unwrap_or_default();
-        for role in [
-            Role::Sim,
-            Role::Capture,
-            Role::Matcher,
-            Role::Policy,
-            Role::Planner,
-        ] {
+        for &role in Role::value_variants() {
             let s = self.scheduling.of(role);
             check(
                 s.spin_us <= 1_000_000,
