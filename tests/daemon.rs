@@ -1057,6 +1057,14 @@ fn a_tiny_evaluation_writes_a_table_and_json_that_agree() {
     assert_ne!(episodes[0]["task_seed"], episodes[1]["task_seed"]);
     assert_eq!(episodes[0]["episode"], 0);
     assert_eq!(episodes[1]["episode"], 1);
+    // What the simulator traced of each: a success is classed so, a failure by its cause, and
+    // the expert's pick-place grasps the object it places.
+    for e in episodes {
+        let outcome = &e["outcome"];
+        assert_eq!(outcome["class"] == "success", e["success"] == true, "{e}");
+        assert_eq!(outcome["expert_grasped"], serde_json::json!([0]), "{e}");
+        assert!(outcome["steps"].as_u64().unwrap() > 0, "{e}");
+    }
 }
 
 #[test]
@@ -1084,8 +1092,21 @@ fn a_lockstep_evaluation_reproduces_each_episode_exactly() {
     };
     let (first, second) = (run("first"), run("second"));
     // Same outcome at the same simulated millisecond, though the two runs met the machine
-    // in other states.
-    assert_eq!(first["episodes"], second["episodes"]);
+    // in other states. The simulator's trace too, to the command, when the task succeeds (it
+    // ends there); a failed episode's trace runs until the stop arrives, a few simulated
+    // periods after the time limit, so only its class must agree.
+    let (mut first_episodes, mut second_episodes) =
+        (first["episodes"].clone(), second["episodes"].clone());
+    let (a, b) = (
+        first_episodes[0]["outcome"].take(),
+        second_episodes[0]["outcome"].take(),
+    );
+    assert_eq!(first_episodes, second_episodes);
+    if first_episodes[0]["success"] == true {
+        assert_eq!(a, b);
+    } else {
+        assert_eq!(a["class"], b["class"]);
+    }
     let episode = &first["episodes"][0];
     assert_eq!(episode["task_seed"], 7_000_000);
     let seconds = episode["seconds"].as_f64().unwrap();

@@ -2,11 +2,13 @@
 //! matcher writes it when an episode starts and removes it when it stops; a restarted matcher
 //! starts the episode again on its demos, a restarted planner or policy takes up its id. The
 //! supervisor removes it when the daemon starts: a daemon that starts again never resumes an
-//! episode nobody asked for.
+//! episode nobody asked for. Beside it, each ended episode's outcome
+//! (`outcomes/episode-<id>.json`, [`EpisodeOutcome`]), which the sim role writes.
 
 use std::path::{Path, PathBuf};
 
 use anyhow::Context;
+use matching_sim::outcome::EpisodeOutcome;
 
 /// The running episode: its id and the demos it runs on.
 #[derive(Debug, Clone, PartialEq, Eq, serde::Deserialize, serde::Serialize)]
@@ -24,13 +26,45 @@ pub fn episode_path(data_dir: &Path) -> PathBuf {
 
 /// Writes `episode` as the active one (atomically: a reader sees the old file or the new one).
 pub fn persist(data_dir: &Path, episode: &ActiveEpisode) -> anyhow::Result<()> {
-    let path = episode_path(data_dir);
+    write_atomically(&episode_path(data_dir), episode)
+}
+
+/// Writes `value` as JSON to `path` through a partial file renamed into place, creating its
+/// folder.
+fn write_atomically(path: &Path, value: &impl serde::Serialize) -> anyhow::Result<()> {
     let partial = path.with_extension("json.partial");
-    std::fs::create_dir_all(data_dir)
-        .with_context(|| format!("creating {}", data_dir.display()))?;
-    std::fs::write(&partial, serde_json::to_vec(episode)?)
+    if let Some(dir) = path.parent() {
+        std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+    }
+    std::fs::write(&partial, serde_json::to_vec(value)?)
         .with_context(|| format!("writing {}", partial.display()))?;
-    std::fs::rename(&partial, &path).with_context(|| format!("renaming to {}", path.display()))
+    std::fs::rename(&partial, path).with_context(|| format!("renaming to {}", path.display()))
+}
+
+/// The file of episode `episode_id`'s outcome under `data_dir` (written by the sim role when the
+/// episode ends).
+pub fn outcome_path(data_dir: &Path, episode_id: u64) -> PathBuf {
+    data_dir
+        .join("outcomes")
+        .join(format!("episode-{episode_id}.json"))
+}
+
+/// Writes what episode `episode_id` did (atomically).
+pub fn persist_outcome(
+    data_dir: &Path,
+    episode_id: u64,
+    outcome: &EpisodeOutcome,
+) -> anyhow::Result<()> {
+    write_atomically(&outcome_path(data_dir, episode_id), outcome)
+}
+
+/// Episode `episode_id`'s outcome, once the sim role has written it.
+pub fn load_outcome(data_dir: &Path, episode_id: u64) -> Option<EpisodeOutcome> {
+    let path = outcome_path(data_dir, episode_id);
+    let text = std::fs::read(&path).ok()?;
+    serde_json::from_slice(&text)
+        .inspect_err(|e| tracing::warn!("ignoring {}: {e}", path.display()))
+        .ok()
 }
 
 /// Removes the active episode (none is running).
@@ -72,5 +106,30 @@ mod tests {
         clear(dir.path()).unwrap();
         std::fs::write(episode_path(dir.path()), b"{\"episode_id\": ").unwrap();
         assert_eq!(load(dir.path()), None);
+    }
+
+    #[test]
+    fn an_outcome_is_read_back_once_written_and_garbage_is_none() {
+        use matching_sim::outcome::FailureClass;
+        let dir = tempfile::tempdir().unwrap();
+        assert_eq!(load_outcome(dir.path(), 3), None);
+        let outcome = EpisodeOutcome {
+            class: FailureClass::Dithering,
+            steps: 4000,
+            gripper_changes: 2,
+            expert_gripper_changes: 2,
+            grasped: vec![0],
+            expert_grasped: vec![0],
+            moved: vec![0],
+            expert_moved: vec![0],
+            late_path_m: 2.5,
+            late_net_m: 0.01,
+            late_hold_share: 0.0,
+        };
+        persist_outcome(dir.path(), 3, &outcome).unwrap();
+        assert_eq!(load_outcome(dir.path(), 3), Some(outcome));
+        assert_eq!(load_outcome(dir.path(), 4), None);
+        std::fs::write(outcome_path(dir.path(), 4), b"{\"class\": 3").unwrap();
+        assert_eq!(load_outcome(dir.path(), 4), None);
     }
 }

@@ -1,23 +1,30 @@
 //! `matchingd eval`: closed-loop evaluation at the paper's levels, every episode through the real
 //! daemon (supervisor, sim, matcher, policy and planner processes over iceoryx2): an expert demo in
 //! a fresh task set's reference layout, the episode in the level's perturbation of it, judged by
-//! the task's success predicate within a timeout. Writes a markdown table, a JSON file with every
-//! episode and a PNG bar chart; any episode replays from its index and can be recorded as MCAP.
+//! the task's success predicate within a timeout. Writes a markdown table (with each family's
+//! failure classes), a JSON file with every episode and what the simulator traced of it
+//! (`matching_sim::outcome`), and a bar chart; any episode replays from its index and can be
+//! recorded as MCAP.
 
 use std::{
     collections::BTreeMap,
     path::{Path, PathBuf},
-    time::Duration,
+    time::{Duration, Instant},
 };
 
 use anyhow::Context;
 use matching_planner::Schedule;
 use matching_plot::Bar;
-use matching_sim::{scenario::EpisodeLayout, split::Split};
+use matching_sim::{
+    outcome::{EpisodeOutcome, FailureClass},
+    scenario::EpisodeLayout,
+    split::Split,
+};
 
 use crate::{
     config::{Config, Matching, PolicyKind, SimClock},
     demo_cmd::{run_episode_with_demos, start_on_sim},
+    episode_store,
 };
 
 /// The paper's evaluation levels (METHOD.md, "Evaluation levels").
@@ -176,6 +183,36 @@ pub struct EpisodeResult {
     /// Seconds from the episode's start to success (or the timeout); simulated seconds with
     /// the lockstep clock.
     pub seconds: f64,
+    /// What the episode did, as the simulator traced it: objects grasped and moved, gripper
+    /// changes, the second half's motion beside the expert's run, and the failure class
+    /// (absent in results from before it was recorded, or when the simulator wrote none).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub outcome: Option<EpisodeOutcome>,
+}
+
+impl EpisodeResult {
+    /// The failure class of a failed episode (none for a success, or without an outcome).
+    pub fn failure(&self) -> Option<FailureClass> {
+        let class = self.outcome.as_ref()?.class;
+        (!self.success).then_some(class)
+    }
+}
+
+/// How often each failure class occurs among `results`, `class ×n` joined by commas (`–` when
+/// none failed or none has an outcome).
+pub fn failure_counts<'a>(results: impl IntoIterator<Item = &'a EpisodeResult>) -> String {
+    let mut counts: BTreeMap<FailureClass, usize> = BTreeMap::new();
+    for class in results.into_iter().filter_map(EpisodeResult::failure) {
+        *counts.entry(class).or_default() += 1;
+    }
+    if counts.is_empty() {
+        return "–".into();
+    }
+    counts
+        .iter()
+        .map(|(class, n)| format!("{} ×{n}", class.name()))
+        .collect::<Vec<_>>()
+        .join(", ")
 }
 
 impl EvalOptions {
@@ -205,7 +242,7 @@ pub fn summary(results: &[EpisodeResult]) -> BTreeMap<String, (usize, usize, f64
 /// The markdown table of `results`.
 pub fn table(level: Level, policy: &str, results: &[EpisodeResult]) -> String {
     let mut out = String::from(
-        "| level | policy | family | success | 95 % interval | episodes | mean seconds to success |\n|---|---|---|---|---|---|---|\n",
+        "| level | policy | family | success | 95 % interval | episodes | mean seconds to success | failures |\n|---|---|---|---|---|---|---|---|\n",
     );
     let level = serde_json::to_value(level)
         .ok()
@@ -217,15 +254,17 @@ pub fn table(level: Level, policy: &str, results: &[EpisodeResult]) -> String {
         ok += s;
         all += n;
         out += &format!(
-            "| {level} | {policy} | {family} | {:.0} % ({s}/{n}) | {} | {n} | {secs:.1} |\n",
+            "| {level} | {policy} | {family} | {:.0} % ({s}/{n}) | {} | {n} | {secs:.1} | {} |\n",
             100.0 * *s as f64 / *n as f64,
-            interval(*s, *n)
+            interval(*s, *n),
+            failure_counts(results.iter().filter(|r| &r.family == family))
         );
     }
     out += &format!(
-        "| {level} | {policy} | all | {:.0} % ({ok}/{all}) | {} | {all} | |\n",
+        "| {level} | {policy} | all | {:.0} % ({ok}/{all}) | {} | {all} | | {} |\n",
         100.0 * ok as f64 / all.max(1) as f64,
-        interval(ok, all)
+        interval(ok, all),
+        failure_counts(results)
     );
     out
 }
@@ -379,6 +418,28 @@ impl EvalOptions {
     }
 }
 
+/// The id each evaluation episode runs under (each in a daemon of its own).
+const EPISODE_ID: u64 = 1;
+
+/// The outcome the sim role writes when episode `episode_id` has stopped, waited for a few
+/// seconds (none, with a warning, when it does not come).
+fn wait_for_outcome(config: &Config, episode_id: u64) -> Option<EpisodeOutcome> {
+    let started = Instant::now();
+    loop {
+        if let Some(outcome) = episode_store::load_outcome(&config.data_dir, episode_id) {
+            return Some(outcome);
+        }
+        if started.elapsed() > Duration::from_secs(5) {
+            tracing::warn!(
+                "eval: no outcome from the simulator in {}",
+                config.data_dir.display()
+            );
+            return None;
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    }
+}
+
 /// Runs episode `i` through its own daemon (its own iceoryx2 instance and data folder).
 fn run_one(base: &Config, options: &EvalOptions, i: usize) -> anyhow::Result<EpisodeResult> {
     let config = episode_config(base, options, i);
@@ -391,10 +452,11 @@ fn run_one(base: &Config, options: &EvalOptions, i: usize) -> anyhow::Result<Epi
     let outcome = run_episode_with_demos(
         &mut client,
         &config,
-        1,
+        EPISODE_ID,
         Duration::from_secs(options.timeout_s),
         options.demos as usize,
     )?;
+    let traced = wait_for_outcome(&config, EPISODE_ID);
     drop(daemon);
     Ok(EpisodeResult {
         episode: i,
@@ -409,6 +471,7 @@ fn run_one(base: &Config, options: &EvalOptions, i: usize) -> anyhow::Result<Epi
             .collect(),
         success: outcome.success,
         seconds: outcome.seconds,
+        outcome: traced,
     })
 }
 
@@ -633,6 +696,7 @@ mod tests {
                 objects: vec!["block".into()],
                 success: i == 0,
                 seconds: 4.0,
+                outcome: None,
             })
             .collect();
         write_outputs(&cell, &Config::default(), "retarget", &results).unwrap();
@@ -663,6 +727,63 @@ mod tests {
             finished_cell(&Config::default(), &cell),
             None,
             "an interrupted cell"
+        );
+    }
+
+    #[test]
+    fn the_table_counts_each_family_s_failure_classes() {
+        let episode = |family: &str, success: bool, class: FailureClass| EpisodeResult {
+            episode: 0,
+            task_seed: 0,
+            layout_seed: 0,
+            family: family.into(),
+            objects: vec![],
+            success,
+            seconds: 4.0,
+            outcome: Some(EpisodeOutcome {
+                class,
+                steps: 10,
+                gripper_changes: 0,
+                expert_gripper_changes: 2,
+                grasped: vec![],
+                expert_grasped: vec![0],
+                moved: vec![],
+                expert_moved: vec![0],
+                late_path_m: 0.0,
+                late_net_m: 0.0,
+                late_hold_share: 0.0,
+            }),
+        };
+        let results = [
+            episode("push", false, FailureClass::Dithering),
+            episode("push", false, FailureClass::Dithering),
+            episode("push", true, FailureClass::Success),
+            episode("hang", false, FailureClass::NoGrasp),
+            // Without an outcome (results from before it was recorded): not counted.
+            EpisodeResult {
+                outcome: None,
+                ..episode("hang", false, FailureClass::Stalled)
+            },
+        ];
+        let md = table(Level::LayoutEasy, "learned", &results);
+        let row = |family: &str| {
+            md.lines()
+                .find(|l| l.contains(&format!("| {family} |")))
+                .unwrap()
+                .to_owned()
+        };
+        assert!(row("push").ends_with("| dithering ×2 |"), "{md}");
+        assert!(row("hang").ends_with("| no-grasp ×1 |"), "{md}");
+        assert!(
+            row("all").ends_with("| dithering ×2, no-grasp ×1 |"),
+            "{md}"
+        );
+        assert_eq!(failure_counts(&results[2..3]), "–");
+        // An old results.json (no outcome) still reads.
+        let old = r#"{"episode":0,"task_seed":1,"layout_seed":1,"family":"push","objects":[],"success":true,"seconds":2.0}"#;
+        assert_eq!(
+            serde_json::from_str::<EpisodeResult>(old).unwrap().outcome,
+            None
         );
     }
 
@@ -722,6 +843,7 @@ mod tests {
             objects: vec!["block".into()],
             success: true,
             seconds: 3.0,
+            outcome: None,
         }];
         let base = Config::default();
         write_outputs(&cell, &base, "learned", &results).unwrap();

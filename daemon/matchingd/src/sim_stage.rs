@@ -1,15 +1,18 @@
 //! The simulated arm, IPC-free: the scenario's world and how it executes decoded arm commands —
 //! their gripper pose, or in joint mode their joint targets through the arm's forward
-//! kinematics. The sim role (`roles::sim`) decodes the commands, hands them over and publishes
-//! the world's frames and robot states.
+//! kinematics — and the running episode's trace ([`EpisodeTrace`]), whose outcome it gives when
+//! the episode ends. The sim role (`roles::sim`) decodes the commands, hands them over and
+//! publishes the world's frames and robot states.
 
 use matching_geometry::pose::pose_to_array;
 use matching_planner::{
-    controller::Command,
+    controller::{Command, Hold},
     robot::{Robot, RobotError},
 };
 use matching_sim::{
     SimError,
+    outcome::{EpisodeOutcome, EpisodeTrace},
+    task::TaskSpec,
     world::{GripperCommand, World},
 };
 
@@ -26,7 +29,12 @@ pub enum Applied {
 
 /// The simulated arm: the world and how it executes commands.
 pub struct SimArm {
+    spec: TaskSpec,
     world: World,
+    /// The running episode's trace (none before the first episode or after one ended).
+    trace: Option<EpisodeTrace>,
+    /// The running episode's outcome when the task succeeded (its trace stops there).
+    succeeded: Option<EpisodeOutcome>,
     /// Joint mode: the arm executes the joint targets; its pose is their forward kinematics.
     arm: Option<Robot>,
     joints: Vec<f32>,
@@ -35,10 +43,13 @@ pub struct SimArm {
 }
 
 impl SimArm {
-    /// The arm in `world`; `arm`: joint mode, with that arm's kinematics.
-    pub fn new(world: World, arm: Option<Robot>) -> Self {
+    /// The arm in `world` of task `spec`; `arm`: joint mode, with that arm's kinematics.
+    pub fn new(spec: TaskSpec, world: World, arm: Option<Robot>) -> Self {
         Self {
+            spec,
             world,
+            trace: None,
+            succeeded: None,
             arm,
             joints: Vec::new(),
             late: 0,
@@ -67,11 +78,22 @@ impl SimArm {
                 Err(e) => return Ok(Applied::Unusable(e)),
             },
         };
-        self.episode = episode_id;
+        if episode_id != self.episode {
+            self.set_episode(episode_id);
+        }
         self.world.step(&GripperCommand {
             world_from_gripper,
             close: command.gripper_closed,
         })?;
+        if self.succeeded.is_none()
+            && let Some(trace) = &mut self.trace
+        {
+            trace.observe(&self.world, command.hold != Hold::Moving);
+            // The episode has done its task: what it did up to here is its outcome.
+            if self.spec.success(&self.world) {
+                self.succeeded = Some(trace.outcome(&self.spec, &self.world));
+            }
+        }
         Ok(Applied::Moved)
     }
 
@@ -105,9 +127,27 @@ impl SimArm {
         self.episode
     }
 
-    /// Sets the running episode (lockstep: from the episode state).
+    /// Sets the running episode (from the episode state, or a command of another episode) and
+    /// starts its trace from the world as it is.
     pub fn set_episode(&mut self, episode_id: u64) {
         self.episode = episode_id;
+        self.succeeded = None;
+        self.trace = EpisodeTrace::new(&self.spec, &self.world.state)
+            .inspect_err(|e| {
+                tracing::warn!("sim: episode {episode_id} runs without an outcome trace: {e}")
+            })
+            .ok();
+    }
+
+    /// Ends the running episode's trace: what it did until its task succeeded, or until now
+    /// (none when no episode was traced).
+    pub fn end_episode(&mut self) -> Option<(u64, EpisodeOutcome)> {
+        let trace = self.trace.take()?;
+        let outcome = self
+            .succeeded
+            .take()
+            .unwrap_or_else(|| trace.outcome(&self.spec, &self.world));
+        Some((self.episode, outcome))
     }
 }
 
@@ -132,11 +172,9 @@ mod tests {
 
     #[test]
     fn a_command_moves_the_gripper_unless_it_is_late_or_its_joints_have_no_pose() {
-        let world = Scenario::new(&ScenarioConfig::default())
-            .unwrap()
-            .live_world()
-            .unwrap();
-        let mut sim = SimArm::new(world.clone(), None);
+        let scene = Scenario::new(&ScenarioConfig::default()).unwrap();
+        let world = scene.live_world().unwrap();
+        let mut sim = SimArm::new(scene.spec.clone(), world.clone(), None);
         assert!(matches!(
             sim.apply(3, &command(10, vec![]), 20),
             Ok(Applied::Late)
@@ -159,7 +197,7 @@ mod tests {
         }
         .arm()
         .unwrap();
-        let mut joints = SimArm::new(world, arm);
+        let mut joints = SimArm::new(scene.spec.clone(), world, arm);
         assert!(matches!(
             joints.apply(1, &command(30, vec![0.1]), 20),
             Ok(Applied::Unusable(_))
@@ -169,5 +207,24 @@ mod tests {
             Ok(Applied::Moved)
         ));
         assert_eq!(joints.joints().len(), 6);
+    }
+
+    #[test]
+    fn an_episode_is_traced_from_its_first_command_to_its_end() {
+        let scene = Scenario::new(&ScenarioConfig::default()).unwrap();
+        let mut sim = SimArm::new(scene.spec.clone(), scene.live_world().unwrap(), None);
+        assert!(sim.end_episode().is_none(), "no episode yet");
+        for _ in 0..3 {
+            sim.apply(5, &command(30, vec![]), 20).unwrap();
+        }
+        let (id, outcome) = sim.end_episode().unwrap();
+        assert_eq!((id, outcome.steps), (5, 3));
+        assert_eq!(outcome.late_hold_share, 0.0);
+        assert!(outcome.expert_gripper_changes > 0);
+        sim.apply(5, &command(30, vec![]), 20).unwrap();
+        assert!(sim.end_episode().is_none(), "ended once");
+        // A command of another episode starts a trace of its own.
+        sim.apply(6, &command(30, vec![]), 20).unwrap();
+        assert_eq!(sim.end_episode().map(|(id, o)| (id, o.steps)), Some((6, 1)));
     }
 }

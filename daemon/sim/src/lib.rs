@@ -27,6 +27,7 @@ pub mod ground_truth;
 pub mod inspect;
 pub mod layout;
 pub mod object;
+pub mod outcome;
 pub mod render;
 pub mod rng;
 pub mod scenario;

@@ -2,6 +2,8 @@
 //! counting any past its deadline) — their gripper pose, or with `sim.execute = "joints"` their
 //! joint targets through the arm's forward kinematics — publishes robot state (with the joints in
 //! joint mode) and scene frames, and reports the task's success predicate in its heartbeat flag.
+//! When an episode stops it writes what the episode did (`sim_stage::SimArm::end_episode`) to
+//! the data folder.
 //!
 //! With `sim.clock = "realtime"` frames go out at `sim.camera-hz` of the monotonic clock and
 //! commands are applied as they arrive. With `"lockstep"` the world runs on
@@ -113,6 +115,28 @@ fn end_interrupted_episode(config: &Config) {
     }
 }
 
+/// Ends the running episode's trace and writes its outcome to the data folder
+/// (`episode_store::outcome_path`), where `matchingd eval` reads it.
+fn end_episode(sim: &mut SimArm, config: &Config) {
+    let Some((episode_id, outcome)) = sim.end_episode() else {
+        return;
+    };
+    tracing::info!(
+        episode = episode_id,
+        class = outcome.class.name(),
+        gripper_changes = outcome.gripper_changes,
+        late_path_m = outcome.late_path_m,
+        late_net_m = outcome.late_net_m,
+        "sim: episode ended"
+    );
+    if let Err(e) = episode_store::persist_outcome(&config.data_dir, episode_id, &outcome) {
+        tracing::error!(
+            episode = episode_id,
+            "sim: its outcome is not written: {e:#}"
+        );
+    }
+}
+
 /// Runs the sim role until SIGTERM.
 pub fn run(config: &Config) -> anyhow::Result<()> {
     let scene = matching_sim::scenario::Scenario::new(&config.sim.scenario)?;
@@ -121,7 +145,7 @@ pub fn run(config: &Config) -> anyhow::Result<()> {
         Execute::Joints => config.arm()?,
         Execute::Pose => None,
     };
-    let mut sim = SimArm::new(scene.live_world()?, arm);
+    let mut sim = SimArm::new(scene.spec.clone(), scene.live_world()?, arm);
     tracing::info!(family = %scene.spec.family, objects = scene.spec.objects.len(), clock = ?config.sim.clock, "sim: task set ready");
     end_interrupted_episode(config);
 
@@ -132,7 +156,9 @@ pub fn run(config: &Config) -> anyhow::Result<()> {
     let waitset = WaitSetBuilder::new()
         .create::<Svc>()
         .map_err(|e| ipc("waitset")(&e))?;
+    let episodes = MessageInbox::<EpisodeControl>::open(&services, names::EPISODE_STATE, 4)?;
     let command_guard = commands.attach(&waitset)?;
+    let episode_guard = episodes.attach(&waitset)?;
     let heart_guard = waitset
         .attach_interval(HEARTBEAT_PERIOD)
         .map_err(|e| ipc("heartbeat timer")(&e))?;
@@ -145,6 +171,17 @@ pub fn run(config: &Config) -> anyhow::Result<()> {
                 .attach_interval(Duration::from_secs_f64(1.0 / config.sim.camera_hz))
                 .map_err(|e| ipc("camera timer")(&e))?;
             event_loop(&waitset, config.scheduling.of(Role::Sim).wait(), |id| {
+                if id.has_event_from(&episode_guard) {
+                    episodes.drain(|s| {
+                        match episode::decode(s.payload(), None) {
+                            // Its first command starts the trace (`SimArm::apply`).
+                            Ok(command) if command.started().is_some() => {}
+                            Ok(_) => end_episode(&mut sim, config),
+                            Err(rejection) => heart.reject(names::EPISODE_STATE, &rejection),
+                        }
+                        Ok(())
+                    })?;
+                }
                 let mut publish_state = false;
                 if id.has_event_from(&command_guard) {
                     commands.drain(|sample| {
@@ -187,10 +224,7 @@ pub fn run(config: &Config) -> anyhow::Result<()> {
                 names::KEYPOINT_GRAPH,
                 2,
             )?;
-            let episodes =
-                MessageInbox::<EpisodeControl>::open(&services, names::EPISODE_STATE, 4)?;
             let graph_guard = graphs.attach(&waitset)?;
-            let episode_guard = episodes.attach(&waitset)?;
             let mut clock = LockstepClock::new(
                 config.planner.controller_hz,
                 config.sim.camera_hz,
@@ -205,7 +239,10 @@ pub fn run(config: &Config) -> anyhow::Result<()> {
                                     sim.set_episode(id);
                                     clock.start_episode();
                                 }
-                                None => clock.stop(),
+                                None => {
+                                    clock.stop();
+                                    end_episode(&mut sim, config);
+                                }
                             },
                             Err(rejection) => heart.reject(names::EPISODE_STATE, &rejection),
                         }
