@@ -172,6 +172,16 @@ fn check_recording(bytes: &[u8], config: &Config) {
         *config,
         "the recorded config"
     );
+    // The episode's outcome as the simulator traced it.
+    let index = summary
+        .metadata_indexes
+        .iter()
+        .find(|m| m.name == "episode-7")
+        .expect("the episode's outcome metadata");
+    let record = mcap::read::metadata(bytes, index).unwrap();
+    assert_eq!(record.metadata["class"], "success", "{:?}", record.metadata);
+    let outcome: serde_json::Value = serde_json::from_str(&record.metadata["outcome"]).unwrap();
+    assert_eq!(outcome["class"], "success");
 }
 
 #[test]

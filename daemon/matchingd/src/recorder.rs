@@ -3,7 +3,10 @@
 //! Foxglove WebSocket server, through one Foxglove context whose channels log to both sinks.
 //! Log times are wall-clock (Unix) times of logging, never going backwards; each message's own
 //! timestamp is its capture stamp moved onto the wall clock. The recording's metadata record
-//! `matchingd` holds the version, the instance and the config (seeds included). Channels: per camera a `PointCloud` (world frame), a
+//! `matchingd` holds the version, the instance and the config (seeds included); one record per
+//! episode, `episode-<id>`, its outcome as the simulator traced it (failure class, and the whole
+//! `matching_sim::outcome::EpisodeOutcome` as JSON), written as the recording closes after the
+//! roles have stopped. Channels: per camera a `PointCloud` (world frame), a
 //! `RawImage` (rgb8) and a `CameraCalibration`; `FrameTransforms` for the cameras and the gripper;
 //! the ground-truth anchors as a `PointCloud`; arm command targets as `PosesInFrame`; the current
 //! keypoint graph's scene nodes (coloured by object) and gripper nodes (white) as a `PointCloud`;
@@ -15,7 +18,7 @@
 use std::{
     cell::{Cell, RefCell},
     collections::BTreeMap,
-    path::PathBuf,
+    path::{Path, PathBuf},
     sync::{
         Arc,
         atomic::{AtomicBool, Ordering},
@@ -416,6 +419,44 @@ pub fn metadata(config: &Config) -> anyhow::Result<BTreeMap<String, String>> {
     ]))
 }
 
+/// One metadata record per episode outcome the simulator wrote under `data_dir`
+/// (`episode_store::outcome_path`): named `episode-<id>`, with the failure class and the whole
+/// outcome as JSON.
+pub fn outcome_metadata(
+    data_dir: &Path,
+) -> anyhow::Result<Vec<(String, BTreeMap<String, String>)>> {
+    let dir = data_dir.join("outcomes");
+    let Ok(entries) = std::fs::read_dir(&dir) else {
+        return Ok(Vec::new());
+    };
+    let mut records = Vec::new();
+    for entry in entries {
+        let path = entry
+            .with_context(|| format!("listing {}", dir.display()))?
+            .path();
+        let Some(id) = path
+            .file_name()
+            .and_then(|n| n.to_str())
+            .and_then(|n| n.strip_prefix("episode-")?.strip_suffix(".json"))
+            .and_then(|id| id.parse::<u64>().ok())
+        else {
+            continue;
+        };
+        let Some(outcome) = crate::episode_store::load_outcome(data_dir, id) else {
+            continue;
+        };
+        records.push((
+            format!("episode-{id}"),
+            BTreeMap::from([
+                ("class".to_owned(), outcome.class.name().to_owned()),
+                ("outcome".to_owned(), serde_json::to_string(&outcome)?),
+            ]),
+        ));
+    }
+    records.sort();
+    Ok(records)
+}
+
 /// Records until `stop` is set: writes `sinks.file` (through the Foxglove SDK's MCAP writer) and
 /// serves the live view.
 pub fn record(config: &Config, sinks: &Sinks, stop: Arc<AtomicBool>) -> anyhow::Result<()> {
@@ -535,6 +576,11 @@ pub fn record(config: &Config, sinks: &Sinks, stop: Arc<AtomicBool>) -> anyhow::
         server.stop().wait_blocking();
     }
     if let (Some(writer), Some(path)) = (writer, &sinks.file) {
+        for (name, record) in outcome_metadata(&config.data_dir)? {
+            writer
+                .write_metadata(&name, record)
+                .map_err(|e| anyhow::anyhow!("writing the recording's {name} metadata: {e}"))?;
+        }
         writer
             .close()
             .map_err(|e| anyhow::anyhow!("closing the recording {}: {e}", path.display()))?;

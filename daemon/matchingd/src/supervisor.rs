@@ -6,7 +6,10 @@ use std::{
     collections::BTreeMap,
     path::Path,
     process::{Child, Command},
-    sync::{Arc, atomic::AtomicBool},
+    sync::{
+        Arc,
+        atomic::{AtomicBool, Ordering},
+    },
     time::{Duration, Instant},
 };
 
@@ -105,8 +108,11 @@ pub fn run(config: &Config, config_path: &Path, record: Option<&Path>) -> anyhow
             .enabled
             .then(|| (config.live_view.address.clone(), config.live_view.port)),
     };
+    // The recorder stops after the roles (below), so the recording holds their last messages and
+    // the outcomes the simulator writes as it stops.
+    let recorder_stop = Arc::new(AtomicBool::new(false));
     let recorder = sinks.any().then(|| {
-        let (recorded, stop) = (config.clone(), Arc::clone(&stop));
+        let (recorded, stop) = (config.clone(), Arc::clone(&recorder_stop));
         if let Some(file) = &sinks.file {
             tracing::info!(file = %file.display(), "supervisor: recording");
         }
@@ -220,6 +226,7 @@ pub fn run(config: &Config, config_path: &Path, record: Option<&Path>) -> anyhow
         }
     }
     std::fs::remove_file(&pid_file).ok();
+    recorder_stop.store(true, Ordering::Relaxed);
     if let Some(recorder) = recorder {
         match recorder.join() {
             Ok(result) => result.context("recording")?,

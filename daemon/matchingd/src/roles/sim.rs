@@ -309,6 +309,8 @@ pub fn run(config: &Config) -> anyhow::Result<()> {
             })
         }
     };
+    // An episode still running when the daemon stops: what it did so far.
+    end_episode(&mut sim, config);
     tracing::info!(late = sim.late(), "sim: stopping");
     result.context("sim role")
 }
