@@ -572,6 +572,21 @@ fn run_urdf(bytes: &[u8]) -> bool {
         .is_ok()
 }
 
+fn onnx_seeds() -> Vec<Vec<u8>> {
+    vec![matching_descriptor_onnx::generated::patch_embedding(false)]
+}
+
+/// An ONNX file as `matcher.onnx-model` loads it: parsed, typed for a 16 × 16 input, optimised
+/// and planned by tract, its output checked to be a patch grid.
+fn run_onnx(bytes: &[u8]) -> bool {
+    use matching_descriptor_onnx::{OnnxDescriptor, OnnxDescriptorConfig};
+    let config = OnnxDescriptorConfig {
+        input_size: (16, 16),
+        ..OnnxDescriptorConfig::default()
+    };
+    OnnxDescriptor::from_bytes("fuzz input", bytes, config).is_ok()
+}
+
 /// Every target.
 pub fn targets() -> Vec<Target> {
     let fixed = |name, seeds, run| Target {
@@ -605,5 +620,6 @@ pub fn targets() -> Vec<Target> {
         variable("task-set", task_set_seeds, run_task_set),
         variable("sim-frame", sim_frame_seeds, run_sim_frame),
         variable("urdf", urdf_seeds, run_urdf),
+        variable("onnx", onnx_seeds, run_onnx),
     ]
 }

@@ -58,20 +58,55 @@ impl std::fmt::Debug for OnnxDescriptor {
 
 impl OnnxDescriptor {
     /// Loads and optimises the network at `path` for `config.input_size`; checks that its
-    /// output is `[1, C, h, w]`.
+    /// output is `[1, C, h, w]`. Errors name the file and what is wrong with it.
     pub fn load(path: &Path, config: OnnxDescriptorConfig) -> Result<Self, CorrespondError> {
         let name = path.display().to_string();
+        let bytes = std::fs::read(path).map_err(|e| CorrespondError::Model {
+            path: name.clone(),
+            reason: if path.is_file() {
+                format!("cannot read it: {e}")
+            } else {
+                "no such file".into()
+            },
+        })?;
+        Self::from_bytes(&name, &bytes, config)
+    }
+
+    /// [`OnnxDescriptor::load`] on the bytes of an ONNX file; `name` names it in errors.
+    pub fn from_bytes(
+        name: &str,
+        bytes: &[u8],
+        config: OnnxDescriptorConfig,
+    ) -> Result<Self, CorrespondError> {
+        // tract panics on some malformed files (a missing map key, a division by zero; found by
+        // the `onnx` fuzz target): a panic is this file's error, not the matcher's end.
+        std::panic::catch_unwind(|| Self::build(name, bytes, config)).unwrap_or_else(|panic| {
+            let what = panic
+                .downcast_ref::<&str>()
+                .map(|s| (*s).to_owned())
+                .or_else(|| panic.downcast_ref::<String>().cloned())
+                .unwrap_or_default();
+            Err(CorrespondError::Model {
+                path: name.to_owned(),
+                reason: format!("not a readable ONNX model: tract failed on it ({what})"),
+            })
+        })
+    }
+
+    fn build(
+        name: &str,
+        bytes: &[u8],
+        config: OnnxDescriptorConfig,
+    ) -> Result<Self, CorrespondError> {
+        let name = name.to_owned();
         let model_error = |reason: String| CorrespondError::Model {
             path: name.clone(),
             reason,
         };
-        if !path.is_file() {
-            return Err(model_error("no such file".into()));
-        }
         let (w, h) = config.input_size;
         let input_shape = [1, 3, h, w];
         let model = tract_onnx::onnx()
-            .model_for_path(path)
+            .model_for_read(&mut std::io::Cursor::new(bytes))
             .map_err(|e| model_error(format!("not a readable ONNX model: {e}")))?
             .with_input_fact(0, f32::fact(input_shape).into())
             .and_then(|m| m.into_optimized())
@@ -205,5 +240,102 @@ impl DenseDescriptor for OnnxDescriptor {
             pixels,
             data,
         })
+    }
+}
+
+/// Small ONNX networks this crate writes itself, for tests, examples and fuzzing seeds (no model
+/// can be downloaded here).
+pub mod generated {
+    use prost::Message;
+    use tract_onnx::pb::{
+        AttributeProto, GraphProto, ModelProto, NodeProto, OperatorSetIdProto, TensorProto,
+        TypeProto, ValueInfoProto, attribute_proto::AttributeType, type_proto,
+    };
+
+    /// The patch size of [`patch_embedding`], pixels.
+    pub const PATCH: i64 = 4;
+    /// The feature channels of [`patch_embedding`].
+    pub const CHANNELS: i64 = 8;
+
+    fn value(name: &str) -> ValueInfoProto {
+        ValueInfoProto {
+            name: name.into(),
+            r#type: Some(TypeProto {
+                value: Some(type_proto::Value::TensorType(type_proto::Tensor {
+                    elem_type: 1,
+                    shape: None,
+                })),
+                ..TypeProto::default()
+            }),
+            ..ValueInfoProto::default()
+        }
+    }
+
+    fn ints(name: &str, values: &[i64]) -> AttributeProto {
+        AttributeProto {
+            name: name.into(),
+            r#type: AttributeType::Ints as i32,
+            ints: values.to_vec(),
+            ..AttributeProto::default()
+        }
+    }
+
+    fn tensor(name: &str, dims: &[i64], values: Vec<f32>) -> TensorProto {
+        TensorProto {
+            name: name.into(),
+            dims: dims.to_vec(),
+            data_type: 1,
+            float_data: values,
+            ..TensorProto::default()
+        }
+    }
+
+    /// The bytes of a patch-embedding network (as a ViT's first layer): Conv 3 → [`CHANNELS`],
+    /// kernel and stride [`PATCH`], fixed weights; with `flatten`, its output is flattened to
+    /// rank 2 (not a patch grid, which [`crate::OnnxDescriptor`] refuses).
+    pub fn patch_embedding(flatten: bool) -> Vec<u8> {
+        let weights = (0..CHANNELS * 3 * PATCH * PATCH)
+            .map(|i| ((i * 37 % 17) as f32 - 8.0) / 8.0)
+            .collect();
+        let mut node = vec![NodeProto {
+            input: vec!["image".into(), "w".into(), "b".into()],
+            output: vec!["patches".into()],
+            op_type: "Conv".into(),
+            attribute: vec![
+                ints("kernel_shape", &[PATCH, PATCH]),
+                ints("strides", &[PATCH, PATCH]),
+            ],
+            ..NodeProto::default()
+        }];
+        let mut output = "patches";
+        if flatten {
+            node.push(NodeProto {
+                input: vec!["patches".into()],
+                output: vec!["flat".into()],
+                op_type: "Flatten".into(),
+                ..NodeProto::default()
+            });
+            output = "flat";
+        }
+        ModelProto {
+            ir_version: 7,
+            opset_import: vec![OperatorSetIdProto {
+                domain: String::new(),
+                version: 13,
+            }],
+            graph: Some(GraphProto {
+                name: "patch-embedding".into(),
+                node,
+                initializer: vec![
+                    tensor("w", &[CHANNELS, 3, PATCH, PATCH], weights),
+                    tensor("b", &[CHANNELS], vec![0.1; CHANNELS as usize]),
+                ],
+                input: vec![value("image")],
+                output: vec![value(output)],
+                ..GraphProto::default()
+            }),
+            ..ModelProto::default()
+        }
+        .encode_to_vec()
     }
 }

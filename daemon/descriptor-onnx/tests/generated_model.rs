@@ -1,101 +1,18 @@
-//! The ONNX descriptor on small networks this test writes: a strided convolution (a patch
-//! embedding, as in a ViT's first layer) and one whose output is not a patch grid.
+//! The ONNX descriptor on small networks the crate writes (`generated`): a strided convolution (a
+//! patch embedding, as in a ViT's first layer) and one whose output is not a patch grid.
 
 #![allow(clippy::unwrap_used)]
 
 use std::path::Path;
 
 use matching_correspond::{CorrespondError, descriptor::DenseDescriptor, rgbd::RgbdView};
+use matching_descriptor_onnx::generated::{CHANNELS, patch_embedding};
 use matching_descriptor_onnx::{OnnxDescriptor, OnnxDescriptorConfig};
 use matching_geometry::{camera::PinholeIntrinsics, pose::Pose3};
-use prost::Message;
-use tract_onnx::pb::{
-    AttributeProto, GraphProto, ModelProto, NodeProto, OperatorSetIdProto, TensorProto, TypeProto,
-    ValueInfoProto, attribute_proto::AttributeType, type_proto,
-};
 
-const PATCH: i64 = 4;
-const CHANNELS: i64 = 8;
-
-fn value(name: &str) -> ValueInfoProto {
-    ValueInfoProto {
-        name: name.into(),
-        r#type: Some(TypeProto {
-            value: Some(type_proto::Value::TensorType(type_proto::Tensor {
-                elem_type: 1,
-                shape: None,
-            })),
-            ..TypeProto::default()
-        }),
-        ..ValueInfoProto::default()
-    }
-}
-
-fn ints(name: &str, values: &[i64]) -> AttributeProto {
-    AttributeProto {
-        name: name.into(),
-        r#type: AttributeType::Ints as i32,
-        ints: values.to_vec(),
-        ..AttributeProto::default()
-    }
-}
-
-fn tensor(name: &str, dims: &[i64], values: Vec<f32>) -> TensorProto {
-    TensorProto {
-        name: name.into(),
-        dims: dims.to_vec(),
-        data_type: 1,
-        float_data: values,
-        ..TensorProto::default()
-    }
-}
-
-/// A patch-embedding network: Conv 3→8, kernel and stride 4; with `flatten`, its output is
-/// flattened to rank 2 (not a patch grid).
+/// Writes [`patch_embedding`] to `path`.
 fn write_model(path: &Path, flatten: bool) {
-    let weights = (0..CHANNELS * 3 * PATCH * PATCH)
-        .map(|i| ((i * 37 % 17) as f32 - 8.0) / 8.0)
-        .collect();
-    let mut node = vec![NodeProto {
-        input: vec!["image".into(), "w".into(), "b".into()],
-        output: vec!["patches".into()],
-        op_type: "Conv".into(),
-        attribute: vec![
-            ints("kernel_shape", &[PATCH, PATCH]),
-            ints("strides", &[PATCH, PATCH]),
-        ],
-        ..NodeProto::default()
-    }];
-    let mut output = "patches";
-    if flatten {
-        node.push(NodeProto {
-            input: vec!["patches".into()],
-            output: vec!["flat".into()],
-            op_type: "Flatten".into(),
-            ..NodeProto::default()
-        });
-        output = "flat";
-    }
-    let model = ModelProto {
-        ir_version: 7,
-        opset_import: vec![OperatorSetIdProto {
-            domain: String::new(),
-            version: 13,
-        }],
-        graph: Some(GraphProto {
-            name: "patch-embedding".into(),
-            node,
-            initializer: vec![
-                tensor("w", &[CHANNELS, 3, PATCH, PATCH], weights),
-                tensor("b", &[CHANNELS], vec![0.1; CHANNELS as usize]),
-            ],
-            input: vec![value("image")],
-            output: vec![value(output)],
-            ..GraphProto::default()
-        }),
-        ..ModelProto::default()
-    };
-    std::fs::write(path, model.encode_to_vec()).unwrap();
+    std::fs::write(path, patch_embedding(flatten)).unwrap();
 }
 
 fn config() -> OnnxDescriptorConfig {
@@ -177,4 +94,19 @@ fn missing_files_foreign_bytes_and_wrong_output_shapes_are_named() {
     no_depth.depth_m.iter_mut().for_each(|d| *d = 0.0);
     let err = descriptor.describe(&no_depth, &[1, 2, 3]).unwrap_err();
     assert!(err.to_string().contains("none with depth"), "{err}");
+}
+
+/// Files on which tract panics (found by `matchingd-fuzz onnx`) are refused with the file named.
+#[test]
+fn files_that_make_tract_panic_are_refused_by_name() {
+    let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/crashes");
+    for name in ["missing-key.onnx", "divide-by-zero.onnx"] {
+        let err = OnnxDescriptor::load(&dir.join(name), config()).unwrap_err();
+        assert!(
+            matches!(err, CorrespondError::Model { .. }),
+            "{name}: {err}"
+        );
+        assert!(err.to_string().contains(name), "{err}");
+        assert!(err.to_string().contains("tract failed"), "{err}");
+    }
 }
