@@ -105,6 +105,9 @@ pub fn run(
     } else {
         batch_samples(validation, &config, 0, 0x5A11_DA7E)?
     };
+    // One batch for the whole run: the same samples and noise at every log line.
+    let validation_batch =
+        (!validation_samples.is_empty()).then(|| trainer.validation_batch(&validation_samples));
 
     // Batches are drawn and built (the graph batch, its encodings and edges, the noised actions
     // and their targets) on a second thread, in step order, while the step before runs, from
@@ -154,8 +157,9 @@ pub fn run(
             let line = LogLine {
                 step,
                 loss: (loss_sum / loss_n as f64) as f32,
-                validation: (!validation_samples.is_empty())
-                    .then(|| trainer.validation_loss(&validation_samples)),
+                validation: validation_batch
+                    .as_ref()
+                    .map(|batch| trainer.validation_loss(batch)),
                 lr: report.lr,
                 samples_per_s: (loss_n as usize * config.batch) as f32 / elapsed,
             };

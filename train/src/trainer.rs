@@ -388,13 +388,19 @@ impl Trainer {
         }
     }
 
-    /// The loss of `samples` under the EMA weights, without training (fixed noise per call
-    /// index, so validation curves are comparable).
-    pub fn validation_loss(&mut self, samples: &[Sample]) -> f32 {
-        let live = std::mem::replace(&mut self.network.params.values, self.ema.clone());
+    /// The validation batch of `samples`: their noise fixed by the run's seed, so the losses of
+    /// one batch at different steps form a comparable curve. Built once per run and scored at
+    /// every log line ([`Trainer::validation_loss`]).
+    pub fn validation_batch(&self, samples: &[Sample]) -> PreparedBatch {
         let mut rng = noise_rng(self.config.seed, 0, 0x7A11);
-        let prepared = PreparedBatch::new(&self.config, samples, &mut rng, self.step);
-        let loss = ops::on_worker(|| self.loss(&prepared, false));
+        PreparedBatch::new(&self.config, samples, &mut rng, self.step)
+    }
+
+    /// The loss of `batch` (see [`Trainer::validation_batch`]) under the EMA weights, without
+    /// training.
+    pub fn validation_loss(&mut self, batch: &PreparedBatch) -> f32 {
+        let live = std::mem::replace(&mut self.network.params.values, self.ema.clone());
+        let loss = ops::on_worker(|| self.loss(batch, false));
         self.network.params.values = live;
         loss
     }

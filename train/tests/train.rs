@@ -116,12 +116,13 @@ fn the_rotation_weight_scales_the_rotation_part_of_the_loss() {
     let samples = batch_samples(&sets, &config, 0, 0).unwrap();
     // Same initial weights and noise: only the loss's weighting differs.
     let loss = |w: f32| {
-        Trainer::new(TrainConfig {
+        let mut trainer = Trainer::new(TrainConfig {
             rotation_weight: w,
             ..config
         })
-        .unwrap()
-        .validation_loss(&samples)
+        .unwrap();
+        let batch = trainer.validation_batch(&samples);
+        trainer.validation_loss(&batch)
     };
     let (plain, none, heavy) = (loss(1.0), loss(0.0), loss(4.0));
     assert!(none < plain && plain < heavy, "{none} {plain} {heavy}");
