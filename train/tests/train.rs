@@ -108,6 +108,24 @@ fn a_batch_prepared_on_another_thread_gives_the_same_step() {
     assert_eq!(inline.ema, ahead.ema);
 }
 
+/// The run's validation batch is built once: scoring it again, or a batch built again from the
+/// same samples, gives the same loss until the EMA weights change.
+#[test]
+fn a_validation_batch_scores_alike_until_the_weights_change() {
+    let dir = tempfile::tempdir().unwrap();
+    let sets = tiny_dataset(&dir.path().join("data"));
+    let config = tiny_config();
+    let samples = batch_samples(&sets, &config, 0, 0).unwrap();
+    let mut trainer = Trainer::new(config).unwrap();
+    let batch = trainer.validation_batch(&samples);
+    let first = trainer.validation_loss(&batch);
+    assert_eq!(trainer.validation_loss(&batch), first);
+    let rebuilt = trainer.validation_batch(&samples);
+    assert_eq!(trainer.validation_loss(&rebuilt), first);
+    trainer.train_step(&samples);
+    assert_ne!(trainer.validation_loss(&batch), first);
+}
+
 #[test]
 fn the_rotation_weight_scales_the_rotation_part_of_the_loss() {
     let dir = tempfile::tempdir().unwrap();
