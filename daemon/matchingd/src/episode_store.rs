@@ -44,9 +44,12 @@ fn write_atomically(path: &Path, value: &impl serde::Serialize) -> anyhow::Resul
 /// The file of episode `episode_id`'s outcome under `data_dir` (written by the sim role when the
 /// episode ends).
 pub fn outcome_path(data_dir: &Path, episode_id: u64) -> PathBuf {
-    data_dir
-        .join("outcomes")
-        .join(format!("episode-{episode_id}.json"))
+    outcomes_dir(data_dir).join(format!("episode-{episode_id}.json"))
+}
+
+/// The folder of the episode outcomes under `data_dir`.
+fn outcomes_dir(data_dir: &Path) -> PathBuf {
+    data_dir.join("outcomes")
 }
 
 /// Writes what episode `episode_id` did (atomically).
@@ -60,11 +63,43 @@ pub fn persist_outcome(
 
 /// Episode `episode_id`'s outcome, once the sim role has written it.
 pub fn load_outcome(data_dir: &Path, episode_id: u64) -> Option<EpisodeOutcome> {
-    let path = outcome_path(data_dir, episode_id);
-    let text = std::fs::read(&path).ok()?;
+    read_outcome(&outcome_path(data_dir, episode_id))
+}
+
+/// The outcome file at `path`; an unreadable one counts as none (and says so).
+fn read_outcome(path: &Path) -> Option<EpisodeOutcome> {
+    let text = std::fs::read(path).ok()?;
     serde_json::from_slice(&text)
         .inspect_err(|e| tracing::warn!("ignoring {}: {e}", path.display()))
         .ok()
+}
+
+/// Every episode outcome written under `data_dir`, by episode id (other files there are
+/// skipped).
+pub fn outcomes(data_dir: &Path) -> anyhow::Result<Vec<(u64, EpisodeOutcome)>> {
+    let dir = outcomes_dir(data_dir);
+    let Ok(entries) = std::fs::read_dir(&dir) else {
+        return Ok(Vec::new());
+    };
+    let mut found = Vec::new();
+    for entry in entries {
+        let path = entry
+            .with_context(|| format!("listing {}", dir.display()))?
+            .path();
+        let id = path
+            .file_name()
+            .and_then(|n| n.to_str())
+            .and_then(|n| n.strip_prefix("episode-")?.strip_suffix(".json"))
+            .and_then(|id| id.parse::<u64>().ok());
+        if let Some(id) = id
+            && path == outcome_path(data_dir, id)
+            && let Some(outcome) = read_outcome(&path)
+        {
+            found.push((id, outcome));
+        }
+    }
+    found.sort_by_key(|(id, _)| *id);
+    Ok(found)
 }
 
 /// Removes the active episode (none is running).
@@ -126,10 +161,18 @@ mod tests {
             late_net_m: 0.01,
             late_hold_share: 0.0,
         };
+        assert!(outcomes(dir.path()).unwrap().is_empty());
         persist_outcome(dir.path(), 3, &outcome).unwrap();
-        assert_eq!(load_outcome(dir.path(), 3), Some(outcome));
+        assert_eq!(load_outcome(dir.path(), 3), Some(outcome.clone()));
         assert_eq!(load_outcome(dir.path(), 4), None);
         std::fs::write(outcome_path(dir.path(), 4), b"{\"class\": 3").unwrap();
         assert_eq!(load_outcome(dir.path(), 4), None);
+        persist_outcome(dir.path(), 12, &outcome).unwrap();
+        std::fs::write(dir.path().join("outcomes/notes.txt"), b"x").unwrap();
+        // By id; the garbage file and the foreign one are skipped.
+        assert_eq!(
+            outcomes(dir.path()).unwrap(),
+            vec![(3, outcome.clone()), (12, outcome)]
+        );
     }
 }

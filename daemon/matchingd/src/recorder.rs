@@ -420,41 +420,23 @@ pub fn metadata(config: &Config) -> anyhow::Result<BTreeMap<String, String>> {
 }
 
 /// One metadata record per episode outcome the simulator wrote under `data_dir`
-/// (`episode_store::outcome_path`): named `episode-<id>`, with the failure class and the whole
+/// (`episode_store::outcomes`): named `episode-<id>`, with the failure class and the whole
 /// outcome as JSON.
 pub fn outcome_metadata(
     data_dir: &Path,
 ) -> anyhow::Result<Vec<(String, BTreeMap<String, String>)>> {
-    let dir = data_dir.join("outcomes");
-    let Ok(entries) = std::fs::read_dir(&dir) else {
-        return Ok(Vec::new());
-    };
-    let mut records = Vec::new();
-    for entry in entries {
-        let path = entry
-            .with_context(|| format!("listing {}", dir.display()))?
-            .path();
-        let Some(id) = path
-            .file_name()
-            .and_then(|n| n.to_str())
-            .and_then(|n| n.strip_prefix("episode-")?.strip_suffix(".json"))
-            .and_then(|id| id.parse::<u64>().ok())
-        else {
-            continue;
-        };
-        let Some(outcome) = crate::episode_store::load_outcome(data_dir, id) else {
-            continue;
-        };
-        records.push((
-            format!("episode-{id}"),
-            BTreeMap::from([
-                ("class".to_owned(), outcome.class.name().to_owned()),
-                ("outcome".to_owned(), serde_json::to_string(&outcome)?),
-            ]),
-        ));
-    }
-    records.sort();
-    Ok(records)
+    crate::episode_store::outcomes(data_dir)?
+        .into_iter()
+        .map(|(id, outcome)| {
+            Ok((
+                format!("episode-{id}"),
+                BTreeMap::from([
+                    ("class".to_owned(), outcome.class.name().to_owned()),
+                    ("outcome".to_owned(), serde_json::to_string(&outcome)?),
+                ]),
+            ))
+        })
+        .collect()
 }
 
 /// Records until `stop` is set: writes `sinks.file` (through the Foxglove SDK's MCAP writer) and

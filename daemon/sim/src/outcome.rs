@@ -119,22 +119,29 @@ pub struct EpisodeOutcome {
 pub struct EpisodeTrace {
     start: Vec<ObjectState>,
     expert: Handled,
+    /// Objects the expert's run moves.
+    expert_moved: Vec<usize>,
     positions: Vec<Vec3>,
     held: Vec<bool>,
-    closed: Option<bool>,
     handled: Handled,
 }
 
-/// Objects grasped and gripper changes of a run.
+/// Objects grasped and gripper changes of a run, observed world by world.
 #[derive(Debug, Clone, Default, PartialEq)]
 struct Handled {
     grasped: Vec<usize>,
-    moved: Vec<usize>,
     gripper_changes: usize,
+    /// The gripper's state at the last observation (none before the first).
+    closed: Option<bool>,
 }
 
 impl Handled {
-    fn grasp(&mut self, world: &World) {
+    fn observe(&mut self, world: &World) {
+        let closed = world.gripper.closed;
+        if self.closed.is_some_and(|c| c != closed) {
+            self.gripper_changes += 1;
+        }
+        self.closed = Some(closed);
         if let Some(g) = world.gripper.grasp
             && !self.grasped.contains(&g.object())
         {
@@ -164,35 +171,28 @@ impl EpisodeTrace {
     pub fn new(spec: &TaskSpec, start: &[ObjectState]) -> Result<Self, SimError> {
         let plan = expert::plan(spec, start, Spacing::default())?;
         let mut world = World::new(spec.objects.clone(), start.to_vec())?;
-        let mut expert = Handled::default();
-        let mut closed = world.gripper.closed;
+        // Changes counted from the gripper's state before the expert's first command.
+        let mut expert = Handled {
+            closed: Some(world.gripper.closed),
+            ..Handled::default()
+        };
         for command in &plan.commands {
             world.step(command)?;
-            expert.grasp(&world);
-            if world.gripper.closed != closed {
-                expert.gripper_changes += 1;
-                closed = world.gripper.closed;
-            }
+            expert.observe(&world);
         }
-        expert.moved = moved(&world, start);
         Ok(Self {
             start: start.to_vec(),
+            expert_moved: moved(&world, start),
             expert,
             positions: Vec::new(),
             held: Vec::new(),
-            closed: None,
             handled: Handled::default(),
         })
     }
 
     /// Records `world` after a command; `held`: the command held the arm (a planner hold).
     pub fn observe(&mut self, world: &World, held: bool) {
-        let closed = world.gripper.closed;
-        if self.closed.is_some_and(|c| c != closed) {
-            self.handled.gripper_changes += 1;
-        }
-        self.closed = Some(closed);
-        self.handled.grasp(world);
+        self.handled.observe(world);
         self.positions
             .push(world.gripper.world_from_gripper.translation);
         self.held.push(held);
@@ -221,7 +221,7 @@ impl EpisodeTrace {
             grasped: self.handled.grasped.clone(),
             expert_grasped: self.expert.grasped.clone(),
             moved: moved(world, &self.start),
-            expert_moved: self.expert.moved.clone(),
+            expert_moved: self.expert_moved.clone(),
             late_path_m,
             late_net_m,
             late_hold_share,
