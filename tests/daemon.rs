@@ -37,6 +37,7 @@ fn expert_demo(config: &Config) -> Vec<matching_client::DemoFrame> {
         &matching_sim::scenario::Scenario::new(&config.sim.scenario).unwrap(),
         &matching_sim::scenario::renderer(&config.sim.scenario).unwrap(),
         3,
+        config.sim.scenario.labels,
     )
     .unwrap()
 }

@@ -78,7 +78,9 @@ pub struct CameraInfo {
     pub width: u32,
     /// Image height, pixels.
     pub height: u32,
-    /// `[fx, fy, cx, cy]`, pixels.
+    /// `[fx, fy, cx, cy]`, pixels; pixel `(u, v)` spans `[u, u + 1) × [v, v + 1)`, its centre at
+    /// `(u + 0.5, v + 0.5)` (OpenCV's and librealsense's principal point, with centres at
+    /// integer coordinates, is `cx - 0.5, cy - 0.5` of this).
     pub k: [f32; 4],
     /// `world_from_camera` (OpenCV axes), `[x, y, z, qx, qy, qz, qw]`.
     pub world_from_camera: [f32; 7],
@@ -488,7 +490,8 @@ pub struct Heartbeat {
     /// The episode the role works on (0 for none).
     pub episode_id: u64,
     /// Role-specific: the simulator's success predicate (1 met; with the lockstep clock: met
-    /// at some period of the episode), the planner's hold flag.
+    /// at some period of the episode), the planner's hold flag, the camera source's lost
+    /// cameras (bit `i` set while camera `i` delivers nothing; the planner holds while any is).
     pub flag: u32,
     /// Role-specific: with the lockstep clock, the simulator's simulated milliseconds from the
     /// episode's start to its success (or to now); zero otherwise.

@@ -9,7 +9,7 @@ use std::sync::Arc;
 use matching_correspond::{
     dense_match::{MatchingMethod, ViewPixel, describe_frame, match_naive, match_two_stage},
     descriptor::DenseDescriptor,
-    rgbd::{FIRST_OBJECT_LABEL, RgbdFrame},
+    rgbd::{FIRST_OBJECT_LABEL, RgbdFrame, RgbdView},
     segment::{SegmentConfig, segment},
 };
 use matching_geometry::pose::{Pose3, Quat, Vec3};
@@ -62,6 +62,9 @@ pub struct MatchEvalConfig {
     pub image: (u32, u32),
     /// Seed of the scenes.
     pub seed: u64,
+    /// The views carry the simulator's object labels (`false`: the frames are segmented by
+    /// table plane and clustering, as a real camera's).
+    pub labels: bool,
 }
 
 /// Matches scored.
@@ -90,6 +93,7 @@ fn render_scene(
     renderer: &Renderer,
     object: Arc<ObjectInstance>,
     pose: Pose3,
+    labels: bool,
     rng: &mut SimRng,
 ) -> anyhow::Result<Scene> {
     let joint_q = object.joint.as_ref().map(|j| j.lower).unwrap_or(0.0);
@@ -110,7 +114,10 @@ fn render_scene(
             .cameras()
             .iter()
             .zip(&views)
-            .map(|(c, v)| rgbd_of(c, v))
+            .map(|(c, v)| RgbdView {
+                labels: labels.then(|| v.object_id.clone()),
+                ..rgbd_of(c, v)
+            })
             .collect(),
     };
     Ok(Scene {
@@ -154,6 +161,7 @@ pub fn score_matching(
             &renderer,
             object_a,
             Pose3::from_parts(at, Quat::from_rotation_z(yaw)),
+            config.labels,
             &mut rng,
         )?;
         let test = render_scene(
@@ -163,6 +171,7 @@ pub fn score_matching(
                 at + shift,
                 Quat::from_rotation_z(yaw + config.level.yaw_change(&mut rng)),
             ),
+            config.labels,
             &mut rng,
         )?;
         score = add(score, score_pair(descriptor, method, &demo, &test)?);
@@ -248,6 +257,7 @@ mod tests {
                     cross_instance,
                     image: (160, 120),
                     seed: 7,
+                    labels: true,
                 };
                 score_matching(&descriptor, method, &config).unwrap()
             })

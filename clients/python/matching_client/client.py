@@ -181,6 +181,8 @@ class Client:
         self._robot_state_notifier = self._notifier(Services.ROBOT_STATE)
         self._scene: Any = None
         self._scene_notifier: Any = None
+        self._heartbeat_publisher: Any = None
+        self._heartbeat_notifier: Any = None
         self._heartbeat = Subscription(
             self._pubsub(Services.HEARTBEAT, wire.Heartbeat, 64).subscriber_builder().create(),
             fixed_size(wire.Heartbeat),
@@ -366,6 +368,23 @@ class Client:
         ctypes.memmove(sample.payload_ptr, points.ctypes.data, points.nbytes)
         sample.assume_init().send()
         self._scene_notifier.notify()
+
+    def publish_heartbeat(self, beat: wire.Heartbeat) -> None:
+        """Publishes a role's heartbeat (for a role that runs in Python, such as the RealSense
+        camera source); its header is filled in here."""
+        if self._heartbeat_publisher is None:
+            self._heartbeat_publisher = (
+                self._pubsub(Services.HEARTBEAT, wire.Heartbeat, 64).publisher_builder().create()
+            )
+            self._heartbeat_notifier = self._notifier(Services.HEARTBEAT)
+        beat.header = self._next_header(monotonic_nanos())
+        self._heartbeat_publisher.send_copy(beat)
+        self._heartbeat_notifier.notify()
+
+    def robot_states(self) -> Subscription[wire.RobotState]:
+        """A subscription to the robot states the robot driver publishes."""
+        return Subscription(self._pubsub(Services.ROBOT_STATE, wire.RobotState, 4).subscriber_builder().create(),
+                            fixed_size(wire.RobotState))
 
     def arm_commands(self) -> Subscription[wire.ArmCommand]:
         """A subscription to the planner's arm commands."""

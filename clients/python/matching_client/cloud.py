@@ -46,11 +46,41 @@ def pose7(rotation: np.ndarray, translation: np.ndarray) -> np.ndarray:
     return np.concatenate([np.asarray(translation, dtype=np.float64).reshape(3), quat_xyzw_from_matrix(rotation)])
 
 
+def matrix_from_pose7(pose: Sequence[float] | np.ndarray) -> np.ndarray:
+    """The 4×4 matrix of ``[x, y, z, qx, qy, qz, qw]`` (the quaternion normalised)."""
+    x, y, z, w = np.asarray(pose[3:], dtype=np.float64) / np.linalg.norm(np.asarray(pose[3:], dtype=np.float64))
+    m = np.eye(4)
+    m[:3, :3] = [
+        [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+        [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+        [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+    ]
+    m[:3, 3] = np.asarray(pose[:3], dtype=np.float64)
+    return m
+
+
+def wire_k(k: tuple[float, float, float, float]) -> tuple[float, float, float, float]:
+    """``CameraInfo.k`` of intrinsics ``k`` in this module's convention (OpenCV's and
+    librealsense's: pixel ``(u, v)`` has its centre at ``(u, v)``). The wire's pixel ``(u, v)``
+    spans ``[u, u + 1)``, its centre at ``u + 0.5``: the principal point moves by half a pixel."""
+    fx, fy, cx, cy = (float(v) for v in k)
+    return fx, fy, cx + 0.5, cy + 0.5
+
+
+def k_of_wire(k: Sequence[float]) -> tuple[float, float, float, float]:
+    """The intrinsics in this module's convention of a ``CameraInfo.k`` (the inverse of
+    ``wire_k``)."""
+    fx, fy, cx, cy = (float(v) for v in k)
+    return fx, fy, cx - 0.5, cy - 0.5
+
+
 def camera_info(width: int, height: int, k: tuple[float, float, float, float],
                 world_from_camera: np.ndarray, first_point: int) -> wire.CameraInfo:
-    """A ``CameraInfo``; ``world_from_camera`` is ``[x, y, z, qx, qy, qz, qw]`` (OpenCV axes)."""
-    return wire.CameraInfo(width, height, (wire.F32 * 4)(*k), wire.Pose(*[float(v) for v in world_from_camera]),
-                           first_point)
+    """A ``CameraInfo``; ``k`` is ``(fx, fy, cx, cy)`` with pixel centres at integer coordinates
+    (as ``organized_cloud`` takes it; ``wire_k`` converts), ``world_from_camera`` is
+    ``[x, y, z, qx, qy, qz, qw]`` (OpenCV axes)."""
+    return wire.CameraInfo(width, height, (wire.F32 * 4)(*wire_k(k)),
+                           wire.Pose(*[float(v) for v in world_from_camera]), first_point)
 
 
 def organized_cloud(

@@ -81,19 +81,22 @@ class Daemon:
         self.work_dir.mkdir(parents=True, exist_ok=True)
         self.config_path = self.work_dir / "matchingd.toml"
         self.config_path.write_text(config_toml(self.instance, self.work_dir / "data", sections))
+        self.roles = list((sections or {}).get("supervisor", {}).get("roles", EXTERNAL_SOURCE_ROLES))
+        """The roles the daemon runs (``supervisor.roles``)."""
         self.log_path = self.work_dir / "matchingd.log"
         self.stop_timeout_s = stop_timeout_s
         self.process: subprocess.Popen[bytes] | None = None
 
     def start(self, wait_s: float = 30.0) -> Client:
-        """Starts the daemon and returns a client once every role has sent a heartbeat."""
+        """Starts the daemon and returns a client once every role it runs has sent a heartbeat."""
         log = open(self.log_path, "wb")
         self.process = subprocess.Popen([str(self.binary), "run", "--config", str(self.config_path)],
                                         stdout=log, stderr=subprocess.STDOUT, env={**os.environ, "NO_COLOR": "1"})
         log.close()
         client = Client(self.instance)
         try:
-            client.wait_for_roles((Role.MATCHER, Role.POLICY, Role.PLANNER), timeout_s=wait_s)
+            codes = {name: code for code, name in Role.NAMES.items()}
+            client.wait_for_roles([codes[name] for name in self.roles], timeout_s=wait_s)
         except Exception:
             self.stop()
             raise RuntimeError(f"matchingd did not come up; its log:\n{self.log()}") from None

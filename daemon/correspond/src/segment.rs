@@ -186,11 +186,107 @@ fn ransac_plane(
     best.map(|(_, p)| p)
 }
 
+/// The table: the RANSAC plane of `points` (the frame's, world), oriented towards the cameras.
+fn table_plane(
+    frame: &RgbdFrame,
+    points: &[Vec3],
+    config: &SegmentConfig,
+) -> Result<Plane, CorrespondError> {
+    let viewpoint = frame
+        .views
+        .iter()
+        .map(|v| v.world_from_camera.translation)
+        .sum::<Vec3>()
+        / frame.views.len().max(1) as f32;
+    ransac_plane(
+        points,
+        viewpoint,
+        config.plane_tolerance_m,
+        config.ransac_iterations,
+    )
+    .ok_or(CorrespondError::Segmentation {
+        reason: format!("no table plane among {} points", points.len()),
+    })
+}
+
 fn in_gripper(gripper_from_world: &Pose3, p: Vec3, config: &SegmentConfig) -> bool {
-    let q = *gripper_from_world * p;
+    in_box_grown(*gripper_from_world * p, config, 0.0)
+}
+
+/// Whether `q` (gripper frame) lies in the gripper's box grown by `margin_m` on every side.
+fn in_box_grown(q: Vec3, config: &SegmentConfig, margin_m: f32) -> bool {
     let [hx, hy] = config.gripper_half_extent_m;
     let [z0, z1] = config.gripper_z_range_m;
-    q.x.abs() < hx && q.y.abs() < hy && q.z > z0 && q.z < z1
+    q.x.abs() < hx + margin_m
+        && q.y.abs() < hy + margin_m
+        && q.z > z0 - margin_m
+        && q.z < z1 + margin_m
+}
+
+/// How one camera sees the gripper where the robot state puts it: the hand–eye check of a
+/// calibration. With the gripper in free space (nothing else within the margin), a camera whose
+/// pose is right sees the gripper's points inside its box; one whose pose is off sees them
+/// spill around it.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct GripperSighting {
+    /// Points inside the gripper's box.
+    pub inside: usize,
+    /// Points off the table within the margin around the box, not inside it.
+    pub around: usize,
+    /// The mean of the points inside and around, in the gripper frame, metres.
+    pub centroid_in_gripper: Option<Vec3>,
+}
+
+impl GripperSighting {
+    /// The share of the points seen at the gripper that lie inside its box (0 when none).
+    pub fn inside_share(&self) -> f32 {
+        let seen = self.inside + self.around;
+        if seen == 0 {
+            0.0
+        } else {
+            self.inside as f32 / seen as f32
+        }
+    }
+}
+
+/// Per view of `frame`, the points at the gripper (inside its box, or within `margin_m` around
+/// it and above the table plane) relative to the gripper pose of the frame's robot state.
+pub fn gripper_sightings(
+    frame: &RgbdFrame,
+    config: &SegmentConfig,
+    margin_m: f32,
+) -> Result<Vec<GripperSighting>, CorrespondError> {
+    let points: Vec<Vec3> = frame
+        .views
+        .iter()
+        .flat_map(|v| (0..v.depth_m.len()).filter_map(|i| v.point_in_world(i)))
+        .collect();
+    let plane = table_plane(frame, &points, config)?;
+    let gripper_from_world = frame.world_from_gripper.inverse();
+    Ok(frame
+        .views
+        .iter()
+        .map(|view| {
+            let (mut inside, mut around, mut sum) = (0, 0, Vec3::ZERO);
+            for p in (0..view.depth_m.len()).filter_map(|i| view.point_in_world(i)) {
+                let q = gripper_from_world * p;
+                if in_box_grown(q, config, 0.0) {
+                    inside += 1;
+                } else if in_box_grown(q, config, margin_m) && plane.height(p) > config.min_height_m
+                {
+                    around += 1;
+                } else {
+                    continue;
+                }
+                sum += q;
+            }
+            GripperSighting {
+                inside,
+                around,
+                centroid_in_gripper: (inside + around > 0).then(|| sum / (inside + around) as f32),
+            }
+        })
+        .collect())
 }
 
 /// Euclidean clusters of `points` (indices), largest first, each of at least `min_points`.
@@ -253,21 +349,7 @@ fn cluster(frame: &RgbdFrame, config: &SegmentConfig) -> Result<Segmentation, Co
         );
     }
     let points: Vec<Vec3> = pixels.iter().map(|p| p.2).collect();
-    let viewpoint = frame
-        .views
-        .iter()
-        .map(|v| v.world_from_camera.translation)
-        .sum::<Vec3>()
-        / frame.views.len() as f32;
-    let plane = ransac_plane(
-        &points,
-        viewpoint,
-        config.plane_tolerance_m,
-        config.ransac_iterations,
-    )
-    .ok_or(CorrespondError::Segmentation {
-        reason: format!("no table plane among {} points", points.len()),
-    })?;
+    let plane = table_plane(frame, &points, config)?;
     let gripper_from_world = frame.world_from_gripper.inverse();
     let standing: Vec<usize> = (0..points.len())
         .filter(|&i| {

@@ -45,6 +45,7 @@ impl EpisodeCycle {
             &matching_sim::scenario::Scenario::new(&config.sim.scenario)?,
             &matching_sim::scenario::renderer(&config.sim.scenario)?,
             3,
+            config.sim.scenario.labels,
         )?;
         client.push_demo(1, &demo)?;
         Ok(Self {

@@ -29,9 +29,9 @@ struct Episode {
 fn episode(config: &Config) -> anyhow::Result<Episode> {
     let scene = matching_sim::scenario::Scenario::new(&config.sim.scenario)?;
     let renderer = matching_sim::scenario::renderer(&config.sim.scenario)?;
-    let demo = record_demo(&scene, &renderer, 3)?;
+    let demo = record_demo(&scene, &renderer, 3, config.sim.scenario.labels)?;
     let live_scene = scene.in_live_layout();
-    let live = record_demo(&live_scene, &renderer, 1)?;
+    let live = record_demo(&live_scene, &renderer, 1, config.sim.scenario.labels)?;
     Ok(Episode {
         demo: matcher_demo(&demo, true)?
             .recording

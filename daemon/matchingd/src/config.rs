@@ -364,24 +364,89 @@ pub enum SimClock {
     Lockstep,
 }
 
+/// What the capture role reads (`capture.source`).
+#[derive(Debug, Clone, Copy, Deserialize, Serialize, PartialEq, Eq, Default, JsonSchema)]
+#[serde(rename_all = "kebab-case")]
+pub enum CaptureSource {
+    /// A MatchingEngine task-set MCAP file (`capture.file`), replayed at its recorded rate.
+    #[default]
+    File,
+    /// RealSense cameras (`[capture.realsense]`), through the Python client's source.
+    Realsense,
+}
+
 /// The capture role.
 #[derive(Debug, Clone, Deserialize, Serialize, PartialEq, JsonSchema)]
 #[serde(deny_unknown_fields, default, rename_all = "kebab-case")]
 pub struct CaptureConfig {
+    /// The camera source: `file` (a MatchingEngine recording) or `realsense` (RealSense
+    /// cameras, or librealsense recordings of them).
+    pub source: CaptureSource,
     /// A MatchingEngine task-set MCAP file to replay as the camera source.
     pub file: Option<PathBuf>,
     /// Which of its realisations to replay.
     pub realisation: u32,
     /// Start again at the end of the file.
     pub r#loop: bool,
+    /// RealSense cameras (`source = "realsense"`).
+    pub realsense: RealSenseConfig,
 }
 
 impl Default for CaptureConfig {
     fn default() -> Self {
         Self {
+            source: CaptureSource::File,
             file: None,
             realisation: 0,
             r#loop: true,
+            realsense: RealSenseConfig::default(),
+        }
+    }
+}
+
+/// RealSense cameras as the camera source: the capture role runs the Python client's
+/// `matching_client.realsense` (pyrealsense2) in its place.
+#[derive(Debug, Clone, Deserialize, Serialize, PartialEq, JsonSchema)]
+#[serde(deny_unknown_fields, default, rename_all = "kebab-case")]
+pub struct RealSenseConfig {
+    /// The calibration file (TOML, one `[[camera]]` per camera: `serial`, `world-from-camera`
+    /// = [x y z qx qy qz qw]; `matching-calibrate` writes it). Its cameras, in its order, are
+    /// the scene frames' cameras (1 to 4).
+    pub calibration: Option<PathBuf>,
+    /// The Python interpreter with the client's `realsense` extra installed
+    /// (`pip install 'matching-client[realsense]'`).
+    pub python: PathBuf,
+    /// Scene frames per second.
+    pub rate_hz: f64,
+    /// Image width of each camera's depth and colour streams, pixels.
+    pub width: u32,
+    /// Image height, pixels.
+    pub height: u32,
+    /// The streams' frame rate on the camera.
+    pub fps: u32,
+    /// A camera that delivers nothing this long is lost (heartbeat flag; the planner holds).
+    pub stall_timeout_ms: u64,
+    /// How often a lost camera is reopened.
+    pub reconnect_ms: u64,
+    /// Play the librealsense recordings `<playback>/<serial>.db3` instead of live cameras.
+    pub playback: Option<PathBuf>,
+    /// Write a librealsense recording `<record>/<serial>.db3` of each live camera.
+    pub record: Option<PathBuf>,
+}
+
+impl Default for RealSenseConfig {
+    fn default() -> Self {
+        Self {
+            calibration: None,
+            python: PathBuf::from("python3"),
+            rate_hz: 10.0,
+            width: 424,
+            height: 240,
+            fps: 30,
+            stall_timeout_ms: 1000,
+            reconnect_ms: 1000,
+            playback: None,
+            record: None,
         }
     }
 }
@@ -672,6 +737,67 @@ fn check(ok: bool, key: &str, value: impl std::fmt::Display, expected: &str) -> 
 
 impl Config {
     /// Each role's `spin-us` in range and its `cpus` among the CPUs this process may run on.
+    fn check_realsense(&self) -> anyhow::Result<()> {
+        let r = &self.capture.realsense;
+        let shown = |p: &Option<PathBuf>| {
+            format!(
+                "{:?}",
+                p.as_ref()
+                    .map(|p| p.display().to_string())
+                    .unwrap_or_default()
+            )
+        };
+        check(
+            r.calibration.as_ref().is_some_and(|f| f.is_file()),
+            "capture.realsense.calibration",
+            shown(&r.calibration),
+            "an existing camera calibration file (clients/python/README.md: RealSense cameras)",
+        )?;
+        check(
+            r.playback.as_ref().is_none_or(|d| d.is_dir()),
+            "capture.realsense.playback",
+            shown(&r.playback),
+            "an existing folder of <serial>.db3 recordings",
+        )?;
+        check(
+            r.playback.is_none() || r.record.is_none(),
+            "capture.realsense.record",
+            shown(&r.record),
+            "unset while capture.realsense.playback is set",
+        )?;
+        check(
+            r.rate_hz > 0.0 && r.rate_hz <= 90.0,
+            "capture.realsense.rate-hz",
+            r.rate_hz,
+            "in (0, 90]",
+        )?;
+        check(
+            (16..=1280).contains(&r.width) && (16..=800).contains(&r.height),
+            "capture.realsense.width",
+            format!("{}x{}", r.width, r.height),
+            "a stream size of the camera, such as 424x240 or 640x480",
+        )?;
+        check(
+            u64::from(r.width) * u64::from(r.height) * 4
+                <= matching_ipc_schema::MAX_SCENE_POINTS as u64,
+            "capture.realsense.width",
+            format!("{}x{}", r.width, r.height),
+            "at most 640x480 (four cameras must fit a scene frame)",
+        )?;
+        check(
+            (1..=90).contains(&r.fps),
+            "capture.realsense.fps",
+            r.fps,
+            "a frame rate of the camera, such as 15 or 30",
+        )?;
+        check(
+            r.stall_timeout_ms >= 100 && r.reconnect_ms >= 100,
+            "capture.realsense.stall-timeout-ms",
+            format!("{} (reconnect-ms {})", r.stall_timeout_ms, r.reconnect_ms),
+            "at least 100, and reconnect-ms too",
+        )
+    }
+
     fn check_scheduling(&self) -> anyhow::Result<()> {
         let allowed = matching_client::wait::pinned_cpus().unwrap_or_default();
         for &role in Role::value_variants() {
@@ -785,7 +911,9 @@ impl Config {
             "\"lockstep\"",
             "realtime unless the sim role runs (only the simulator can hold the clock)",
         )?;
-        if has(Role::Capture) {
+        if has(Role::Capture) && self.capture.source == CaptureSource::Realsense {
+            self.check_realsense()?;
+        } else if has(Role::Capture) {
             let file = self
                 .capture
                 .file

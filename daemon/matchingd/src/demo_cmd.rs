@@ -109,7 +109,12 @@ pub fn run_episode_with_demos(
     let renderer = matching_sim::scenario::renderer(&config.sim.scenario)?;
     let mut demo_ids = Vec::with_capacity(demos);
     for d in 0..demos.max(1) {
-        let frames = record_demo(&scene.with_demo_layout(d as u64)?, &renderer, 3)?;
+        let frames = record_demo(
+            &scene.with_demo_layout(d as u64)?,
+            &renderer,
+            3,
+            config.sim.scenario.labels,
+        )?;
         // The first demo has the episode's id; further ones above 2³².
         let demo_id = episode_id + ((d as u64) << 32);
         let ack = client.push_demo(demo_id, &frames)?;

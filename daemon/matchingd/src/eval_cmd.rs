@@ -135,6 +135,11 @@ pub struct EvalOptions {
     /// Correspondences: gt, two-stage or naive (default: the base config's `matcher.matching`).
     #[arg(long, value_enum)]
     pub matching: Option<Matching>,
+    /// The simulator's clouds without object and part labels, as a real camera's: with
+    /// two-stage or naive matching the matcher segments and associates objects itself
+    /// (`sim.scenario.labels = false`).
+    #[arg(long)]
+    pub no_labels: bool,
     /// Only this task family (all families by default).
     #[arg(long)]
     pub family: Option<String>,
@@ -298,6 +303,9 @@ fn episode_config(base: &Config, options: &EvalOptions, i: usize) -> Config {
     }
     if let Some(m) = options.matching {
         c.matcher.matching = m;
+    }
+    if options.no_labels {
+        c.sim.scenario.labels = false;
     }
     c
 }
@@ -559,6 +567,7 @@ fn run_settings(
         ),
         ("planner", serde_json::json!(config.planner.schedule)),
         ("matching", serde_json::json!(config.matcher.matching)),
+        ("labels", serde_json::json!(config.sim.scenario.labels)),
         ("clock", serde_json::json!(config.sim.clock)),
         (
             "first_seed",

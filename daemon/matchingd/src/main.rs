@@ -102,6 +102,20 @@ enum Command {
         #[arg(long)]
         config: Option<PathBuf>,
     },
+    /// The hand–eye check of the camera calibration: on the running daemon's scene frames (the
+    /// gripper in free space, in every camera's view), whether each camera sees the gripper
+    /// where the robot state puts it. Exits 4 when a camera is off.
+    HandEye {
+        /// The daemon's config file (default: as `run` chooses it).
+        #[arg(long)]
+        config: Option<PathBuf>,
+        /// Scene frames to check.
+        #[arg(long, default_value_t = 10)]
+        frames: usize,
+        /// Seconds to wait for them.
+        #[arg(long, default_value_t = 20)]
+        timeout_s: u64,
+    },
     /// Prints the effective config (as `run` would read it) as TOML: every key under its doc
     /// line, with its default where the value differs.
     Config {
@@ -158,7 +172,8 @@ fn write_man_pages(out: &std::path::Path) -> anyhow::Result<()> {
 enum Outcome {
     /// Done (0).
     Done,
-    /// The command ran but the task did not succeed (`demo`), 4.
+    /// The command ran but the task did not succeed (`demo`) or a camera failed the check
+    /// (`hand-eye`), 4.
     TaskFailed,
     /// No daemon answered (`status`), 3.
     NotRunning,
@@ -241,6 +256,21 @@ fn main() -> std::process::ExitCode {
                     Outcome::Done
                 } else {
                     Outcome::NotRunning
+                }
+            }),
+        Command::HandEye {
+            config,
+            frames,
+            timeout_s,
+        } => config_of(config.as_deref())
+            .and_then(|(c, _)| {
+                matchingd::hand_eye_cmd::run(&c, frames, std::time::Duration::from_secs(timeout_s))
+            })
+            .map(|ok| {
+                if ok {
+                    Outcome::Done
+                } else {
+                    Outcome::TaskFailed
                 }
             }),
         Command::Config { config } => config_of(config.as_deref()).and_then(|(c, source)| {

@@ -298,9 +298,9 @@ mod tests {
         let config = Config::default();
         let scene = matching_sim::scenario::Scenario::new(&config.sim.scenario).unwrap();
         let renderer = matching_sim::scenario::renderer(&config.sim.scenario).unwrap();
-        let demo = record_demo(&scene, &renderer, 3).unwrap();
+        let demo = record_demo(&scene, &renderer, 3, true).unwrap();
         let live_scene = scene.in_live_layout();
-        let live: Vec<DemoFrame> = record_demo(&live_scene, &renderer, 1)
+        let live: Vec<DemoFrame> = record_demo(&live_scene, &renderer, 1, true)
             .unwrap()
             .into_iter()
             .collect();

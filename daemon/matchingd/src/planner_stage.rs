@@ -28,36 +28,62 @@ fn report(controller: &Controller, episode_id: u64) {
     );
 }
 
-/// The roles upstream of the planner (camera source, matcher, policy) and when each last beat:
-/// a role silent for longer than the threshold (or never heard from since the watch began) is
-/// down.
+/// The roles upstream of the planner (camera source, matcher, policy), when each last beat and
+/// whether its last heartbeat said its input is lost (the camera source's lost cameras): a role
+/// silent for longer than the threshold (or never heard from since the watch began), or one
+/// whose input is lost, is down.
 #[derive(Debug, Clone)]
 pub struct UpstreamWatch {
-    /// (role code, its name, its last heartbeat).
-    roles: Vec<(u32, &'static str, Option<Instant>)>,
+    roles: Vec<Watched>,
     since: Instant,
     threshold: Duration,
 }
 
+#[derive(Debug, Clone)]
+struct Watched {
+    code: u32,
+    name: &'static str,
+    last: Option<Instant>,
+    input_lost: bool,
+    /// Whether its silence makes it down (a role the supervisor runs), or only a lost input
+    /// (a camera source outside the daemon).
+    silence_counts: bool,
+}
+
 impl UpstreamWatch {
-    /// Watches `roles` (code and name) from `now`, down after `threshold` of silence.
-    pub fn new(roles: &[(u32, &'static str)], threshold: Duration, now: Instant) -> Self {
+    /// Watches `roles` (code and name) from `now`, down after `threshold` of silence, and
+    /// `inputs_only` only for the lost input their heartbeats report.
+    pub fn new(
+        roles: &[(u32, &'static str)],
+        inputs_only: &[(u32, &'static str)],
+        threshold: Duration,
+        now: Instant,
+    ) -> Self {
+        let watched = |silence_counts: bool| {
+            move |&(code, name): &(u32, &'static str)| Watched {
+                code,
+                name,
+                last: None,
+                input_lost: false,
+                silence_counts,
+            }
+        };
         Self {
             roles: roles
                 .iter()
-                .map(|(code, name)| (*code, *name, None))
+                .map(watched(true))
+                .chain(inputs_only.iter().map(watched(false)))
                 .collect(),
             since: now,
             threshold,
         }
     }
 
-    /// A heartbeat of `role` at `now`.
-    pub fn beat(&mut self, role: u32, now: Instant) {
-        for (code, _, last) in &mut self.roles {
-            if *code == role {
-                *last = Some(now);
-            }
+    /// A heartbeat of `role` at `now`, saying whether its input is lost.
+    pub fn beat(&mut self, role: u32, input_lost: bool, now: Instant) {
+        for w in self.roles.iter_mut().filter(|w| w.code == role) {
+            w.last = Some(now);
+            w.input_lost = input_lost;
         }
     }
 
@@ -65,10 +91,18 @@ impl UpstreamWatch {
     pub fn down(&self, now: Instant) -> Option<&'static str> {
         self.roles
             .iter()
-            .find(|(_, _, last)| {
-                now.saturating_duration_since(last.unwrap_or(self.since)) > self.threshold
+            .find(|w| {
+                w.input_lost
+                    || w.silence_counts
+                        && now.saturating_duration_since(w.last.unwrap_or(self.since))
+                            > self.threshold
             })
-            .map(|(_, name, _)| *name)
+            .map(|w| w.name)
+    }
+
+    /// The first watched role whose last heartbeat said its input is lost.
+    pub fn input_lost(&self) -> Option<&'static str> {
+        self.roles.iter().find(|w| w.input_lost).map(|w| w.name)
     }
 }
 
@@ -80,6 +114,8 @@ pub struct PlannerStage {
     holding: bool,
     ik_failures: u64,
     upstream_down: Option<&'static str>,
+    input_lost: Option<&'static str>,
+    refused_blind: u64,
 }
 
 impl PlannerStage {
@@ -93,6 +129,8 @@ impl PlannerStage {
             holding: true,
             ik_failures: 0,
             upstream_down: None,
+            input_lost: None,
+            refused_blind: 0,
         }
     }
 
@@ -106,6 +144,25 @@ impl PlannerStage {
             }
         }
         self.upstream_down = role;
+    }
+
+    /// Which role upstream has lost its input (`None`: none has): the camera source with a
+    /// camera lost. While one has, chunks are refused (they were predicted on a scene no longer
+    /// seen), so the arm comes to rest at the end of the chunk it executes and holds.
+    pub fn set_input_lost(&mut self, role: Option<&'static str>) {
+        if role != self.input_lost {
+            match role {
+                Some(name) => tracing::warn!(
+                    role = name,
+                    "planner: upstream input lost; chunks refused, the arm holds"
+                ),
+                None => tracing::info!(
+                    refused = self.refused_blind,
+                    "planner: upstream input back; chunks taken again"
+                ),
+            }
+        }
+        self.input_lost = role;
     }
 
     /// The running episode (0: none).
@@ -139,6 +196,10 @@ impl PlannerStage {
     /// executed.
     pub fn offer(&mut self, c: &Chunk, now: u64) {
         if c.episode_id != self.episode_id || self.episode_id == 0 {
+            return;
+        }
+        if self.input_lost.is_some() {
+            self.refused_blind += 1;
             return;
         }
         let actions: Vec<_> = c
@@ -257,17 +318,88 @@ mod tests {
     }
 
     #[test]
+    fn chunks_are_refused_while_the_camera_source_has_lost_its_input() {
+        let mut s = stage();
+        s.episode_command(&EpisodeCommand::Start {
+            episode_id: 4,
+            demo_ids: vec![1],
+        });
+        s.observe(&state(2_000));
+        let (request, _) = s.tick(2_000).unwrap();
+        let request = request.unwrap();
+        let away = Pose3::from_translation(Vec3::new(0.05, 0.0, 0.0));
+        let chunk = Chunk {
+            episode_id: 4,
+            request_sequence: request.header.sequence,
+            world_from_current: Pose3::from_translation(Vec3::new(0.4, 0.0, 0.3)),
+            actions: (0..8)
+                .map(|_| matching_policy::Action {
+                    current_from_action: away,
+                    gripper_closed: false,
+                })
+                .collect(),
+            capture_nanos: 2_000,
+        };
+        s.set_input_lost(Some("capture"));
+        s.set_upstream_down(Some("capture"));
+        s.offer(&chunk, 3_000);
+        s.observe(&state(12_000_000));
+        let (_, command) = s.tick(12_000_000).unwrap();
+        assert_eq!(
+            command.hold,
+            hold::UPSTREAM_DOWN,
+            "the blind chunk is not executed"
+        );
+        // The camera back: the same answer is taken and the arm moves.
+        s.set_input_lost(None);
+        s.set_upstream_down(None);
+        s.offer(&chunk, 12_500_000);
+        s.observe(&state(22_000_000));
+        let (_, command) = s.tick(22_000_000).unwrap();
+        assert_eq!(command.hold, hold::MOVING);
+    }
+
+    #[test]
     fn a_role_is_down_when_its_heartbeats_stop_or_never_come() {
         let t0 = Instant::now();
         let ms = Duration::from_millis;
-        let mut watch = UpstreamWatch::new(&[(1, "matcher"), (2, "policy")], ms(500), t0);
+        let mut watch = UpstreamWatch::new(
+            &[(1, "matcher"), (2, "policy")],
+            &[(7, "camera")],
+            ms(500),
+            t0,
+        );
         assert_eq!(watch.down(t0 + ms(100)), None, "within the start's grace");
-        watch.beat(1, t0 + ms(400));
+        watch.beat(1, false, t0 + ms(400));
         assert_eq!(watch.down(t0 + ms(600)), Some("policy"), "never heard from");
-        watch.beat(2, t0 + ms(600));
+        watch.beat(2, false, t0 + ms(600));
         assert_eq!(watch.down(t0 + ms(800)), None);
         assert_eq!(watch.down(t0 + ms(1_000)), Some("matcher"), "silent 600 ms");
-        watch.beat(9, t0 + ms(1_000));
+        watch.beat(9, false, t0 + ms(1_000));
         assert_eq!(watch.down(t0 + ms(1_000)), Some("matcher"), "not watched");
+        watch.beat(1, true, t0 + ms(1_100));
+        assert_eq!(watch.input_lost(), Some("matcher"));
+        assert_eq!(
+            watch.down(t0 + ms(1_100)),
+            Some("matcher"),
+            "beating, its input lost"
+        );
+        watch.beat(1, false, t0 + ms(1_200));
+        watch.beat(2, false, t0 + ms(1_200));
+        assert_eq!(
+            (watch.down(t0 + ms(1_200)), watch.input_lost()),
+            (None, None)
+        );
+        // A camera source outside the daemon: never down for silence, only for its lost input.
+        watch.beat(7, true, t0 + ms(1_300));
+        assert_eq!(watch.down(t0 + ms(1_300)), Some("camera"));
+        watch.beat(7, false, t0 + ms(1_400));
+        watch.beat(1, false, t0 + ms(1_900));
+        watch.beat(2, false, t0 + ms(1_900));
+        assert_eq!(
+            watch.down(t0 + ms(2_000)),
+            None,
+            "the camera's silence is not counted"
+        );
     }
 }

@@ -25,6 +25,8 @@ pub struct Snapshot<'a> {
     views: Vec<RenderedView>,
     /// Visible anchors: (object id, anchor, observed position).
     anchors: Vec<(u8, u32, [f32; 3])>,
+    /// Whether the organized points carry the render's object and part labels.
+    labels: bool,
 }
 
 impl<'a> Snapshot<'a> {
@@ -38,7 +40,14 @@ impl<'a> Snapshot<'a> {
             cameras,
             views,
             anchors,
+            labels: true,
         }
+    }
+
+    /// This snapshot with its organized points labelled by object and part (`true`, the
+    /// default), or without labels, as a real camera's (`false`; the anchors keep theirs).
+    pub fn labelled(self, labels: bool) -> Self {
+        Self { labels, ..self }
     }
 
     /// Renders `world`.
@@ -62,6 +71,7 @@ impl<'a> Snapshot<'a> {
             cameras: renderer.cameras(),
             views,
             anchors,
+            labels: true,
         }
     }
 
@@ -104,8 +114,8 @@ impl<'a> Snapshot<'a> {
                         position_in_world: p.to_array(),
                         rgb: view.rgb[i],
                         valid: 1,
-                        object_id: view.object_id[i],
-                        part_id: view.part_id[i],
+                        object_id: if self.labels { view.object_id[i] } else { 0 },
+                        part_id: if self.labels { view.part_id[i] } else { 0 },
                         reserved: [0; 2],
                         anchor: NO_ANCHOR,
                     },
@@ -135,11 +145,13 @@ impl<'a> Snapshot<'a> {
 }
 
 /// The expert's demo of `scenario` (every `stride`-th step, every gripper change and the last
-/// step, [`Scenario::expert_demo`]) rendered by `renderer` as demo frames.
+/// step, [`Scenario::expert_demo`]) rendered by `renderer` as demo frames, their clouds with the
+/// render's labels or without (`labels`, `sim.scenario.labels`).
 pub fn record_demo(
     scenario: &Scenario,
     renderer: &Renderer,
     stride: usize,
+    labels: bool,
 ) -> anyhow::Result<Vec<DemoFrame>> {
     let mut rng = SimRng::new(0);
     let frames = scenario
@@ -148,7 +160,7 @@ pub fn record_demo(
     Ok(frames
         .iter()
         .map(|frame| {
-            let snapshot = Snapshot::render(&frame.world, renderer, &mut rng);
+            let snapshot = Snapshot::render(&frame.world, renderer, &mut rng).labelled(labels);
             DemoFrame {
                 stamp_nanos: frame.step as u64 * matching_sim::dataset::format::STEP_NANOS,
                 world_from_gripper: pose_to_array(&frame.world_from_gripper),
@@ -243,5 +255,25 @@ mod tests {
                 }
             }
         }
+        // Without labels, as a real camera: the same geometry and colour, no object ids, and
+        // the RGB-D views say so (the matcher clusters them); the anchors keep theirs.
+        let anchors = vec![(OBJECT_ID_OFFSET, 0, [0.5, 0.0, 0.1])];
+        let unlabelled =
+            Snapshot::from_views(renderer.cameras(), views.clone(), anchors).labelled(false);
+        let points: Vec<CloudPoint> = (0..unlabelled.cloud_points() + 1)
+            .map(|i| unlabelled.point(i))
+            .collect();
+        assert!(
+            points[..unlabelled.cloud_points()]
+                .iter()
+                .all(|p| p.object_id == 0 && p.part_id == 0)
+        );
+        assert_eq!(points.last().unwrap().object_id, OBJECT_ID_OFFSET);
+        let frame = scene_frame::decode(&header, &points[..unlabelled.cloud_points()], None)
+            .unwrap()
+            .rgbd_frame()
+            .unwrap();
+        assert!(frame.views.iter().all(|v| v.labels.is_none()));
+        assert_eq!(frame.views[0].rgb, views[0].rgb);
     }
 }

@@ -65,6 +65,22 @@ pub fn table(beats: &BTreeMap<u32, Heartbeat>, now_nanos: u64) -> String {
     out
 }
 
+/// The camera source's lost cameras (its heartbeat's flag: bit `i` for camera `i`), as a line,
+/// when it has lost any.
+pub fn lost_cameras(beats: &BTreeMap<u32, Heartbeat>) -> Option<String> {
+    let flag = beats.get(&matching_ipc_schema::role::CAPTURE)?.flag;
+    (flag != 0).then(|| {
+        let lost: Vec<String> = (0..32)
+            .filter(|i| flag & (1 << i) != 0)
+            .map(|i| i.to_string())
+            .collect();
+        format!(
+            "capture: camera(s) {} of the calibration lost (reconnecting; the planner holds)",
+            lost.join(", ")
+        )
+    })
+}
+
 /// Prints the status of the daemon of `config`'s instance; whether any role answered.
 pub fn status(config: &Config) -> anyhow::Result<bool> {
     let client = Client::connect(&config.instance).context("connecting to the daemon")?;
@@ -90,6 +106,9 @@ pub fn status(config: &Config) -> anyhow::Result<bool> {
         return Ok(false);
     }
     print!("{}", table(&beats, monotonic_nanos()));
+    if let Some(line) = lost_cameras(&beats) {
+        println!("{line}");
+    }
     match last_command {
         Some((at, code)) => println!(
             "last arm command {} ms ago ({})",
@@ -183,5 +202,17 @@ mod tests {
         assert!(row.starts_with("planner"), "{text}");
         assert!(row.contains("250 ms"), "{text}");
         assert!(row.ends_with("non-finite=3 future-stamp=1"), "{text}");
+    }
+
+    #[test]
+    fn the_camera_sources_lost_cameras_are_named() {
+        let mut beat = Heartbeat {
+            role: role::CAPTURE,
+            ..Heartbeat::default()
+        };
+        assert_eq!(lost_cameras(&BTreeMap::from([(beat.role, beat)])), None);
+        beat.flag = 0b101;
+        let line = lost_cameras(&BTreeMap::from([(beat.role, beat)])).unwrap();
+        assert!(line.contains("camera(s) 0, 2 "), "{line}");
     }
 }

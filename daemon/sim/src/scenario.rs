@@ -94,6 +94,10 @@ pub struct ScenarioConfig {
     pub width: u32,
     /// Image height of each camera, pixels.
     pub height: u32,
+    /// The cameras' clouds carry the simulator's per-pixel object and part labels. `false`:
+    /// none, as a real camera gives (the RGB-D matcher then segments the table plane, the
+    /// gripper and the objects, and associates demo and scene objects by their descriptors).
+    pub labels: bool,
 }
 
 impl Default for ScenarioConfig {
@@ -107,6 +111,7 @@ impl Default for ScenarioConfig {
             cameras: 3,
             width: 160,
             height: 120,
+            labels: true,
         }
     }
 }

@@ -1,8 +1,10 @@
-//! The capture role: a camera source. It replays a recorded MatchingEngine MCAP file (one task
-//! set) as scene frames at its recorded rate, with the gripper state of each frame and the file's
-//! ground-truth anchors, optionally looping. RealSense cameras come later behind a cargo feature.
+//! The capture role: a camera source. With `capture.source = "file"` it replays a recorded
+//! MatchingEngine MCAP file (one task set) as scene frames at its recorded rate, with the gripper
+//! state of each frame and the file's ground-truth anchors, optionally looping. With
+//! `"realsense"` the process becomes the Python client's RealSense source
+//! (`matching_client.realsense`, pyrealsense2), which sends this role's heartbeats itself.
 
-use std::time::Duration;
+use std::{os::unix::process::CommandExt, process::Command, time::Duration};
 
 use anyhow::Context;
 use iceoryx2::prelude::{CallbackProgression, WaitSetBuilder};
@@ -14,7 +16,7 @@ use matching_ipc_schema::role;
 use matching_sim::{dataset::TaskSetFile, render::OBJECT_ID_OFFSET};
 
 use crate::{
-    config::Config,
+    config::{CaptureSource, Config},
     heartbeat::{HEARTBEAT_PERIOD, Heart},
     roles::{CameraPublisher, should_stop},
     scene::Snapshot,
@@ -22,6 +24,53 @@ use crate::{
 
 /// Runs the capture role until SIGTERM (or the end of the file when not looping).
 pub fn run(config: &Config) -> anyhow::Result<()> {
+    match config.capture.source {
+        CaptureSource::File => replay(config),
+        CaptureSource::Realsense => Err(realsense_source(config).exec()).with_context(|| {
+            format!(
+                "starting the RealSense source with {} (capture.realsense.python: an interpreter with `pip install 'matching-client[realsense]'`)",
+                config.capture.realsense.python.display()
+            )
+        }),
+    }
+}
+
+/// The command of the Python client's RealSense source for `config`. The role's process is
+/// replaced by it (`exec`: the same pid, which the supervisor's heartbeat check and signals
+/// address; `MATCHINGD_RESTARTS` inherited).
+pub fn realsense_source(config: &Config) -> Command {
+    let r = &config.capture.realsense;
+    let mut command = Command::new(&r.python);
+    command
+        .args(["-m", "matching_client.realsense", "run", "--instance"])
+        .arg(&config.instance)
+        .arg("--calibration")
+        .arg(r.calibration.as_deref().unwrap_or(std::path::Path::new("")))
+        .args(["--rate-hz", &r.rate_hz.to_string()])
+        .args([
+            "--width",
+            &r.width.to_string(),
+            "--height",
+            &r.height.to_string(),
+        ])
+        .args(["--fps", &r.fps.to_string()])
+        .args(["--stall-timeout-ms", &r.stall_timeout_ms.to_string()])
+        .args(["--reconnect-ms", &r.reconnect_ms.to_string()])
+        .args([
+            "--state-timeout-ms",
+            &config.planner.state_timeout_ms.to_string(),
+        ]);
+    if let Some(dir) = &r.playback {
+        command.arg("--playback").arg(dir);
+    }
+    if let Some(dir) = &r.record {
+        command.arg("--record").arg(dir);
+    }
+    command
+}
+
+/// Replays `capture.file`.
+fn replay(config: &Config) -> anyhow::Result<()> {
     let path = config
         .capture
         .file

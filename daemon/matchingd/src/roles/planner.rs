@@ -90,7 +90,16 @@ pub fn run(config: &Config) -> anyhow::Result<()> {
         .filter(|r| r.is_upstream_of_planner())
         .map(|r| (r.code(), r.name()))
         .collect();
-    let mut watch = UpstreamWatch::new(&upstream, UPSTREAM_SILENCE, Instant::now());
+    // A camera source outside the daemon (a client sending the capture role's heartbeats) is
+    // watched for the cameras it reports lost.
+    let external_camera: &[(u32, &'static str)] =
+        if config.supervisor.roles.contains(&Role::Capture) {
+            &[]
+        } else {
+            &[(role::CAPTURE, "capture")]
+        };
+    let mut watch =
+        UpstreamWatch::new(&upstream, external_camera, UPSTREAM_SILENCE, Instant::now());
 
     let waitset = WaitSetBuilder::new()
         .create::<Svc>()
@@ -103,10 +112,14 @@ pub fn run(config: &Config) -> anyhow::Result<()> {
     // states first, with the upstream roles' heartbeats.
     let mut take_episodes = |planner: &mut PlannerStage, heart: &mut Heart| {
         beats.drain(|s| {
-            watch.beat(s.payload().role, Instant::now());
+            let beat = s.payload();
+            // The camera source's flag: its lost cameras.
+            let input_lost = beat.role == role::CAPTURE && beat.flag != 0;
+            watch.beat(beat.role, input_lost, Instant::now());
             Ok(())
         })?;
         planner.set_upstream_down(watch.down(Instant::now()));
+        planner.set_input_lost(watch.input_lost());
         episodes.drain(|s| {
             match episode::decode(s.payload(), None) {
                 Ok(command) => planner.episode_command(&command),

@@ -163,7 +163,8 @@ pub fn run(config: &Config) -> anyhow::Result<()> {
         .attach_interval(HEARTBEAT_PERIOD)
         .map_err(|e| ipc("heartbeat timer")(&e))?;
     let mut rng = SimRng::new(config.sim.scenario.layout_seed ^ 0x51);
-    let mut render = |world: &World| Snapshot::render(world, &renderer, &mut rng);
+    let labels = config.sim.scenario.labels;
+    let mut render = |world: &World| Snapshot::render(world, &renderer, &mut rng).labelled(labels);
 
     let result = match config.sim.clock {
         SimClock::Realtime => {
