@@ -491,6 +491,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             print(serial)
         return 0
     try:
+        _rs()
         cameras = read_calibration(args.calibration)
         client = Client(args.instance)
         source = RealSenseSource(client, cameras, _settings(args))

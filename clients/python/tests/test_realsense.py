@@ -280,6 +280,7 @@ def test_calibration_recovers_the_poses_of_rendered_board_views(tmp_path: Path) 
     solved = read_calibration(tmp_path / "cameras.toml")
     for truth, camera in zip(truths, solved):
         moved_m, turned_deg = cal.pose_error(truth, camera.world_from_camera)
+        print(f"{camera.serial}: {moved_m * 1e3:.2f} mm, {turned_deg:.3f}°, {camera.reprojection_error_px:.3f} px")
         assert moved_m < 0.01 and turned_deg < 1.0, f"{camera.serial}: {moved_m * 100:.2f} cm, {turned_deg:.2f}°"
         assert camera.reprojection_error_px is not None and camera.reprojection_error_px < 1.0
 

@@ -4,10 +4,13 @@
 
 use std::time::{Duration, Instant};
 
-use matching_ipc_schema::{ArmCommand, ChunkRequest};
+use matching_ipc_schema::{ArmCommand, ChunkRequest, Heartbeat, role};
 use matching_planner::controller::{Controller, Hold, RobotObservation};
 
-use crate::codec::{arm_command, chunk::Chunk, chunk_request, episode::EpisodeCommand};
+use crate::{
+    codec::{arm_command, chunk::Chunk, chunk_request, episode::EpisodeCommand},
+    config::Role,
+};
 
 /// Logs what the episode's handovers and holds came to.
 fn report(controller: &Controller, episode_id: u64) {
@@ -27,6 +30,10 @@ fn report(controller: &Controller, episode_id: u64) {
         "planner: episode summary (margin: plan left when the next chunk arrived)"
     );
 }
+
+/// How long an upstream role may be silent before the planner holds saying it is down (10
+/// heartbeat periods).
+pub const UPSTREAM_SILENCE: Duration = Duration::from_secs(1);
 
 /// The roles upstream of the planner (camera source, matcher, policy), when each last beat and
 /// whether its last heartbeat said its input is lost (the camera source's lost cameras): a role
@@ -77,6 +84,28 @@ impl UpstreamWatch {
             since: now,
             threshold,
         }
+    }
+
+    /// The watch of a daemon running `roles` from `now`: the supervised camera source, matcher
+    /// and policy, down after [`UPSTREAM_SILENCE`]; without a supervised camera source, one
+    /// outside the daemon (a client sending the capture role's heartbeats) for its lost cameras.
+    pub fn of_roles(roles: &[Role], now: Instant) -> Self {
+        let upstream: Vec<(u32, &'static str)> = roles
+            .iter()
+            .filter(|r| r.is_upstream_of_planner())
+            .map(|r| (r.code(), r.name()))
+            .collect();
+        let external_camera: &[(u32, &'static str)] = if roles.contains(&Role::Capture) {
+            &[]
+        } else {
+            &[(role::CAPTURE, "capture")]
+        };
+        Self::new(&upstream, external_camera, UPSTREAM_SILENCE, now)
+    }
+
+    /// A role's heartbeat received at `now` (the camera source's flag: its lost cameras).
+    pub fn heartbeat(&mut self, beat: &Heartbeat, now: Instant) {
+        self.beat(beat.role, beat.role == role::CAPTURE && beat.flag != 0, now);
     }
 
     /// A heartbeat of `role` at `now`, saying whether its input is lost.
@@ -254,6 +283,80 @@ impl PlannerStage {
     }
 }
 
+/// The planner on the lockstep clock: it ticks on each robot state at the state's (simulated)
+/// stamp, and a tick that asks for a chunk holds its command until the policy has answered that
+/// request, so the chunk arrives at the same simulated time whatever the machine's load.
+#[derive(Debug, Default)]
+pub struct LockstepPlanner {
+    held: Option<HeldCommand>,
+    last_tick_nanos: u64,
+}
+
+/// A tick's command held for the answer to its chunk request.
+#[derive(Debug)]
+struct HeldCommand {
+    request: u64,
+    tick_nanos: u64,
+    command: ArmCommand,
+    since: Instant,
+}
+
+impl LockstepPlanner {
+    /// Whether a command waits for the policy's answer (no tick until it is sent).
+    pub fn waiting(&self) -> bool {
+        self.held.is_some()
+    }
+
+    /// The tick of a robot state stamped `now`: the chunk request to send and the command to send
+    /// now (none when it is held for the answer to that request).
+    pub fn tick(
+        &mut self,
+        stage: &mut PlannerStage,
+        now: u64,
+    ) -> Option<(Option<ChunkRequest>, Option<ArmCommand>)> {
+        let (request, command) = stage.tick(now)?;
+        self.last_tick_nanos = now;
+        Some(match request {
+            Some(r) => {
+                self.held = Some(HeldCommand {
+                    request: r.header.sequence,
+                    tick_nanos: now,
+                    command,
+                    since: Instant::now(),
+                });
+                (Some(r), None)
+            }
+            None => (None, Some(command)),
+        })
+    }
+
+    /// The policy's answer to request `request` (`chunk`: `None` when its codec rejected it).
+    /// The answer to the held request is offered at its tick's time and releases the held command
+    /// (returned, to send now); any other (late: the command went out without it) is offered at
+    /// the last tick.
+    pub fn answer(
+        &mut self,
+        stage: &mut PlannerStage,
+        request: u64,
+        chunk: Option<&Chunk>,
+    ) -> Option<ArmCommand> {
+        let held = self.held.take_if(|h| h.request == request);
+        let at = held.as_ref().map_or(self.last_tick_nanos, |h| h.tick_nanos);
+        if let Some(c) = chunk {
+            stage.offer(c, at);
+        }
+        held.map(|h| h.command)
+    }
+
+    /// The held command and its request, when no answer has come within `wait`: to send without
+    /// the chunk.
+    pub fn give_up(&mut self, wait: Duration) -> Option<(u64, ArmCommand)> {
+        self.held
+            .take_if(|h| h.since.elapsed() > wait)
+            .map(|h| (h.request, h.command))
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use matching_geometry::pose::{Pose3, Vec3};
@@ -357,6 +460,40 @@ mod tests {
         s.observe(&state(22_000_000));
         let (_, command) = s.tick(22_000_000).unwrap();
         assert_eq!(command.hold, hold::MOVING);
+    }
+
+    #[test]
+    fn in_lockstep_a_tick_asking_for_a_chunk_holds_its_command_until_the_answer() {
+        let mut s = stage();
+        let mut lockstep = LockstepPlanner::default();
+        s.episode_command(&EpisodeCommand::Start {
+            episode_id: 4,
+            demo_ids: vec![1],
+        });
+        s.observe(&state(2_000));
+        let (request, command) = lockstep.tick(&mut s, 2_000).unwrap();
+        let request = request.expect("the first tick asks for a chunk");
+        assert!(command.is_none() && lockstep.waiting());
+        // Another request's answer does not release it; the held request's does.
+        assert!(
+            lockstep
+                .answer(&mut s, request.header.sequence + 1, None)
+                .is_none()
+        );
+        assert!(lockstep.waiting());
+        let held = lockstep
+            .answer(&mut s, request.header.sequence, None)
+            .expect("the held command, released by the (rejected) answer");
+        assert_eq!(held.hold, hold::NO_CHUNK);
+        assert!(!lockstep.waiting());
+        // Without an answer the command goes out after the wait.
+        s.observe(&state(3_000_000_000));
+        let (request, _) = lockstep.tick(&mut s, 3_000_000_000).unwrap();
+        let asked = request.expect("asks again").header.sequence;
+        assert!(lockstep.give_up(Duration::from_secs(60)).is_none());
+        let (request, _) = lockstep.give_up(Duration::ZERO).unwrap();
+        assert_eq!(request, asked);
+        assert!(!lockstep.waiting());
     }
 
     #[test]

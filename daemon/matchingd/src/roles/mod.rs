@@ -305,10 +305,37 @@ pub fn event_loop(
     }
 }
 
-/// Runs role `role`, on the CPUs `[scheduling.ROLE]` names.
+/// Moves this process to the real-time FIFO scheduler at `priority` (0: leaves it alone); a
+/// refusal is a warning, not an error (the stream still runs, with the normal scheduler's jitter).
+#[allow(unsafe_code)] // sched_setscheduler(2) has no safe wrapper in rustix
+fn set_realtime_priority(priority: u8) {
+    if priority == 0 {
+        return;
+    }
+    let param = libc::sched_param {
+        sched_priority: i32::from(priority),
+    };
+    // SAFETY: `param` is a valid sched_param for the whole call; pid 0 is this process.
+    let rc = unsafe { libc::sched_setscheduler(0, libc::SCHED_FIFO, &param) };
+    if rc == 0 {
+        tracing::info!(priority, "planner: real-time FIFO scheduling");
+    } else {
+        tracing::warn!(
+            priority,
+            "planner: real-time scheduling refused ({}): running with the normal scheduler; grant CAP_SYS_NICE or LimitRTPRIO={priority} in the systemd unit",
+            std::io::Error::last_os_error()
+        );
+    }
+}
+
+/// Runs role `role`, on the CPUs `[scheduling.ROLE]` names (the planner at
+/// `planner.realtime-priority`).
 pub fn run(role: Role, config: &crate::config::Config) -> anyhow::Result<()> {
     let scheduling = config.scheduling.of(role);
     pin_to_cpus(&scheduling.cpus).with_context(|| format!("config: scheduling.{role}.cpus"))?;
+    if role == Role::Planner {
+        set_realtime_priority(config.planner.realtime_priority);
+    }
     tracing::info!(
         role = %role,
         wait = %scheduling.wait,
