@@ -135,6 +135,7 @@ def test_a_recording_of_a_rendered_scene_plays_back_as_its_cloud(tmp_path: Path,
         valid = rendered["valid"] == 1
         assert valid.mean() > 0.3, f"camera {i} sees the scene"
         error = np.linalg.norm(got["position_in_world"][valid] - rendered["position_in_world"][valid], axis=1)
+        print(f"camera {i}: {valid.sum()} points, the farthest {error.max() * 1e3:.3f} mm from the render")
         assert error.max() < TOLERANCE_M, f"camera {i}: a point {error.max() * 1e3:.3f} mm off"
         np.testing.assert_array_equal(got["rgb"].reshape(rgb.shape), rgb)
         assert (got["object_id"] == 0).all(), "a camera has no labels"
@@ -166,6 +167,8 @@ def test_depth_from_an_offset_imager_is_aligned_to_colour(tmp_path: Path) -> Non
     assert seen.mean() > 0.8, f"{seen.mean():.2f} of the pixels have depth after alignment"
     x = (u - k[2]) / k[0] * view.depth_m
     plane_error = np.abs(view.depth_m - (0.8 + 0.2 * x))[seen]
+    print(f"aligned: {seen.mean():.1%} of pixels with depth, 99th percentile {np.quantile(plane_error, 0.99) * 1e3:.2f} mm "
+          f"off the plane (unaligned: median {np.median(np.abs(z_depth - (0.8 + 0.2 * rx * z_depth))) * 1e3:.1f} mm)")
     assert np.quantile(plane_error, 0.99) < 2e-3, f"99th percentile off the plane {np.quantile(plane_error, 0.99)}"
     # Without alignment the depth would be the imager's own: 4 mm to 2 cm off at this tilt and baseline.
     unaligned = np.abs(z_depth - (0.8 + 0.2 * rx * z_depth))
