@@ -289,7 +289,10 @@ class RealSenseCamera:
             frames = self._pipeline.poll_for_frames()
             if not frames:
                 break
-            newest = frames
+            # A frameset the syncer delivers with one stream only (at start, or when one stream
+            # lags) is passed over.
+            if frames.get_depth_frame() and frames.get_color_frame():
+                newest = frames
         if newest is None:
             return None
         arrived = monotonic_nanos()

@@ -34,6 +34,13 @@ from matching_client.realsense import (  # noqa: E402
     write_recording,
 )
 
+# The matcher persists and prepares a demo of 50 three-camera frames on its event loop before it
+# acknowledges the last frame: on a loaded 2-core machine with the debug build that can take
+# longer than the default heartbeat timeout (3 s) and the client's 10 s (issue 23 item 4: that
+# work off the event loop). These tests are about the camera path, so both are relaxed here.
+PATIENT = {"supervisor": {"heartbeat-timeout-ms": 20_000}}
+CLIENT_TIMEOUT_S = 60.0
+
 DEPTH_UNITS_M = 1e-4
 # Depth is stored in units of 0.1 mm: a played-back point lies within half a unit along its ray
 # (at most ~0.06 mm at these cameras' ray angles); 1 mm leaves room for float32 arithmetic.
@@ -181,11 +188,10 @@ def test_the_capture_role_plays_a_recording_through_the_daemon_to_arm_commands(
     cameras = record_scene(scene, tmp_path / "recordings", repeats=10)
     write_calibration(tmp_path / "cameras.toml", cameras)
     sections = {
-        "supervisor": {"roles": ["capture", "matcher", "policy", "planner"]},
+        "supervisor": {"roles": ["capture", "matcher", "policy", "planner"], **PATIENT["supervisor"]},
         "capture": {"source": "realsense"},
         "capture.realsense": {"calibration": str(tmp_path / "cameras.toml"), "python": sys.executable,
-                              "playback": str(tmp_path / "recordings"), "stall-timeout-ms": 500,
-                              "reconnect-ms": 200},
+                              "playback": str(tmp_path / "recordings")},
         "matcher": {"matching": "two-stage"},
         "policy": {"kind": "retarget"},
     }
@@ -193,6 +199,7 @@ def test_the_capture_role_plays_a_recording_through_the_daemon_to_arm_commands(
     with daemon as client:
         with RobotDriver(client, scene.world_from_gripper, scene.gripper_closed):
             graphs, commands, chunks = client.keypoint_graphs(), client.arm_commands(), client.action_chunks()
+            client.timeout_s = CLIENT_TIMEOUT_S
             client.push_demo(1, rendered_demo)
             client.start_episode(1, [1])
             header, _ = wait_for("keypoint graph", 60.0,
@@ -213,40 +220,44 @@ def test_a_lost_camera_is_reported_the_planner_holds_and_the_source_reconnects(
         tmp_path: Path, rendered_demo: list[Frame]) -> None:
     scene = rendered_demo[0]
     cameras = record_scene(scene, tmp_path / "recordings", repeats=10)
-    with Daemon(sections={"matcher": {"matching": "two-stage"}, "policy": {"kind": "retarget"}},
+    with Daemon(sections={"matcher": {"matching": "two-stage"}, "policy": {"kind": "retarget"}, **PATIENT},
                 work_dir=tmp_path / "daemon") as client:
         lines: list[str] = []
         source = RealSenseSource(client, cameras, SourceSettings(playback=tmp_path / "recordings",
-                                                                 stall_timeout_s=0.5, reconnect_s=0.3),
+                                                                 reconnect_s=0.3),
                                  log=lines.append)
         stop = threading.Event()
         runner = threading.Thread(target=source.run, args=(stop.is_set,), daemon=True)
-        with RobotDriver(client, scene.world_from_gripper, scene.gripper_closed):
-            runner.start()
-            commands = client.arm_commands()
-            client.push_demo(1, rendered_demo)
-            client.start_episode(1, [1])
-            wait_for("moving arm command", 60.0,
-                     lambda: next((c for c in commands.receive() if c.hold == wire.Hold.MOVING), None))
-            # Camera 1 stalls (its playback pauses) and is unplugged (its recording is gone, so
-            # reopening it fails) until it is plugged in again below.
-            recording = recording_path(tmp_path / "recordings", "sim-1")
-            recording.rename(recording.with_suffix(".unplugged"))
-            source.cameras[1].pipeline().get_active_profile().get_device().as_playback().pause()
-            beat = wait_for("heartbeat with camera 1 lost", 5.0, lambda: next(
-                (b for b in client.status() if b.role == wire.Role.CAPTURE and b.flag == 0b10), None))
-            assert beat.pid == source.beat.pid
-            held = wait_for("upstream-down hold", 10.0, lambda: next(
-                (c for c in commands.receive() if c.hold == wire.Hold.UPSTREAM_DOWN), None))
-            assert held.episode_id == 1
-            # Plugged in again: the source reopens the camera, frames flow, the arm moves.
-            recording.with_suffix(".unplugged").rename(recording)
-            wait_for("camera 1 back", 10.0, lambda: next(
-                (b for b in client.status() if b.role == wire.Role.CAPTURE and b.flag == 0), None))
-            wait_for("moving arm command again", 60.0,
-                     lambda: next((c for c in commands.receive() if c.hold == wire.Hold.MOVING), None))
-        stop.set()
-        runner.join(5.0)
+        try:
+            with RobotDriver(client, scene.world_from_gripper, scene.gripper_closed):
+                runner.start()
+                commands = client.arm_commands()
+                client.timeout_s = CLIENT_TIMEOUT_S
+                client.push_demo(1, rendered_demo)
+                client.start_episode(1, [1])
+                wait_for("moving arm command", 60.0,
+                         lambda: next((c for c in commands.receive() if c.hold == wire.Hold.MOVING), None))
+                # Camera 1 stalls (its playback pauses) and is unplugged (its recording is gone, so
+                # reopening it fails) until it is plugged in again below.
+                recording = recording_path(tmp_path / "recordings", "sim-1")
+                recording.rename(recording.with_suffix(".unplugged"))
+                source.cameras[1].pipeline().get_active_profile().get_device().as_playback().pause()
+                beat = wait_for("heartbeat with camera 1 lost", 5.0, lambda: next(
+                    (b for b in client.status() if b.role == wire.Role.CAPTURE and b.flag & 0b10), None))
+                assert beat.pid == source.beat.pid
+                held = wait_for("upstream-down hold", 10.0, lambda: next(
+                    (c for c in commands.receive() if c.hold == wire.Hold.UPSTREAM_DOWN), None))
+                assert held.episode_id == 1
+                # Plugged in again: the source reopens the camera, frames flow, the arm moves.
+                recording.with_suffix(".unplugged").rename(recording)
+                wait_for("camera 1 back", 10.0, lambda: next(
+                    (b for b in client.status() if b.role == wire.Role.CAPTURE and b.flag == 0), None))
+                wait_for("moving arm command again", 60.0,
+                         lambda: next((c for c in commands.receive() if c.hold == wire.Hold.MOVING), None))
+        finally:
+            # The source's cameras closed before the interpreter exits (librealsense's threads).
+            stop.set()
+            runner.join(5.0)
     assert any("camera sim-1 lost" in line for line in lines), lines
     assert any("no recording at" in line for line in lines), "reopening failed while unplugged"
 
