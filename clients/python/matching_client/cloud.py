@@ -48,7 +48,8 @@ def pose7(rotation: np.ndarray, translation: np.ndarray) -> np.ndarray:
 
 def matrix_from_pose7(pose: Sequence[float] | np.ndarray) -> np.ndarray:
     """The 4×4 matrix of ``[x, y, z, qx, qy, qz, qw]`` (the quaternion normalised)."""
-    x, y, z, w = np.asarray(pose[3:], dtype=np.float64) / np.linalg.norm(np.asarray(pose[3:], dtype=np.float64))
+    q = np.asarray(pose[3:], dtype=np.float64)
+    x, y, z, w = q / np.linalg.norm(q)
     m = np.eye(4)
     m[:3, :3] = [
         [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],

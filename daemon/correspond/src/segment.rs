@@ -256,19 +256,23 @@ pub fn gripper_sightings(
     config: &SegmentConfig,
     margin_m: f32,
 ) -> Result<Vec<GripperSighting>, CorrespondError> {
-    let points: Vec<Vec3> = frame
+    // Each view's world points, once: the plane is fitted to all of them.
+    let per_view: Vec<Vec<Vec3>> = frame
         .views
         .iter()
-        .flat_map(|v| (0..v.depth_m.len()).filter_map(|i| v.point_in_world(i)))
+        .map(|v| {
+            (0..v.depth_m.len())
+                .filter_map(|i| v.point_in_world(i))
+                .collect()
+        })
         .collect();
-    let plane = table_plane(frame, &points, config)?;
+    let plane = table_plane(frame, &per_view.concat(), config)?;
     let gripper_from_world = frame.world_from_gripper.inverse();
-    Ok(frame
-        .views
+    Ok(per_view
         .iter()
-        .map(|view| {
+        .map(|points| {
             let (mut inside, mut around, mut sum) = (0, 0, Vec3::ZERO);
-            for p in (0..view.depth_m.len()).filter_map(|i| view.point_in_world(i)) {
+            for &p in points {
                 let q = gripper_from_world * p;
                 if in_box_grown(q, config, 0.0) {
                     inside += 1;

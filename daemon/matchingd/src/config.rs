@@ -736,7 +736,7 @@ fn check(ok: bool, key: &str, value: impl std::fmt::Display, expected: &str) -> 
 }
 
 impl Config {
-    /// Each role's `spin-us` in range and its `cpus` among the CPUs this process may run on.
+    /// The `[capture.realsense]` keys, when the capture role reads RealSense cameras.
     fn check_realsense(&self) -> anyhow::Result<()> {
         let r = &self.capture.realsense;
         let shown = |p: &Option<PathBuf>| {
@@ -798,6 +798,7 @@ impl Config {
         )
     }
 
+    /// Each role's `spin-us` in range and its `cpus` among the CPUs this process may run on.
     fn check_scheduling(&self) -> anyhow::Result<()> {
         let allowed = matching_client::wait::pinned_cpus().unwrap_or_default();
         for &role in Role::value_variants() {

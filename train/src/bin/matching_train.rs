@@ -477,40 +477,40 @@ fn main() -> anyhow::Result<()> {
             println!("| descriptor | segmentation | level | pair | two-stage | naive |");
             println!("|---|---|---|---|---|---|");
             for descriptor in &descriptors {
-                for (labels, level, cross_instance) in [true, false].into_iter().flat_map(|l| {
-                    [Level::LayoutEasy, Level::LayoutHard]
-                        .into_iter()
-                        .flat_map(move |v| [(l, v, false), (l, v, true)])
-                }) {
-                    let config = MatchEvalConfig {
-                        trials,
-                        level,
-                        cross_instance,
-                        image: (160, 120),
-                        seed,
-                        labels,
-                    };
-                    let [two, naive] = [MatchingMethod::TwoStage, MatchingMethod::Naive]
-                        .map(|m| score_matching(descriptor.as_ref(), m, &config));
-                    let (two, naive) = (two?, naive?);
-                    println!(
-                        "| {} | {} | {level:?} | {} | {:.3} ({} matches) | {:.3} ({} matches) |",
-                        descriptor.name(),
-                        if labels {
-                            "simulator labels"
-                        } else {
-                            "plane + clusters"
-                        },
-                        if cross_instance {
-                            "cross-instance"
-                        } else {
-                            "same instance"
-                        },
-                        two.share(),
-                        two.matched,
-                        naive.share(),
-                        naive.matched
-                    );
+                for labels in [true, false] {
+                    for level in [Level::LayoutEasy, Level::LayoutHard] {
+                        for cross_instance in [false, true] {
+                            let config = MatchEvalConfig {
+                                trials,
+                                level,
+                                cross_instance,
+                                image: (160, 120),
+                                seed,
+                                labels,
+                            };
+                            let [two, naive] = [MatchingMethod::TwoStage, MatchingMethod::Naive]
+                                .map(|m| score_matching(descriptor.as_ref(), m, &config));
+                            let (two, naive) = (two?, naive?);
+                            println!(
+                                "| {} | {} | {level:?} | {} | {:.3} ({} matches) | {:.3} ({} matches) |",
+                                descriptor.name(),
+                                if labels {
+                                    "simulator labels"
+                                } else {
+                                    "plane + clusters"
+                                },
+                                if cross_instance {
+                                    "cross-instance"
+                                } else {
+                                    "same instance"
+                                },
+                                two.share(),
+                                two.matched,
+                                naive.share(),
+                                naive.matched
+                            );
+                        }
+                    }
                 }
             }
             Ok(())
