@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import argparse
 import sys
-import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Sequence
@@ -26,7 +25,14 @@ from typing import Any, Sequence
 import numpy as np
 
 from .cloud import matrix_from_pose7, pose7
-from .realsense import CameraCalibration, RealSenseCamera, read_calibration, recording_path, write_calibration
+from .realsense import (
+    CameraCalibration,
+    CameraLost,
+    RealSenseCamera,
+    read_calibration,
+    recording_path,
+    write_calibration,
+)
 
 
 def _cv2() -> Any:
@@ -149,18 +155,10 @@ def calibrate(cameras: Sequence[CameraCalibration], board: Board, world_from_boa
     solved = []
     for c in cameras:
         camera = RealSenseCamera(c, width, height, fps, recording_path(playback, c.serial) if playback else None)
-        camera.open()
         try:
-            deadline = time.monotonic() + timeout_s
-            got = None
-            while got is None:
-                if time.monotonic() > deadline:
-                    raise ValueError(f"camera {c.serial}: no image within {timeout_s} s")
-                time.sleep(0.02)
-                got = camera.newest()
-        finally:
-            camera.close()
-        view, _ = got
+            view, _ = camera.wait_view(timeout_s)
+        except CameraLost as e:
+            raise ValueError(str(e)) from None
         assert view.rgb is not None
         try:
             seen = board_pose(view.rgb, view.k, board)

@@ -27,7 +27,6 @@ import argparse
 import os
 import sys
 import time
-import tomllib
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable, Sequence
@@ -37,6 +36,11 @@ import numpy as np
 from . import wire
 from .client import Client, Frame, monotonic_nanos
 from .cloud import RgbdView, frame_from_views, matrix_from_pose7
+
+if sys.version_info >= (3, 11):
+    import tomllib
+else:  # pragma: no cover - the client supports 3.10, whose standard library has no TOML reader
+    import tomli as tomllib
 
 RECORDING_SUFFIX = ".db3"
 """The extension librealsense 2.59 wants for its recordings."""
@@ -309,6 +313,25 @@ class RealSenseCamera:
         return view, arrived - _age_nanos(colour)
 
 
+    def wait_view(self, timeout_s: float, stall_s: float = 1.0) -> tuple[RgbdView, int]:
+        """The first view within ``timeout_s``, the camera opened (and reopened after ``stall_s``
+        without a frame: librealsense's playback of a short recording sometimes stops after a
+        frame or two) and closed again; raises ``CameraLost`` when none comes."""
+        deadline = time.monotonic() + timeout_s
+        try:
+            while time.monotonic() < deadline:
+                if not self.is_open or time.monotonic() - (self.last_frame_at or 0.0) > stall_s:
+                    self.close()
+                    self.open()
+                got = self.newest()
+                if got is not None:
+                    return got
+                time.sleep(0.01)
+        finally:
+            self.close()
+        raise CameraLost(f"camera {self.calibration.serial}: no image within {timeout_s} s")
+
+
 def _needs_alignment(profile: Any) -> bool:
     """Whether depth must be re-projected into the colour camera: it has other intrinsics or sits
     elsewhere (a D4xx's depth and colour imagers). When both share one optical frame the
@@ -385,7 +408,6 @@ class RealSenseSource:
         self.beat.role = wire.Role.CAPTURE
         self.beat.pid = os.getpid()
         self.beat.restarts = int(os.environ.get("MATCHINGD_RESTARTS", "0") or 0)
-        self.frames_sent = 0
         self.frames_without_state = 0
 
     def lost_mask(self) -> int:
@@ -435,7 +457,6 @@ class RealSenseSource:
         # The oldest camera's capture time: what the frame's age is measured from.
         frame.stamp_nanos = min(stamp for _, stamp in captured)
         self.client.publish_scene_frame(frame)
-        self.frames_sent += 1
         self.beat.processed += 1
         return frame
 

@@ -165,11 +165,7 @@ def test_depth_from_an_offset_imager_is_aligned_to_colour(tmp_path: Path) -> Non
                     depth_in_colour_m=baseline)
     camera = RealSenseCamera(CameraCalibration("offset", np.array([0, 0, 0, 0, 0, 0, 1.0])), width, height, 30,
                              playback=recording_path(folder, "offset"))
-    camera.open()
-    try:
-        view, _ = wait_for("aligned view", 10.0, camera.newest)
-    finally:
-        camera.close()
+    view, _ = camera.wait_view(10.0)
     seen = view.depth_m > 0
     assert seen.mean() > 0.8, f"{seen.mean():.2f} of the pixels have depth after alignment"
     x = (u - k[2]) / k[0] * view.depth_m
