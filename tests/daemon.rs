@@ -188,14 +188,23 @@ fn check_recording(bytes: &[u8], config: &Config) {
 #[test]
 fn with_rgbd_matching_alone_the_baseline_succeeds_in_a_new_layout() {
     // No ground-truth correspondences: the matcher segments, describes, matches and tracks.
+    // The episode's first matching takes longer than a heartbeat timeout this short (about
+    // 0.4 s in a debug build): the matcher keeps beating while it runs, so it is not restarted.
     let mut s = start_with("rgbd", |config, _| {
         config.matcher.matching = Matching::TwoStage;
+        config.supervisor.heartbeat_timeout_ms = 300;
     });
     let outcome = run_episode(&mut s.client, &s.config, 3, Duration::from_secs(120)).unwrap();
     assert!(
         outcome.success,
         "the task did not succeed within {:.0} s on two-stage matching",
         outcome.seconds
+    );
+    let matcher = beats_of(&s.client, role::MATCHER, Duration::from_millis(300));
+    assert_eq!(
+        matcher.last().map(|b| b.restarts),
+        Some(0),
+        "the matcher was restarted while it matched"
     );
 }
 

@@ -273,6 +273,15 @@ impl MatcherSession {
         Ok(())
     }
 
+    /// Whether the next scene frame is matched against the demos (RGB-D correspondences, no
+    /// frame of the episode matched yet): the slow step, seconds on a slow descriptor.
+    pub fn matches_next_frame(&self) -> bool {
+        matches!(
+            self.episode.as_ref().map(|e| &e.state),
+            Some(EpisodeState::Rgbd { prepared: None, .. })
+        )
+    }
+
     /// Ends the active episode, if any.
     pub fn stop_episode(&mut self) {
         self.episode = None;
@@ -403,6 +412,10 @@ mod tests {
         assert!(matches!(session.graph(&now), Ok(FrameGraph::NoEpisode)));
         session.start_episode(5, &[1, 2]).unwrap();
         assert_eq!(session.episode(), Some(5));
+        assert!(
+            !session.matches_next_frame(),
+            "ground truth needs no matching"
+        );
         let Ok(FrameGraph::Graph { graph, stamp_nanos }) = session.graph(&now) else {
             panic!("no graph in the episode");
         };

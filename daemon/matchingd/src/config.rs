@@ -475,6 +475,10 @@ pub struct MatcherConfig {
     pub max_demo_frames: usize,
     /// An upload without a new frame for this long is abandoned, seconds.
     pub upload_timeout_s: f64,
+    /// The longest a demo's preparation or an episode's first RGB-D matching may take, seconds:
+    /// the role keeps its heartbeats while one runs, so a slow descriptor is not taken for a hung
+    /// role; past it the beats stop and the supervisor restarts the matcher.
+    pub slow_step_limit_s: f64,
 }
 
 impl Default for MatcherConfig {
@@ -488,6 +492,7 @@ impl Default for MatcherConfig {
             max_uploads: limits.max_uploads,
             max_demo_frames: limits.max_frames,
             upload_timeout_s: limits.timeout.as_secs_f64(),
+            slow_step_limit_s: 60.0,
         }
     }
 }
@@ -510,6 +515,11 @@ impl MatcherConfig {
             Matching::Naive => Some(MatchingMethod::Naive),
             Matching::Gt => None,
         }
+    }
+
+    /// How long a slow step may keep the matcher's heartbeats going (`slow-step-limit-s`).
+    pub fn slow_step_limit(&self) -> std::time::Duration {
+        std::time::Duration::from_secs_f64(self.slow_step_limit_s)
     }
 
     /// Where the matcher session's correspondences come from: ground truth, or RGB-D with the
@@ -998,6 +1008,12 @@ impl Config {
             "matcher.upload-timeout-s",
             self.matcher.upload_timeout_s,
             "within 1..=86400 seconds",
+        )?;
+        check(
+            (1.0..=3600.0).contains(&self.matcher.slow_step_limit_s),
+            "matcher.slow-step-limit-s",
+            self.matcher.slow_step_limit_s,
+            "within 1..=3600 seconds",
         )?;
         if self.matcher.method().is_some()
             && let Err(e) = self.matcher.load_descriptor()

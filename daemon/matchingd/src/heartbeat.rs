@@ -150,11 +150,113 @@ impl Heart {
         self.beat.dropped_by_reason = self.drops.by_reason();
         Ok(self.sender.send(self.beat)?)
     }
+
+    /// Runs one step of the role's work, `what`: here when it is quick; when `slow` (it may
+    /// outlast the supervisor's heartbeat timeout: a demo's preparation, an episode's first
+    /// matching on a slow descriptor) on a scoped thread while this thread keeps beating. The
+    /// beats stop once `limit` has passed, so a step that hangs is still found by the
+    /// supervisor and the role restarted. The iceoryx2 ports stay on this thread; `work` may
+    /// borrow anything that is `Send`.
+    pub fn step<T: Send>(
+        &mut self,
+        slow: bool,
+        what: &str,
+        limit: Duration,
+        work: impl FnOnce() -> T + Send,
+    ) -> anyhow::Result<T> {
+        if !slow {
+            return Ok(work());
+        }
+        let started = Instant::now();
+        let caller = std::thread::current();
+        std::thread::scope(|scope| {
+            let worker = scope.spawn(move || {
+                let value = work();
+                caller.unpark();
+                value
+            });
+            let mut over_limit = false;
+            while !worker.is_finished() {
+                std::thread::park_timeout(HEARTBEAT_PERIOD);
+                if worker.is_finished() {
+                    break;
+                }
+                if started.elapsed() < limit {
+                    self.beat()?;
+                } else if !over_limit {
+                    over_limit = true;
+                    tracing::error!(
+                        limit_s = limit.as_secs_f64(),
+                        "{what} runs past its limit: heartbeats stop, the supervisor restarts the role"
+                    );
+                }
+            }
+            let value = worker
+                .join()
+                .unwrap_or_else(|panic| std::panic::resume_unwind(panic));
+            tracing::debug!(millis = started.elapsed().as_millis() as u64, "{what} done");
+            Ok(value)
+        })
+    }
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// Heartbeats of `subscriber` received so far.
+    fn beats(
+        subscriber: &iceoryx2::port::subscriber::Subscriber<
+            matching_client::services::Svc,
+            Heartbeat,
+            (),
+        >,
+    ) -> usize {
+        std::iter::from_fn(|| subscriber.receive().unwrap()).count()
+    }
+
+    #[test]
+    fn a_slow_step_keeps_the_heart_beating_until_its_limit() {
+        let instance = format!("beat-test-{}", std::process::id());
+        let services = Services::new(&instance, "beat-test").unwrap();
+        let subscriber = services
+            .subscriber::<Heartbeat>(names::HEARTBEAT, 64)
+            .unwrap();
+        let mut heart = Heart::new(&services, 3).unwrap();
+        let mut borrowed = vec![1u32, 2, 3];
+
+        // 0.6 s of work, 6 heartbeat periods: beats all along, and the work's borrow and
+        // value come through.
+        let sum = heart
+            .step(true, "a slow step", Duration::from_secs(10), || {
+                std::thread::sleep(Duration::from_millis(600));
+                borrowed.push(4);
+                borrowed.iter().sum::<u32>()
+            })
+            .unwrap();
+        assert_eq!(sum, 10);
+        let kept = beats(&subscriber);
+        assert!((3..=7).contains(&kept), "{kept} beats in 0.6 s");
+
+        // Past its limit the step runs on, but the beats stop (a hung step is still found).
+        heart
+            .step(true, "a hung step", Duration::from_millis(150), || {
+                std::thread::sleep(Duration::from_millis(600))
+            })
+            .unwrap();
+        let limited = beats(&subscriber);
+        assert!(
+            limited <= 2,
+            "{limited} beats in 0.6 s with a limit of 0.15 s"
+        );
+
+        // A quick step wakes the caller when it ends, not at the next heartbeat period.
+        let started = Instant::now();
+        heart
+            .step(true, "a quick step", Duration::from_secs(1), || ())
+            .unwrap();
+        assert!(started.elapsed() < HEARTBEAT_PERIOD * 3 / 4);
+    }
 
     #[test]
     fn drops_are_counted_per_reason_and_each_reason_logged_once_a_second() {

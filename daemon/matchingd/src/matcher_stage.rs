@@ -97,6 +97,12 @@ impl MatcherStage {
         self.session.episode()
     }
 
+    /// Whether the next scene frame is matched against the demos (the slow step of RGB-D
+    /// correspondences, see [`MatcherSession::matches_next_frame`]).
+    pub fn matches_next_frame(&self) -> bool {
+        self.session.matches_next_frame()
+    }
+
     /// Demos the session holds.
     pub fn demo_count(&self) -> usize {
         self.session.demo_count()
@@ -353,5 +359,29 @@ mod tests {
             live.len() - 1
         );
         assert!(scored > 100 && tracked > 0.7, "{tracked} of {scored}");
+
+        // The session: the episode's first frame is the slow step (matched), later ones tracked.
+        let mut session = MatcherSession::new(
+            matching_correspond::session::Correspondences::Rgbd {
+                config: RealConfig {
+                    method: MatchingMethod::TwoStage,
+                    ..RealConfig::default()
+                },
+                descriptor: std::sync::Arc::new(BuiltinDescriptor::embedded().unwrap()),
+                trackers: lucas_kanade_factory(LucasKanadeConfig::default()),
+            },
+            GraphConfig::default(),
+        );
+        session.add_demo(1, matcher_demo(&demo, true).unwrap());
+        assert!(!session.matches_next_frame(), "no episode yet");
+        session.start_episode(2, &[1]).unwrap();
+        let headers = crate::scene::demo_headers(&live);
+        let live_frames = crate::scene::decode_all(&headers, &live).unwrap();
+        for (i, frame) in live_frames.iter().take(2).enumerate() {
+            assert_eq!(session.matches_next_frame(), i == 0, "frame {i}");
+            assert!(matches!(session.graph(frame), Ok(FrameGraph::Graph { .. })));
+        }
+        session.stop_episode();
+        assert!(!session.matches_next_frame());
     }
 }

@@ -176,7 +176,7 @@ pub fn record_demo(
 }
 
 /// Each demo frame's scene header (sequence: the frame's index).
-fn demo_headers(frames: &[DemoFrame]) -> Vec<SceneFrameHeader> {
+pub(crate) fn demo_headers(frames: &[DemoFrame]) -> Vec<SceneFrameHeader> {
     frames
         .iter()
         .enumerate()
@@ -202,7 +202,7 @@ pub fn rgbd_frames(frames: &[DemoFrame]) -> anyhow::Result<Vec<RgbdFrame>> {
 }
 
 /// Each recorded frame decoded (no clock check: a recording's stamps are its own).
-fn decode_all<'a>(
+pub(crate) fn decode_all<'a>(
     headers: &'a [SceneFrameHeader],
     frames: &'a [DemoFrame],
 ) -> anyhow::Result<Vec<SceneFrame<'a>>> {

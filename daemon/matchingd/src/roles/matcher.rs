@@ -57,6 +57,7 @@ pub fn run(config: &Config) -> anyhow::Result<()> {
     // gets an empty one, and stamps are simulated time (not compared with this clock).
     let lockstep = config.sim.clock == SimClock::Lockstep;
     let mut stage = MatcherStage::open(config)?;
+    let slow_step_limit = config.matcher.slow_step_limit();
 
     let services = Services::new(&config.instance, "matchingd-matcher")?;
     let demo_server =
@@ -91,7 +92,12 @@ pub fn run(config: &Config) -> anyhow::Result<()> {
                         false
                     }
                 };
-                let answer = stage.demo_frame(push);
+                // The last frame persists and prepares the demo: seconds for a long
+                // multi-camera one, with the heart kept beating.
+                let last = push.as_ref().is_ok_and(|p| p.last);
+                let answer = heart.step(last, "preparing a demo", slow_step_limit, || {
+                    stage.demo_frame(push)
+                })?;
                 // A frame the codec refused is counted once, under its reason, above.
                 if decoded && answer.status != status::OK {
                     heart.dropped(drop_reason::REFUSED);
@@ -149,7 +155,12 @@ pub fn run(config: &Config) -> anyhow::Result<()> {
                         heart.reject(names::SCENE_FRAME, &rejection);
                         None
                     }
-                    Ok(frame) => match stage.graph(&frame) {
+                    Ok(frame) => match heart.step(
+                        stage.matches_next_frame(),
+                        "matching the episode's first frame",
+                        slow_step_limit,
+                        || stage.graph(&frame),
+                    )? {
                         Ok(graph) => {
                             heart.processed();
                             graph
