@@ -350,6 +350,12 @@ impl Client {
         self.services.subscriber(names::ARM_COMMAND, 64)
     }
 
+    /// A subscriber to the robot states (the simulator's, or a robot driver's), keeping the newest
+    /// four.
+    pub fn robot_states(&self) -> Result<Subscriber<Svc, RobotState, ()>, ClientError> {
+        self.services.subscriber(names::ROBOT_STATE, 4)
+    }
+
     /// A subscriber to the policy's action chunks.
     pub fn action_chunks(&self) -> Result<Subscriber<Svc, ActionChunk, ()>, ClientError> {
         self.services.subscriber(names::ACTION_CHUNK, 16)

@@ -105,6 +105,24 @@ pub fn run_episode_with_demos(
     timeout: Duration,
     demos: usize,
 ) -> anyhow::Result<EpisodeOutcome> {
+    let demo_ids = push_demos(client, config, episode_id, demos)?;
+    client.start_episode(episode_id, &demo_ids)?;
+    let outcome = match config.sim.clock {
+        SimClock::Realtime => wait_realtime(client, episode_id, timeout),
+        SimClock::Lockstep => wait_lockstep(client, episode_id, timeout),
+    };
+    client.stop_episode(episode_id)?;
+    outcome
+}
+
+/// Records and pushes `demos` expert demos of `config`'s task for episode `episode_id` (see
+/// [`run_episode_with_demos`]); their ids, each acknowledged as persisted.
+pub fn push_demos(
+    client: &mut Client,
+    config: &Config,
+    episode_id: u64,
+    demos: usize,
+) -> anyhow::Result<Vec<u64>> {
     let scene = matching_sim::scenario::Scenario::new(&config.sim.scenario)?;
     let renderer = matching_sim::scenario::renderer(&config.sim.scenario)?;
     let mut demo_ids = Vec::with_capacity(demos);
@@ -125,13 +143,7 @@ pub fn run_episode_with_demos(
         );
         demo_ids.push(demo_id);
     }
-    client.start_episode(episode_id, &demo_ids)?;
-    let outcome = match config.sim.clock {
-        SimClock::Realtime => wait_realtime(client, episode_id, timeout),
-        SimClock::Lockstep => wait_lockstep(client, episode_id, timeout),
-    };
-    client.stop_episode(episode_id)?;
-    outcome
+    Ok(demo_ids)
 }
 
 /// Waits for the simulator's success flag or `timeout` of the monotonic clock.

@@ -281,7 +281,7 @@ fn interval(s: usize, n: usize) -> String {
 }
 
 /// The config of episode `i`.
-fn episode_config(base: &Config, options: &EvalOptions, i: usize) -> Config {
+pub(crate) fn episode_config(base: &Config, options: &EvalOptions, i: usize) -> Config {
     let mut c = base.clone();
     c.instance = format!("eval-{}-{i}", std::process::id());
     c.data_dir = options.out.join("episodes").join(format!("{i:04}"));
@@ -414,6 +414,15 @@ pub fn run_grid(options: &EvalOptions) -> anyhow::Result<()> {
 }
 
 impl EvalOptions {
+    /// The options with every default, as `matchingd eval` without arguments has them.
+    pub fn defaults() -> anyhow::Result<Self> {
+        use clap::{Args, FromArgMatches};
+        let command = Self::augment_args(clap::Command::new("eval"));
+        Ok(Self::from_arg_matches(
+            &command.try_get_matches_from(["eval"])?,
+        )?)
+    }
+
     /// Episodes to run at a time (see [`EvalOptions::jobs`]).
     pub fn parallel_episodes(&self) -> usize {
         if self.jobs > 0 {

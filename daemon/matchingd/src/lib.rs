@@ -11,6 +11,7 @@ pub mod demo_cmd;
 pub mod demo_store;
 pub mod episode_store;
 pub mod eval_cmd;
+pub mod fault_cmd;
 pub mod hand_eye_cmd;
 pub mod heartbeat;
 pub mod lockstep;

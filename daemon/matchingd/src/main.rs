@@ -67,6 +67,11 @@ enum Command {
         #[arg(long)]
         quick: bool,
     },
+    /// Fault injection: episodes in which one role is killed (SIGKILL) or stopped (SIGSTOP) at
+    /// a random moment, or the supervisor is killed and started again, beside the same episodes
+    /// without a fault; prints restart times, outcomes, late commands, setpoint jumps and demos
+    /// lost, and writes them as Markdown and JSON.
+    BenchFaults(matchingd::fault_cmd::FaultOptions),
     /// The arm-command stream at a high controller rate under the full pipeline (joint mode with
     /// the bundled arm): deadline misses, missed ticks and jitter; prints them and writes JSON.
     BenchStream {
@@ -225,6 +230,7 @@ fn main() -> std::process::ExitCode {
             out,
             quick,
         } => matchingd::bench_cmd::run(seconds, out, quick).map(|()| Outcome::Done),
+        Command::BenchFaults(options) => matchingd::fault_cmd::run(&options).map(|_| Outcome::Done),
         Command::BenchStream {
             hz,
             seconds,
