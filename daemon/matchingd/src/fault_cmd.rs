@@ -270,10 +270,13 @@ fn run_one(
     let mut faulted: Option<Faulted> = None;
     let mut injected = false;
     let mut episode_id = EPISODE_ID;
-    // Until success, and, once a role is faulted, until its successor beats (a stopped role
-    // is only found after the heartbeat timeout, perhaps after the task succeeded).
+    // Until success or the daemon ends the episode (a restarted simulator), and, once a role is
+    // faulted, until its successor beats (a stopped role is only found after the heartbeat
+    // timeout, perhaps after the task succeeded).
     let settled = |f: &Option<Faulted>| f.as_ref().is_none_or(|f| f.restart_s.is_some());
-    while started.elapsed() < timeout && !(run.success && settled(&faulted)) {
+    while started.elapsed() < timeout
+        && !((run.success || watch.ended_by_daemon) && settled(&faulted))
+    {
         watch.poll(&client, episode_id)?;
         run.success = watch.success;
         if let Some(f) = &mut faulted {
