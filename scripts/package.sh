@@ -4,6 +4,7 @@
 #   2. its dependencies are met on this host (dpkg --dry-run);
 #   3. it installs into a throwaway root (dpkg --root, maintainer scripts run chrootless with
 #      DPKG_ROOT): the binary, the unit, the conffiles and the service user are there;
+#   3b. the installed unit's sandboxing rates at most 2.0 (systemd-analyze security --offline);
 #   4. the installed binary runs the daemon on the installed config (data-dir and instance moved
 #      into the throwaway root): `matchingd status` answers, `matchingd stop` ends it;
 #   5. remove keeps the conffiles, purge leaves nothing of the package.
@@ -92,6 +93,17 @@ conffiles="$(dpkg-query --admindir="$root/var/lib/dpkg" -W -f='${Conffiles}' mat
 grep -q '/etc/matchingd/matchingd.toml' <<<"$conffiles" || fail "the config is not a conffile"
 grep -q '^matchingd:' "$root/etc/passwd" || fail "postinst made no matchingd user"
 echo "installed: binary, unit, sysusers entry, conffiles, user $(grep '^matchingd:' "$root/etc/passwd")"
+
+echo "== the unit's sandboxing (systemd-analyze security --offline)"
+unit="$root/usr/lib/systemd/system/matchingd.service"
+if command -v systemd-analyze >/dev/null 2>&1; then
+  # The overall exposure on systemd's 0-10 scale, in tenths: at most 2.0.
+  systemd-analyze security --offline=true "$unit" 2>&1 | tail -1
+  systemd-analyze security --offline=true --threshold=20 "$unit" >/dev/null 2>&1 \
+    || fail "the unit's exposure is above 2.0 (systemd-analyze security --offline=true $unit)"
+else
+  echo "(systemd-analyze is not installed: the unit's sandboxing was not rated)"
+fi
 
 echo "== the installed binary runs the daemon on the installed config"
 config="$root/etc/matchingd/matchingd.toml"
