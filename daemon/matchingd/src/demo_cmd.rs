@@ -106,7 +106,19 @@ pub fn run_episode_with_demos(
     demos: usize,
 ) -> anyhow::Result<EpisodeOutcome> {
     let demo_ids = push_demos(client, config, episode_id, demos)?;
-    client.start_episode(episode_id, &demo_ids)?;
+    run_episode_on(client, config, episode_id, &demo_ids, timeout)
+}
+
+/// Starts episode `episode_id` on the pushed demos `demo_ids`, waits for the simulator's
+/// success predicate or `timeout` (simulated time with the lockstep clock) and stops it.
+pub fn run_episode_on(
+    client: &mut Client,
+    config: &Config,
+    episode_id: u64,
+    demo_ids: &[u64],
+    timeout: Duration,
+) -> anyhow::Result<EpisodeOutcome> {
+    client.start_episode(episode_id, demo_ids)?;
     let outcome = match config.sim.clock {
         SimClock::Realtime => wait_realtime(client, episode_id, timeout),
         SimClock::Lockstep => wait_lockstep(client, episode_id, timeout),

@@ -314,8 +314,7 @@ fn run_one(
     }
     run.ended_by_daemon = watch.ended_by_daemon;
     run.late_commands = watch.late_commands();
-    run.setpoint_jumps = watch.setpoints.jumps;
-    run.max_acceleration_m_s2 = watch.setpoints.max_acceleration;
+    (run.setpoint_jumps, run.max_acceleration_m_s2) = watch.setpoint_jumps();
     run.demos_lost = demo_ids
         .iter()
         .filter(|id| read_demo(&demo_path(&config.data_dir.join("demos"), **id)).is_err())
@@ -460,26 +459,30 @@ impl SetpointCheck {
     }
 }
 
-/// What a run watches: heartbeats, arm commands and robot states.
-struct Watch {
+/// What a run watches: heartbeats, arm commands and robot states (also the soak benchmark's).
+pub(crate) struct Watch {
     commands: Subscriber<Svc, ArmCommand, ()>,
     states: Subscriber<Svc, RobotState, ()>,
     /// The newest pid of each role.
-    pids: BTreeMap<u32, u32>,
+    pub(crate) pids: BTreeMap<u32, u32>,
+    /// The most restarts each role reported.
+    pub(crate) restarts: BTreeMap<u32, u32>,
     /// The most `late` drops each simulator process reported.
     late_by_sim: BTreeMap<u32, u32>,
-    success: bool,
+    /// The episode's success predicate held.
+    pub(crate) success: bool,
     ended_by_daemon: bool,
     matcher_joined: bool,
     setpoints: SetpointCheck,
 }
 
 impl Watch {
-    fn new(client: &Client, config: &Config) -> anyhow::Result<Self> {
+    pub(crate) fn new(client: &Client, config: &Config) -> anyhow::Result<Self> {
         Ok(Self {
             commands: client.arm_commands()?,
             states: client.robot_states()?,
             pids: BTreeMap::new(),
+            restarts: BTreeMap::new(),
             late_by_sim: BTreeMap::new(),
             success: false,
             ended_by_daemon: false,
@@ -488,14 +491,29 @@ impl Watch {
         })
     }
 
-    fn late_commands(&self) -> u64 {
+    /// Commands the simulator processes received past their deadline.
+    pub(crate) fn late_commands(&self) -> u64 {
         self.late_by_sim.values().map(|n| u64::from(*n)).sum()
     }
 
+    /// Setpoint jumps so far and the largest commanded acceleration, m/s².
+    pub(crate) fn setpoint_jumps(&self) -> (usize, f32) {
+        (self.setpoints.jumps, self.setpoints.max_acceleration)
+    }
+
+    /// Forgets the last episode's outcome, for the next one.
+    pub(crate) fn next_episode(&mut self) {
+        self.success = false;
+        self.ended_by_daemon = false;
+        self.matcher_joined = false;
+    }
+
     /// Takes in what arrived since the last call, for episode `episode_id`.
-    fn poll(&mut self, client: &Client, episode_id: u64) -> anyhow::Result<()> {
+    pub(crate) fn poll(&mut self, client: &Client, episode_id: u64) -> anyhow::Result<()> {
         for beat in client.status()? {
             self.pids.insert(beat.role, beat.pid);
+            let restarts = self.restarts.entry(beat.role).or_default();
+            *restarts = (*restarts).max(beat.restarts);
             match beat.role {
                 role::SIM => {
                     let late = beat.dropped_by_reason[drop_reason::LATE];

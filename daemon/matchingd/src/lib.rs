@@ -24,5 +24,6 @@ pub mod recorder;
 pub mod roles;
 pub mod scene;
 pub mod sim_stage;
+pub mod soak_cmd;
 pub mod status_cmd;
 pub mod supervisor;

@@ -72,6 +72,11 @@ enum Command {
     /// without a fault; prints restart times, outcomes, late commands, setpoint jumps and demos
     /// lost, and writes them as Markdown and JSON.
     BenchFaults(matchingd::fault_cmd::FaultOptions),
+    /// The long run: one recording daemon runs episodes back to back (a new demo every few
+    /// minutes) while the memory and open files of every process are sampled; prints their
+    /// slopes after the warm-up, restarts, late commands and setpoint jumps, and writes
+    /// Markdown and JSON.
+    BenchSoak(matchingd::soak_cmd::SoakOptions),
     /// The arm-command stream at a high controller rate under the full pipeline (joint mode with
     /// the bundled arm): deadline misses, missed ticks and jitter; prints them and writes JSON.
     BenchStream {
@@ -231,6 +236,7 @@ fn main() -> std::process::ExitCode {
             quick,
         } => matchingd::bench_cmd::run(seconds, out, quick).map(|()| Outcome::Done),
         Command::BenchFaults(options) => matchingd::fault_cmd::run(&options).map(|_| Outcome::Done),
+        Command::BenchSoak(options) => matchingd::soak_cmd::run(&options).map(|_| Outcome::Done),
         Command::BenchStream {
             hz,
             seconds,
