@@ -149,6 +149,28 @@ impl SimArm {
             .unwrap_or_else(|| trace.outcome(&self.spec, &self.world));
         Some((self.episode, outcome))
     }
+
+    /// Ends the running episode's trace ([`Self::end_episode`]) and writes its outcome under
+    /// `data_dir` (`episode_store::outcome_path`), where `matchingd eval` reads it.
+    pub fn finish_episode(&mut self, data_dir: &std::path::Path) {
+        let Some((episode_id, outcome)) = self.end_episode() else {
+            return;
+        };
+        tracing::info!(
+            episode = episode_id,
+            class = outcome.class.name(),
+            gripper_changes = outcome.gripper_changes,
+            late_path_m = outcome.late_path_m,
+            late_net_m = outcome.late_net_m,
+            "sim: episode ended"
+        );
+        if let Err(e) = crate::episode_store::persist_outcome(data_dir, episode_id, &outcome) {
+            tracing::error!(
+                episode = episode_id,
+                "sim: its outcome is not written: {e:#}"
+            );
+        }
+    }
 }
 
 #[cfg(test)]

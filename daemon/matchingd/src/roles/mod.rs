@@ -5,6 +5,7 @@ pub mod matcher;
 pub mod planner;
 pub mod policy;
 pub mod sim;
+pub mod sim_lockstep;
 
 use core::fmt::Debug;
 
