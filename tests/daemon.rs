@@ -398,6 +398,95 @@ fn a_killed_matcher_or_planner_rejoins_the_running_episode_and_the_task_succeeds
     assert_eq!(matchingd::episode_store::load(&s.data_dir), None);
 }
 
+/// A tmpfs mounted at a folder (root only), unmounted when dropped.
+struct Tmpfs(PathBuf);
+
+impl Tmpfs {
+    fn mount(dir: &Path, size: &str) -> Self {
+        std::fs::create_dir_all(dir).unwrap();
+        let mounted = std::process::Command::new("mount")
+            .args(["-t", "tmpfs", "-o", &format!("size={size}"), "tmpfs"])
+            .arg(dir)
+            .status()
+            .unwrap();
+        assert!(mounted.success(), "mount -t tmpfs {}", dir.display());
+        Self(dir.to_owned())
+    }
+
+    /// Bytes free on it.
+    fn free(&self) -> u64 {
+        let stat = rustix::fs::statvfs(&self.0).unwrap();
+        stat.f_bavail * stat.f_frsize
+    }
+}
+
+impl Drop for Tmpfs {
+    fn drop(&mut self) {
+        let _ = std::process::Command::new("umount")
+            .arg("-l")
+            .arg(&self.0)
+            .status();
+    }
+}
+
+#[test]
+fn a_full_disk_refuses_the_upload_and_damages_no_acknowledged_demo() {
+    if !rustix::process::geteuid().is_root() {
+        eprintln!("skipped: mounting the small data dir (a tmpfs) needs root");
+        return;
+    }
+    // A data dir of 32 MB: room for one demo (about 11 MB), then filled up.
+    let mut tmpfs = None;
+    let mut s = start_with("disk-full", |config, _| {
+        tmpfs = Some(Tmpfs::mount(&config.data_dir, "32m"));
+    });
+    let tmpfs = tmpfs.unwrap();
+    let demo = expert_demo(&s.config);
+    s.client.push_demo(1, &demo).unwrap();
+    let filler = s.data_dir.join("filler");
+    let leave = 256 * 1024;
+    std::fs::write(&filler, vec![0u8; (tmpfs.free() - leave) as usize]).unwrap();
+
+    let refused = s.client.push_demo(2, &demo).unwrap_err();
+    assert!(
+        matches!(
+            refused,
+            matching_client::ClientError::Refused {
+                status: matching_ipc_schema::status::STORAGE_FAILED,
+                ..
+            }
+        ),
+        "{refused}"
+    );
+    assert!(
+        refused.to_string().contains("could not be stored"),
+        "{refused}"
+    );
+    // The acknowledged demo reads back whole, nothing of the refused one is left, the matcher
+    // was not restarted and an episode still starts on the stored demo.
+    let demos = s.data_dir.join("demos");
+    assert_eq!(read_demo(&demo_path(&demos, 1)).unwrap().len(), demo.len());
+    let left: Vec<_> = std::fs::read_dir(&demos)
+        .unwrap()
+        .map(|e| e.unwrap().file_name())
+        .collect();
+    assert_eq!(
+        left,
+        [demo_path(&demos, 1).file_name().unwrap()],
+        "{left:?}"
+    );
+    let matcher = beats_of(&s.client, role::MATCHER, Duration::from_millis(300));
+    assert_eq!(matcher.last().map(|b| b.restarts), Some(0));
+    s.client.start_episode(1, &[1]).unwrap();
+    s.client.stop_episode(1).unwrap();
+    // Room again: the same upload goes through.
+    std::fs::remove_file(&filler).unwrap();
+    s.client.push_demo(2, &demo).unwrap();
+    assert_eq!(read_demo(&demo_path(&demos, 2)).unwrap().len(), demo.len());
+    drop(s);
+    drop(tmpfs);
+}
+
 #[test]
 fn a_killed_simulator_ends_its_episode_instead_of_leaving_it_hanging() {
     let mut s = start("simkill");

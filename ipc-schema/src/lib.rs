@@ -337,6 +337,19 @@ pub mod status {
     /// Over a limit of the matcher's (frames in one demo, `matcher.max-demo-frames`): the upload
     /// is abandoned.
     pub const TOO_LARGE: u32 = 5;
+
+    /// What status `code` means, in a few words.
+    pub fn describe(code: u32) -> &'static str {
+        match code {
+            OK => "accepted",
+            BAD_SCHEMA => "another schema version",
+            BAD_MESSAGE => "a malformed message",
+            STORAGE_FAILED => "the demo could not be stored (disk full or unwritable)",
+            UNKNOWN => "an unknown demo or episode",
+            TOO_LARGE => "over a limit of the matcher's (matcher.max-demo-frames)",
+            _ => "an unknown status",
+        }
+    }
 }
 
 /// The matcher's answer to a demo frame; `persisted` is 1 once the whole demo is on disk (fsync).

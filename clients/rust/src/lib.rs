@@ -48,7 +48,7 @@ pub enum ClientError {
         waited: Duration,
     },
     /// The daemon refused the request.
-    #[error("the daemon refused {what}: status {status}")]
+    #[error("the daemon refused {what}: {} (status {status})", status::describe(*status))]
     Refused {
         /// What was refused.
         what: String,

@@ -143,12 +143,17 @@ pub fn demo_path(dir: &Path, demo_id: u64) -> PathBuf {
 }
 
 impl DemoWriter {
-    /// Starts demo `demo_id` in `dir`.
+    /// Starts demo `demo_id` in `dir` (its partial file removed again when that fails: a full
+    /// disk leaves nothing behind).
     pub fn create(dir: &Path, demo_id: u64) -> anyhow::Result<Self> {
         std::fs::create_dir_all(dir)
             .with_context(|| format!("creating the demo folder {}", dir.display()))?;
         let path = demo_path(dir, demo_id);
         let partial = path.with_extension("mcap.partial");
+        Self::start(path, partial.clone()).inspect_err(|_| remove_partial(&partial))
+    }
+
+    fn start(path: PathBuf, partial: PathBuf) -> anyhow::Result<Self> {
         let file =
             File::create(&partial).with_context(|| format!("creating {}", partial.display()))?;
         let mut writer = mcap::WriteOptions::new()
@@ -189,13 +194,17 @@ impl DemoWriter {
     /// Gives the demo up: closes and removes its partial file.
     pub fn abandon(self) {
         drop(self.writer);
-        if let Err(e) = std::fs::remove_file(&self.partial) {
-            tracing::warn!("removing {}: {e}", self.partial.display());
-        }
+        remove_partial(&self.partial);
     }
 
-    /// Finishes the file, fsyncs it, renames it to its final name and fsyncs the folder.
-    pub fn finish(mut self) -> anyhow::Result<PathBuf> {
+    /// Finishes the file, fsyncs it, renames it to its final name and fsyncs the folder; on a
+    /// failure (a full disk) the partial file is removed.
+    pub fn finish(self) -> anyhow::Result<PathBuf> {
+        let partial = self.partial.clone();
+        self.complete().inspect_err(|_| remove_partial(&partial))
+    }
+
+    fn complete(mut self) -> anyhow::Result<PathBuf> {
         self.writer
             .finish()
             .with_context(|| format!("finishing {}", self.partial.display()))?;
@@ -341,7 +350,11 @@ impl DemoUploads {
                 max_frames,
             });
         }
-        upload.writer.append(&frame)?;
+        if let Err(e) = upload.writer.append(&frame) {
+            // A frame that cannot be written ends the upload: its file and frames are dropped.
+            self.abandon(demo_id);
+            return Err(e.into());
+        }
         upload.frames.push(frame);
         upload.last_frame = Instant::now();
         if !last {
@@ -381,6 +394,15 @@ impl DemoUploads {
         if let Some(upload) = self.uploads.remove(&demo_id) {
             upload.writer.abandon();
         }
+    }
+}
+
+/// Removes an unfinished demo's file, logging why it could not.
+fn remove_partial(partial: &Path) {
+    if let Err(e) = std::fs::remove_file(partial)
+        && e.kind() != std::io::ErrorKind::NotFound
+    {
+        tracing::warn!("removing {}: {e}", partial.display());
     }
 }
 
