@@ -34,7 +34,18 @@ use crate::{
 };
 
 /// What a run faults.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, clap::ValueEnum, serde::Serialize)]
+#[derive(
+    Debug,
+    Clone,
+    Copy,
+    PartialEq,
+    Eq,
+    PartialOrd,
+    Ord,
+    clap::ValueEnum,
+    serde::Serialize,
+    serde::Deserialize,
+)]
 #[serde(rename_all = "kebab-case")]
 pub enum FaultTarget {
     /// The simulator role (its world is reset: the daemon ends the episode).
@@ -67,7 +78,18 @@ impl FaultTarget {
 }
 
 /// How a run faults its target.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, clap::ValueEnum, serde::Serialize)]
+#[derive(
+    Debug,
+    Clone,
+    Copy,
+    PartialEq,
+    Eq,
+    PartialOrd,
+    Ord,
+    clap::ValueEnum,
+    serde::Serialize,
+    serde::Deserialize,
+)]
 #[serde(rename_all = "kebab-case")]
 pub enum FaultSignal {
     /// SIGKILL.
@@ -133,7 +155,7 @@ pub struct FaultOptions {
 }
 
 /// One run's outcome.
-#[derive(Debug, Clone, serde::Serialize)]
+#[derive(Debug, Clone, serde::Serialize, serde::Deserialize)]
 pub struct FaultRun {
     /// The faulted target and signal; `None` for a run without a fault.
     pub fault: Option<(FaultTarget, FaultSignal)>,
@@ -195,6 +217,20 @@ pub fn run(options: &FaultOptions) -> anyhow::Result<Vec<FaultRun>> {
     let mut moments = matching_sim::rng::SimRng::new(options.seed);
     let bar = crate::progress::bar((faults.len() * options.episodes) as u64, "runs");
     let mut runs = Vec::new();
+    // Each run is appended to runs.jsonl as it ends; started again, the benchmark reuses the
+    // runs recorded there (same options and seed: the same fault moments).
+    std::fs::create_dir_all(&options.out)?;
+    let journal_path = options.out.join("runs.jsonl");
+    let recorded: Vec<FaultRun> = std::fs::read_to_string(&journal_path)
+        .unwrap_or_default()
+        .lines()
+        .filter_map(|l| serde_json::from_str(l).ok())
+        .collect();
+    let mut journal = std::fs::OpenOptions::new()
+        .create(true)
+        .append(true)
+        .open(&journal_path)
+        .with_context(|| format!("opening {}", journal_path.display()))?;
     for fault in faults {
         for episode in 0..options.episodes {
             let unfaulted = runs
@@ -204,6 +240,14 @@ pub fn run(options: &FaultOptions) -> anyhow::Result<Vec<FaultRun>> {
             let (lo, hi) =
                 unfaulted.map_or((0.5, options.window_s.max(0.6)), |s| (0.1 * s, 0.9 * s));
             let after = Duration::from_secs_f64(f64::from(moments.range(lo as f32, hi as f32)));
+            bar.inc(1);
+            if let Some(done) = recorded
+                .iter()
+                .find(|r| r.fault == fault && r.episode == episode)
+            {
+                runs.push(done.clone());
+                continue;
+            }
             let mut config = episode_config(&base, &eval, episode);
             config.instance = format!("faults-{}-{}", std::process::id(), runs.len());
             config.data_dir = options.out.join("runs").join(format!("{:04}", runs.len()));
@@ -215,12 +259,12 @@ pub fn run(options: &FaultOptions) -> anyhow::Result<Vec<FaultRun>> {
                 fault.map_or("no fault", |(t, _)| t.name()),
                 if run.success { "success" } else { "failure" }
             ));
-            bar.inc(1);
+            use std::io::Write;
+            writeln!(journal, "{}", serde_json::to_string(&run)?)?;
             runs.push(run);
         }
     }
     bar.finish();
-    std::fs::create_dir_all(&options.out)?;
     let md = table(&runs);
     std::fs::write(options.out.join("faults.md"), &md)?;
     std::fs::write(
