@@ -273,7 +273,7 @@ pub fn run(options: &FaultOptions) -> anyhow::Result<Vec<FaultRun>> {
             "commit": crate::eval_cmd::BUILD_COMMIT,
             "level": options.level,
             "seeds": options.seeds,
-            "policy": base.policy.kind.to_string(),
+            "policy": options.policy.unwrap_or(base.policy.kind).to_string(),
             "timeout_s": options.timeout_s,
             "runs": runs,
         }))?,
@@ -342,7 +342,7 @@ fn run_one(
                     let started_again = Instant::now();
                     (daemon, client) = kill_supervisor_and_start_again(daemon, &roles, config)?;
                     run.restart_s = Some(started_again.elapsed().as_secs_f64());
-                    watch = Watch::new(&client, config)?;
+                    watch.reconnect(&client)?;
                     episode_id = EPISODE_AFTER_RESTART;
                     client.start_episode(episode_id, &demo_ids)?;
                 }
@@ -543,6 +543,18 @@ impl Watch {
     /// Setpoint jumps so far and the largest commanded acceleration, m/s².
     pub(crate) fn setpoint_jumps(&self) -> (usize, f32) {
         (self.setpoints.jumps, self.setpoints.max_acceleration)
+    }
+
+    /// Subscribes again through `client` (a daemon started again), keeping the counts so far:
+    /// late commands and setpoint jumps before the restart stay counted.
+    pub(crate) fn reconnect(&mut self, client: &Client) -> anyhow::Result<()> {
+        self.commands = client.arm_commands()?;
+        self.states = client.robot_states()?;
+        self.pids.clear();
+        self.setpoints.measured = None;
+        self.setpoints.recent.clear();
+        self.next_episode();
+        Ok(())
     }
 
     /// Forgets the last episode's outcome, for the next one.
