@@ -749,6 +749,61 @@ mod tests {
         )
     }
 
+    /// A policy double that answers each request with the next of `chunks` (translations and
+    /// yaws relative to the request's pose, gripper states), round and round.
+    fn cycled(
+        chunks: Vec<Vec<([f32; 3], f32, bool)>>,
+    ) -> impl FnMut(&Request) -> Vec<(Pose3, bool)> {
+        let mut next = chunks.into_iter().cycle();
+        move |_: &Request| {
+            let chunk = next.next().unwrap_or_default();
+            chunk
+                .iter()
+                .map(|(t, yaw, g)| {
+                    (
+                        Pose3::from_parts(Vec3::from_array(*t), Quat::from_rotation_z(*yaw)),
+                        *g,
+                    )
+                })
+                .collect()
+        }
+    }
+
+    /// Every command moves no faster than the speed limits and changes its velocity by no more
+    /// than the acceleration limits allow (each within the planner's bound: a·dt + 2 mm/s);
+    /// returns the handovers seen.
+    fn check_continuity(commands: &[(Command, bool)], l: Limits) -> Result<usize, TestCaseError> {
+        let dt = 0.01f32;
+        let mut handovers = 0;
+        for w in commands.windows(3) {
+            let [(a, _), (b, _), (d, handover)] = w else {
+                unreachable!()
+            };
+            let v0 = (b.world_from_gripper.translation - a.world_from_gripper.translation) / dt;
+            let v1 = (d.world_from_gripper.translation - b.world_from_gripper.translation) / dt;
+            prop_assert!(
+                v1.length() <= l.max_speed_m_s + 1e-3,
+                "speed {}",
+                v1.length()
+            );
+            prop_assert!(
+                (v1 - v0).length() <= l.max_acceleration_m_s2 * dt + 2e-3,
+                "acceleration {} (handover {handover}) {a:?} {b:?} {d:?}",
+                (v1 - v0).length() / dt
+            );
+            let w0 = (b.world_from_gripper.rotation * a.world_from_gripper.rotation.inverse())
+                .to_scaled_axis()
+                / dt;
+            let w1 = (d.world_from_gripper.rotation * b.world_from_gripper.rotation.inverse())
+                .to_scaled_axis()
+                / dt;
+            prop_assert!(w1.length() <= l.max_rotation_rad_s + 1e-2);
+            prop_assert!((w1 - w0).length() <= l.max_angular_acceleration_rad_s2 * dt + 2e-2);
+            handovers += usize::from(*handover);
+        }
+        Ok(handovers)
+    }
+
     proptest! {
         #![proptest_config(ProptestConfig::with_cases(64))]
 
@@ -769,28 +824,28 @@ mod tests {
                 ..ControllerSettings::default()
             };
             let mut c = Controller::new(settings, None);
-            let mut next = chunks.into_iter().cycle();
-            let mut policy = Policy::new(latency, |_: &Request| {
-                let chunk = next.next().unwrap_or_default();
-                chunk.iter().map(|(t, yaw, g)| (Pose3::from_parts(Vec3::from_array(*t), Quat::from_rotation_z(*yaw)), *g)).collect()
-            });
+            let mut policy = Policy::new(latency, cycled(chunks));
             let commands = run(&mut c, &mut policy, start_pose(), 1500);
-            let l = settings.limits;
-            let dt = 0.01f32;
-            let mut handovers = 0;
-            for w in commands.windows(3) {
-                let [(a, _), (b, _), (d, handover)] = w else { unreachable!() };
-                let v0 = (b.world_from_gripper.translation - a.world_from_gripper.translation) / dt;
-                let v1 = (d.world_from_gripper.translation - b.world_from_gripper.translation) / dt;
-                prop_assert!(v1.length() <= l.max_speed_m_s + 1e-3, "speed {}", v1.length());
-                prop_assert!((v1 - v0).length() <= l.max_acceleration_m_s2 * dt + 2e-3, "acceleration {} (handover {handover}) {a:?} {b:?} {d:?}", (v1 - v0).length() / dt);
-                let w0 = (b.world_from_gripper.rotation * a.world_from_gripper.rotation.inverse()).to_scaled_axis() / dt;
-                let w1 = (d.world_from_gripper.rotation * b.world_from_gripper.rotation.inverse()).to_scaled_axis() / dt;
-                prop_assert!(w1.length() <= l.max_rotation_rad_s + 1e-2);
-                prop_assert!((w1 - w0).length() <= l.max_angular_acceleration_rad_s2 * dt + 2e-2);
-                handovers += usize::from(*handover);
-            }
+            let handovers = check_continuity(&commands, settings.limits)?;
             prop_assert!(handovers >= 3, "only {handovers} handovers");
+        }
+
+        /// Random chunks that reach past the workspace's faces: braking before a face and
+        /// following the reference along it share the acceleration limit.
+        #[test]
+        fn commands_stay_continuous_along_the_workspace_faces(
+            chunks in proptest::collection::vec(
+                proptest::collection::vec((proptest::array::uniform3(-0.6f32..0.6), -0.6f32..0.6, any::<bool>()), 8),
+                6,
+            ),
+            latency in 0u64..40,
+        ) {
+            let settings = ControllerSettings::default();
+            let mut c = Controller::new(settings, None);
+            let mut policy = Policy::new(latency, cycled(chunks));
+            let commands = run(&mut c, &mut policy, start_pose(), 1500);
+            prop_assume!(c.counters().clamped > 0, "no waypoint reached past a face");
+            check_continuity(&commands, settings.limits)?;
         }
 
         /// Random chunks anywhere (inside and far outside the arm's reach and the workspace): the

@@ -1,7 +1,9 @@
 //! The Cartesian follower: the pose actually commanded follows the reference of a
 //! [`ChunkStream`](crate::ChunkStream) under velocity and acceleration limits, so the command stream
 //! is continuous in position and velocity everywhere, corners and chunk handovers included (the
-//! reference turns at a waypoint; the follower rounds the corner within the acceleration limit).
+//! reference turns at a waypoint; the follower rounds the corner within the acceleration limit),
+//! and near the workspace's faces, where braking before a face and following the reference
+//! share one acceleration budget.
 
 use matching_geometry::pose::{Pose3, Quat, Vec3};
 
@@ -28,17 +30,10 @@ pub struct CartesianFollower {
     pace: f32,
 }
 
-/// One axis-free component of the follower: the velocity toward `gap` (feed-forward of the
-/// reference's own velocity, plus closing the gap no faster than allows stopping on it), limited
-/// in magnitude and change.
-fn follow(
-    gap: Vec3,
-    feed_forward: Vec3,
-    velocity: Vec3,
-    max_speed: f32,
-    max_accel: f32,
-    dt: f32,
-) -> Vec3 {
+/// One axis-free component of the follower: the velocity wanted toward `gap` (feed-forward of
+/// the reference's own velocity, plus closing the gap no faster than allows stopping on it),
+/// limited in magnitude.
+fn wanted_velocity(gap: Vec3, feed_forward: Vec3, max_speed: f32, max_accel: f32, dt: f32) -> Vec3 {
     let distance = gap.length();
     let closing = if distance > 1e-9 {
         let speed = braking_speed(f64::from(distance), f64::from(max_accel), f64::from(dt)) as f32;
@@ -46,8 +41,27 @@ fn follow(
     } else {
         Vec3::ZERO
     };
-    let wanted = (feed_forward + closing).clamp_length_max(max_speed);
-    velocity + (wanted - velocity).clamp_length_max(max_accel * dt)
+    (feed_forward + closing).clamp_length_max(max_speed)
+}
+
+/// The velocity one step after `velocity`, toward `wanted`, within the per-axis bounds
+/// `lo..=hi`, changed by at most `max_change` in all: the change the bounds force (a velocity
+/// above a bound brought back onto it) comes first, the rest of the budget goes toward
+/// `wanted` (kept within the bounds). Bounds that force more than `max_change` are kept all
+/// the same (the caller's braking bounds never do).
+fn accelerate(velocity: Vec3, wanted: Vec3, lo: Vec3, hi: Vec3, max_change: f32) -> Vec3 {
+    let inside = velocity.clamp(lo, hi);
+    let forced = inside - velocity;
+    let free = wanted.clamp(lo, hi) - inside;
+    // The largest s in 0..=1 with |forced + s·free| ≤ max_change.
+    let (gg, fg, ff) = (free.dot(free), forced.dot(free), forced.dot(forced));
+    let budget = max_change * max_change - ff;
+    let s = if budget <= 0.0 || gg <= 1e-18 {
+        0.0
+    } else {
+        ((-fg + (fg * fg + gg * budget).sqrt()) / gg).clamp(0.0, 1.0)
+    };
+    inside + free * s
 }
 
 impl CartesianFollower {
@@ -104,31 +118,44 @@ impl CartesianFollower {
             None => (Vec3::ZERO, Vec3::ZERO),
         };
         let (gap, turn) = self.gap(reference);
-        let mut wanted = follow(
+        let wanted = wanted_velocity(
             gap,
             feed_v,
-            self.velocity,
             l.max_speed_m_s * self.pace,
             l.max_acceleration_m_s2,
             dt,
         );
-        if let Some((min, max)) = self.workspace {
-            let p = self.pose.translation;
-            let a = f64::from(l.max_acceleration_m_s2);
-            let brake = |d: f32| braking_speed(f64::from(d), a, f64::from(dt)) as f32;
-            for axis in 0..3 {
-                wanted[axis] =
-                    wanted[axis].clamp(-brake(p[axis] - min[axis]), brake(max[axis] - p[axis]));
+        // Toward each face of the workspace no faster than allows braking before it, at a
+        // deceleration per axis that keeps braking onto three faces at once (a corner) within
+        // the acceleration limit.
+        let (lo, hi) = match self.workspace {
+            Some((min, max)) => {
+                let p = self.pose.translation;
+                let a = f64::from(l.max_acceleration_m_s2) / 3f64.sqrt();
+                let brake = |d: Vec3| {
+                    Vec3::from_array(
+                        d.to_array()
+                            .map(|d| braking_speed(f64::from(d), a, f64::from(dt)) as f32),
+                    )
+                };
+                (-brake(p - min), brake(max - p))
             }
-        }
-        self.velocity = wanted;
-        self.angular = follow(
+            None => (Vec3::NEG_INFINITY, Vec3::INFINITY),
+        };
+        self.velocity = accelerate(self.velocity, wanted, lo, hi, l.max_acceleration_m_s2 * dt);
+        let wanted_angular = wanted_velocity(
             turn,
             feed_w,
-            self.angular,
             l.max_rotation_rad_s * self.pace,
             l.max_angular_acceleration_rad_s2,
             dt,
+        );
+        self.angular = accelerate(
+            self.angular,
+            wanted_angular,
+            Vec3::NEG_INFINITY,
+            Vec3::INFINITY,
+            l.max_angular_acceleration_rad_s2 * dt,
         );
         let mut next = self.pose.translation + self.velocity * dt;
         if let Some((min, max)) = self.workspace {
