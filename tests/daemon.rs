@@ -99,6 +99,14 @@ fn a_demo_is_persisted_before_its_ack_and_the_baseline_succeeds_in_a_new_layout(
         "the task did not succeed within {:.0} s",
         outcome.seconds
     );
+    // The episode stopped, the simulator put its world back for the next one: the task is
+    // undone again (its success flag cleared).
+    let sim = beats_of(&s.client, role::SIM, Duration::from_secs(1));
+    assert_eq!(
+        sim.last().map(|b| b.flag),
+        Some(0),
+        "the world was not reset"
+    );
     // Once the daemon has stopped, every channel of the recording decodes with its schema, log
     // times are wall-clock and monotone per channel, and the metadata holds the config.
     let recording = s.data_dir.parent().unwrap().join("episode.mcap");

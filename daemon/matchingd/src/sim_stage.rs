@@ -1,10 +1,15 @@
 //! The simulated arm, IPC-free: the scenario's world and how it executes decoded arm commands —
 //! their gripper pose, or in joint mode their joint targets through the arm's forward
 //! kinematics — and the running episode's trace ([`EpisodeTrace`]), whose outcome it gives when
-//! the episode ends. The sim role (`roles::sim`) decodes the commands, hands them over and
-//! publishes the world's frames and robot states.
+//! the episode ends. An ended episode's world is put back as it was at the start (the
+//! operator's reset between trials), so the next episode finds its task undone. The sim role
+//! (`roles::sim`) decodes the commands, hands them over and publishes the world's frames and
+//! robot states.
 
 use matching_geometry::pose::pose_to_array;
+use matching_ipc_schema::drop_reason;
+
+use crate::codec::episode::EpisodeCommand;
 use matching_planner::{
     controller::{Command, Hold},
     robot::{Robot, RobotError},
@@ -25,12 +30,31 @@ pub enum Applied {
     Late,
     /// Joint mode, and its joint targets have no pose (too few, or outside the arm's model).
     Unusable(RobotError),
+    /// A command of the episode that just ended (still in flight when it stopped): ignored, so
+    /// it cannot disturb the world that was reset for the next one.
+    Ended,
+}
+
+impl Applied {
+    /// The heartbeat's drop reason of a command that did not move the arm.
+    pub fn drop_reason(&self) -> Option<usize> {
+        match self {
+            Applied::Moved => None,
+            Applied::Late => Some(drop_reason::LATE),
+            Applied::Unusable(_) => Some(drop_reason::REFUSED),
+            Applied::Ended => Some(drop_reason::OTHER),
+        }
+    }
 }
 
 /// The simulated arm: the world and how it executes commands.
 pub struct SimArm {
     spec: TaskSpec,
     world: World,
+    /// The world as the scenario set it up: each episode starts from it.
+    initial: World,
+    /// The episode that ended last (its late commands are ignored), until another starts.
+    ended: Option<u64>,
     /// The running episode's trace (none before the first episode or after one ended).
     trace: Option<EpisodeTrace>,
     /// The running episode's outcome when the task succeeded (its trace stops there).
@@ -47,7 +71,9 @@ impl SimArm {
     pub fn new(spec: TaskSpec, world: World, arm: Option<Robot>) -> Self {
         Self {
             spec,
+            initial: world.clone(),
             world,
+            ended: None,
             trace: None,
             succeeded: None,
             arm,
@@ -64,8 +90,15 @@ impl SimArm {
         command: &Command,
         now_nanos: u64,
     ) -> Result<Applied, SimError> {
+        if self.ended == Some(episode_id) {
+            return Ok(Applied::Ended);
+        }
         if now_nanos > command.deadline_nanos {
             self.late += 1;
+            tracing::warn!(
+                late = self.late,
+                "sim: arm command past its deadline ignored"
+            );
             return Ok(Applied::Late);
         }
         let world_from_gripper = match &self.arm {
@@ -75,7 +108,10 @@ impl SimArm {
                     self.joints = command.joints.iter().map(|q| *q as f32).collect();
                     pose
                 }
-                Err(e) => return Ok(Applied::Unusable(e)),
+                Err(e) => {
+                    tracing::warn!("sim: a command without usable joint targets ignored: {e}");
+                    return Ok(Applied::Unusable(e));
+                }
             },
         };
         if episode_id != self.episode {
@@ -128,9 +164,13 @@ impl SimArm {
     }
 
     /// Sets the running episode (from the episode state, or a command of another episode) and
-    /// starts its trace from the world as it is.
+    /// starts its trace from the world as it is; the episode already traced is left as it is.
     pub fn set_episode(&mut self, episode_id: u64) {
+        if episode_id == self.episode && self.trace.is_some() {
+            return;
+        }
         self.episode = episode_id;
+        self.ended = None;
         self.succeeded = None;
         self.trace = EpisodeTrace::new(&self.spec, &self.world.state)
             .inspect_err(|e| {
@@ -139,14 +179,26 @@ impl SimArm {
             .ok();
     }
 
-    /// Ends the running episode's trace: what it did until its task succeeded, or until now
-    /// (none when no episode was traced).
+    /// An episode started (set as the running one, [`Self::set_episode`]) or stopped (ended,
+    /// its outcome written under `data_dir`, [`Self::finish_episode`]).
+    pub fn episode_command(&mut self, command: &EpisodeCommand, data_dir: &std::path::Path) {
+        match command.started() {
+            Some(id) => self.set_episode(id),
+            None => self.finish_episode(data_dir),
+        }
+    }
+
+    /// Ends the running episode: its outcome — what it did until its task succeeded, or until
+    /// now (none when no episode was traced) — and the world reset for the next one.
     pub fn end_episode(&mut self) -> Option<(u64, EpisodeOutcome)> {
         let trace = self.trace.take()?;
         let outcome = self
             .succeeded
             .take()
             .unwrap_or_else(|| trace.outcome(&self.spec, &self.world));
+        self.world = self.initial.clone();
+        self.joints.clear();
+        self.ended = Some(self.episode);
         Some((self.episode, outcome))
     }
 
@@ -243,7 +295,21 @@ mod tests {
         assert_eq!((id, outcome.steps), (5, 3));
         assert_eq!(outcome.late_hold_share, 0.0);
         assert!(outcome.expert_gripper_changes > 0);
-        sim.apply(5, &command(30, vec![]), 20).unwrap();
+        // The world is as it was before the episode, and the episode's late commands leave it so.
+        let start = scene.live_world().unwrap();
+        assert_eq!(
+            sim.world().gripper.world_from_gripper,
+            start.gripper.world_from_gripper
+        );
+        assert_eq!(sim.closed(), start.gripper.closed);
+        assert!(matches!(
+            sim.apply(5, &command(30, vec![]), 20),
+            Ok(Applied::Ended)
+        ));
+        assert_eq!(
+            sim.world().gripper.world_from_gripper,
+            start.gripper.world_from_gripper
+        );
         assert!(sim.end_episode().is_none(), "ended once");
         // A command of another episode starts a trace of its own.
         sim.apply(6, &command(30, vec![]), 20).unwrap();
