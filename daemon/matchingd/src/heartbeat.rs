@@ -96,6 +96,18 @@ impl Heart {
         self.drops.count(reason, Instant::now());
     }
 
+    /// Counts a valid message that the stage's library refused (a frame it cannot read, a graph
+    /// it has no chunk for), logging `why` unless a refusal was logged in the last second.
+    pub fn refused(&mut self, why: impl std::fmt::Display) {
+        self.beat.dropped += 1;
+        if self.drops.count(drop_reason::REFUSED, Instant::now()) {
+            tracing::warn!(
+                total = self.drops.by_reason()[drop_reason::REFUSED],
+                "refused a message: {why}"
+            );
+        }
+    }
+
     /// Counts a message of `service` that failed decoding, logging it unless its reason was
     /// logged in the last second (never once per frame).
     pub fn reject(&mut self, service: &str, rejection: &Rejection) {
@@ -108,6 +120,14 @@ impl Heart {
                 "dropped a message: {rejection}"
             );
         }
+    }
+
+    /// A decoded message: its value, or `None` when the codec refused it (counted and logged
+    /// by [`Self::reject`] under `service`).
+    pub fn accept<T>(&mut self, service: &str, decoded: Result<T, Rejection>) -> Option<T> {
+        decoded
+            .map_err(|rejection| self.reject(service, &rejection))
+            .ok()
     }
 
     /// A data-path send's outcome: a transient failure ([`ClientError::is_transient`]: a full

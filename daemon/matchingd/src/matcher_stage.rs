@@ -14,7 +14,12 @@ use matching_correspond::{
 use matching_ipc_schema::status;
 
 use crate::{
-    codec::{Rejection, demo::DemoFramePush, episode::EpisodeCommand, scene_frame::SceneFrame},
+    codec::{
+        Rejection,
+        demo::{DemoAnswer, DemoFramePush},
+        episode::EpisodeCommand,
+        scene_frame::SceneFrame,
+    },
     config::Config,
     demo_store::{DemoUploads, UploadError, list_demos, read_demo, remove_partials},
     episode_store::{self, ActiveEpisode},
@@ -27,17 +32,6 @@ pub struct MatcherStage {
     uploads: DemoUploads,
     demo_dir: PathBuf,
     data_dir: PathBuf,
-}
-
-/// What the stage answers to one pushed demo frame.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub struct DemoAnswer {
-    /// The acknowledgement's `status` code.
-    pub status: u32,
-    /// Whether the demo is now persisted (its last frame, stored and loaded).
-    pub persisted: bool,
-    /// Frames of the demo received so far.
-    pub frames_received: u32,
 }
 
 impl MatcherStage {

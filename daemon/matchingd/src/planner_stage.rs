@@ -194,6 +194,13 @@ impl PlannerStage {
         self.input_lost = role;
     }
 
+    /// What `watch` says of the upstream roles at `now`: one down
+    /// ([`Self::set_upstream_down`]), one that lost its input ([`Self::set_input_lost`]).
+    pub fn watch_upstream(&mut self, watch: &UpstreamWatch, now: Instant) {
+        self.set_upstream_down(watch.down(now));
+        self.set_input_lost(watch.input_lost());
+    }
+
     /// The running episode (0: none).
     pub fn episode(&self) -> u64 {
         self.episode_id

@@ -1,4 +1,5 @@
-//! The simulator's cameras on the wire: a render as scene-frame points ([`Snapshot`]), the
+//! The simulator's cameras on the wire: its cameras ([`SceneRenderer`]), a render or a recorded
+//! MatchingEngine frame as scene-frame points ([`Snapshot`]), the
 //! expert's demo as demo frames ([`record_demo`]), and recorded demo frames as the matcher
 //! session reads them ([`matcher_demo`]), through the scene-frame codec.
 
@@ -10,14 +11,57 @@ use matching_ipc_schema::{
     CameraInfo, CloudPoint, DEMO_FRAMES, MessageHeader, NO_ANCHOR, SceneFrameHeader,
 };
 use matching_sim::{
+    SimError,
+    dataset::format::FrameRecord,
     ground_truth::{DEFAULT_R_VIS_M, ObjectGroundTruth, ground_truth},
     render::{Camera, DepthNoise, OBJECT_ID_OFFSET, RenderedView, Renderer},
     rng::SimRng,
-    scenario::Scenario,
+    scenario::{Scenario, ScenarioConfig},
     world::World,
 };
 
 use crate::codec::scene_frame::{self, SceneFrame};
+
+/// The visible anchors `(object id, anchor, observed position)` of each object's observed
+/// positions and visibility flags, in object order.
+fn visible_anchors<'p>(
+    per_object: impl Iterator<Item = (impl Iterator<Item = [f32; 3]>, &'p [bool])>,
+) -> Vec<(u8, u32, [f32; 3])> {
+    per_object
+        .enumerate()
+        .flat_map(|(o, (observed, visible))| {
+            observed
+                .zip(visible)
+                .enumerate()
+                .filter(|(_, (_, v))| **v)
+                .map(move |(a, (p, _))| (OBJECT_ID_OFFSET + o as u8, a as u32, p))
+        })
+        .collect()
+}
+
+/// The simulator's cameras of a scenario: its renderer and depth noise, with or without the
+/// render's labels (`labels` of the scenario config).
+pub struct SceneRenderer {
+    renderer: Renderer,
+    rng: SimRng,
+    labels: bool,
+}
+
+impl SceneRenderer {
+    /// The cameras of `scenario` (their noise seeded from its layout seed).
+    pub fn new(scenario: &ScenarioConfig) -> Result<Self, SimError> {
+        Ok(Self {
+            renderer: matching_sim::scenario::renderer(scenario)?,
+            rng: SimRng::new(scenario.layout_seed ^ 0x51),
+            labels: scenario.labels,
+        })
+    }
+
+    /// The cameras' view of `world`.
+    pub fn render(&mut self, world: &World) -> Snapshot<'_> {
+        Snapshot::render(world, &self.renderer, &mut self.rng).labelled(self.labels)
+    }
+}
 
 /// One set of camera views with its ground truth, ready to be written point by point.
 pub struct Snapshot<'a> {
@@ -44,6 +88,19 @@ impl<'a> Snapshot<'a> {
         }
     }
 
+    /// A recorded MatchingEngine frame seen by `cameras` (the task set's), with its visible
+    /// anchors.
+    pub fn from_record(cameras: &'a [Camera], frame: &FrameRecord) -> Self {
+        let anchors = visible_anchors(
+            frame
+                .anchors
+                .iter()
+                .map(|a| (a.observed_in_world.iter().copied(), &a.visible[..])),
+        );
+        let views = frame.views.iter().map(|v| v.view.clone()).collect();
+        Self::from_views(cameras, views, anchors)
+    }
+
     /// This snapshot with its organized points labelled by object and part (`true`, the
     /// default), or without labels, as a real camera's (`false`; the anchors keep theirs).
     pub fn labelled(self, labels: bool) -> Self {
@@ -55,18 +112,12 @@ impl<'a> Snapshot<'a> {
         let views = renderer.render(world, &DepthNoise::default(), rng);
         let truth: Vec<ObjectGroundTruth> =
             ground_truth(world, renderer.cameras(), &views, DEFAULT_R_VIS_M);
-        let anchors = truth
-            .iter()
-            .enumerate()
-            .flat_map(|(o, t)| {
-                t.observed_in_world
-                    .iter()
-                    .zip(&t.visible)
-                    .enumerate()
-                    .filter(|(_, (_, v))| **v)
-                    .map(move |(a, (p, _))| (OBJECT_ID_OFFSET + o as u8, a as u32, p.to_array()))
-            })
-            .collect();
+        let anchors = visible_anchors(truth.iter().map(|t| {
+            (
+                t.observed_in_world.iter().map(|p| p.to_array()),
+                &t.visible[..],
+            )
+        }));
         Self {
             cameras: renderer.cameras(),
             views,

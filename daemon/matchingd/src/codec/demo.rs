@@ -1,9 +1,9 @@
 //! Demo upload (client → matcher, request/response): one pushed demo frame, its scene as a
 //! scene frame ([`super::scene_frame`]) with the demo's id, the frame's index and whether it is
-//! the demo's last.
+//! the demo's last; and the matcher's acknowledgement of each frame.
 
 use matching_client::{DemoFrame, scene_header};
-use matching_ipc_schema::{CloudPoint, DEMO_LAST_FRAME, DemoFrameHeader, MessageHeader};
+use matching_ipc_schema::{CloudPoint, DEMO_LAST_FRAME, DemoAck, DemoFrameHeader, MessageHeader};
 
 use super::{Rejection, check_header, scene_frame};
 
@@ -18,6 +18,29 @@ pub struct DemoFramePush {
     pub last: bool,
     /// The frame.
     pub frame: DemoFrame,
+}
+
+/// What the matcher answers to one pushed demo frame.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct DemoAnswer {
+    /// The acknowledgement's `status` code.
+    pub status: u32,
+    /// Whether the demo is now persisted (its last frame, stored and loaded).
+    pub persisted: bool,
+    /// Frames of the demo received so far.
+    pub frames_received: u32,
+}
+
+/// The acknowledgement of the demo frame of `pushed`: `answer`, sent at `now_nanos`.
+pub fn encode_ack(pushed: &DemoFrameHeader, answer: &DemoAnswer, now_nanos: u64) -> DemoAck {
+    DemoAck {
+        header: MessageHeader::new(pushed.header.sequence, now_nanos),
+        demo_id: pushed.demo_id,
+        frame_index: pushed.frame_index,
+        frames_received: answer.frames_received,
+        status: answer.status,
+        persisted: u32::from(answer.persisted),
+    }
 }
 
 /// The wire header of `push` (its points: `push.frame.points`), with the client's `header`.

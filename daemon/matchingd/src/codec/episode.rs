@@ -1,7 +1,8 @@
 //! Episode control (client → matcher, request/response; the matcher → policy, planner and sim as
-//! the episode state): start an episode imitating 1..=`MAX_DEMOS` persisted demos, or stop it.
+//! the episode state): start an episode imitating 1..=`MAX_DEMOS` persisted demos, or stop it;
+//! and the matcher's acknowledgement.
 
-use matching_ipc_schema::{EpisodeControl, MAX_DEMOS, MessageHeader, episode};
+use matching_ipc_schema::{EpisodeAck, EpisodeControl, MAX_DEMOS, MessageHeader, episode};
 
 use super::{Rejection, check_count, check_header};
 
@@ -38,6 +39,16 @@ impl EpisodeCommand {
             EpisodeCommand::Start { episode_id, .. } => Some(*episode_id),
             EpisodeCommand::Stop { .. } => None,
         }
+    }
+}
+
+/// The acknowledgement of `control`: status code `status`, sent at `now_nanos`.
+pub fn encode_ack(control: &EpisodeControl, status: u32, now_nanos: u64) -> EpisodeAck {
+    EpisodeAck {
+        header: MessageHeader::new(control.header.sequence, now_nanos),
+        episode_id: control.episode_id,
+        status,
+        reserved: 0,
     }
 }
 

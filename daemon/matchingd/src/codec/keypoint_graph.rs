@@ -53,6 +53,28 @@ pub fn frames_of(graph: &KeypointGraph) -> Vec<&GraphFrame> {
         .collect()
 }
 
+/// The matcher's answer to scene frame `scene`, graph number `sequence`: the header and frames
+/// of `graph` (of `episode_id`, stamped with its capture time), or of an empty graph ("none for
+/// this frame", of no episode) stamped with the frame's.
+pub fn encode_answer<'g>(
+    graph: Option<(&'g KeypointGraph, u64)>,
+    episode_id: u64,
+    scene: &MessageHeader,
+    sequence: u64,
+) -> (KeypointGraphHeader, Vec<&'g GraphFrame>) {
+    let frames = graph.map(|(g, _)| frames_of(g)).unwrap_or_default();
+    let header = encode_header(
+        graph.map(|(g, _)| g),
+        if graph.is_some() { episode_id } else { 0 },
+        scene.sequence,
+        MessageHeader::new(
+            sequence,
+            graph.map_or(scene.capture_stamp_nanos, |(_, stamp)| stamp),
+        ),
+    );
+    (header, frames)
+}
+
 /// The header of `graph` (`None`: the empty "no graph" answer to scene frame `scene_sequence`).
 pub fn encode_header(
     graph: Option<&KeypointGraph>,

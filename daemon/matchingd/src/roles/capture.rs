@@ -7,18 +7,15 @@
 use std::{os::unix::process::CommandExt, process::Command, time::Duration};
 
 use anyhow::Context;
-use iceoryx2::prelude::{CallbackProgression, WaitSetBuilder};
-use matching_client::{
-    monotonic_nanos,
-    services::{Services, Svc, ipc},
-};
+use iceoryx2::prelude::CallbackProgression;
+use matching_client::{monotonic_nanos, services::Services};
 use matching_ipc_schema::role;
-use matching_sim::{dataset::TaskSetFile, render::OBJECT_ID_OFFSET};
+use matching_sim::dataset::TaskSetFile;
 
 use crate::{
     config::{CaptureSource, Config},
-    heartbeat::{HEARTBEAT_PERIOD, Heart},
-    roles::{CameraPublisher, should_stop},
+    heartbeat::Heart,
+    roles::{CameraPublisher, heartbeat_timer, should_stop, waitset},
     scene::Snapshot,
 };
 
@@ -95,12 +92,8 @@ fn replay(config: &Config) -> anyhow::Result<()> {
     let services = Services::new(&config.instance, "matchingd-capture")?;
     let mut camera = CameraPublisher::new(&services)?;
     let mut heart = Heart::new(&services, role::CAPTURE)?;
-    let waitset = WaitSetBuilder::new()
-        .create::<Svc>()
-        .map_err(|e| ipc("waitset")(&e))?;
-    let heart_guard = waitset
-        .attach_interval(HEARTBEAT_PERIOD)
-        .map_err(|e| ipc("heartbeat timer")(&e))?;
+    let waitset = waitset()?;
+    let heart_guard = heartbeat_timer(&waitset)?;
 
     let mut index = 0usize;
     let mut started = monotonic_nanos();
@@ -130,21 +123,7 @@ fn replay(config: &Config) -> anyhow::Result<()> {
         if monotonic_nanos() < due {
             continue;
         }
-        let views = frame.views.iter().map(|v| v.view.clone()).collect();
-        let anchors = frame
-            .anchors
-            .iter()
-            .enumerate()
-            .flat_map(|(o, a)| {
-                a.visible
-                    .iter()
-                    .zip(&a.observed_in_world)
-                    .enumerate()
-                    .filter(|(_, (v, _))| **v)
-                    .map(move |(k, (_, p))| (OBJECT_ID_OFFSET + o as u8, k as u32, *p))
-            })
-            .collect();
-        let snapshot = Snapshot::from_views(&cameras, views, anchors);
+        let snapshot = Snapshot::from_record(&cameras, frame);
         let stamp = monotonic_nanos();
         camera.frame(&snapshot, frame.world_from_gripper, frame.closed, stamp)?;
         camera.state(frame.world_from_gripper, frame.closed, &[], stamp)?;

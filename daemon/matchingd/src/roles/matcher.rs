@@ -4,10 +4,9 @@
 //! ground truth (`matching = "gt"`) or from RGB-D alone (`two-stage`, `naive`).
 
 use anyhow::Context;
-use iceoryx2::prelude::WaitSetBuilder;
 use matching_client::{
     ClientError, monotonic_nanos,
-    services::{Services, SliceSender, Svc, ipc},
+    services::{Services, SliceSender},
 };
 use matching_correspond::KeypointGraph;
 use matching_ipc_schema::{
@@ -19,14 +18,12 @@ use matching_ipc_schema::{
 use crate::{
     codec::{demo, episode, keypoint_graph, scene_frame},
     config::{Config, Role, SimClock},
-    heartbeat::{HEARTBEAT_PERIOD, Heart},
+    heartbeat::Heart,
     matcher_stage::MatcherStage,
-    roles::{MessageServer, SliceInbox, SliceServer, event_loop},
+    roles::{MessageServer, SliceInbox, SliceServer, event_loop, heartbeat_timer, waitset},
 };
 
-/// The answer to scene frame `scene`, graph number `sequence`: `graph` (of `episode_id`,
-/// stamped with its capture time), or an empty graph ("none for this frame") stamped with the
-/// frame's.
+/// Publishes the answer to scene frame `scene` ([`keypoint_graph::encode_answer`]).
 fn publish_graph(
     graphs: &SliceSender<KeypointFrame, KeypointGraphHeader>,
     graph: Option<(&KeypointGraph, u64)>,
@@ -34,18 +31,7 @@ fn publish_graph(
     scene: &MessageHeader,
     sequence: u64,
 ) -> Result<(), ClientError> {
-    let frames = graph
-        .map(|(g, _)| keypoint_graph::frames_of(g))
-        .unwrap_or_default();
-    let header = keypoint_graph::encode_header(
-        graph.map(|(g, _)| g),
-        if graph.is_some() { episode_id } else { 0 },
-        scene.sequence,
-        MessageHeader::new(
-            sequence,
-            graph.map_or(scene.capture_stamp_nanos, |(_, stamp)| stamp),
-        ),
-    );
+    let (header, frames) = keypoint_graph::encode_answer(graph, episode_id, scene, sequence);
     graphs.send(frames.len(), header, |i| {
         keypoint_graph::encode_frame(frames[i])
     })
@@ -56,7 +42,6 @@ pub fn run(config: &Config) -> anyhow::Result<()> {
     // In lockstep the simulator waits for an answer to every frame: a frame without a graph
     // gets an empty one, and stamps are simulated time (not compared with this clock).
     let lockstep = config.sim.clock == SimClock::Lockstep;
-    let mut stage = MatcherStage::open(config)?;
     let slow_step_limit = config.matcher.slow_step_limit();
 
     let services = Services::new(&config.instance, "matchingd-matcher")?;
@@ -70,28 +55,25 @@ pub fn run(config: &Config) -> anyhow::Result<()> {
     let graphs = services.slice_sender(names::KEYPOINT_GRAPH, 2, GRAPH_FRAMES)?;
     let mut sequence = 0u64;
     let mut heart = Heart::new(&services, role::MATCHER)?;
+    // Many persisted demos take a while to load: the heart beats meanwhile.
+    let mut stage = heart.step(true, "loading the demos", slow_step_limit, || {
+        MatcherStage::open(config)
+    })??;
 
-    let waitset = WaitSetBuilder::new()
-        .create::<Svc>()
-        .map_err(|e| ipc("waitset")(&e))?;
+    let waitset = waitset()?;
     let demo_guard = demo_server.attach(&waitset)?;
     let episode_guard = episode_server.attach(&waitset)?;
     let frame_guard = frames.attach(&waitset)?;
-    let heart_guard = waitset
-        .attach_interval(HEARTBEAT_PERIOD)
-        .map_err(|e| ipc("heartbeat timer")(&e))?;
+    let heart_guard = heartbeat_timer(&waitset)?;
 
     event_loop(&waitset, config.scheduling.of(Role::Matcher).wait(), |id| {
         if id.has_event_from(&demo_guard) {
             demo_server.serve(|h, points| {
                 let push = demo::decode(h, points);
-                let decoded = match &push {
-                    Ok(_) => true,
-                    Err(rejection) => {
-                        heart.reject(names::DEMO, rejection);
-                        false
-                    }
-                };
+                if let Err(rejection) = &push {
+                    heart.reject(names::DEMO, rejection);
+                }
+                let decoded = push.is_ok();
                 // The last frame persists and prepares the demo: seconds for a long
                 // multi-camera one, with the heart kept beating.
                 let last = push.as_ref().is_ok_and(|p| p.last);
@@ -102,14 +84,7 @@ pub fn run(config: &Config) -> anyhow::Result<()> {
                 if decoded && answer.status != status::OK {
                     heart.dropped(drop_reason::REFUSED);
                 }
-                Ok(DemoAck {
-                    header: MessageHeader::new(h.header.sequence, monotonic_nanos()),
-                    demo_id: h.demo_id,
-                    frame_index: h.frame_index,
-                    frames_received: answer.frames_received,
-                    status: answer.status,
-                    persisted: u32::from(answer.persisted),
-                })
+                Ok(demo::encode_ack(h, &answer, monotonic_nanos()))
             })?;
         }
         if id.has_event_from(&episode_guard) {
@@ -129,12 +104,7 @@ pub fn run(config: &Config) -> anyhow::Result<()> {
                 if let (status::OK, Ok(command)) = (code, &command) {
                     episode_state.send(episode::encode(command, control.header))?;
                 }
-                Ok(EpisodeAck {
-                    header: MessageHeader::new(control.header.sequence, monotonic_nanos()),
-                    episode_id: control.episode_id,
-                    status: code,
-                    reserved: 0,
-                })
+                Ok(episode::encode_ack(control, code, monotonic_nanos()))
             })?;
         }
         if id.has_event_from(&frame_guard) {
@@ -146,34 +116,28 @@ pub fn run(config: &Config) -> anyhow::Result<()> {
                     capture_ns = header.header.capture_stamp_nanos
                 )
                 .entered();
-                let graph = match scene_frame::decode(
+                let decoded = scene_frame::decode(
                     header,
                     sample.payload(),
                     (!lockstep).then(monotonic_nanos),
-                ) {
-                    Err(rejection) => {
-                        heart.reject(names::SCENE_FRAME, &rejection);
-                        None
+                );
+                let graph = match heart.accept(names::SCENE_FRAME, decoded) {
+                    None => None,
+                    Some(frame) => {
+                        let slow = stage.matches_next_frame();
+                        let what = "matching the episode's first frame";
+                        match heart.step(slow, what, slow_step_limit, || stage.graph(&frame))? {
+                            Ok(graph) => {
+                                heart.processed();
+                                graph
+                            }
+                            Err(e) => {
+                                let sequence = header.header.sequence;
+                                heart.refused(format_args!("scene frame {sequence}: {e:#}"));
+                                None
+                            }
+                        }
                     }
-                    Ok(frame) => match heart.step(
-                        stage.matches_next_frame(),
-                        "matching the episode's first frame",
-                        slow_step_limit,
-                        || stage.graph(&frame),
-                    )? {
-                        Ok(graph) => {
-                            heart.processed();
-                            graph
-                        }
-                        Err(e) => {
-                            heart.dropped(drop_reason::REFUSED);
-                            tracing::warn!(
-                                "matcher: scene frame {} dropped: {e:#}",
-                                header.header.sequence
-                            );
-                            None
-                        }
-                    },
                 };
                 if graph.is_some() || lockstep {
                     sequence += 1;

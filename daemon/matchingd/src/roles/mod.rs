@@ -3,16 +3,19 @@
 pub mod capture;
 pub mod matcher;
 pub mod planner;
+pub mod planner_lockstep;
+pub mod planner_realtime;
 pub mod policy;
 pub mod sim;
 pub mod sim_lockstep;
+pub mod sim_realtime;
 
 use core::fmt::Debug;
 
 use anyhow::Context;
 use iceoryx2::{
     port::{listener::Listener, subscriber::Subscriber},
-    prelude::{CallbackProgression, WaitSet, WaitSetAttachmentId, ZeroCopySend},
+    prelude::{CallbackProgression, WaitSet, WaitSetAttachmentId, WaitSetBuilder, ZeroCopySend},
     sample::Sample,
     waitset::{WaitSetGuard, WaitSetRunError, WaitSetRunResult},
 };
@@ -22,15 +25,19 @@ use matching_client::{
     wait::{Wait, Waiter, pin_to_cpus},
 };
 use matching_ipc_schema::{
-    CloudPoint, MessageHeader, RobotState, SceneFrameHeader, services as names,
+    CloudPoint, EpisodeControl, MessageHeader, RobotState, SceneFrameHeader, services as names,
 };
 
 use matching_geometry::pose::pose_from_array;
 use matching_planner::controller::RobotObservation;
 
 use crate::{
-    codec::{robot_state, scene_frame},
+    codec::{
+        episode::{self, EpisodeCommand},
+        robot_state, scene_frame,
+    },
     config::Role,
+    heartbeat::Heart,
     scene::Snapshot,
 };
 
@@ -172,6 +179,24 @@ impl<T: Debug + ZeroCopySend + 'static> MessageInbox<T> {
     }
 }
 
+impl MessageInbox<EpisodeControl> {
+    /// Hands every episode state that has arrived, through its codec, to `take`, oldest first;
+    /// one the codec refuses is counted in `heart`.
+    pub fn drain_episodes(
+        &self,
+        heart: &mut Heart,
+        mut take: impl FnMut(&EpisodeCommand),
+    ) -> anyhow::Result<()> {
+        self.drain(|s| {
+            let decoded = episode::decode(s.payload(), None);
+            if let Some(command) = heart.accept(names::EPISODE_STATE, decoded) {
+                take(&command);
+            }
+            Ok(())
+        })
+    }
+}
+
 impl<T: Debug + ZeroCopySend + 'static, H: Debug + ZeroCopySend + 'static> SliceInbox<T, H> {
     /// The inbox of slice service `service`, keeping `buffer` messages.
     pub fn open(services: &Services, service: &str, buffer: usize) -> Result<Self, ClientError> {
@@ -277,6 +302,33 @@ pub fn should_stop(result: Result<WaitSetRunResult, WaitSetRunError>) -> anyhow:
         Ok(WaitSetRunResult::AllEventsHandled) => Ok(false),
         Err(e) => Err(anyhow::anyhow!("waitset: {e:?}")),
     }
+}
+
+/// A role's WaitSet.
+pub fn waitset() -> Result<WaitSet<Svc>, ClientError> {
+    WaitSetBuilder::new()
+        .create::<Svc>()
+        .map_err(|e| ipc("waitset")(&e))
+}
+
+/// Attaches to `waitset` a timer that fires every `period` (`what` names it in errors).
+pub fn timer<'w>(
+    waitset: &'w WaitSet<Svc>,
+    period: std::time::Duration,
+    what: &str,
+) -> Result<WaitSetGuard<'w, 'static, Svc>, ClientError> {
+    waitset.attach_interval(period).map_err(|e| ipc(what)(&e))
+}
+
+/// Attaches to `waitset` the timer of the role's heartbeats.
+pub fn heartbeat_timer(
+    waitset: &WaitSet<Svc>,
+) -> Result<WaitSetGuard<'_, 'static, Svc>, ClientError> {
+    timer(
+        waitset,
+        crate::heartbeat::HEARTBEAT_PERIOD,
+        "heartbeat timer",
+    )
 }
 
 /// Runs a role's event loop: waits on `waitset` as `wait` says (`[scheduling.ROLE]`) and hands

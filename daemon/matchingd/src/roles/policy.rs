@@ -3,22 +3,18 @@
 //! on it; the chunks published.
 
 use anyhow::Context;
-use iceoryx2::prelude::WaitSetBuilder;
-use matching_client::{
-    monotonic_nanos,
-    services::{Services, Svc, ipc},
-};
+use matching_client::{monotonic_nanos, services::Services};
 use matching_ipc_schema::{
     ActionChunk, ChunkRequest, EpisodeControl, KeypointFrame, KeypointGraphHeader, drop_reason,
     role, services as names,
 };
 
 use crate::{
-    codec::{chunk, chunk_request, episode, keypoint_graph},
+    codec::{chunk, chunk_request, keypoint_graph},
     config::{Config, Role, SimClock},
-    heartbeat::{HEARTBEAT_PERIOD, Heart},
+    heartbeat::Heart,
     policy_stage::{Answer, PolicyStage},
-    roles::{MessageInbox, SliceInbox, event_loop},
+    roles::{MessageInbox, SliceInbox, event_loop, heartbeat_timer, waitset},
 };
 
 /// Runs the policy role until SIGTERM.
@@ -40,16 +36,12 @@ pub fn run(config: &Config) -> anyhow::Result<()> {
     let chunks = services.sender::<ActionChunk>(names::ACTION_CHUNK, 16)?;
     let mut heart = Heart::new(&services, role::POLICY)?;
 
-    let waitset = WaitSetBuilder::new()
-        .create::<Svc>()
-        .map_err(|e| ipc("waitset")(&e))?;
+    let waitset = waitset()?;
     // Attached only to wake the loop: every wake-up drains all three inboxes (below).
     let _graph_guard = graphs.attach(&waitset)?;
     let _request_guard = requests.attach(&waitset)?;
     let _episode_guard = episodes.attach(&waitset)?;
-    let heart_guard = waitset
-        .attach_interval(HEARTBEAT_PERIOD)
-        .map_err(|e| ipc("heartbeat timer")(&e))?;
+    let heart_guard = heartbeat_timer(&waitset)?;
     // In lockstep the simulator's stamps are the time: no clock of ours to compare them with.
     let clock = || (config.sim.clock == SimClock::Realtime).then(monotonic_nanos);
     let mut sequence = 0u64;
@@ -57,13 +49,7 @@ pub fn run(config: &Config) -> anyhow::Result<()> {
         // Every wake-up takes the episode states, graphs and requests that have arrived, in the
         // order they were sent (an episode, then its frames' graphs, then requests on them), so
         // a request is answered on the newest graph of its episode whichever event woke us.
-        episodes.drain(|s| {
-            match episode::decode(s.payload(), None) {
-                Ok(command) => stage.episode_command(&command),
-                Err(rejection) => heart.reject(names::EPISODE_STATE, &rejection),
-            }
-            Ok(())
-        })?;
+        episodes.drain_episodes(&mut heart, |command| stage.episode_command(command))?;
         graphs.drain(|s| {
             let h = *s.user_header();
             let _span = tracing::debug_span!(
@@ -72,9 +58,11 @@ pub fn run(config: &Config) -> anyhow::Result<()> {
                 capture_ns = h.header.capture_stamp_nanos
             )
             .entered();
-            match keypoint_graph::decode(&h, s.payload(), clock()) {
-                Ok(graph) => stage.graph(h.episode_id, graph, h.header.capture_stamp_nanos),
-                Err(rejection) => heart.reject(names::KEYPOINT_GRAPH, &rejection),
+            if let Some(graph) = heart.accept(
+                names::KEYPOINT_GRAPH,
+                keypoint_graph::decode(&h, s.payload(), clock()),
+            ) {
+                stage.graph(h.episode_id, graph, h.header.capture_stamp_nanos);
             }
             Ok(())
         })?;
@@ -96,8 +84,7 @@ pub fn run(config: &Config) -> anyhow::Result<()> {
             Answer::Chunk(chunk) => Some(chunk),
             Answer::Refused(e, answer) => {
                 // One bad graph never ends the role: dropped, counted, and the planner asks again.
-                heart.dropped(drop_reason::REFUSED);
-                tracing::warn!("policy: no chunk for this graph: {e}");
+                heart.refused(format_args!("policy: no chunk for this graph: {e}"));
                 answer
             }
         };

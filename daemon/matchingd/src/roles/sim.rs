@@ -3,31 +3,27 @@
 //! joint targets through the arm's forward kinematics — publishes robot state (with the joints in
 //! joint mode) and scene frames, and reports the task's success predicate in its heartbeat flag.
 //! When an episode stops it writes what the episode did (`sim_stage::SimArm::end_episode`) to
-//! the data folder.
+//! the data folder and resets the world for the next episode.
 //!
 //! With `sim.clock = "realtime"` frames go out at `sim.camera-hz` of the monotonic clock and
-//! commands are applied as they arrive (this module). With `"lockstep"` the world runs on
+//! commands are applied as they arrive ([`super::sim_realtime`]). With `"lockstep"` the world runs on
 //! simulated time, one controller period at a time, waiting for the pipeline's answers
 //! ([`super::sim_lockstep`]).
 
 use std::time::Duration;
 
 use anyhow::Context;
-use iceoryx2::prelude::{WaitSet, WaitSetBuilder};
-use matching_client::{
-    monotonic_nanos,
-    services::{Services, Svc, ipc},
-};
-use matching_ipc_schema::{ArmCommand, EpisodeControl, drop_reason, role, services as names};
-use matching_sim::{render::Renderer, rng::SimRng, scenario::Scenario, world::World};
+use matching_client::services::Services;
+use matching_ipc_schema::{ArmCommand, EpisodeControl, role, services as names};
+use matching_sim::scenario::Scenario;
 
 use crate::{
-    codec::{arm_command, episode},
-    config::{Config, Execute, Role, SimClock},
+    codec::arm_command,
+    config::{Config, Execute, SimClock},
     episode_store,
-    heartbeat::{HEARTBEAT_PERIOD, Heart},
-    roles::{CameraPublisher, MessageInbox, event_loop, sim_lockstep},
-    scene::Snapshot,
+    heartbeat::Heart,
+    roles::{CameraPublisher, MessageInbox, sim_lockstep, sim_realtime, waitset},
+    scene::SceneRenderer,
     sim_stage::{Applied, SimArm},
 };
 
@@ -36,25 +32,35 @@ pub(super) struct Sim<'c> {
     pub(super) config: &'c Config,
     pub(super) scene: Scenario,
     pub(super) arm: SimArm,
-    pub(super) frames: Frames,
+    pub(super) frames: SceneRenderer,
     pub(super) camera: CameraPublisher,
+    pub(super) heart: Heart,
+}
+
+/// What the sim role receives on, in either loop.
+pub(super) struct Inboxes {
     pub(super) commands: MessageInbox<ArmCommand>,
     pub(super) episodes: MessageInbox<EpisodeControl>,
-    pub(super) heart: Heart,
     pub(super) services: Services,
 }
 
-/// The renderer of the role's scene frames.
-pub(super) struct Frames {
-    renderer: Renderer,
-    rng: SimRng,
-    labels: bool,
-}
+impl Sim<'_> {
+    /// Renders the world and publishes it as a scene frame stamped `stamp_nanos`: its sequence
+    /// number, or `None` when it was not sent (counted in the heart).
+    pub(super) fn publish_frame(&mut self, stamp_nanos: u64) -> anyhow::Result<Option<u64>> {
+        let snapshot = self.frames.render(self.arm.world());
+        let (pose, closed) = (self.arm.pose(), self.arm.closed());
+        let sent = self.camera.frame(&snapshot, pose, closed, stamp_nanos);
+        Ok(self.heart.sent(sent)?)
+    }
 
-impl Frames {
-    /// The cameras' view of `world`.
-    pub(super) fn render(&mut self, world: &World) -> Snapshot<'_> {
-        Snapshot::render(world, &self.renderer, &mut self.rng).labelled(self.labels)
+    /// Publishes the arm's state stamped `stamp_nanos`: whether it was sent.
+    pub(super) fn publish_state(&mut self, stamp_nanos: u64) -> anyhow::Result<bool> {
+        let a = &self.arm;
+        let sent = self
+            .camera
+            .state(a.pose(), a.closed(), a.joints(), stamp_nanos);
+        Ok(self.heart.sent(sent)?.is_some())
     }
 }
 
@@ -68,31 +74,16 @@ pub(super) fn apply(
     check_clock: bool,
     heart: &mut Heart,
 ) -> anyhow::Result<bool> {
-    let (episode_id, command) = match arm_command::decode(wire, check_clock.then_some(now_nanos)) {
-        Ok(decoded) => decoded,
-        Err(rejection) => {
-            heart.reject(names::ARM_COMMAND, &rejection);
-            return Ok(false);
-        }
+    let decoded = arm_command::decode(wire, check_clock.then_some(now_nanos));
+    let Some((episode_id, command)) = heart.accept(names::ARM_COMMAND, decoded) else {
+        return Ok(false);
     };
-    match sim.apply(episode_id, &command, now_nanos)? {
-        Applied::Moved => {
-            heart.processed();
-            return Ok(true);
-        }
-        Applied::Late => {
-            heart.dropped(drop_reason::LATE);
-            tracing::warn!(
-                late = sim.late(),
-                "sim: arm command past its deadline ignored"
-            );
-        }
-        Applied::Unusable(e) => {
-            heart.dropped(drop_reason::REFUSED);
-            tracing::warn!("sim: a command without usable joint targets ignored: {e}");
-        }
+    let applied = sim.apply(episode_id, &command, now_nanos)?;
+    match applied.drop_reason() {
+        None => heart.processed(),
+        Some(reason) => heart.dropped(reason),
     }
-    Ok(false)
+    Ok(matches!(applied, Applied::Moved))
 }
 
 /// A simulator restarted during an episode has reset its world: the episode cannot go on, so it
@@ -135,97 +126,24 @@ pub fn run(config: &Config) -> anyhow::Result<()> {
     let services = Services::new(&config.instance, "matchingd-sim")?;
     let mut sim = Sim {
         config,
-        frames: Frames {
-            renderer: matching_sim::scenario::renderer(&config.sim.scenario)?,
-            rng: SimRng::new(config.sim.scenario.layout_seed ^ 0x51),
-            labels: config.sim.scenario.labels,
-        },
+        frames: SceneRenderer::new(&config.sim.scenario)?,
         scene,
         arm,
         camera: CameraPublisher::new(&services)?,
+        heart: Heart::new(&services, role::SIM)?,
+    };
+    let inboxes = Inboxes {
         commands: MessageInbox::<ArmCommand>::open(&services, names::ARM_COMMAND, 64)?,
         episodes: MessageInbox::<EpisodeControl>::open(&services, names::EPISODE_STATE, 4)?,
-        heart: Heart::new(&services, role::SIM)?,
         services,
     };
-    let waitset = WaitSetBuilder::new()
-        .create::<Svc>()
-        .map_err(|e| ipc("waitset")(&e))?;
+    let waitset = waitset()?;
     let result = match config.sim.clock {
-        SimClock::Realtime => run_realtime(&mut sim, &waitset),
-        SimClock::Lockstep => sim_lockstep::run(&mut sim, &waitset),
+        SimClock::Realtime => sim_realtime::run(&mut sim, &inboxes, &waitset),
+        SimClock::Lockstep => sim_lockstep::run(&mut sim, &inboxes, &waitset),
     };
     // An episode still running when the daemon stops: what it did so far.
     sim.arm.finish_episode(&config.data_dir);
     tracing::info!(late = sim.arm.late(), "sim: stopping");
     result.context("sim role")
-}
-
-/// The loop on the monotonic clock: frames at `sim.camera-hz`, commands applied as they come,
-/// a robot state after each.
-fn run_realtime(sim: &mut Sim, waitset: &WaitSet<Svc>) -> anyhow::Result<()> {
-    let config = sim.config;
-    let command_guard = sim.commands.attach(waitset)?;
-    let episode_guard = sim.episodes.attach(waitset)?;
-    let heart_guard = waitset
-        .attach_interval(HEARTBEAT_PERIOD)
-        .map_err(|e| ipc("heartbeat timer")(&e))?;
-    let camera_guard = waitset
-        .attach_interval(Duration::from_secs_f64(1.0 / config.sim.camera_hz))
-        .map_err(|e| ipc("camera timer")(&e))?;
-    event_loop(waitset, config.scheduling.of(Role::Sim).wait(), |id| {
-        if id.has_event_from(&episode_guard) {
-            sim.episodes.drain(|s| {
-                match episode::decode(s.payload(), None) {
-                    // Its first command starts the trace (`SimArm::apply`).
-                    Ok(command) if command.started().is_some() => {}
-                    Ok(_) => sim.arm.finish_episode(&config.data_dir),
-                    Err(rejection) => sim.heart.reject(names::EPISODE_STATE, &rejection),
-                }
-                Ok(())
-            })?;
-        }
-        let mut publish_state = false;
-        if id.has_event_from(&command_guard) {
-            sim.commands.drain(|sample| {
-                apply(
-                    &mut sim.arm,
-                    sample.payload(),
-                    monotonic_nanos(),
-                    true,
-                    &mut sim.heart,
-                )?;
-                Ok(())
-            })?;
-            publish_state = true;
-        }
-        if id.has_event_from(&camera_guard) {
-            let snapshot = sim.frames.render(sim.arm.world());
-            sim.heart.sent(sim.camera.frame(
-                &snapshot,
-                sim.arm.pose(),
-                sim.arm.closed(),
-                monotonic_nanos(),
-            ))?;
-            publish_state = true;
-        }
-        if publish_state {
-            let state = sim.camera.state(
-                sim.arm.pose(),
-                sim.arm.closed(),
-                sim.arm.joints(),
-                monotonic_nanos(),
-            );
-            sim.heart.sent(state)?;
-        }
-        if id.has_event_from(&heart_guard) {
-            sim.heart.set(
-                sim.arm.episode(),
-                u32::from(sim.scene.spec.success(sim.arm.world())),
-                0,
-            );
-            sim.heart.beat()?;
-        }
-        Ok(())
-    })
 }

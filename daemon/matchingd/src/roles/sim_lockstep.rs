@@ -8,53 +8,39 @@
 use std::time::Instant;
 
 use iceoryx2::prelude::WaitSet;
-use matching_client::{
-    monotonic_nanos,
-    services::{Svc, ipc},
-};
+use matching_client::{monotonic_nanos, services::Svc};
 use matching_ipc_schema::{KeypointFrame, KeypointGraphHeader, services as names};
 
 use crate::{
-    codec::episode,
     config::Role,
-    heartbeat::{HEARTBEAT_PERIOD, Heart},
     lockstep::{LockstepClock, Phase, Publish},
     roles::{
-        CameraPublisher, SliceInbox, event_loop,
-        sim::{Sim, apply},
+        SliceInbox, event_loop, heartbeat_timer,
+        sim::{Inboxes, Sim, apply},
     },
-    sim_stage::SimArm,
 };
 
 /// Publishes the robot state at the clock's time and waits for the planner (a state not sent
-/// is tried again at the next wake-up).
-fn publish_state(
-    camera: &mut CameraPublisher,
-    arm: &SimArm,
-    clock: &mut LockstepClock,
-    heart: &mut Heart,
-) -> anyhow::Result<()> {
-    let state = camera.state(arm.pose(), arm.closed(), arm.joints(), clock.now_nanos());
-    if heart.sent(state)?.is_some() {
+/// Publishes the arm's state at the clock's time; the clock learns when it went out.
+fn publish_state(sim: &mut Sim, clock: &mut LockstepClock) -> anyhow::Result<()> {
+    if sim.publish_state(clock.now_nanos())? {
         clock.state_published();
     }
     Ok(())
 }
 
 /// The loop on the lockstep clock, until SIGTERM.
-pub(super) fn run(sim: &mut Sim, waitset: &WaitSet<Svc>) -> anyhow::Result<()> {
+pub(super) fn run(sim: &mut Sim, inboxes: &Inboxes, waitset: &WaitSet<Svc>) -> anyhow::Result<()> {
     let config = sim.config;
     let graphs = SliceInbox::<KeypointFrame, KeypointGraphHeader>::open(
-        &sim.services,
+        &inboxes.services,
         names::KEYPOINT_GRAPH,
         2,
     )?;
     let graph_guard = graphs.attach(waitset)?;
-    let command_guard = sim.commands.attach(waitset)?;
-    let episode_guard = sim.episodes.attach(waitset)?;
-    let heart_guard = waitset
-        .attach_interval(HEARTBEAT_PERIOD)
-        .map_err(|e| ipc("heartbeat timer")(&e))?;
+    let command_guard = inboxes.commands.attach(waitset)?;
+    let episode_guard = inboxes.episodes.attach(waitset)?;
+    let heart_guard = heartbeat_timer(waitset)?;
     let mut clock = LockstepClock::new(
         config.planner.controller_hz,
         config.sim.camera_hz,
@@ -62,33 +48,25 @@ pub(super) fn run(sim: &mut Sim, waitset: &WaitSet<Svc>) -> anyhow::Result<()> {
     );
     event_loop(waitset, config.scheduling.of(Role::Sim).wait(), |id| {
         if id.has_event_from(&episode_guard) {
-            sim.episodes.drain(|s| {
-                match episode::decode(s.payload(), None) {
-                    Ok(command) => match command.started() {
-                        Some(id) => {
-                            sim.arm.set_episode(id);
-                            clock.start_episode();
-                        }
-                        None => {
-                            clock.stop();
-                            sim.arm.finish_episode(&config.data_dir);
-                        }
-                    },
-                    Err(rejection) => sim.heart.reject(names::EPISODE_STATE, &rejection),
+            let arm = &mut sim.arm;
+            inboxes.episodes.drain_episodes(&mut sim.heart, |command| {
+                match command.started() {
+                    Some(_) => clock.start_episode(),
+                    None => clock.stop(),
                 }
-                Ok(())
+                arm.episode_command(command, &config.data_dir);
             })?;
         }
         if id.has_event_from(&graph_guard) {
             graphs.drain(|g| {
                 if clock.graph_answered(g.user_header().scene_sequence) {
-                    publish_state(&mut sim.camera, &sim.arm, &mut clock, &mut sim.heart)?;
+                    publish_state(sim, &mut clock)?;
                 }
                 Ok(())
             })?;
         }
         if id.has_event_from(&command_guard) {
-            sim.commands.drain(|sample| {
+            inboxes.commands.drain(|sample| {
                 let command = sample.payload();
                 if clock.phase() == Phase::AwaitCommand && command.episode_id == sim.arm.episode() {
                     apply(
@@ -111,9 +89,7 @@ pub(super) fn run(sim: &mut Sim, waitset: &WaitSet<Svc>) -> anyhow::Result<()> {
                     "sim: lockstep answer missing; the period goes on without it"
                 );
                 match clock.phase() {
-                    Phase::AwaitGraph { .. } => {
-                        publish_state(&mut sim.camera, &sim.arm, &mut clock, &mut sim.heart)?
-                    }
+                    Phase::AwaitGraph { .. } => publish_state(sim, &mut clock)?,
                     _ => clock.period_done(sim.scene.spec.success(sim.arm.world())),
                 }
             }
@@ -126,21 +102,12 @@ pub(super) fn run(sim: &mut Sim, waitset: &WaitSet<Svc>) -> anyhow::Result<()> {
         }
         match clock.begin_period() {
             Some(Publish::Frame) => {
-                let snapshot = sim.frames.render(sim.arm.world());
                 // A frame not sent is tried again at the next wake-up.
-                let frame = sim.camera.frame(
-                    &snapshot,
-                    sim.arm.pose(),
-                    sim.arm.closed(),
-                    clock.now_nanos(),
-                );
-                if let Some(sequence) = sim.heart.sent(frame)? {
+                if let Some(sequence) = sim.publish_frame(clock.now_nanos())? {
                     clock.frame_published(sequence);
                 }
             }
-            Some(Publish::State) => {
-                publish_state(&mut sim.camera, &sim.arm, &mut clock, &mut sim.heart)?
-            }
+            Some(Publish::State) => publish_state(sim, &mut clock)?,
             None => {}
         }
         Ok(())
