@@ -3,11 +3,12 @@
 //! the stage's arm command, with its deadline and hold reason, and a chunk request when the
 //! controller asks for one.
 //!
-//! Real time ([`super::planner_realtime`]): every controller period of the monotonic clock it takes the newest
-//! robot state and the policy's answers and publishes one command. Lockstep (`sim.clock`,
-//! [`super::planner_lockstep`]): it ticks on each robot state, at the state's (simulated)
-//! stamp, and a tick that sends a chunk request holds its command until the policy has
-//! answered, so the chunk arrives at the same simulated time whatever the machine's load.
+//! Real time ([`super::planner_realtime`]): every controller period of the monotonic clock it
+//! takes the newest robot state and the policy's answers and publishes one command. Lockstep
+//! (`sim.clock`, [`super::planner_lockstep`]): it ticks on each robot state, at the state's
+//! (simulated) stamp, and a tick that sends a chunk request holds its command until the policy
+//! has answered, so the chunk arrives at the same simulated time whatever the machine's load.
+//! This module sets the role up and holds what both loops share.
 
 use std::time::Instant;
 

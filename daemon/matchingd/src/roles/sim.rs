@@ -6,9 +6,9 @@
 //! the data folder and resets the world for the next episode.
 //!
 //! With `sim.clock = "realtime"` frames go out at `sim.camera-hz` of the monotonic clock and
-//! commands are applied as they arrive ([`super::sim_realtime`]). With `"lockstep"` the world runs on
-//! simulated time, one controller period at a time, waiting for the pipeline's answers
-//! ([`super::sim_lockstep`]).
+//! commands are applied as they arrive ([`super::sim_realtime`]). With `"lockstep"` the world
+//! runs on simulated time, one controller period at a time, waiting for the pipeline's answers
+//! ([`super::sim_lockstep`]). This module sets the role up and holds what both loops share.
 
 use std::time::Duration;
 
