@@ -279,6 +279,24 @@ mod tests {
     }
 
     #[test]
+    fn accepted_rejected_and_refused_messages_are_counted_under_their_reasons() {
+        let instance = format!("beat-count-test-{}", std::process::id());
+        let services = Services::new(&instance, "beat-count-test").unwrap();
+        let mut heart = Heart::new(&services, 3).unwrap();
+        assert_eq!(heart.accept("svc", Ok::<_, Rejection>(5)), Some(5));
+        assert_eq!(
+            heart.accept("svc", Err::<u32, _>(Rejection::NonFinite("pose"))),
+            None
+        );
+        heart.refused("no chunk for this graph");
+        heart.refused("no chunk for that graph");
+        assert_eq!(heart.beat.dropped, 3);
+        let by_reason = heart.drops.by_reason();
+        assert_eq!(by_reason[drop_reason::NON_FINITE], 1);
+        assert_eq!(by_reason[drop_reason::REFUSED], 2);
+    }
+
+    #[test]
     fn drops_are_counted_per_reason_and_each_reason_logged_once_a_second() {
         let mut drops = DropCounts::default();
         let t0 = Instant::now();

@@ -272,6 +272,28 @@ mod tests {
     use super::*;
 
     #[test]
+    fn visible_anchors_are_named_by_object_and_index() {
+        let first = [[1.0, 0.0, 0.0], [2.0, 0.0, 0.0]];
+        let second = [[3.0, 0.0, 0.0], [4.0, 0.0, 0.0], [5.0, 0.0, 0.0]];
+        let anchors = visible_anchors(
+            [
+                (first.iter().copied(), &[false, true][..]),
+                (second.iter().copied(), &[true, false, true][..]),
+            ]
+            .into_iter(),
+        );
+        let o = OBJECT_ID_OFFSET;
+        assert_eq!(
+            anchors,
+            vec![
+                (o, 1, [2.0, 0.0, 0.0]),
+                (o + 1, 0, [3.0, 0.0, 0.0]),
+                (o + 1, 2, [5.0, 0.0, 0.0])
+            ]
+        );
+    }
+
+    #[test]
     fn rgbd_views_of_a_rendered_frame_carry_its_depth_colour_and_labels() {
         let config = matching_sim::scenario::ScenarioConfig::default();
         let scene = Scenario::new(&config).unwrap();

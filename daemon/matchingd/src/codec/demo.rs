@@ -148,6 +148,26 @@ mod tests {
     }
 
     #[test]
+    fn the_ack_answers_its_frame() {
+        let pushed = encode(&push(5, 1, true), MessageHeader::new(8, 77));
+        let answer = DemoAnswer {
+            status: 0,
+            persisted: true,
+            frames_received: 6,
+        };
+        let ack = encode_ack(&pushed, &answer, 90);
+        assert_eq!(
+            (ack.header.sequence, ack.header.capture_stamp_nanos),
+            (8, 90)
+        );
+        assert_eq!(
+            (ack.demo_id, ack.frame_index),
+            (pushed.demo_id, pushed.frame_index)
+        );
+        assert_eq!((ack.status, ack.persisted, ack.frames_received), (0, 1, 6));
+    }
+
+    #[test]
     fn each_rejection_reason() {
         let sent = push(5, 1, true);
         let good = encode(&sent, MessageHeader::new(1, 77));

@@ -128,6 +128,20 @@ mod tests {
     }
 
     #[test]
+    fn the_ack_answers_its_command() {
+        let stop = encode(
+            &EpisodeCommand::Stop { episode_id: 7 },
+            MessageHeader::new(12, 3),
+        );
+        let ack = encode_ack(&stop, 2, 40);
+        assert_eq!(
+            (ack.header.sequence, ack.header.capture_stamp_nanos),
+            (12, 40)
+        );
+        assert_eq!((ack.episode_id, ack.status), (7, 2));
+    }
+
+    #[test]
     fn each_rejection_reason() {
         let now = 1_000;
         let start = EpisodeCommand::Start {

@@ -237,11 +237,19 @@ mod tests {
         })
     }
 
+    /// The matcher's answer of `graph` captured at `stamp` (episode 4, scene frame 9).
     fn wire(graph: &KeypointGraph, stamp: u64) -> (KeypointGraphHeader, Vec<KeypointFrame>) {
-        (
-            encode_header(Some(graph), 4, 9, MessageHeader::new(1, stamp)),
-            frames_of(graph).into_iter().map(encode_frame).collect(),
-        )
+        let scene = MessageHeader::new(9, stamp.saturating_sub(1));
+        let (header, frames) = encode_answer(Some((graph, stamp)), 4, &scene, 1);
+        assert_eq!(
+            (
+                header.episode_id,
+                header.scene_sequence,
+                header.header.capture_stamp_nanos
+            ),
+            (4, 9, stamp)
+        );
+        (header, frames.into_iter().map(encode_frame).collect())
     }
 
     fn same_frame(a: &GraphFrame, b: &GraphFrame) -> bool {
@@ -268,7 +276,11 @@ mod tests {
 
     #[test]
     fn the_empty_graph_means_no_graph() {
-        let header = encode_header(None, 4, 9, MessageHeader::new(1, 5));
+        // The answer to a frame without a graph: of no episode, stamped with the frame's time.
+        let (header, frames) = encode_answer(None, 4, &MessageHeader::new(9, 5), 1);
+        assert_eq!((header.episode_id, header.scene_sequence), (0, 9));
+        assert_eq!(header.header.capture_stamp_nanos, 5);
+        assert!(frames.is_empty());
         assert_eq!(decode(&header, &[], Some(5)), Ok(None));
     }
 
