@@ -45,12 +45,16 @@ pub(super) struct Inboxes {
 }
 
 impl Sim<'_> {
-    /// Renders the world and publishes it as a scene frame stamped `stamp_nanos`: its sequence
-    /// number, or `None` when it was not sent (counted in the heart).
-    pub(super) fn publish_frame(&mut self, stamp_nanos: u64) -> anyhow::Result<Option<u64>> {
+    /// Renders the world and publishes it as a scene frame stamped `stamp_nanos()`, read once
+    /// the render is done (the frame's capture, where frame → graph latency starts): its
+    /// sequence number, or `None` when it was not sent (counted in the heart).
+    pub(super) fn publish_frame(
+        &mut self,
+        stamp_nanos: impl FnOnce() -> u64,
+    ) -> anyhow::Result<Option<u64>> {
         let snapshot = self.frames.render(self.arm.world());
         let (pose, closed) = (self.arm.pose(), self.arm.closed());
-        let sent = self.camera.frame(&snapshot, pose, closed, stamp_nanos);
+        let sent = self.camera.frame(&snapshot, pose, closed, stamp_nanos());
         Ok(self.heart.sent(sent)?)
     }
 

@@ -103,7 +103,7 @@ pub(super) fn run(sim: &mut Sim, inboxes: &Inboxes, waitset: &WaitSet<Svc>) -> a
         match clock.begin_period() {
             Some(Publish::Frame) => {
                 // A frame not sent is tried again at the next wake-up.
-                if let Some(sequence) = sim.publish_frame(clock.now_nanos())? {
+                if let Some(sequence) = sim.publish_frame(|| clock.now_nanos())? {
                     clock.frame_published(sequence);
                 }
             }

@@ -48,7 +48,7 @@ pub(super) fn run(sim: &mut Sim, inboxes: &Inboxes, waitset: &WaitSet<Svc>) -> a
             publish_state = true;
         }
         if id.has_event_from(&camera_guard) {
-            sim.publish_frame(monotonic_nanos())?;
+            sim.publish_frame(monotonic_nanos)?;
             publish_state = true;
         }
         if publish_state {
