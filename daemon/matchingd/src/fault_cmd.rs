@@ -501,6 +501,12 @@ impl SetpointCheck {
         }
         self.recent.push((sequence, p));
     }
+
+    /// Starts over: the next command (a new episode's first, after the simulator put the arm
+    /// back) is checked against the measured pose, not against the commands before it.
+    fn start_over(&mut self) {
+        self.recent.clear();
+    }
 }
 
 /// What a run watches: heartbeats, arm commands and robot states (also the soak benchmark's).
@@ -552,13 +558,13 @@ impl Watch {
         self.states = client.robot_states()?;
         self.pids.clear();
         self.setpoints.measured = None;
-        self.setpoints.recent.clear();
         self.next_episode();
         Ok(())
     }
 
-    /// Forgets the last episode's outcome, for the next one.
+    /// Forgets the last episode's outcome and commands, for the next one.
     pub(crate) fn next_episode(&mut self) {
+        self.setpoints.start_over();
         self.success = false;
         self.ended_by_daemon = false;
         self.matcher_joined = false;
@@ -718,6 +724,25 @@ mod tests {
         assert_eq!(check.jumps, 0);
         check.command(6, Vec3::new(0.15, 0.0, 0.3));
         assert_eq!(check.jumps, 1);
+    }
+
+    #[test]
+    fn a_new_episode_starts_at_the_measured_pose_not_where_the_last_one_ended() {
+        // The last episode ended at x = 0.1; the simulator put the arm back at x = 0.4, and
+        // the next episode's commands (their sequence numbers running on) start there.
+        let next_episode = |start_over: bool| {
+            let mut check = run_check(&[0.1, 0.1, 0.1], Some(Vec3::new(0.1, 0.0, 0.3)));
+            if start_over {
+                check.start_over();
+            }
+            check.measured = Some(Vec3::new(0.4, 0.0, 0.3));
+            for sequence in 4..7 {
+                check.command(sequence, Vec3::new(0.4, 0.0, 0.3));
+            }
+            check.jumps
+        };
+        assert_eq!(next_episode(true), 0);
+        assert!(next_episode(false) > 0);
     }
 
     #[test]
