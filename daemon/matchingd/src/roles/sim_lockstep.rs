@@ -20,8 +20,8 @@ use crate::{
     },
 };
 
-/// Publishes the robot state at the clock's time and waits for the planner (a state not sent
-/// Publishes the arm's state at the clock's time; the clock learns when it went out.
+/// Publishes the arm's state at the clock's time; the clock learns when it went out (a state
+/// not sent is tried again at the next wake-up).
 fn publish_state(sim: &mut Sim, clock: &mut LockstepClock) -> anyhow::Result<()> {
     if sim.publish_state(clock.now_nanos())? {
         clock.state_published();
