@@ -17,18 +17,18 @@
 use std::time::Instant;
 
 use hdrhistogram::Histogram;
-use matching_bench::full_graph;
-use matching_correspond::{GraphFrame, KeypointGraph};
+use matching_bench::{chunk_batch, full_graph, training_batch, training_output_gradient};
+use matching_correspond::KeypointGraph;
 use matching_policy::{
     DiffusionPolicy, Policy,
-    diffusion::{self, SamplerConfig, TRAIN_STEPS},
+    diffusion::SamplerConfig,
     engine::{
         ops::{self, MatmulShape, MemoryPass, Operand},
         optim::{AdamW, AdamWConfig, clip_global_norm},
         params::Rng,
         simd::{self, Level},
     },
-    input::{Batch, Context, Segment},
+    input::Segment,
     network::{NetConfig, Network, Workspace},
 };
 
@@ -152,27 +152,12 @@ fn training_step(
     rng: &mut Rng,
 ) -> serde_json::Value {
     let batch_size = graphs.len();
-    let demos: Vec<&[Vec<GraphFrame>]> = graphs
-        .iter()
-        .step_by(per_context)
-        .map(|g| g.demos.as_slice())
-        .collect();
-    let demo_of_sample: Vec<usize> = (0..batch_size).map(|i| i / per_context).collect();
-    let mut batch = Batch::with_shared_demos(&net.config, &demos, &demo_of_sample, 8);
-    let currents: Vec<&GraphFrame> = graphs.iter().map(|g| &g.current).collect();
-    batch.set_current(&currents);
-    let nodes: Vec<_> = (0..batch_size * 8)
-        .map(|i| {
-            let x: [f32; 7] = std::array::from_fn(|_| rng.normal());
-            diffusion::action_nodes(&x, i % 8, rng.below(TRAIN_STEPS))
-        })
-        .collect();
-    batch.set_actions(&nodes);
+    let batch = training_batch(&net.config, graphs, per_context, rng);
     let mut train_net = net.clone();
     let mut ws = Workspace::default();
     let mut grads = vec![0.0f32; net.params.len()];
     let mut opt = AdamW::new(AdamWConfig::default(), train_net.params.decay_mask());
-    let d_out = vec![1e-3f32; batch_size * 8 * 6 * 7];
+    let d_out = training_output_gradient(&batch);
     let mut step = |net: &mut Network, ws: &mut Workspace, grads: &mut Vec<f32>| {
         grads.fill(0.0);
         net.forward(ws, &batch);
@@ -306,18 +291,7 @@ fn main() -> anyhow::Result<()> {
         }
     };
     // FLOPs of a chunk: demo (cold only) + current + 4 × action segment.
-    let mut batch = Batch::new(
-        &config,
-        &[Context {
-            demos: &g.demos,
-            current: &g.current,
-        }],
-        8,
-    );
-    let actions: Vec<_> = (0..8)
-        .map(|k| diffusion::action_nodes(&[0.0; 7], k, 99))
-        .collect();
-    batch.set_actions(&actions);
+    let batch = chunk_batch(&config, &g, &[[0.0; 7]; 8]);
     let steps = SamplerConfig::default().steps;
     let demo_flop = 2 * net.forward_macs(&batch, &[Segment::Demo]);
     let current_flop = 2 * net.forward_macs(&batch, &[Segment::Current]);
