@@ -86,7 +86,8 @@ fn start_with(name: &str, adjust: impl FnOnce(&mut Config, &Path)) -> Setup {
 
 #[test]
 fn a_demo_is_persisted_before_its_ack_and_the_baseline_succeeds_in_a_new_layout() {
-    let mut s = start("episode");
+    // The recording goes on in parts of 4 s: the episode spans several.
+    let mut s = start_with("episode", |c, _| c.recording.split_seconds = 4);
     assert!(s.daemon.pid() > 0);
     // run_episode records the expert demo in the reference layout, pushes it through the client,
     // starts the episode in the Layout-Easy layout and waits for the simulator's success predicate.
@@ -108,20 +109,59 @@ fn a_demo_is_persisted_before_its_ack_and_the_baseline_succeeds_in_a_new_layout(
         "the world was not reset"
     );
     // Once the daemon has stopped, every channel of the recording decodes with its schema, log
-    // times are wall-clock and monotone per channel, and the metadata holds the config.
+    // times are wall-clock and monotone per channel, and the metadata holds the config: in
+    // every part, each a complete MCAP file with the camera transforms of its own; the episode's
+    // outcome is in exactly one part.
     let recording = s.data_dir.parent().unwrap().join("episode.mcap");
     drop(s.daemon);
-    check_recording(&std::fs::read(&recording).unwrap(), &s.config);
+    let parts: Vec<PathBuf> = (0..)
+        .map(|part| matchingd::recorder::part_path(&recording, part))
+        .take_while(|path| path.exists())
+        .collect();
+    assert!(parts.len() >= 2, "one part only: {parts:?}");
+    let mut topics = std::collections::BTreeSet::new();
+    let mut outcomes = Vec::new();
+    for part in &parts {
+        let (part_topics, part_outcomes) =
+            check_recording(&std::fs::read(part).unwrap(), &s.config);
+        topics.extend(part_topics);
+        outcomes.extend(part_outcomes);
+    }
+    for expected in [
+        "/camera_0/points",
+        "/camera_0/image",
+        "/camera_0/calibration",
+        "/tf",
+        "/ground_truth/anchors",
+        "/arm_command/target",
+        "/arm_command",
+        "/robot_state",
+        "/keypoint_graph/nodes",
+        "/action_chunk/poses",
+    ] {
+        assert!(
+            topics.contains(expected),
+            "{expected} missing from {topics:?}"
+        );
+    }
+    assert_eq!(outcomes.len(), 1, "outcome records: {outcomes:?}");
+    let outcome = &outcomes[0];
+    assert_eq!(outcome["class"], "success", "{outcome}");
 }
 
-/// Checks a `run --record` file (see the caller).
-fn check_recording(bytes: &[u8], config: &Config) {
+/// Checks one part of a `run --record` file (see the caller); returns its topics and the
+/// episode outcomes in its metadata.
+fn check_recording(
+    bytes: &[u8],
+    config: &Config,
+) -> (std::collections::BTreeSet<String>, Vec<serde_json::Value>) {
     use foxglove::{
         Decode,
         messages::{CameraCalibration, FrameTransforms, PointCloud, PosesInFrame, RawImage},
     };
     let started_after = 1_700_000_000_000_000_000u64; // 2023-11: a wall-clock time, not uptime
     let mut last_log = std::collections::BTreeMap::<String, u64>::new();
+    let mut cameras_placed = false;
     for message in mcap::MessageStream::new(bytes).unwrap() {
         let message = message.unwrap();
         let topic = message.channel.topic.clone();
@@ -139,6 +179,10 @@ fn check_recording(bytes: &[u8], config: &Config) {
             }
         };
         assert!(decoded, "{topic} ({schema:?}) does not decode");
+        if topic == "/tf" {
+            let transforms = FrameTransforms::decode(data).unwrap().transforms;
+            cameras_placed |= transforms.iter().any(|t| t.child_frame_id == "camera_0");
+        }
         assert!(
             message.log_time > started_after,
             "{topic}: log time {}",
@@ -151,24 +195,7 @@ fn check_recording(bytes: &[u8], config: &Config) {
         );
         *last = message.log_time;
     }
-    for expected in [
-        "/camera_0/points",
-        "/camera_0/image",
-        "/camera_0/calibration",
-        "/tf",
-        "/ground_truth/anchors",
-        "/arm_command/target",
-        "/arm_command",
-        "/robot_state",
-        "/keypoint_graph/nodes",
-        "/action_chunk/poses",
-    ] {
-        assert!(
-            last_log.contains_key(expected),
-            "{expected} missing from {:?}",
-            last_log.keys()
-        );
-    }
+    assert!(cameras_placed, "a part without camera_0's transform");
     let summary = mcap::Summary::read(bytes).unwrap().unwrap();
     let index = summary
         .metadata_indexes
@@ -182,15 +209,17 @@ fn check_recording(bytes: &[u8], config: &Config) {
         "the recorded config"
     );
     // The episode's outcome as the simulator traced it.
-    let index = summary
+    let outcomes = summary
         .metadata_indexes
         .iter()
-        .find(|m| m.name == "episode-7")
-        .expect("the episode's outcome metadata");
-    let record = mcap::read::metadata(bytes, index).unwrap();
-    assert_eq!(record.metadata["class"], "success", "{:?}", record.metadata);
-    let outcome: serde_json::Value = serde_json::from_str(&record.metadata["outcome"]).unwrap();
-    assert_eq!(outcome["class"], "success");
+        .filter(|m| m.name == "episode-7")
+        .map(|index| {
+            let record = mcap::read::metadata(bytes, index).unwrap();
+            assert_eq!(record.metadata["class"], "success", "{:?}", record.metadata);
+            serde_json::from_str(&record.metadata["outcome"]).unwrap()
+        })
+        .collect();
+    (last_log.into_keys().collect(), outcomes)
 }
 
 #[test]

@@ -69,6 +69,8 @@ pub struct Config {
     pub planner: PlannerConfig,
     /// The live view (`[live-view]`).
     pub live_view: LiveViewConfig,
+    /// The recording of `matchingd run --record FILE` (`[recording]`).
+    pub recording: RecordingConfig,
     /// How each role waits for its messages and which CPUs it runs on (`[scheduling.ROLE]`).
     pub scheduling: SchedulingConfig,
 }
@@ -176,6 +178,23 @@ impl Default for LiveViewConfig {
             address: "127.0.0.1".into(),
             port: 8765,
         }
+    }
+}
+
+/// The recording of `matchingd run --record FILE`.
+#[derive(Debug, Clone, Deserialize, Serialize, PartialEq, JsonSchema)]
+#[serde(deny_unknown_fields, default, rename_all = "kebab-case")]
+pub struct RecordingConfig {
+    /// Close the recording and go on in a new part after this many seconds: `FILE`, then
+    /// `STEM-1.EXT`, `STEM-2.EXT`, … beside it, each a complete MCAP file with the metadata and
+    /// the camera transforms. The writer keeps a part's index in memory until it closes it, so
+    /// parts keep a long run's memory flat. 0: one file however long the run.
+    pub split_seconds: u64,
+}
+
+impl Default for RecordingConfig {
+    fn default() -> Self {
+        Self { split_seconds: 600 }
     }
 }
 
@@ -686,6 +705,7 @@ impl Default for Config {
             policy: PolicyConfig::default(),
             planner: PlannerConfig::default(),
             live_view: LiveViewConfig::default(),
+            recording: RecordingConfig::default(),
             scheduling: SchedulingConfig::default(),
         }
     }

@@ -12,23 +12,27 @@
 //! keypoint graph's scene nodes (coloured by object) and gripper nodes (white) as a `PointCloud`;
 //! the policy's chunk as `PosesInFrame` in the world frame; the commanded gripper, joint targets
 //! and hold reason, and the measured gripper and joints, as JSON with their schemas. The camera
-//! transforms are logged when a camera first appears or moves, the gripper's with each robot
-//! state.
+//! transforms are logged when a camera first appears or moves (and again at the start of each
+//! part), the gripper's with each robot state. A long recording goes on in parts
+//! (`recording.split-seconds`; [`part_path`]), each closed with the outcomes of the episodes
+//! that ended while it was open.
 
 use std::{
     cell::{Cell, RefCell},
-    collections::BTreeMap,
+    collections::{BTreeMap, BTreeSet},
+    fs::File,
+    io::BufWriter,
     path::{Path, PathBuf},
     sync::{
         Arc,
         atomic::{AtomicBool, Ordering},
     },
-    time::Duration,
+    time::{Duration, Instant},
 };
 
 use anyhow::Context as _;
 use foxglove::{
-    Channel, Context,
+    Channel, Context, McapWriterHandle,
     messages::{
         CameraCalibration, FrameTransform, FrameTransforms, PackedElementField, PointCloud, Pose,
         PosesInFrame, Quaternion, RawImage, Timestamp, Vector3, packed_element_field::NumericType,
@@ -444,19 +448,10 @@ pub fn outcome_metadata(
 pub fn record(config: &Config, sinks: &Sinks, stop: Arc<AtomicBool>) -> anyhow::Result<()> {
     let instance = &config.instance;
     let context = Context::new();
-    let writer = sinks
+    let mut recording = sinks
         .file
         .as_deref()
-        .map(|path| {
-            let writer = context
-                .mcap_writer()
-                .create_new_buffered_file(path)
-                .with_context(|| format!("creating the recording {}", path.display()))?;
-            writer
-                .write_metadata("matchingd", metadata(config)?)
-                .map_err(|e| anyhow::anyhow!("writing the recording's metadata: {e}"))?;
-            anyhow::Ok(writer)
-        })
+        .map(|path| Recording::start(config, &context, path))
         .transpose()?;
     let server = sinks
         .live
@@ -499,7 +494,7 @@ pub fn record(config: &Config, sinks: &Sinks, stop: Arc<AtomicBool>) -> anyhow::
     let mut failure = None;
     while !stop.load(Ordering::Relaxed) {
         let result = waitset.wait_and_process_once(|id| {
-            let step = || -> anyhow::Result<()> {
+            let mut step = || -> anyhow::Result<()> {
                 if id.has_event_from(&frame_guard) {
                     frame_listener
                         .try_wait(|_| {})
@@ -512,6 +507,12 @@ pub fn record(config: &Config, sinks: &Sinks, stop: Arc<AtomicBool>) -> anyhow::
                     }
                 }
                 if id.has_event_from(&tick) {
+                    if let Some(recording) = &mut recording
+                        && recording.due()
+                    {
+                        recording.next_part(&context)?;
+                        channels.camera_poses.borrow_mut().fill(None);
+                    }
                     while let Some(s) = commands
                         .receive()
                         .map_err(|e| ipc("recorder receiving commands")(&e))?
@@ -557,15 +558,128 @@ pub fn record(config: &Config, sinks: &Sinks, stop: Arc<AtomicBool>) -> anyhow::
     if let Some(server) = server {
         server.stop().wait_blocking();
     }
-    if let (Some(writer), Some(path)) = (writer, &sinks.file) {
-        for (name, record) in outcome_metadata(&config.data_dir)? {
-            writer
-                .write_metadata(&name, record)
-                .map_err(|e| anyhow::anyhow!("writing the recording's {name} metadata: {e}"))?;
+    if let Some(recording) = recording {
+        recording.close()?;
+    }
+    Ok(())
+}
+
+/// The file of part `part` of the recording `file`: `file` itself for the first, then
+/// `STEM-1.EXT`, `STEM-2.EXT`, … beside it.
+pub fn part_path(file: &Path, part: usize) -> PathBuf {
+    if part == 0 {
+        return file.to_path_buf();
+    }
+    let stem = file.file_stem().unwrap_or_default().to_string_lossy();
+    let name = match file.extension() {
+        Some(ext) => format!("{stem}-{part}.{}", ext.to_string_lossy()),
+        None => format!("{stem}-{part}"),
+    };
+    file.with_file_name(name)
+}
+
+/// The MCAP recording, written in parts.
+struct Recording {
+    file: PathBuf,
+    part: usize,
+    /// The open part's writer (`None` once closed).
+    writer: Option<McapWriterHandle<BufWriter<File>>>,
+    opened: Instant,
+    /// A part's length; `None`: one part.
+    split: Option<Duration>,
+    metadata: BTreeMap<String, String>,
+    data_dir: PathBuf,
+    /// The outcome records already written (each goes into the part that was open when its
+    /// episode ended).
+    outcomes_written: BTreeSet<String>,
+}
+
+impl Recording {
+    /// Creates the first part, `file`.
+    fn start(config: &Config, context: &Arc<Context>, file: &Path) -> anyhow::Result<Self> {
+        let seconds = config.recording.split_seconds;
+        let metadata = metadata(config)?;
+        Ok(Self {
+            writer: Some(Self::open(context, file, &metadata)?),
+            file: file.to_path_buf(),
+            part: 0,
+            opened: Instant::now(),
+            split: (seconds > 0).then(|| Duration::from_secs(seconds)),
+            metadata,
+            data_dir: config.data_dir.clone(),
+            outcomes_written: BTreeSet::new(),
+        })
+    }
+
+    fn open(
+        context: &Arc<Context>,
+        path: &Path,
+        metadata: &BTreeMap<String, String>,
+    ) -> anyhow::Result<McapWriterHandle<BufWriter<File>>> {
+        let writer = context
+            .mcap_writer()
+            .create_new_buffered_file(path)
+            .with_context(|| format!("creating the recording {}", path.display()))?;
+        writer
+            .write_metadata("matchingd", metadata.clone())
+            .map_err(|e| anyhow::anyhow!("writing {}'s metadata: {e}", path.display()))?;
+        Ok(writer)
+    }
+
+    /// Whether the open part has run its length.
+    fn due(&self) -> bool {
+        self.split
+            .is_some_and(|split| self.opened.elapsed() >= split)
+    }
+
+    /// Closes the open part and opens the next.
+    fn next_part(&mut self, context: &Arc<Context>) -> anyhow::Result<()> {
+        let next = part_path(&self.file, self.part + 1);
+        let writer = Self::open(context, &next, &self.metadata)?;
+        if let Some(done) = self.writer.replace(writer) {
+            self.finish(done)?;
+        }
+        self.part += 1;
+        self.opened = Instant::now();
+        tracing::info!(file = %next.display(), part = self.part, "recorder: a new part");
+        Ok(())
+    }
+
+    /// Writes the outcomes not yet written into `writer`'s part, and closes it.
+    fn finish(&mut self, writer: McapWriterHandle<BufWriter<File>>) -> anyhow::Result<()> {
+        let path = part_path(&self.file, self.part);
+        for (name, record) in outcome_metadata(&self.data_dir)? {
+            if self.outcomes_written.insert(name.clone()) {
+                writer
+                    .write_metadata(&name, record)
+                    .map_err(|e| anyhow::anyhow!("writing {}'s {name}: {e}", path.display()))?;
+            }
         }
         writer
             .close()
             .map_err(|e| anyhow::anyhow!("closing the recording {}: {e}", path.display()))?;
+        Ok(())
     }
-    Ok(())
+
+    /// Closes the last part.
+    fn close(mut self) -> anyhow::Result<()> {
+        match self.writer.take() {
+            Some(writer) => self.finish(writer),
+            None => Ok(()),
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_first_part_is_the_file_itself_and_later_parts_are_numbered_beside_it() {
+        let file = Path::new("/data/run.mcap");
+        assert_eq!(part_path(file, 0), file);
+        assert_eq!(part_path(file, 1), Path::new("/data/run-1.mcap"));
+        assert_eq!(part_path(file, 12), Path::new("/data/run-12.mcap"));
+        assert_eq!(part_path(Path::new("rec"), 2), Path::new("rec-2"));
+    }
 }

@@ -141,8 +141,10 @@ pub struct SoakReport {
     pub late_commands: u64,
     /// Setpoint jumps (see `fault_cmd`).
     pub setpoint_jumps: usize,
-    /// The recording's size at the end, bytes.
+    /// The recording's size at the end, all its parts together, bytes.
     pub recording_bytes: u64,
+    /// The recording's parts (`recording.split-seconds`).
+    pub recording_parts: usize,
     /// Each process's samples and slopes.
     pub trends: Vec<Trend>,
 }
@@ -208,6 +210,11 @@ pub fn run(options: &SoakOptions) -> anyhow::Result<SoakReport> {
     }
     sample_all(&watch, daemon.pid(), minutes(Instant::now()), &mut samples);
     bar.finish();
+    // The size of each part of the recording.
+    let parts: Vec<u64> = (0..)
+        .map_while(|part| std::fs::metadata(crate::recorder::part_path(&recording, part)).ok())
+        .map(|m| m.len())
+        .collect();
     let report = SoakReport {
         minutes: minutes(Instant::now()),
         episodes,
@@ -224,7 +231,8 @@ pub fn run(options: &SoakOptions) -> anyhow::Result<SoakReport> {
             .collect(),
         late_commands: watch.late_commands(),
         setpoint_jumps: watch.setpoint_jumps().0,
-        recording_bytes: std::fs::metadata(&recording).map_or(0, |m| m.len()),
+        recording_bytes: parts.iter().sum(),
+        recording_parts: parts.len(),
         trends: PROCESSES
             .iter()
             .map(|(code, name)| {
@@ -261,7 +269,7 @@ fn sample_all(
 /// The report as a table.
 fn table(report: &SoakReport) -> String {
     let mut md = format!(
-        "{:.1} minutes: {}/{} episodes succeeded, {} demos pushed, restarts {:?}, {} late commands, {} setpoint jumps, recording {:.0} MB\n\n| process | RSS first / last (MiB) | RSS slope (KiB/min) | fds first / last | fds slope (/min) | samples |\n|---|---|---|---|---|---|\n",
+        "{:.1} minutes: {}/{} episodes succeeded, {} demos pushed, restarts {:?}, {} late commands, {} setpoint jumps, recording {:.0} MB in {} parts\n\n| process | RSS first / last (MiB) | RSS slope (KiB/min) | fds first / last | fds slope (/min) | samples |\n|---|---|---|---|---|---|\n",
         report.minutes,
         report.successes,
         report.episodes,
@@ -269,7 +277,8 @@ fn table(report: &SoakReport) -> String {
         report.restarts,
         report.late_commands,
         report.setpoint_jumps,
-        report.recording_bytes as f64 / 1e6
+        report.recording_bytes as f64 / 1e6,
+        report.recording_parts
     );
     for t in &report.trends {
         let (first, last) = (t.samples.first(), t.samples.last());
