@@ -377,20 +377,30 @@ fn a_killed_policy_is_restarted_and_no_command_outlives_its_deadline() {
 }
 
 /// The pid of `role`'s process once one other than `old` beats in episode `episode_id`.
-fn rejoined(client: &Client, role: u32, old: u32, episode_id: u64, wait: Duration) -> Option<u32> {
+/// The pid of `role`'s successor of process `old` once it beats in episode `episode_id`; an error
+/// when it beats in another episode first (while it loads, a role rejoining the running episode
+/// says so: "no episode" would tell a client the episode had ended) or never rejoins.
+fn rejoined(
+    client: &Client,
+    role: u32,
+    old: u32,
+    episode_id: u64,
+    wait: Duration,
+) -> Result<u32, String> {
     let started = Instant::now();
     while started.elapsed() < wait {
         let beat = client
             .status()
             .unwrap()
             .into_iter()
-            .find(|b| b.role == role && b.pid != old && b.episode_id == episode_id);
-        if let Some(b) = beat {
-            return Some(b.pid);
+            .find(|b| b.role == role && b.pid != old);
+        match beat {
+            Some(b) if b.episode_id == episode_id => return Ok(b.pid),
+            Some(b) => return Err(format!("it beat in episode {} first", b.episode_id)),
+            None => std::thread::sleep(Duration::from_millis(5)),
         }
-        std::thread::sleep(Duration::from_millis(20));
     }
-    None
+    Err("it never beat again".into())
 }
 
 #[test]
@@ -411,10 +421,9 @@ fn a_killed_matcher_or_planner_rejoins_the_running_episode_and_the_task_succeeds
             rustix::process::Signal::KILL,
         )
         .unwrap();
-        assert!(
-            rejoined(&s.client, role, pid, 4, Duration::from_secs(20)).is_some(),
-            "the restarted {name} did not rejoin episode 4"
-        );
+        if let Err(e) = rejoined(&s.client, role, pid, 4, Duration::from_secs(20)) {
+            panic!("the restarted {name} did not rejoin episode 4: {e}");
+        }
     }
     let mut success = false;
     while started.elapsed() < Duration::from_secs(90) && !success {
@@ -542,7 +551,7 @@ fn a_killed_simulator_ends_its_episode_instead_of_leaving_it_hanging() {
     .unwrap();
     // The restarted simulator's world is reset: it stops the episode, and every role leaves it.
     assert!(
-        rejoined(&s.client, role::SIM, sim, 0, Duration::from_secs(20)).is_some(),
+        rejoined(&s.client, role::SIM, sim, 0, Duration::from_secs(20)).is_ok(),
         "no restarted simulator"
     );
     let started = Instant::now();
