@@ -486,6 +486,12 @@ impl SetpointCheck {
                 && (p - m).length() > self.max_speed_m_s * period * 2.0 + 2e-3
             {
                 self.jumps += 1;
+                tracing::warn!(
+                    sequence,
+                    commanded = ?p,
+                    measured = ?m,
+                    "setpoint jump: a command after a gap away from the measured pose"
+                );
             }
         } else if let [(s0, p0), (s1, p1)] = self.recent[..] {
             let dt1 = (s1 - s0) as f32 * period;
@@ -493,9 +499,24 @@ impl SetpointCheck {
             let dv = ((p - p1) / dt2 - (p1 - p0) / dt1).length();
             let dt = 0.5 * (dt1 + dt2);
             self.max_acceleration = self.max_acceleration.max(dv / dt);
+            if dv / dt > self.max_acceleration_m_s2 * 1.01 {
+                tracing::debug!(
+                    sequence,
+                    positions = ?[p0, p1, p],
+                    acceleration_m_s2 = dv / dt,
+                    "commanded acceleration above the limit"
+                );
+            }
             // The planner's own bound (its controller's property test): a·dt + 2 mm/s.
             if dv > self.max_acceleration_m_s2 * dt + 2e-3 {
                 self.jumps += 1;
+                tracing::warn!(
+                    sequence,
+                    previous = ?[s0, s1],
+                    positions = ?[p0, p1, p],
+                    acceleration_m_s2 = dv / dt,
+                    "setpoint jump: a velocity change above the acceleration limit"
+                );
             }
             self.recent.remove(0);
         }

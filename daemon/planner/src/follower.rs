@@ -206,4 +206,38 @@ mod tests {
         assert!(rotation_angle_between(f.pose().rotation, target.rotation) < 1e-3);
         assert!(f.settled_on(&target));
     }
+
+    /// Heading down at the table (the default workspace's floor, z = 0) and sideways at once, as
+    /// a grasp low on an object does: the braking onto the floor and the sideways motion share
+    /// one acceleration budget, step by step (a fault benchmark found 2.48 m/s² here).
+    #[test]
+    fn braking_onto_the_floor_while_moving_sideways_stays_within_the_acceleration_limit() {
+        let limits = Limits::default();
+        let dt = 0.01;
+        let (min, max) = (Vec3::new(-0.1, -0.7, 0.0), Vec3::new(1.1, 0.7, 1.0));
+        let start = Pose3::from_parts(Vec3::new(0.47, -0.07, 0.06), Quat::IDENTITY);
+        // A reference sweeping sideways on the table and 2 cm under it.
+        for depth in [0.0, -0.02] {
+            let mut f = CartesianFollower::new(start, limits).within(min, max);
+            let mut last = f.pose().translation;
+            let mut last_v = Vec3::ZERO;
+            for k in 0..150 {
+                let t = k as f32 * dt;
+                let reference = Pose3::from_parts(
+                    Vec3::new(0.47 - 0.05 * t, -0.07 - 0.2 * t, depth),
+                    Quat::IDENTITY,
+                );
+                let p = f.step(&reference, dt).translation;
+                let v = (p - last) / dt;
+                let change = (v - last_v).length();
+                assert!(
+                    change <= limits.max_acceleration_m_s2 * dt * 1.001,
+                    "step {k}: the velocity changed by {change} m/s ({} m/s²) at {p}",
+                    change / dt
+                );
+                assert!(p.z >= 0.0, "step {k}: below the floor at {p}");
+                (last, last_v) = (p, v);
+            }
+        }
+    }
 }
