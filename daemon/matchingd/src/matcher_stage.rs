@@ -36,9 +36,9 @@ pub struct MatcherStage {
 
 impl MatcherStage {
     /// The stage of `config`: unfinished uploads of an earlier run removed, the persisted demos
-    /// loaded (one that does not load is skipped with an error), and the episode a previous
-    /// matcher left running rejoined.
-    pub fn open(config: &Config) -> anyhow::Result<Self> {
+    /// loaded (one that does not load is skipped with an error), and `rejoining`, the episode a
+    /// previous matcher left running (`episode_store::load`), rejoined.
+    pub fn open(config: &Config, rejoining: Option<&ActiveEpisode>) -> anyhow::Result<Self> {
         let demo_dir = config.data_dir.join("demos");
         let orphans = remove_partials(&demo_dir);
         if orphans > 0 {
@@ -67,7 +67,7 @@ impl MatcherStage {
             "matcher: demos loaded"
         );
         // Restarted mid-episode: the episode goes on, matched again on its next frame.
-        if let Some(active) = episode_store::load(&config.data_dir) {
+        if let Some(active) = rejoining {
             match session.start_episode(active.episode_id, &active.demo_ids) {
                 Ok(()) => tracing::info!(
                     episode = active.episode_id,

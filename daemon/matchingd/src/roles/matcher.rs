@@ -57,10 +57,10 @@ pub fn run(config: &Config) -> anyhow::Result<()> {
     let mut heart = Heart::new(&services, role::MATCHER)?;
     // Many persisted demos take a while to load: the heart beats meanwhile, in the running
     // episode a restarted matcher is rejoining (not "none": the episode has not ended).
-    let rejoining = crate::episode_store::load(&config.data_dir).map(|a| a.episode_id);
-    heart.set(rejoining.unwrap_or(0), 0, 0);
+    let rejoining = crate::episode_store::load(&config.data_dir);
+    heart.set(rejoining.as_ref().map_or(0, |a| a.episode_id), 0, 0);
     let mut stage = heart.step(true, "loading the demos", slow_step_limit, || {
-        MatcherStage::open(config)
+        MatcherStage::open(config, rejoining.as_ref())
     })??;
 
     let waitset = waitset()?;
