@@ -1553,3 +1553,140 @@ fn the_live_view_serves_every_recorded_channel_to_a_foxglove_client() {
     }
     drop(s);
 }
+
+/// The shared-memory segments (files under `/dev/shm`) whose names start with `prefix`.
+fn segments(prefix: &str) -> Vec<PathBuf> {
+    std::fs::read_dir("/dev/shm")
+        .unwrap()
+        .flatten()
+        .filter(|e| e.file_name().to_string_lossy().starts_with(prefix))
+        .map(|e| e.path())
+        .collect()
+}
+
+#[test]
+fn a_daemon_killed_while_creating_its_services_does_not_hang_the_next_start() {
+    // Its own iceoryx2 root and prefix (iceoryx2 reads `config/iceoryx2.toml` from the working
+    // directory first), so that no other test's node cleans up the dead nodes made here.
+    let dir = tempfile::tempdir().unwrap();
+    let prefix = format!("iox2hang{}_", std::process::id());
+    std::fs::create_dir_all(dir.path().join("config")).unwrap();
+    std::fs::write(
+        dir.path().join("config/iceoryx2.toml"),
+        format!(
+            "[global]\nroot-path = \"{}/iox/\"\nprefix = \"{prefix}\"\n",
+            dir.path().display()
+        ),
+    )
+    .unwrap();
+    let config = Config {
+        instance: format!("test-hang-{}", std::process::id()),
+        data_dir: dir.path().join("data"),
+        supervisor: matchingd::config::SupervisorConfig {
+            roles: vec![Role::Sim],
+            ..Default::default()
+        },
+        ..Config::default()
+    };
+    let path = dir.path().join("matchingd.toml");
+    std::fs::write(&path, toml_of(&config).unwrap()).unwrap();
+    let exe = matchingd_e2e::matchingd();
+    // `status` succeeds once a role answers; a status whose own node hangs counts as not yet.
+    let serving = || {
+        let mut status = std::process::Command::new(exe)
+            .args(["status", "--config"])
+            .arg(&path)
+            .current_dir(dir.path())
+            .stdout(std::process::Stdio::null())
+            .spawn()
+            .unwrap();
+        let until = Instant::now() + Duration::from_secs(10);
+        while Instant::now() < until {
+            if let Some(s) = status.try_wait().unwrap() {
+                return s.success();
+            }
+            std::thread::sleep(Duration::from_millis(50));
+        }
+        status.kill().ok();
+        status.wait().ok();
+        false
+    };
+    // Each daemon in a process group of its own: one SIGKILL ends the supervisor and its role.
+    let log = dir.path().join("daemon.log");
+    let start = || {
+        use std::os::unix::process::CommandExt;
+        std::process::Command::new(exe)
+            .args(["run", "--config"])
+            .arg(&path)
+            .current_dir(dir.path())
+            .process_group(0)
+            .stderr(std::fs::File::create(&log).unwrap())
+            .spawn()
+            .unwrap()
+    };
+    let kill_group = |daemon: &std::process::Child| {
+        let group = rustix::process::Pid::from_raw(daemon.id() as i32).unwrap();
+        rustix::process::kill_process_group(group, rustix::process::Signal::KILL).ok();
+    };
+    let wait_serving = |daemon: &mut std::process::Child| {
+        let until = Instant::now() + Duration::from_secs(60);
+        while Instant::now() < until {
+            if serving() {
+                return true;
+            }
+            assert!(daemon.try_wait().unwrap().is_none(), "the daemon exited");
+        }
+        false
+    };
+    let mut first = start();
+    assert!(wait_serving(&mut first), "the first daemon never served");
+    // SIGKILL leaves the supervisor's and the role's nodes dead; emptying their services'
+    // segments, write-only as iceoryx2 creates them, leaves what a kill between `shm_open` and
+    // `ftruncate` leaves.
+    kill_group(&first);
+    first.wait().unwrap();
+    std::thread::sleep(Duration::from_millis(500));
+    let emptied: Vec<PathBuf> = segments(&prefix)
+        .into_iter()
+        .filter(|p| p.to_string_lossy().ends_with(".dynamic"))
+        .collect();
+    assert!(!emptied.is_empty(), "no service segment of {prefix} left");
+    for segment in &emptied {
+        let file = std::fs::OpenOptions::new()
+            .write(true)
+            .open(segment)
+            .unwrap();
+        file.set_len(0).unwrap();
+        file.set_modified(std::time::SystemTime::now() - Duration::from_secs(10))
+            .unwrap();
+        use std::os::unix::fs::PermissionsExt;
+        std::fs::set_permissions(segment, std::fs::Permissions::from_mode(0o200)).unwrap();
+    }
+    let mut second = start();
+    let served = wait_serving(&mut second);
+    if !served {
+        kill_group(&second);
+    }
+    rustix::process::kill_process(
+        rustix::process::Pid::from_raw(second.id() as i32).unwrap(),
+        rustix::process::Signal::TERM,
+    )
+    .ok();
+    let until = Instant::now() + Duration::from_secs(15);
+    while Instant::now() < until && second.try_wait().unwrap().is_none() {
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    let ended = second.try_wait().unwrap();
+    kill_group(&second);
+    second.wait().unwrap();
+    let log = std::fs::read_to_string(&log).unwrap();
+    for segment in segments(&prefix) {
+        std::fs::remove_file(segment).ok();
+    }
+    assert!(served, "the second daemon never served: {log}");
+    assert!(
+        ended.is_some_and(|s| s.success()),
+        "the second daemon did not stop on SIGTERM ({ended:?}): {log}"
+    );
+    assert!(log.contains("never sized"), "{log}");
+}

@@ -38,6 +38,55 @@ pub fn clean_stale_nodes() -> usize {
     removed
 }
 
+/// Where Linux keeps POSIX shared memory (`shm_open`'s objects) as files.
+const SHM_DIR: &str = "/dev/shm";
+
+/// How old an unsized segment must be to count as abandoned: far longer than a live creator
+/// takes between `shm_open` and `ftruncate`, and shorter than the restart backoff.
+const UNSIZED_SEGMENT_MIN_AGE: Duration = Duration::from_millis(100);
+
+/// Removes the iceoryx2 segments under [`SHM_DIR`] that their creator never sized; returns how
+/// many. A process killed between iceoryx2's `shm_open` and `ftruncate` leaves one, and iceoryx2
+/// 0.10, cleaning up that process's dead node as root, retries opening the empty segment
+/// forever: every later node's creation and drop would hang (the daemon at its start, a
+/// restarted role before its first beat).
+fn remove_abandoned_segments() -> usize {
+    let prefix = iceoryx2::config::Config::global_config().global.prefix;
+    remove_unsized_segments(
+        Path::new(SHM_DIR),
+        &prefix.to_string(),
+        UNSIZED_SEGMENT_MIN_AGE,
+    )
+}
+
+/// Removes the empty files in `shm_dir` whose names start with `prefix` and that were last
+/// modified at least `min_age` ago; returns how many.
+fn remove_unsized_segments(shm_dir: &Path, prefix: &str, min_age: Duration) -> usize {
+    let Ok(entries) = std::fs::read_dir(shm_dir) else {
+        return 0;
+    };
+    let mut removed = 0;
+    for entry in entries.flatten() {
+        let name = entry.file_name();
+        let Ok(meta) = entry.metadata() else {
+            continue;
+        };
+        let abandoned = meta.is_file()
+            && meta.len() == 0
+            && name.to_string_lossy().starts_with(prefix)
+            && meta
+                .modified()
+                .ok()
+                .and_then(|t| t.elapsed().ok())
+                .is_some_and(|age| age >= min_age);
+        if abandoned && std::fs::remove_file(entry.path()).is_ok() {
+            tracing::warn!(segment = %name.to_string_lossy(), "supervisor: removed an iceoryx2 segment its creator never sized (it died creating it)");
+            removed += 1;
+        }
+    }
+    removed
+}
+
 struct Managed {
     name: Role,
     child: Option<Child>,
@@ -83,6 +132,7 @@ pub fn run(config: &Config, config_path: &Path, record: Option<&Path>) -> anyhow
         .context("installing the SIGTERM handler")?;
     signal_hook::flag::register(signal_hook::consts::SIGINT, Arc::clone(&stop))
         .context("installing the SIGINT handler")?;
+    remove_abandoned_segments();
     let stale = clean_stale_nodes();
     if stale > 0 {
         tracing::info!(
@@ -185,6 +235,9 @@ pub fn run(config: &Config, config_path: &Path, record: Option<&Path>) -> anyhow
                     m.restarts = 0;
                 }
             } else if m.restart_at.is_some_and(|t| now >= t) {
+                // The role may have died creating a service: its successor's node would hang
+                // cleaning up after it.
+                remove_abandoned_segments();
                 match spawn(m.name, config_path, m.total_restarts) {
                     Ok(child) => {
                         tracing::info!(role = %m.name, restarts = m.restarts, "supervisor: role restarted");
@@ -234,4 +287,39 @@ pub fn run(config: &Config, config_path: &Path, record: Option<&Path>) -> anyhow
         }
     }
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    #![allow(clippy::unwrap_used)]
+
+    use std::time::{Duration, SystemTime};
+
+    use super::remove_unsized_segments;
+
+    #[test]
+    fn only_old_empty_segments_of_the_prefix_are_removed() {
+        let dir = tempfile::tempdir().unwrap();
+        let old = SystemTime::now() - Duration::from_secs(5);
+        let make = |name: &str, len: u64, modified: SystemTime| {
+            let file = std::fs::File::create(dir.path().join(name)).unwrap();
+            file.set_len(len).unwrap();
+            file.set_modified(modified).unwrap();
+        };
+        make("iox2_a.dynamic", 0, old);
+        make("iox2_b.dynamic", 0, SystemTime::now());
+        make("iox2_c.dynamic", 4096, old);
+        make("other_d.dynamic", 0, old);
+        let removed = remove_unsized_segments(dir.path(), "iox2_", Duration::from_secs(1));
+        assert_eq!(removed, 1);
+        let mut left: Vec<String> = std::fs::read_dir(dir.path())
+            .unwrap()
+            .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+            .collect();
+        left.sort();
+        assert_eq!(
+            left,
+            ["iox2_b.dynamic", "iox2_c.dynamic", "other_d.dynamic"]
+        );
+    }
 }
