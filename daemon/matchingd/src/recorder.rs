@@ -578,6 +578,34 @@ pub fn part_path(file: &Path, part: usize) -> PathBuf {
     file.with_file_name(name)
 }
 
+/// The files in `file`'s folder that are later parts of the recording `file` ([`part_path`] of
+/// a part ≥ 1), in the parts' order.
+fn existing_later_parts(file: &Path) -> Vec<PathBuf> {
+    let folder = match file.parent() {
+        Some(parent) if !parent.as_os_str().is_empty() => parent,
+        _ => Path::new("."),
+    };
+    let Ok(entries) = std::fs::read_dir(folder) else {
+        return Vec::new();
+    };
+    let stem = format!(
+        "{}-",
+        file.file_stem().unwrap_or_default().to_string_lossy()
+    );
+    let mut found: Vec<(usize, PathBuf)> = entries
+        .flatten()
+        .filter_map(|entry| {
+            let name = entry.file_name().to_string_lossy().into_owned();
+            let number = name.strip_prefix(&stem)?.split('.').next()?;
+            let part = number.parse::<usize>().ok().filter(|&part| part >= 1)?;
+            let path = part_path(file, part);
+            (path.file_name() == Some(entry.file_name().as_os_str())).then_some((part, path))
+        })
+        .collect();
+    found.sort();
+    found.into_iter().map(|(_, path)| path).collect()
+}
+
 /// The MCAP recording, written in parts.
 struct Recording {
     file: PathBuf,
@@ -598,6 +626,19 @@ impl Recording {
     /// Creates the first part, `file`.
     fn start(config: &Config, context: &Arc<Context>, file: &Path) -> anyhow::Result<Self> {
         let seconds = config.recording.split_seconds;
+        // Refused here rather than when the part is due, which would stop the running daemon.
+        let later = existing_later_parts(file);
+        if seconds > 0
+            && let Some(first) = later.first()
+        {
+            anyhow::bail!(
+                "the recording {} would go on in {}, which exists already ({} such part files): \
+                 move them away or record to another file",
+                file.display(),
+                first.display(),
+                later.len()
+            );
+        }
         let metadata = metadata(config)?;
         Ok(Self {
             writer: Some(Self::open(context, file, &metadata)?),
@@ -681,5 +722,64 @@ mod tests {
         assert_eq!(part_path(file, 1), Path::new("/data/run-1.mcap"));
         assert_eq!(part_path(file, 12), Path::new("/data/run-12.mcap"));
         assert_eq!(part_path(Path::new("rec"), 2), Path::new("rec-2"));
+    }
+
+    #[test]
+    fn only_files_named_as_later_parts_of_the_recording_are_found() {
+        #![allow(clippy::unwrap_used)]
+        let dir = tempfile::tempdir().unwrap();
+        for name in [
+            "run.mcap",
+            "run-2.mcap",
+            "run-10.mcap",
+            "run-02.mcap",
+            "run-0.mcap",
+            "run-x.mcap",
+            "run-3.txt",
+            "other-1.mcap",
+        ] {
+            std::fs::write(dir.path().join(name), b"").unwrap();
+        }
+        let file = dir.path().join("run.mcap");
+        assert_eq!(
+            existing_later_parts(&file),
+            [
+                dir.path().join("run-2.mcap"),
+                dir.path().join("run-10.mcap")
+            ]
+        );
+        assert!(existing_later_parts(&dir.path().join("fresh.mcap")).is_empty());
+    }
+
+    #[test]
+    fn a_recording_that_would_go_on_in_an_existing_part_is_refused_at_its_start() {
+        #![allow(clippy::unwrap_used)]
+        let dir = tempfile::tempdir().unwrap();
+        std::fs::write(dir.path().join("run-3.mcap"), b"an earlier run").unwrap();
+        let file = dir.path().join("run.mcap");
+        let refused = Recording::start(&Config::default(), &Context::new(), &file)
+            .err()
+            .unwrap()
+            .to_string();
+        assert!(
+            refused.contains("run-3.mcap") && refused.contains("exists already"),
+            "{refused}"
+        );
+        assert!(!file.exists());
+        assert_eq!(
+            std::fs::read(dir.path().join("run-3.mcap")).unwrap(),
+            b"an earlier run"
+        );
+        // One part only: nothing later can be overwritten.
+        let one_part = Config {
+            recording: crate::config::RecordingConfig { split_seconds: 0 },
+            data_dir: dir.path().join("data"),
+            ..Config::default()
+        };
+        Recording::start(&one_part, &Context::new(), &file)
+            .unwrap()
+            .close()
+            .unwrap();
+        assert!(file.exists());
     }
 }
