@@ -54,6 +54,8 @@ pub struct Heart {
     beat: Heartbeat,
     drops: DropCounts,
     parent: Option<rustix::process::Pid>,
+    /// When the last beat was sent.
+    last_beat: Instant,
 }
 
 impl Heart {
@@ -72,6 +74,7 @@ impl Heart {
             },
             drops: DropCounts::default(),
             parent: rustix::process::getppid(),
+            last_beat: Instant::now(),
         })
     }
 
@@ -168,7 +171,19 @@ impl Heart {
         }
         self.beat.header = MessageHeader::new(self.beat.header.sequence + 1, monotonic_nanos());
         self.beat.dropped_by_reason = self.drops.by_reason();
-        Ok(self.sender.send(self.beat)?)
+        self.sender.send(self.beat)?;
+        self.last_beat = Instant::now();
+        Ok(())
+    }
+
+    /// Beats when the last beat is [`HEARTBEAT_PERIOD`] old or older: for a role working
+    /// through a backlog of messages before its heartbeat timer's event comes round, so the
+    /// supervisor never finds it silent while it works.
+    pub fn beat_if_due(&mut self) -> anyhow::Result<()> {
+        if self.last_beat.elapsed() >= HEARTBEAT_PERIOD {
+            self.beat()?;
+        }
+        Ok(())
     }
 
     /// Runs one step of the role's work, `what`: here when it is quick; when `slow` (it may
@@ -276,6 +291,23 @@ mod tests {
             .step(true, "a quick step", Duration::from_secs(1), || ())
             .unwrap();
         assert!(started.elapsed() < HEARTBEAT_PERIOD * 3 / 4);
+    }
+
+    #[test]
+    fn a_beat_is_due_a_heartbeat_period_after_the_last() {
+        let instance = format!("beat-due-test-{}", std::process::id());
+        let services = Services::new(&instance, "beat-due-test").unwrap();
+        let subscriber = services
+            .subscriber::<Heartbeat>(names::HEARTBEAT, 64)
+            .unwrap();
+        let mut heart = Heart::new(&services, 3).unwrap();
+        heart.beat().unwrap();
+        heart.beat_if_due().unwrap();
+        assert_eq!(beats(&subscriber), 1, "a beat just sent is not due again");
+        std::thread::sleep(HEARTBEAT_PERIOD);
+        heart.beat_if_due().unwrap();
+        heart.beat_if_due().unwrap();
+        assert_eq!(beats(&subscriber), 1, "one beat a period old is due, once");
     }
 
     #[test]

@@ -152,7 +152,8 @@ pub fn run(config: &Config) -> anyhow::Result<()> {
                         sequence,
                     ))?;
                 }
-                Ok(())
+                // A backlog of slow frames must not outlast the supervisor's heartbeat timeout.
+                heart.beat_if_due()
             })?;
         }
         if id.has_event_from(&heart_guard) {
