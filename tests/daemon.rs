@@ -1554,6 +1554,21 @@ fn the_live_view_serves_every_recorded_channel_to_a_foxglove_client() {
     drop(s);
 }
 
+/// `child`'s exit status once it has exited, waiting at most `limit`; `None` while it runs.
+fn exit_within(
+    child: &mut std::process::Child,
+    limit: Duration,
+) -> Option<std::process::ExitStatus> {
+    let until = Instant::now() + limit;
+    loop {
+        let exited = child.try_wait().unwrap();
+        if exited.is_some() || Instant::now() >= until {
+            return exited;
+        }
+        std::thread::sleep(Duration::from_millis(50));
+    }
+}
+
 /// The shared-memory segments (files under `/dev/shm`) whose names start with `prefix`.
 fn segments(prefix: &str) -> Vec<PathBuf> {
     std::fs::read_dir("/dev/shm")
@@ -1600,16 +1615,12 @@ fn a_daemon_killed_while_creating_its_services_does_not_hang_the_next_start() {
             .stdout(std::process::Stdio::null())
             .spawn()
             .unwrap();
-        let until = Instant::now() + Duration::from_secs(10);
-        while Instant::now() < until {
-            if let Some(s) = status.try_wait().unwrap() {
-                return s.success();
-            }
-            std::thread::sleep(Duration::from_millis(50));
+        let exited = exit_within(&mut status, Duration::from_secs(10));
+        if exited.is_none() {
+            status.kill().ok();
+            status.wait().ok();
         }
-        status.kill().ok();
-        status.wait().ok();
-        false
+        exited.is_some_and(|s| s.success())
     };
     // Each daemon in a process group of its own: one SIGKILL ends the supervisor and its role.
     let log = dir.path().join("daemon.log");
@@ -1672,11 +1683,7 @@ fn a_daemon_killed_while_creating_its_services_does_not_hang_the_next_start() {
         rustix::process::Signal::TERM,
     )
     .ok();
-    let until = Instant::now() + Duration::from_secs(15);
-    while Instant::now() < until && second.try_wait().unwrap().is_none() {
-        std::thread::sleep(Duration::from_millis(50));
-    }
-    let ended = second.try_wait().unwrap();
+    let ended = exit_within(&mut second, Duration::from_secs(15));
     kill_group(&second);
     second.wait().unwrap();
     let log = std::fs::read_to_string(&log).unwrap();

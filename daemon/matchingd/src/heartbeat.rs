@@ -239,25 +239,30 @@ impl Heart {
 mod tests {
     use super::*;
 
+    /// A subscriber to the heartbeats.
+    type Beats =
+        iceoryx2::port::subscriber::Subscriber<matching_client::services::Svc, Heartbeat, ()>;
+
     /// Heartbeats of `subscriber` received so far.
-    fn beats(
-        subscriber: &iceoryx2::port::subscriber::Subscriber<
-            matching_client::services::Svc,
-            Heartbeat,
-            (),
-        >,
-    ) -> usize {
+    fn beats(subscriber: &Beats) -> usize {
         std::iter::from_fn(|| subscriber.receive().unwrap()).count()
+    }
+
+    /// A heart on an instance of its own (`name`) and a subscriber to its beats; the services
+    /// come back too, to be kept open while they are used.
+    fn listened_heart(name: &str) -> (Services, Beats, Heart) {
+        let instance = format!("{name}-{}", std::process::id());
+        let services = Services::new(&instance, name).unwrap();
+        let subscriber = services
+            .subscriber::<Heartbeat>(names::HEARTBEAT, 64)
+            .unwrap();
+        let heart = Heart::new(&services, 3).unwrap();
+        (services, subscriber, heart)
     }
 
     #[test]
     fn a_slow_step_keeps_the_heart_beating_until_its_limit() {
-        let instance = format!("beat-test-{}", std::process::id());
-        let services = Services::new(&instance, "beat-test").unwrap();
-        let subscriber = services
-            .subscriber::<Heartbeat>(names::HEARTBEAT, 64)
-            .unwrap();
-        let mut heart = Heart::new(&services, 3).unwrap();
+        let (_services, subscriber, mut heart) = listened_heart("beat-test");
         let mut borrowed = vec![1u32, 2, 3];
 
         // 0.6 s of work, 6 heartbeat periods: beats all along, and the work's borrow and
@@ -295,12 +300,7 @@ mod tests {
 
     #[test]
     fn a_beat_is_due_a_heartbeat_period_after_the_last() {
-        let instance = format!("beat-due-test-{}", std::process::id());
-        let services = Services::new(&instance, "beat-due-test").unwrap();
-        let subscriber = services
-            .subscriber::<Heartbeat>(names::HEARTBEAT, 64)
-            .unwrap();
-        let mut heart = Heart::new(&services, 3).unwrap();
+        let (_services, subscriber, mut heart) = listened_heart("beat-due-test");
         heart.beat().unwrap();
         heart.beat_if_due().unwrap();
         assert_eq!(beats(&subscriber), 1, "a beat just sent is not due again");

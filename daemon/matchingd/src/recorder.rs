@@ -627,10 +627,12 @@ impl Recording {
     fn start(config: &Config, context: &Arc<Context>, file: &Path) -> anyhow::Result<Self> {
         let seconds = config.recording.split_seconds;
         // Refused here rather than when the part is due, which would stop the running daemon.
-        let later = existing_later_parts(file);
-        if seconds > 0
-            && let Some(first) = later.first()
-        {
+        let later = if seconds > 0 {
+            existing_later_parts(file)
+        } else {
+            Vec::new()
+        };
+        if let Some(first) = later.first() {
             anyhow::bail!(
                 "the recording {} would go on in {}, which exists already ({} such part files): \
                  move them away or record to another file",
