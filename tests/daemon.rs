@@ -48,6 +48,15 @@ fn start(name: &str) -> Setup {
 
 /// Starts a daemon on the default config as `adjust` (given the test's directory) leaves it.
 fn start_with(name: &str, adjust: impl FnOnce(&mut Config, &Path)) -> Setup {
+    launch(name, false, adjust)
+}
+
+/// [`start_with`], recording to `episode.mcap` in the test's directory (beside `data`).
+fn start_recorded(name: &str, adjust: impl FnOnce(&mut Config, &Path)) -> Setup {
+    launch(name, true, adjust)
+}
+
+fn launch(name: &str, record: bool, adjust: impl FnOnce(&mut Config, &Path)) -> Setup {
     let dir = tempfile::tempdir().unwrap();
     let mut config = Config {
         instance: format!("test-{name}-{}", std::process::id()),
@@ -63,7 +72,7 @@ fn start_with(name: &str, adjust: impl FnOnce(&mut Config, &Path)) -> Setup {
     config.planner.command_deadline_ms = 500;
     let path = dir.path().join("matchingd.toml");
     std::fs::write(&path, toml_of(&config).unwrap()).unwrap();
-    let record = (name == "episode").then(|| dir.path().join("episode.mcap"));
+    let record = record.then(|| dir.path().join("episode.mcap"));
     let daemon = Daemon::start(matchingd_e2e::matchingd(), &path, record.as_deref()).unwrap();
     let client = Client::connect(&config.instance)
         .unwrap()
@@ -87,7 +96,7 @@ fn start_with(name: &str, adjust: impl FnOnce(&mut Config, &Path)) -> Setup {
 #[test]
 fn a_demo_is_persisted_before_its_ack_and_the_baseline_succeeds_in_a_new_layout() {
     // The recording goes on in parts of 4 s: the episode spans several.
-    let mut s = start_with("episode", |c, _| c.recording.split_seconds = 4);
+    let mut s = start_recorded("episode", |c, _| c.recording.split_seconds = 4);
     assert!(s.daemon.pid() > 0);
     // run_episode records the expert demo in the reference layout, pushes it through the client,
     // starts the episode in the Layout-Easy layout and waits for the simulator's success predicate.
@@ -138,6 +147,8 @@ fn a_demo_is_persisted_before_its_ack_and_the_baseline_succeeds_in_a_new_layout(
         "/robot_state",
         "/keypoint_graph/nodes",
         "/action_chunk/poses",
+        "/scene_frame",
+        "/episode",
     ] {
         assert!(
             topics.contains(expected),
@@ -1026,22 +1037,14 @@ fn bad_scene_frames_are_dropped_and_counted_not_fatal() {
     );
 }
 
-#[test]
-fn the_capture_role_replays_a_recorded_task_set_as_scene_frames() {
+/// Runs the capture role (and a matcher) on `[capture]` `source` and `file`; asserts that it
+/// publishes 3 scene frames of 3 cameras, each of `points_per_camera` points per camera and
+/// some ground-truth anchors, and that the matcher drops none.
+fn capture_publishes_frames(source: &str, file: &Path, points_per_camera: usize) {
     let dir = tempfile::tempdir().unwrap();
-    let dataset = matching_sim::dataset::DatasetConfig {
-        sets: 1,
-        realisations: 1,
-        frames_per_trajectory: 4,
-        width: 32,
-        height: 24,
-        ..Default::default()
-    };
-    matching_sim::dataset::generate(&dataset, dir.path(), 1, &|_, _| {}).unwrap();
-    let file = dir.path().join(matching_sim::dataset::set_file_name(0));
-    let instance = format!("test-capture-{}", std::process::id());
+    let instance = format!("test-capture-{source}-{}", std::process::id());
     let config = format!(
-        "instance = {instance:?}\ndata-dir = {:?}\n[supervisor]\nroles = [\"capture\", \"matcher\"]\n[capture]\nfile = {:?}\n",
+        "instance = {instance:?}\ndata-dir = {:?}\n[supervisor]\nroles = [\"capture\", \"matcher\"]\n[capture]\nsource = {source:?}\nfile = {:?}\n",
         dir.path().join("data").display().to_string(),
         file.display().to_string()
     );
@@ -1071,7 +1074,7 @@ fn the_capture_role_replays_a_recorded_task_set_as_scene_frames() {
             assert_eq!(header.camera_count, 3);
             assert_eq!(
                 sample.payload().len(),
-                3 * 32 * 24 + header.anchor_points as usize
+                3 * points_per_camera + header.anchor_points as usize
             );
             assert!(
                 header.anchor_points > 0,
@@ -1084,6 +1087,186 @@ fn the_capture_role_replays_a_recorded_task_set_as_scene_frames() {
     assert_eq!(seen, 3, "the capture role published {seen} frames");
     let matcher = beats_of(&client, role::MATCHER, Duration::from_millis(300));
     assert_eq!(matcher.last().unwrap().dropped, 0);
+}
+
+#[test]
+fn the_capture_role_replays_a_recorded_task_set_as_scene_frames() {
+    let dir = tempfile::tempdir().unwrap();
+    let dataset = matching_sim::dataset::DatasetConfig {
+        sets: 1,
+        realisations: 1,
+        frames_per_trajectory: 4,
+        width: 32,
+        height: 24,
+        ..Default::default()
+    };
+    matching_sim::dataset::generate(&dataset, dir.path(), 1, &|_, _| {}).unwrap();
+    let file = dir.path().join(matching_sim::dataset::set_file_name(0));
+    capture_publishes_frames("file", &file, 32 * 24);
+}
+
+#[test]
+fn the_capture_role_replays_a_persisted_demo_as_scene_frames() {
+    let dir = tempfile::tempdir().unwrap();
+    let config = Config::default();
+    let frames = expert_demo(&config);
+    let mut writer = matchingd::demo_store::DemoWriter::create(dir.path(), 3).unwrap();
+    for frame in &frames {
+        writer.append(frame).unwrap();
+    }
+    let file = writer.finish().unwrap();
+    let s = &config.sim.scenario;
+    capture_publishes_frames("demo", &file, (s.width * s.height) as usize);
+}
+
+/// A recorded keypoint graph: its capture time (Unix nanoseconds) and its nodes' positions.
+type RecordedGraph = (u64, Vec<[f32; 3]>);
+
+/// The current keypoint graphs of a `run --record` file (every part), and the capture times of
+/// its scene frames.
+fn recorded_graphs(file: &Path) -> (Vec<RecordedGraph>, Vec<u64>) {
+    use foxglove::{Decode, messages::PointCloud};
+    let mut graphs = Vec::new();
+    let mut frames = Vec::new();
+    for part in (0..)
+        .map(|part| matchingd::recorder::part_path(file, part))
+        .take_while(|path| path.exists())
+    {
+        let bytes = std::fs::read(&part).unwrap();
+        for message in mcap::MessageStream::new(&bytes).unwrap() {
+            let message = message.unwrap();
+            match message.channel.topic.as_str() {
+                "/keypoint_graph/nodes" => {
+                    let cloud = PointCloud::decode(&message.data[..]).unwrap();
+                    let t = cloud.timestamp.unwrap();
+                    let nodes = cloud
+                        .data
+                        .chunks_exact(cloud.point_stride as usize)
+                        .map(|p| {
+                            [0, 4, 8].map(|o| f32::from_le_bytes(p[o..o + 4].try_into().unwrap()))
+                        })
+                        .collect();
+                    graphs.push((
+                        u64::from(t.sec()) * 1_000_000_000 + u64::from(t.nsec()),
+                        nodes,
+                    ));
+                }
+                "/scene_frame" => {
+                    let frame: matchingd::recorder::CapturedFrame =
+                        serde_json::from_slice(&message.data).unwrap();
+                    frames.push(frame.capture_unix_nanos);
+                }
+                _ => {}
+            }
+        }
+    }
+    (graphs, frames)
+}
+
+#[test]
+fn a_recorded_episode_played_back_through_the_pipeline_gives_the_live_keypoint_graphs() {
+    // On the robot (here the simulator): a demo episode, recorded.
+    let mut live = start_recorded("replay-live", |_, _| {});
+    let outcome = run_episode(&mut live.client, &live.config, 9, Duration::from_secs(120)).unwrap();
+    assert!(outcome.success, "the live episode failed");
+    let live_dir = live.data_dir.parent().unwrap().to_path_buf();
+    let live_demos = live.data_dir.join("demos");
+    drop(live.daemon);
+    let recording = live_dir.join("episode.mcap");
+
+    // On a laptop: no simulator; the capture role plays the recording back through the
+    // matcher, policy and planner, with the robot's demos copied into its data-dir.
+    let dir = tempfile::tempdir().unwrap();
+    let mut config = Config {
+        instance: format!("test-replay-{}", std::process::id()),
+        data_dir: dir.path().join("data"),
+        ..live.config.clone()
+    };
+    config.supervisor.roles = vec![Role::Capture, Role::Matcher, Role::Policy, Role::Planner];
+    config.capture.source = matchingd::config::CaptureSource::Recording;
+    config.capture.file = Some(recording.clone());
+    std::fs::create_dir_all(config.data_dir.join("demos")).unwrap();
+    for (_, demo) in matchingd::demo_store::list_demos(&live_demos).unwrap() {
+        std::fs::copy(
+            &demo,
+            config
+                .data_dir
+                .join("demos")
+                .join(demo.file_name().unwrap()),
+        )
+        .unwrap();
+    }
+    let path = dir.path().join("matchingd.toml");
+    std::fs::write(&path, toml_of(&config).unwrap()).unwrap();
+    let replayed = dir.path().join("replay.mcap");
+    let daemon = Daemon::start(matchingd_e2e::matchingd(), &path, Some(&replayed)).unwrap();
+    let client = Client::connect(&config.instance).unwrap();
+    // The whole recording plays (the capture role counts each frame it publishes).
+    let (live_graphs, live_frames) = recorded_graphs(&recording);
+    let started = Instant::now();
+    let mut published = 0;
+    while started.elapsed() < Duration::from_secs(180) && published < live_frames.len() as u64 {
+        for beat in client.status().unwrap() {
+            if beat.role == role::CAPTURE {
+                published = published.max(beat.processed);
+            }
+        }
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    assert_eq!(published, live_frames.len() as u64, "frames played back");
+    // The matcher's last graphs of the replay are recorded too.
+    std::thread::sleep(Duration::from_secs(2));
+    drop(daemon);
+
+    // The replay publishes each frame as old as it was live: the frames' capture times keep
+    // their spacing to the nanosecond, so one offset maps the replay's times onto the live
+    // run's.
+    let (replay_graphs, replay_frames) = recorded_graphs(&replayed);
+    assert!(
+        replay_frames.len() > 10,
+        "{} replayed frames recorded",
+        replay_frames.len()
+    );
+    let offset = (0..live_frames.len())
+        .map(|j| live_frames[j].wrapping_sub(replay_frames[0]))
+        .find(|offset| {
+            replay_frames
+                .iter()
+                .take(10)
+                .all(|t| live_frames.binary_search(&t.wrapping_add(*offset)).is_ok())
+        })
+        .expect("the replay's frames are the live frames, spaced alike");
+    let live_by_time: std::collections::BTreeMap<u64, &Vec<[f32; 3]>> =
+        live_graphs.iter().map(|(t, nodes)| (*t, nodes)).collect();
+    let mut compared = 0;
+    let mut worst = 0f32;
+    for (t, nodes) in &replay_graphs {
+        let Some(live_nodes) = live_by_time.get(&t.wrapping_add(offset)) else {
+            continue;
+        };
+        assert_eq!(nodes.len(), live_nodes.len(), "nodes of the graph at {t}");
+        for (a, b) in nodes.iter().zip(live_nodes.iter()) {
+            let d = ((a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2) + (a[2] - b[2]).powi(2)).sqrt();
+            worst = worst.max(d);
+        }
+        compared += 1;
+    }
+    eprintln!(
+        "{compared} graphs compared ({} live, {} replayed), nodes within {worst} m",
+        live_graphs.len(),
+        replay_graphs.len()
+    );
+    // Stated tolerance: the graph of the same frame has the same nodes within 1 mm.
+    assert!(
+        compared * 2 >= live_graphs.len(),
+        "{compared} of the live run's {} graphs found in the replay ({} replayed graphs)",
+        live_graphs.len(),
+        replay_graphs.len()
+    );
+    assert!(
+        worst <= 1e-3,
+        "nodes differ by up to {worst} m over {compared} graphs"
+    );
 }
 
 #[test]
@@ -1527,6 +1710,7 @@ fn the_live_view_serves_every_recorded_channel_to_a_foxglove_client() {
         "/camera_0/calibration",
         "/tf",
         "/ground_truth/anchors",
+        "/scene_frame",
     ];
     let mut received = std::collections::BTreeSet::new();
     let started = Instant::now();

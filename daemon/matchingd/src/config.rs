@@ -390,23 +390,45 @@ pub enum CaptureSource {
     /// A MatchingEngine task-set MCAP file (`capture.file`), replayed at its recorded rate.
     #[default]
     File,
+    /// A demo as the matcher persists it (`capture.file`: `data-dir/demos/demo-N.mcap`),
+    /// replayed at its recorded rate.
+    Demo,
+    /// A `matchingd run --record` file (`capture.file`, its later parts after it): its scene
+    /// frames, robot states and episode commands played back through the pipeline.
+    Recording,
     /// RealSense cameras (`[capture.realsense]`), through the Python client's source.
     Realsense,
+}
+
+/// How fast the capture role plays a file (`capture.pace`).
+#[derive(Debug, Clone, Copy, Deserialize, Serialize, PartialEq, Eq, Default, JsonSchema)]
+#[serde(rename_all = "kebab-case")]
+pub enum CapturePace {
+    /// At the rate it was recorded, each message as long after the first as when recorded.
+    #[default]
+    Recorded,
+    /// As fast as the role can publish (a slow matcher sees the newest frames).
+    Fastest,
 }
 
 /// The capture role.
 #[derive(Debug, Clone, Deserialize, Serialize, PartialEq, JsonSchema)]
 #[serde(deny_unknown_fields, default, rename_all = "kebab-case")]
 pub struct CaptureConfig {
-    /// The camera source: `file` (a MatchingEngine recording) or `realsense` (RealSense
-    /// cameras, or librealsense recordings of them).
+    /// The camera source: `file` (a MatchingEngine task set), `demo` (a persisted demo),
+    /// `recording` (a `matchingd run --record` file) or `realsense` (RealSense cameras, or
+    /// librealsense recordings of them).
     pub source: CaptureSource,
-    /// A MatchingEngine task-set MCAP file to replay as the camera source.
+    /// The MatchingEngine task-set MCAP file (`source = "file"`), the demo (`"demo"`) or the
+    /// `run --record` file (`"recording"`; its first part) to play as the camera source.
     pub file: Option<PathBuf>,
-    /// Which of its realisations to replay.
+    /// Which of a task set's realisations to replay.
     pub realisation: u32,
-    /// Start again at the end of the file.
+    /// Start a task set or demo again at its end (a recording plays once, then the role
+    /// waits).
     pub r#loop: bool,
+    /// `recorded` (the file's own rate) or `fastest`.
+    pub pace: CapturePace,
     /// RealSense cameras (`source = "realsense"`).
     pub realsense: RealSenseConfig,
 }
@@ -418,6 +440,7 @@ impl Default for CaptureConfig {
             file: None,
             realisation: 0,
             r#loop: true,
+            pace: CapturePace::Recorded,
             realsense: RealSenseConfig::default(),
         }
     }
@@ -955,7 +978,13 @@ impl Config {
                 self.capture.file.as_ref().is_some_and(|f| f.is_file()),
                 "capture.file",
                 format!("{file:?}"),
-                "an existing MatchingEngine MCAP file",
+                match self.capture.source {
+                    CaptureSource::Recording => "an existing `matchingd run --record` MCAP file",
+                    CaptureSource::Demo => {
+                        "an existing persisted demo (data-dir/demos/demo-N.mcap)"
+                    }
+                    _ => "an existing MatchingEngine MCAP file",
+                },
             )?;
         }
         check(

@@ -21,6 +21,7 @@ pub mod planner_stage;
 pub mod policy_stage;
 pub mod progress;
 pub mod recorder;
+pub mod replay;
 pub mod roles;
 pub mod scene;
 pub mod sim_stage;

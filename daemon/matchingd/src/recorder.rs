@@ -6,16 +6,19 @@
 //! `matchingd` holds the version, the instance and the config (seeds included); one record per
 //! episode, `episode-<id>`, its outcome as the simulator traced it (failure class, and the whole
 //! `matching_sim::outcome::EpisodeOutcome` as JSON), written as the recording closes after the
-//! roles have stopped. Channels: per camera a `PointCloud` (world frame), a
-//! `RawImage` (rgb8) and a `CameraCalibration`; `FrameTransforms` for the cameras and the gripper;
-//! the ground-truth anchors as a `PointCloud`; arm command targets as `PosesInFrame`; the current
-//! keypoint graph's scene nodes (coloured by object) and gripper nodes (white) as a `PointCloud`;
-//! the policy's chunk as `PosesInFrame` in the world frame; the commanded gripper, joint targets
-//! and hold reason, and the measured gripper and joints, as JSON with their schemas. The camera
-//! transforms are logged when a camera first appears or moves (and again at the start of each
-//! part), the gripper's with each robot state. A long recording goes on in parts
-//! (`recording.split-seconds`; [`part_path`]), each closed with the outcomes of the episodes
-//! that ended while it was open.
+//! roles have stopped. Channels: per camera an organized `PointCloud` (world frame, with the
+//! source's labels: [`LABELLED_POINT_STRIDE`]), a `RawImage` (rgb8) and a `CameraCalibration`;
+//! `FrameTransforms` for the cameras and the gripper; the ground-truth anchors as a
+//! `PointCloud` (the same layout); each scene frame's gripper and camera count (`/scene_frame`,
+//! after its clouds); arm command targets as `PosesInFrame`; the current keypoint graph's
+//! scene nodes (coloured by object) and gripper nodes (white) as a `PointCloud`; the policy's
+//! chunk as `PosesInFrame` in the world frame; the commanded gripper, joint targets and hold
+//! reason, the measured gripper pose, gripper and joints, and the episode commands the matcher
+//! accepted (`/episode`), as JSON with their schemas. That is enough to play a recording back
+//! through the pipeline ([`crate::replay`]). The camera transforms are logged when a camera
+//! first appears or moves (and again at the start of each part), the gripper's with each robot
+//! state. A long recording goes on in parts (`recording.split-seconds`; [`part_path`]), each
+//! closed with the outcomes of the episodes that ended while it was open.
 
 use std::{
     cell::{Cell, RefCell},
@@ -41,11 +44,12 @@ use foxglove::{
 use iceoryx2::prelude::{CallbackProgression, SignalHandlingMode, WaitSetBuilder};
 use matching_client::services::{Services, Svc, ipc};
 use matching_ipc_schema::{
-    ActionChunk, ArmCommand, CloudPoint, GRIPPER_NODES, KeypointFrame, KeypointGraphHeader,
-    MAX_JOINTS, NO_ANCHOR, RobotState, SCENE_NODES, SceneFrameHeader, services as names,
+    ActionChunk, ArmCommand, CloudPoint, EpisodeControl, GRIPPER_NODES, KeypointFrame,
+    KeypointGraphHeader, MAX_JOINTS, NO_ANCHOR, RobotState, SCENE_NODES, SceneFrameHeader, episode,
+    services as names,
 };
 use matching_plot::PALETTE;
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 
 use crate::config::Config;
 
@@ -137,15 +141,66 @@ fn field(name: &str, offset: u32, kind: NumericType) -> PackedElementField {
     }
 }
 
-/// A world-frame cloud of the valid points, xyz f32 and rgb u8 (16-byte stride).
-fn cloud(time: Timestamp, points: &[CloudPoint]) -> PointCloud {
-    coloured_cloud(
-        time,
-        points
-            .iter()
-            .filter(|p| p.valid == 1)
-            .map(|p| (p.position_in_world, p.rgb)),
-    )
+/// The layout of the recording's camera and anchor clouds, 24 bytes a point: the world-frame
+/// position (`x`, `y`, `z`, f32; NaN where a pixel has no depth return, so a camera's cloud stays
+/// organized, row after row), the colour (`red`, `green`, `blue`, `alpha`, u8), the source's
+/// object and part labels (`object_id`, `part_id`, u8) and the ground-truth anchor (`anchor`,
+/// u32, [`NO_ANCHOR`] for none). [`crate::replay`] reads it back.
+pub const LABELLED_POINT_STRIDE: u32 = 24;
+
+/// `x`, `y`, `z` (f32) and `red`, `green`, `blue`, `alpha` (u8): a point's first 16 bytes in
+/// both layouts.
+fn xyz_rgba_fields() -> Vec<PackedElementField> {
+    vec![
+        field("x", 0, NumericType::Float32),
+        field("y", 4, NumericType::Float32),
+        field("z", 8, NumericType::Float32),
+        field("red", 12, NumericType::Uint8),
+        field("green", 13, NumericType::Uint8),
+        field("blue", 14, NumericType::Uint8),
+        field("alpha", 15, NumericType::Uint8),
+    ]
+}
+
+/// A world-frame cloud of `data`, points of `stride` bytes laid out as `fields`.
+fn world_cloud(
+    time: Timestamp,
+    stride: u32,
+    fields: Vec<PackedElementField>,
+    data: Vec<u8>,
+) -> PointCloud {
+    PointCloud {
+        timestamp: Some(time),
+        frame_id: "world".into(),
+        pose: Some(pose(&[0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0])),
+        point_stride: stride,
+        fields,
+        data: data.into(),
+    }
+}
+
+/// A world-frame cloud of `points` in the labelled layout ([`LABELLED_POINT_STRIDE`]).
+pub fn labelled_cloud<'p>(
+    time: Timestamp,
+    points: impl Iterator<Item = &'p CloudPoint>,
+) -> PointCloud {
+    let mut data = Vec::new();
+    for p in points {
+        for v in p.position_in_world {
+            let v = if p.valid == 1 { v } else { f32::NAN };
+            data.extend_from_slice(&v.to_le_bytes());
+        }
+        data.extend_from_slice(&p.rgb);
+        data.extend_from_slice(&[255, p.object_id, p.part_id, 0, 0]);
+        data.extend_from_slice(&p.anchor.to_le_bytes());
+    }
+    let mut fields = xyz_rgba_fields();
+    fields.extend([
+        field("object_id", 16, NumericType::Uint8),
+        field("part_id", 17, NumericType::Uint8),
+        field("anchor", 20, NumericType::Uint32),
+    ]);
+    world_cloud(time, LABELLED_POINT_STRIDE, fields, data)
 }
 
 /// A world-frame cloud of `points` (position, colour), xyz f32 and rgba u8 (16-byte stride).
@@ -161,22 +216,7 @@ fn coloured_cloud(
         data.extend_from_slice(&rgb);
         data.push(255);
     }
-    PointCloud {
-        timestamp: Some(time),
-        frame_id: "world".into(),
-        pose: Some(pose(&[0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0])),
-        point_stride: 16,
-        fields: vec![
-            field("x", 0, NumericType::Float32),
-            field("y", 4, NumericType::Float32),
-            field("z", 8, NumericType::Float32),
-            field("red", 12, NumericType::Uint8),
-            field("green", 13, NumericType::Uint8),
-            field("blue", 14, NumericType::Uint8),
-            field("alpha", 15, NumericType::Uint8),
-        ],
-        data: data.into(),
-    }
+    world_cloud(time, 16, xyz_rgba_fields(), data)
 }
 
 /// `/arm_command`: what the planner commands besides the pose (`/arm_command/target`).
@@ -194,13 +234,46 @@ pub struct CommandedArm {
     pub deadline_unix_nanos: u64,
 }
 
-/// `/robot_state`: what the arm measures besides the gripper pose (in `/tf`).
-#[derive(Serialize, schemars::JsonSchema)]
+/// `/robot_state`: what the arm measures (the gripper pose is also in `/tf`, as `gripper`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 pub struct MeasuredArm {
+    /// When it was measured, Unix nanoseconds.
+    pub capture_unix_nanos: u64,
+    /// `world_from_gripper`, `[x, y, z, qx, qy, qz, qw]`, metres.
+    pub world_from_gripper: [f32; 7],
     /// The gripper is closed.
     pub gripper_closed: bool,
     /// The joint positions (empty when the driver sends none), rad or m.
     pub joints: Vec<f32>,
+}
+
+/// `/scene_frame`: a scene frame besides its clouds, logged after them, so it closes the
+/// frame: its clouds (`/camera_N/points`, organized) and anchors (`/ground_truth/anchors`)
+/// carry its capture time as their timestamp; the cameras' intrinsics are in
+/// `/camera_N/calibration` and their poses in `/tf`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
+pub struct CapturedFrame {
+    /// When it was captured, Unix nanoseconds.
+    pub capture_unix_nanos: u64,
+    /// Its cameras (`camera_0` …).
+    pub cameras: u32,
+    /// `world_from_gripper` at capture, `[x, y, z, qx, qy, qz, qw]`, metres.
+    pub world_from_gripper: [f32; 7],
+    /// The gripper was closed at capture.
+    pub gripper_closed: bool,
+}
+
+/// `/episode`: an episode command the matcher accepted (its episode state).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
+pub struct EpisodeEvent {
+    /// When the client sent it, Unix nanoseconds.
+    pub sent_unix_nanos: u64,
+    /// The episode.
+    pub episode: u64,
+    /// `start` or `stop`.
+    pub command: String,
+    /// The demos it imitates (a start), empty for a stop.
+    pub demos: Vec<u64>,
 }
 
 struct Channels {
@@ -215,6 +288,8 @@ struct Channels {
     targets: Channel<PosesInFrame>,
     commanded: Channel<CommandedArm>,
     measured: Channel<MeasuredArm>,
+    frames: Channel<CapturedFrame>,
+    episodes: Channel<EpisodeEvent>,
     graph: Channel<PointCloud>,
     chunk: Channel<PosesInFrame>,
 }
@@ -243,17 +318,21 @@ impl Channels {
             targets: context.channel_builder("/arm_command/target").build(),
             commanded: context.channel_builder("/arm_command").build(),
             measured: context.channel_builder("/robot_state").build(),
+            frames: context.channel_builder("/scene_frame").build(),
+            episodes: context.channel_builder("/episode").build(),
             graph: context.channel_builder("/keypoint_graph/nodes").build(),
             chunk: context.channel_builder("/action_chunk/poses").build(),
         }
     }
 
     fn frame(&self, h: &SceneFrameHeader, points: &[CloudPoint]) {
-        let t = self.clock.wall(h.header.capture_stamp_nanos);
+        let capture = self.clock.unix(h.header.capture_stamp_nanos);
+        let t = stamp(capture);
         let cameras = &h.cameras[..(h.camera_count as usize)
             .min(h.cameras.len())
             .min(self.clouds.len())];
         let mut moved = Vec::new();
+        let mut logged = 0;
         for (c, cam) in cameras.iter().enumerate() {
             // Crafted sizes must not overflow: a camera whose points are not there is skipped.
             let n = cam.width as usize * cam.height as usize;
@@ -261,22 +340,15 @@ impl Channels {
                 .checked_add(n)
                 .and_then(|end| points.get(cam.first_point as usize..end))
             else {
-                continue;
+                break;
             };
+            logged += 1;
             let name = format!("camera_{c}");
-            self.clouds[c].log_with_time(&cloud(t, view), self.clock.log_time());
-            self.images[c].log_with_time(
-                &RawImage {
-                    timestamp: Some(t),
-                    frame_id: name.clone(),
-                    width: cam.width,
-                    height: cam.height,
-                    encoding: "rgb8".into(),
-                    step: cam.width.saturating_mul(3),
-                    data: view.iter().flat_map(|p| p.rgb).collect::<Vec<u8>>().into(),
-                },
-                self.clock.log_time(),
-            );
+            let mut poses = self.camera_poses.borrow_mut();
+            if poses[c] != Some(cam.world_from_camera) {
+                poses[c] = Some(cam.world_from_camera);
+                moved.push(transform(t, &name, &cam.world_from_camera));
+            }
             let [fx, fy, cx, cy] = cam.k.map(f64::from);
             self.calibrations[c].log_with_time(
                 &CameraCalibration {
@@ -292,26 +364,65 @@ impl Channels {
                 },
                 self.clock.log_time(),
             );
-            let mut poses = self.camera_poses.borrow_mut();
-            if poses[c] != Some(cam.world_from_camera) {
-                poses[c] = Some(cam.world_from_camera);
-                moved.push(transform(t, &name, &cam.world_from_camera));
-            }
+            self.images[c].log_with_time(
+                &RawImage {
+                    timestamp: Some(t),
+                    frame_id: name,
+                    width: cam.width,
+                    height: cam.height,
+                    encoding: "rgb8".into(),
+                    step: cam.width.saturating_mul(3),
+                    data: view.iter().flat_map(|p| p.rgb).collect::<Vec<u8>>().into(),
+                },
+                self.clock.log_time(),
+            );
+            self.clouds[c].log_with_time(&labelled_cloud(t, view.iter()), self.clock.log_time());
         }
-        let anchors: Vec<CloudPoint> = points
-            [points.len().saturating_sub(h.anchor_points as usize)..]
-            .iter()
-            .filter(|p| p.anchor != NO_ANCHOR)
-            .copied()
-            .collect();
-        self.anchors
-            .log_with_time(&cloud(t, &anchors), self.clock.log_time());
+        // The cameras' poses before the frame's end (`/scene_frame`), for a reader to place
+        // them.
         if !moved.is_empty() {
             self.tf.log_with_time(
                 &FrameTransforms { transforms: moved },
                 self.clock.log_time(),
             );
         }
+        let anchors = points[points.len().saturating_sub(h.anchor_points as usize)..]
+            .iter()
+            .filter(|p| p.anchor != NO_ANCHOR);
+        self.anchors
+            .log_with_time(&labelled_cloud(t, anchors), self.clock.log_time());
+        self.frames.log_with_time(
+            &CapturedFrame {
+                capture_unix_nanos: capture,
+                cameras: logged,
+                world_from_gripper: h.world_from_gripper,
+                gripper_closed: h.gripper_closed != 0,
+            },
+            self.clock.log_time(),
+        );
+    }
+
+    /// An episode command the matcher accepted.
+    fn episode(&self, control: &EpisodeControl) {
+        let command = match control.command {
+            episode::START => "start",
+            episode::STOP => "stop",
+            _ => return,
+        };
+        let demos = (control.demo_count as usize).min(control.demo_ids.len());
+        self.episodes.log_with_time(
+            &EpisodeEvent {
+                sent_unix_nanos: self.clock.unix(control.header.capture_stamp_nanos),
+                episode: control.episode_id,
+                command: command.to_owned(),
+                demos: if command == "start" {
+                    control.demo_ids[..demos].to_vec()
+                } else {
+                    Vec::new()
+                },
+            },
+            self.clock.log_time(),
+        );
     }
 
     fn command(&self, c: &ArmCommand) {
@@ -346,6 +457,8 @@ impl Channels {
         );
         self.measured.log_with_time(
             &MeasuredArm {
+                capture_unix_nanos: self.clock.unix(s.header.capture_stamp_nanos),
+                world_from_gripper: s.world_from_gripper,
                 gripper_closed: s.gripper_closed != 0,
                 joints: s.joints[..(s.joint_count as usize).min(MAX_JOINTS)].to_vec(),
             },
@@ -480,6 +593,7 @@ pub fn record(config: &Config, sinks: &Sinks, stop: Arc<AtomicBool>) -> anyhow::
     let graphs = services
         .slice_subscriber::<KeypointFrame, KeypointGraphHeader>(names::KEYPOINT_GRAPH, 2)?;
     let chunks = services.subscriber::<ActionChunk>(names::ACTION_CHUNK, 16)?;
+    let episodes = services.subscriber::<EpisodeControl>(names::EPISODE_STATE, 4)?;
     let (_, frame_listener) = services.event(names::SCENE_FRAME)?;
     let waitset = WaitSetBuilder::new()
         .signal_handling_mode(SignalHandlingMode::Disabled)
@@ -495,6 +609,13 @@ pub fn record(config: &Config, sinks: &Sinks, stop: Arc<AtomicBool>) -> anyhow::
     while !stop.load(Ordering::Relaxed) {
         let result = waitset.wait_and_process_once(|id| {
             let mut step = || -> anyhow::Result<()> {
+                // Before the frames: a replay starts the episode where the matcher did.
+                while let Some(s) = episodes
+                    .receive()
+                    .map_err(|e| ipc("recorder receiving episode states")(&e))?
+                {
+                    channels.episode(s.payload());
+                }
                 if id.has_event_from(&frame_guard) {
                     frame_listener
                         .try_wait(|_| {})

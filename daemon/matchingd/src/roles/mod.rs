@@ -68,16 +68,54 @@ impl CameraPublisher {
         gripper_closed: bool,
         stamp_nanos: u64,
     ) -> Result<u64, ClientError> {
+        let total = snapshot.cloud_points() + snapshot.anchor_points();
+        self.send_frame(
+            &snapshot.cameras(),
+            world_from_gripper,
+            gripper_closed,
+            (total, snapshot.anchor_points()),
+            stamp_nanos,
+            |i| snapshot.point(i),
+        )
+    }
+
+    /// Publishes a recorded frame (its points as they are) as captured at `stamp_nanos`;
+    /// returns its header's sequence number.
+    pub fn recorded(
+        &mut self,
+        frame: &matching_client::DemoFrame,
+        stamp_nanos: u64,
+    ) -> Result<u64, ClientError> {
+        self.send_frame(
+            &frame.cameras,
+            frame.world_from_gripper,
+            frame.gripper_closed,
+            (frame.points.len(), frame.anchor_points as usize),
+            stamp_nanos,
+            |i| frame.points[i],
+        )
+    }
+
+    /// One scene frame: `cameras`, the gripper, (all points, of which anchors) written by
+    /// `point`.
+    fn send_frame(
+        &mut self,
+        cameras: &[matching_ipc_schema::CameraInfo],
+        world_from_gripper: [f32; 7],
+        gripper_closed: bool,
+        (points, anchors): (usize, usize),
+        stamp_nanos: u64,
+        point: impl FnMut(usize) -> CloudPoint,
+    ) -> Result<u64, ClientError> {
         self.sequence += 1;
         let header = scene_frame::encode_header(
             MessageHeader::new(self.sequence, stamp_nanos),
-            &snapshot.cameras(),
+            cameras,
             &pose_from_array(&world_from_gripper),
             gripper_closed,
-            snapshot.anchor_points(),
+            anchors,
         );
-        let total = snapshot.cloud_points() + snapshot.anchor_points();
-        self.frames.send(total, header, |i| snapshot.point(i))?;
+        self.frames.send(points, header, point)?;
         Ok(self.sequence)
     }
 

@@ -18,11 +18,13 @@ pub fn record_limit(file_len: usize) -> usize {
     file_len.saturating_mul(256).clamp(16 << 20, 2 << 30)
 }
 
-/// One message: its channel's topic and its payload.
+/// One message: its channel's topic, its log time and its payload.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct TopicMessage {
     /// The topic of its channel.
     pub topic: String,
+    /// Its log time, nanoseconds (the writer's clock).
+    pub log_time: u64,
     /// The payload.
     pub data: Vec<u8>,
 }
@@ -85,6 +87,7 @@ impl Iterator for BoundedMessages<'_> {
                     };
                     return Some(Ok(TopicMessage {
                         topic: topic.clone(),
+                        log_time: header.log_time,
                         data: data.into_owned(),
                     }));
                 }
