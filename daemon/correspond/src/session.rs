@@ -222,6 +222,12 @@ impl MatcherSession {
         self.demos.insert(id, demo);
     }
 
+    /// Lets demo `id` go (an active episode keeps its own copy of what it uses); whether the
+    /// session had it.
+    pub fn remove_demo(&mut self, id: u64) -> bool {
+        self.demos.remove(&id).is_some()
+    }
+
     /// Whether the session has demo `id`.
     pub fn has_demo(&self, id: u64) -> bool {
         self.demos.contains_key(&id)

@@ -512,6 +512,11 @@ pub struct MatcherConfig {
     /// Demos uploading at once; a further one abandons the one that has waited longest. Each
     /// upload holds its frames' clouds in memory until it is persisted.
     pub max_uploads: usize,
+    /// Demos held in memory, prepared for an episode (each about 1.5 MiB with ground-truth
+    /// correspondences, more with RGB-D's recordings); the least recently used one beyond it
+    /// is let go, and read from its file again when an episode names it. Every demo stays
+    /// persisted.
+    pub loaded_demos: usize,
     /// Frames in one demo (a demo frame of 3 cameras at 160×120 holds about 1.4 MB of points);
     /// a frame past it is refused (`status::TOO_LARGE`) and the upload abandoned.
     pub max_demo_frames: usize,
@@ -532,6 +537,7 @@ impl Default for MatcherConfig {
             onnx_model: None,
             onnx_input_size: [224, 224],
             max_uploads: limits.max_uploads,
+            loaded_demos: 32,
             max_demo_frames: limits.max_frames,
             upload_timeout_s: limits.timeout.as_secs_f64(),
             slow_step_limit_s: 60.0,
@@ -1045,6 +1051,12 @@ impl Config {
             "matcher.max-uploads",
             self.matcher.max_uploads,
             "within 1..=64",
+        )?;
+        check(
+            (matching_ipc_schema::MAX_DEMOS..=100_000).contains(&self.matcher.loaded_demos),
+            "matcher.loaded-demos",
+            self.matcher.loaded_demos,
+            "within 2..=100000 (an episode's demos are held at once)",
         )?;
         check(
             (1..=100_000).contains(&self.matcher.max_demo_frames),

@@ -1,10 +1,11 @@
 //! The matcher's stage, IPC-free: its [`MatcherSession`] with the demos persisted under the
-//! data dir, the demo-upload protocol (a demo is persisted before its last frame is
-//! acknowledged), episode commands (recorded in the data dir so a restarted matcher rejoins the
-//! episode), and scene frame → keypoint graph. The matcher role (`roles::matcher`) hands it the
-//! decoded messages and publishes what it answers.
+//! data dir (at most `matcher.loaded-demos` of them held in memory, the least recently used let
+//! go and read from disk again when an episode names it), the demo-upload protocol (a demo is
+//! persisted before its last frame is acknowledged), episode commands (recorded in the data dir
+//! so a restarted matcher rejoins the episode), and scene frame → keypoint graph. The matcher
+//! role (`roles::matcher`) hands it the decoded messages and publishes what it answers.
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 
 use anyhow::Context;
 use matching_correspond::{
@@ -21,7 +22,7 @@ use crate::{
         scene_frame::SceneFrame,
     },
     config::Config,
-    demo_store::{DemoUploads, UploadError, list_demos, read_demo, remove_partials},
+    demo_store::{DemoUploads, UploadError, demo_path, list_demos, read_demo, remove_partials},
     episode_store::{self, ActiveEpisode},
     scene::matcher_demo,
 };
@@ -32,12 +33,17 @@ pub struct MatcherStage {
     uploads: DemoUploads,
     demo_dir: PathBuf,
     data_dir: PathBuf,
+    /// The demos the session holds, least recently used first.
+    held: Vec<u64>,
+    /// How many it may hold (`matcher.loaded-demos`).
+    hold_limit: usize,
 }
 
 impl MatcherStage {
-    /// The stage of `config`: unfinished uploads of an earlier run removed, the persisted demos
-    /// loaded (one that does not load is skipped with an error), and `rejoining`, the episode a
-    /// previous matcher left running (`episode_store::load`), rejoined.
+    /// The stage of `config`: unfinished uploads of an earlier run removed, the most recently
+    /// written `matcher.loaded-demos` of the persisted demos loaded (one that does not load is
+    /// skipped with an error), and `rejoining`, the episode a previous matcher left running
+    /// (`episode_store::load`), rejoined.
     pub fn open(config: &Config, rejoining: Option<&ActiveEpisode>) -> anyhow::Result<Self> {
         let demo_dir = config.data_dir.join("demos");
         let orphans = remove_partials(&demo_dir);
@@ -47,28 +53,41 @@ impl MatcherStage {
                 "matcher: removed unfinished demo uploads of an earlier run"
             );
         }
-        let mut session = MatcherSession::new(
+        let session = MatcherSession::new(
             config
                 .matcher
                 .correspondences()
                 .context("matcher descriptor")?,
             GraphConfig::default(),
         );
-        for (id, path) in list_demos(&demo_dir)? {
-            match read_demo(&path).and_then(|f| matcher_demo(&f, session.wants_recordings())) {
-                Ok(demo) => session.add_demo(id, demo),
+        // The most recently written demos first into memory; the others are read when needed.
+        let mut persisted = list_demos(&demo_dir)?;
+        persisted.sort_by_key(|(id, path)| (modified(path), *id));
+        let skip = persisted.len().saturating_sub(config.matcher.loaded_demos);
+        let mut stage = Self {
+            session,
+            uploads: DemoUploads::new(config.matcher.upload_limits()),
+            demo_dir,
+            data_dir: config.data_dir.clone(),
+            held: Vec::new(),
+            hold_limit: config.matcher.loaded_demos,
+        };
+        for (id, path) in &persisted[skip..] {
+            match stage.read(path) {
+                Ok(demo) => stage.hold(*id, demo, &[]),
                 Err(e) => tracing::error!("matcher: skipping demo {}: {e:#}", path.display()),
             }
         }
         tracing::info!(
-            demos = session.demo_count(),
-            dir = %demo_dir.display(),
+            demos = persisted.len(),
+            held = stage.held.len(),
+            dir = %stage.demo_dir.display(),
             matching = %config.matcher.matching,
             "matcher: demos loaded"
         );
         // Restarted mid-episode: the episode goes on, matched again on its next frame.
         if let Some(active) = rejoining {
-            match session.start_episode(active.episode_id, &active.demo_ids) {
+            match stage.start(active.episode_id, &active.demo_ids) {
                 Ok(()) => tracing::info!(
                     episode = active.episode_id,
                     "matcher: rejoining the running episode"
@@ -78,12 +97,65 @@ impl MatcherStage {
                 }
             }
         }
-        Ok(Self {
-            session,
-            uploads: DemoUploads::new(config.matcher.upload_limits()),
-            demo_dir,
-            data_dir: config.data_dir.clone(),
-        })
+        Ok(stage)
+    }
+
+    /// Reads and prepares the persisted demo at `path`.
+    fn read(&self, path: &Path) -> anyhow::Result<matching_correspond::session::MatcherDemo> {
+        read_demo(path).and_then(|f| matcher_demo(&f, self.session.wants_recordings()))
+    }
+
+    /// Holds demo `id` as the most recently used, letting the least recently used others go
+    /// beyond the limit (never one of `keep`).
+    fn hold(&mut self, id: u64, demo: matching_correspond::session::MatcherDemo, keep: &[u64]) {
+        self.session.add_demo(id, demo);
+        self.used(id);
+        while self.held.len() > self.hold_limit {
+            let Some(at) = self.held.iter().position(|h| !keep.contains(h) && *h != id) else {
+                break;
+            };
+            let gone = self.held.remove(at);
+            self.session.remove_demo(gone);
+            tracing::debug!(
+                demo = gone,
+                "matcher: demo let go from memory (still persisted)"
+            );
+        }
+    }
+
+    /// Marks demo `id` (held) as the most recently used.
+    fn used(&mut self, id: u64) {
+        self.held.retain(|h| *h != id);
+        self.held.push(id);
+    }
+
+    /// Whether starting `command`'s episode reads demos from disk (held no longer): a slow step.
+    pub fn reads_demos(&self, command: &Result<EpisodeCommand, Rejection>) -> bool {
+        matches!(command, Ok(EpisodeCommand::Start { demo_ids, .. })
+            if demo_ids.iter().any(|d| !self.session.has_demo(*d)
+                && demo_path(&self.demo_dir, *d).is_file()))
+    }
+
+    /// Starts episode `episode_id` on `demo_ids`, reading first those no longer held.
+    fn start(&mut self, episode_id: u64, demo_ids: &[u64]) -> Result<(), EpisodeError> {
+        for &id in demo_ids {
+            if self.session.has_demo(id) {
+                self.used(id);
+                continue;
+            }
+            let path = demo_path(&self.demo_dir, id);
+            if !path.is_file() {
+                continue;
+            }
+            match self.read(&path) {
+                Ok(demo) => {
+                    tracing::info!(demo = id, "matcher: demo read from disk again");
+                    self.hold(id, demo, demo_ids);
+                }
+                Err(e) => tracing::error!("matcher: demo {}: {e:#}", path.display()),
+            }
+        }
+        self.session.start_episode(episode_id, demo_ids)
     }
 
     /// The running episode.
@@ -153,13 +225,14 @@ impl MatcherStage {
         };
         match matcher_demo(&frames, self.session.wants_recordings()) {
             Ok(demo) => {
-                self.session.add_demo(demo_id, demo);
+                let persisted = answer(status::OK, true);
+                self.hold(demo_id, demo, &[]);
                 tracing::info!(
                     demo = demo_id,
                     frames = frames.len(),
                     "matcher: demo persisted"
                 );
-                answer(status::OK, true)
+                persisted
             }
             Err(e) => {
                 tracing::error!("matcher: demo {demo_id}: {e:#}");
@@ -177,7 +250,7 @@ impl MatcherStage {
             Ok(EpisodeCommand::Start {
                 episode_id,
                 demo_ids,
-            }) => match self.session.start_episode(*episode_id, demo_ids) {
+            }) => match self.start(*episode_id, demo_ids) {
                 Ok(()) => {
                     let active = ActiveEpisode {
                         episode_id: *episode_id,
@@ -225,6 +298,13 @@ impl MatcherStage {
             }
         }
     }
+}
+
+/// When the file at `path` was last written (the epoch when unknown).
+fn modified(path: &Path) -> std::time::SystemTime {
+    std::fs::metadata(path)
+        .and_then(|m| m.modified())
+        .unwrap_or(std::time::UNIX_EPOCH)
 }
 
 #[cfg(test)]
@@ -291,6 +371,76 @@ mod tests {
             right += usize::from((*q - p.p_in_world).length() < 0.02);
         }
         (right as f32 / scored.max(1) as f32, scored)
+    }
+
+    /// Pushes `frames` as demo `id`; the answer to its last frame.
+    fn push(stage: &mut MatcherStage, id: u64, frames: &[DemoFrame]) -> DemoAnswer {
+        let mut answer = None;
+        for (i, frame) in frames.iter().enumerate() {
+            answer = Some(stage.demo_frame(Ok(DemoFramePush {
+                demo_id: id,
+                frame_index: i as u32,
+                last: i + 1 == frames.len(),
+                frame: frame.clone(),
+            })));
+        }
+        answer.unwrap()
+    }
+
+    #[test]
+    fn demos_beyond_the_limit_leave_memory_and_are_read_again_when_an_episode_names_them() {
+        let dir = tempfile::tempdir().unwrap();
+        let config = Config {
+            data_dir: dir.path().to_path_buf(),
+            matcher: crate::config::MatcherConfig {
+                loaded_demos: 2,
+                ..Default::default()
+            },
+            ..Config::default()
+        };
+        let scene = matching_sim::scenario::Scenario::new(&config.sim.scenario).unwrap();
+        let renderer = matching_sim::scenario::renderer(&config.sim.scenario).unwrap();
+        let frames = record_demo(&scene, &renderer, 12, true).unwrap();
+        let mut stage = MatcherStage::open(&config, None).unwrap();
+        for id in 1..=3 {
+            assert!(push(&mut stage, id, &frames).persisted);
+        }
+        // Three persisted, two held: demo 1, the least recently used, was let go.
+        assert_eq!(stage.demo_count(), 2);
+        let start = |episode_id, demo_ids: Vec<u64>| {
+            Ok(EpisodeCommand::Start {
+                episode_id,
+                demo_ids,
+            })
+        };
+        assert!(stage.reads_demos(&start(5, vec![1])));
+        assert!(!stage.reads_demos(&start(5, vec![2, 3])));
+        assert!(
+            !stage.reads_demos(&start(5, vec![4])),
+            "not persisted: nothing to read"
+        );
+        assert_eq!(stage.episode_command(&start(5, vec![1, 3])), status::OK);
+        assert_eq!(stage.episode(), Some(5));
+        // Demo 1 read again, demo 2 (now the least recently used, not in the episode) let go.
+        assert_eq!(stage.demo_count(), 2);
+        assert!(stage.reads_demos(&start(6, vec![2])));
+        assert!(!stage.reads_demos(&start(6, vec![1, 3])));
+        // An unknown demo is refused as before.
+        assert_eq!(stage.episode_command(&start(7, vec![9])), status::UNKNOWN);
+        // A restarted matcher holds the two most recently written ones.
+        drop(stage);
+        std::thread::sleep(std::time::Duration::from_millis(20));
+        let newest = crate::demo_store::demo_path(&dir.path().join("demos"), 1);
+        std::fs::File::options()
+            .append(true)
+            .open(&newest)
+            .unwrap()
+            .set_modified(std::time::SystemTime::now())
+            .unwrap();
+        let stage = MatcherStage::open(&config, None).unwrap();
+        assert_eq!(stage.demo_count(), 2);
+        assert!(!stage.reads_demos(&start(8, vec![1, 3])));
+        assert!(stage.reads_demos(&start(8, vec![2])));
     }
 
     #[test]

@@ -96,7 +96,11 @@ pub fn run(config: &Config) -> anyhow::Result<()> {
                 if let Err(rejection) = &command {
                     heart.reject(names::EPISODE, rejection);
                 }
-                let code = stage.episode_command(&command);
+                // Demos let go from memory are read from disk again, with the heart beating.
+                let reads = stage.reads_demos(&command);
+                let code = heart.step(reads, "reading demos", slow_step_limit, || {
+                    stage.episode_command(&command)
+                })?;
                 tracing::info!(
                     episode = control.episode_id,
                     ?command,
