@@ -32,6 +32,55 @@ pub enum Event {
     Episode(EpisodeEvent),
 }
 
+/// The replay's clock: where each recorded message falls on the replaying host's monotonic
+/// clock. At the recorded pace a message is due as long after the replay's start as it was
+/// logged after the recording's first message, and a recorded capture time maps the same way,
+/// so each frame and state is as old when it is published as it was when it was recorded; as
+/// fast as possible, everything is due at once and stamped when published.
+#[derive(Debug, Clone, Copy)]
+pub struct ReplayClock {
+    /// The replay's start, monotonic nanoseconds.
+    started: u64,
+    /// The recording's first log time, Unix nanoseconds (set by the first [`Self::due`]).
+    first_log: Option<u64>,
+    /// `capture.pace = "fastest"`.
+    fastest: bool,
+}
+
+impl ReplayClock {
+    /// A replay starting at `started` (monotonic nanoseconds).
+    pub fn new(started: u64, fastest: bool) -> Self {
+        Self {
+            started,
+            first_log: None,
+            fastest,
+        }
+    }
+
+    /// When the message logged at `log_time` (Unix nanoseconds) is due, monotonic nanoseconds.
+    pub fn due(&mut self, log_time: u64) -> u64 {
+        let first = *self.first_log.get_or_insert(log_time);
+        if self.fastest {
+            0
+        } else {
+            self.monotonic(log_time, first)
+        }
+    }
+
+    /// The stamp of a message captured at `capture` (Unix nanoseconds), published at `now`
+    /// (monotonic nanoseconds).
+    pub fn stamp(&self, capture: u64, now: u64) -> u64 {
+        match self.first_log {
+            Some(first) if !self.fastest => self.monotonic(capture, first),
+            _ => now,
+        }
+    }
+
+    fn monotonic(&self, unix: u64, first: u64) -> u64 {
+        (i128::from(self.started) + i128::from(unix) - i128::from(first)).max(0) as u64
+    }
+}
+
 /// What a camera's recorded messages say of it so far.
 #[derive(Debug, Clone, Default)]
 struct CameraTrack {
@@ -303,6 +352,26 @@ mod tests {
                 NO_ANCHOR
             },
         }
+    }
+
+    #[test]
+    fn the_replay_keeps_the_recordings_spacing_and_ages_or_plays_at_once() {
+        let mut clock = ReplayClock::new(1_000, false);
+        // Recorded: logged at 5 000 and 5 400 (Unix), the second captured at 5 100.
+        assert_eq!(clock.due(5_000), 1_000);
+        assert_eq!(clock.due(5_400), 1_400);
+        // 300 ns old when published at 1 400, as when it was logged.
+        assert_eq!(clock.stamp(5_100, 1_400), 1_100);
+        // Before the first message nothing maps yet: stamped when published.
+        let mut early = ReplayClock::new(10, false);
+        assert_eq!(early.stamp(0, 99), 99);
+        // A capture further back than the replay's start goes to 0, not round.
+        early.due(5_000);
+        assert_eq!(early.stamp(100, 99), 0);
+        let mut fastest = ReplayClock::new(1_000, true);
+        assert_eq!(fastest.due(5_000), 0);
+        assert_eq!(fastest.due(9_000), 0);
+        assert_eq!(fastest.stamp(5_100, 7_777), 7_777);
     }
 
     #[test]

@@ -27,7 +27,7 @@ use crate::{
     config::{CapturePace, CaptureSource, Config, Role},
     demo_store::read_demo,
     heartbeat::Heart,
-    replay::{Event, read_recording},
+    replay::{Event, ReplayClock, read_recording},
     roles::{CameraPublisher, heartbeat_timer, should_stop, waitset},
     scene::Snapshot,
 };
@@ -249,33 +249,18 @@ fn replay_recording(config: &Config) -> anyhow::Result<()> {
             return Ok(());
         }
     }
-    let fastest = config.capture.pace == CapturePace::Fastest;
-    let started = monotonic_nanos();
-    let mut first_log = None;
+    let mut clock = ReplayClock::new(
+        monotonic_nanos(),
+        config.capture.pace == CapturePace::Fastest,
+    );
     let (mut frames, mut episodes) = (0u64, 0u64);
-    // The replay's monotonic time of the recording's Unix time `unix`.
-    let replayed = |unix: u64, first: u64| -> u64 {
-        (i128::from(started) + i128::from(unix) - i128::from(first)).max(0) as u64
-    };
-    // Why the playing ended early: the role is stopping (`None`), or publishing failed.
+    // Why the playing ended early: the role is stopping (`Ok`), or publishing failed.
     let mut ended: Option<anyhow::Result<()>> = None;
     let mut play = |log_time: u64, event: Event| -> anyhow::Result<bool> {
-        let first = *first_log.get_or_insert(log_time);
-        let due = if fastest {
-            0
-        } else {
-            replayed(log_time, first)
-        };
-        if !pacer.wait_until(due)? {
+        if !pacer.wait_until(clock.due(log_time))? {
             return Ok(false);
         }
-        let stamp = |capture: u64| {
-            if fastest {
-                monotonic_nanos()
-            } else {
-                replayed(capture, first)
-            }
-        };
+        let stamp = |capture: u64| clock.stamp(capture, monotonic_nanos());
         match event {
             Event::Frame(frame) => {
                 camera.recorded(&frame, stamp(frame.stamp_nanos))?;
