@@ -23,7 +23,7 @@ python_env() {
     $sudo apt-get install -y -q libusb-1.0-0 >/dev/null 2>&1 \
       || echo "could not install it: the RealSense tests will fail (sudo apt-get install libusb-1.0-0)"
   fi
-  if ! "$PY" -c "import matching_client, metaworld, pytest, mypy, pyrealsense2, cv2" >/dev/null 2>&1; then
+  if ! "$PY" -c "import matching_client, metaworld, pytest, mypy, pyrealsense2, cv2, foxglove_schemas_protobuf" >/dev/null 2>&1; then
     echo "installing the Python client with Meta-World and RealSense into $venv (pip install -e 'clients/python[metaworld,realsense,test]')"
     local log="$venv/pip-install.log"
     if ! { "$PY" -m pip install --upgrade pip && "$PY" -m pip install -e 'clients/python[metaworld,realsense,test]'; } >"$log" 2>&1; then

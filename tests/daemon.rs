@@ -1152,7 +1152,7 @@ fn recorded_graphs(file: &Path) -> (Vec<RecordedGraph>, Vec<u64>) {
                     ));
                 }
                 "/scene_frame" => {
-                    let frame: matchingd::recorder::CapturedFrame =
+                    let frame: matchingd::scene_messages::CapturedFrame =
                         serde_json::from_slice(&message.data).unwrap();
                     frames.push(frame.capture_unix_nanos);
                 }

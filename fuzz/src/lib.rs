@@ -482,6 +482,31 @@ fn run_demo_record(bytes: &[u8]) -> bool {
     matchingd::demo_store::decode(bytes).is_ok()
 }
 
+/// A demo file as the matcher persists it: two frames of one 3 × 2 camera.
+fn demo_file_seeds() -> Vec<Vec<u8>> {
+    let frame = DemoFrame {
+        stamp_nanos: monotonic_nanos(),
+        world_from_gripper: [0.4, 0.0, 0.3, 0.0, 0.0, 0.0, 1.0],
+        gripper_closed: true,
+        cameras: vec![camera(3, 2)],
+        points: cloud(6, 2),
+        anchor_points: 2,
+    };
+    let dir = std::env::temp_dir().join(format!("matchingd-fuzz-demo-{}", std::process::id()));
+    let written = (|| {
+        let mut writer = matchingd::demo_store::DemoWriter::create(&dir, 1)?;
+        writer.append(&frame)?;
+        writer.append(&frame)?;
+        std::fs::read(writer.finish()?).map_err(anyhow::Error::from)
+    })();
+    let _ = std::fs::remove_dir_all(&dir);
+    written.into_iter().collect()
+}
+
+fn run_demo_file(bytes: &[u8]) -> bool {
+    matchingd::demo_store::demo_from_bytes(bytes).is_ok()
+}
+
 fn checkpoint_seeds() -> Vec<Vec<u8>> {
     vec![include_bytes!("../../models/default/policy.safetensors").to_vec()]
 }
@@ -616,6 +641,7 @@ pub fn targets() -> Vec<Target> {
         fixed("episode", episode_seeds, run_episode),
         variable("config", config_seeds, run_config),
         variable("demo-record", demo_record_seeds, run_demo_record),
+        variable("demo-file", demo_file_seeds, run_demo_file),
         variable("checkpoint", checkpoint_seeds, run_checkpoint),
         variable("task-set", task_set_seeds, run_task_set),
         variable("sim-frame", sim_frame_seeds, run_sim_frame),

@@ -1,15 +1,17 @@
 """A Python process pushes a demo to a running daemon, starts an episode, streams scene frames and
 robot state, and receives arm commands; the daemon refuses bad requests with clear statuses."""
 
+import json
 import time
 
 import numpy as np
 import pytest
+from mcap.reader import make_reader
 
 from matching_client import Frame, Refused, wire
 from matching_client.cloud import camera_info
 from matching_client.daemon import Daemon, find_matchingd
-from matching_client.demo_file import read_demo, write_demo
+from matching_client.demo_file import SCENE_FRAME_SCHEMA, read_demo, write_demo
 
 try:
     find_matchingd()
@@ -54,18 +56,33 @@ def approach_demo(box_centre: np.ndarray) -> list[Frame]:
 
 def test_push_a_demo_and_receive_arm_commands(tmp_path) -> None:
     demo = approach_demo(np.array([0.5, 0.0, 0.03]))
-    # The demo survives a round trip through the daemon's MCAP format.
+    # The demo survives a round trip through the daemon's MCAP format (Foxglove's schemas), its
+    # stamps moved onto the wall clock with their spacing kept.
     write_demo(tmp_path / "demo.mcap", demo)
     from_file = read_demo(tmp_path / "demo.mcap")
     assert len(from_file) == len(demo)
     assert np.array_equal(from_file[5].points, demo[5].points)
+    assert from_file[5].anchor_points == demo[5].anchor_points
+    assert np.allclose(from_file[5].cameras[0].world_from_camera, demo[5].cameras[0].world_from_camera)
+
+    def spacing(frames: list[Frame]) -> list[int]:
+        return [f.stamp_nanos - frames[0].stamp_nanos for f in frames]
+
+    assert spacing(from_file) == spacing(demo)
     # The retargeting baseline: the assertions below are about where retargeting moves the gripper.
     with Daemon(work_dir=tmp_path / "daemon", sections={"policy": {"kind": "retarget"}}) as client:
         ack = client.push_demo_file(41, tmp_path / "demo.mcap")
         assert ack.persisted == 1 and ack.frames_received == len(demo)
         # The daemon's persisted file reads back in Python as what was pushed.
         persisted = read_demo(tmp_path / "daemon" / "data" / "demos" / "demo-0000000041.mcap")
-        assert [f.stamp_nanos for f in persisted] == [f.stamp_nanos for f in demo]
+        assert spacing(persisted) == spacing(demo)
+        # Its JSON record has the schema this client writes: one description for both.
+        with open(tmp_path / "daemon" / "data" / "demos" / "demo-0000000041.mcap", "rb") as f:
+            summary = make_reader(f).get_summary()
+        assert summary is not None
+        schemas = {c.topic: summary.schemas[c.schema_id] for c in summary.channels.values()}
+        assert json.loads(schemas["/scene_frame"].data) == SCENE_FRAME_SCHEMA
+        assert schemas["/camera_0/points"].name == "foxglove.PointCloud"
         assert np.array_equal(persisted[-1].points, demo[-1].points)
         assert persisted[-1].gripper_closed and persisted[-1].anchor_points == 96
         commands, chunks, graphs = client.arm_commands(), client.action_chunks(), client.keypoint_graphs()

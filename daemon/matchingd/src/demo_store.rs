@@ -2,11 +2,19 @@
 //! finished and fsynced (file and folder) before the last frame is acknowledged, and read back at
 //! start-up so no acknowledged demo is ever lost.
 //!
-//! Topic `/demo/frame`, schema `matchingd/DemoFrameV1`, encoding `x-matchingd-demo-frame-v1`:
-//! little-endian `stamp_nanos u64, world_from_gripper f32×7, gripper_closed u8, camera_count u32,
-//! per camera (width u32, height u32, k f32×4, world_from_camera f32×7, first_point u32),
-//! anchor_points u32, point_count u32, per point (position f32×3, rgb u8×3, valid u8, object_id u8,
-//! part_id u8, anchor u32)`.
+//! A demo is written as a recording's scene frames are ([`crate::scene_messages`]): Foxglove's
+//! well-known schemas (per camera `/camera_N/calibration`, `/camera_N/image`, an organized
+//! `/camera_N/points`; `/tf`; `/ground_truth/anchors`; the `/scene_frame` record closing each
+//! frame), log times on the wall clock, so the file opens in Foxglove as it is, and the capture
+//! role can play it. A frame's capture stamp is kept on the wall clock (its monotonic stamp
+//! moved by the writer's offset).
+//!
+//! Demos persisted before that (format 1) still load: topic `/demo/frame`, schema
+//! `matchingd/DemoFrameV1`, encoding `x-matchingd-demo-frame-v1`, little-endian `stamp_nanos
+//! u64, world_from_gripper f32×7, gripper_closed u8, camera_count u32, per camera (width u32,
+//! height u32, k f32×4, world_from_camera f32×7, first_point u32), anchor_points u32, point_count
+//! u32, per point (position f32×3, rgb u8×3, valid u8, object_id u8, part_id u8, anchor u32)`
+//! ([`decode`]; [`encode`] writes it for the tests and the fuzzer's seeds).
 
 use std::{
     collections::BTreeMap,
@@ -20,11 +28,18 @@ use anyhow::{Context, bail};
 use matching_client::DemoFrame;
 use matching_ipc_schema::{CameraInfo, CloudPoint};
 
+use crate::{
+    replay::{Event, FrameAssembler},
+    scene_messages::{ANCHORS_TOPIC, SCENE_FRAME_TOPIC, TF_TOPIC, camera_topic, frame_messages},
+};
+
 const TOPIC: &str = "/demo/frame";
+#[cfg(test)]
 const SCHEMA: &str = "matchingd/DemoFrameV1";
+#[cfg(test)]
 const ENCODING: &str = "x-matchingd-demo-frame-v1";
 
-/// Encodes one demo frame.
+/// Encodes one demo frame in format 1 (the files of older daemons).
 pub fn encode(frame: &DemoFrame) -> Vec<u8> {
     let mut out = Vec::with_capacity(64 + frame.points.len() * 24);
     let f32s = |out: &mut Vec<u8>, v: &[f32]| {
@@ -133,8 +148,16 @@ pub struct DemoWriter {
     partial: PathBuf,
     path: PathBuf,
     writer: mcap::Writer<BufWriter<File>>,
-    channel: u16,
-    frames: u32,
+    /// Channel ids by topic, schema ids by name.
+    channels: BTreeMap<String, u16>,
+    schemas: BTreeMap<String, u16>,
+    /// Each camera's pose as last written to `/tf`.
+    camera_poses: Vec<Option<[f32; 7]>>,
+    /// Unix minus monotonic time when the demo started, nanoseconds.
+    wall_minus_monotonic: i128,
+    /// The last log time written (log times never go backwards).
+    last_log: u64,
+    messages: u32,
 }
 
 /// The file of demo `demo_id` under `dir`.
@@ -156,39 +179,104 @@ impl DemoWriter {
     fn start(path: PathBuf, partial: PathBuf) -> anyhow::Result<Self> {
         let file =
             File::create(&partial).with_context(|| format!("creating {}", partial.display()))?;
-        let mut writer = mcap::WriteOptions::new()
+        let writer = mcap::WriteOptions::new()
             .compression(Some(mcap::Compression::Zstd))
             .profile("matchingd")
             .create(BufWriter::new(file))
             .with_context(|| format!("starting {}", partial.display()))?;
-        let schema = writer.add_schema(
-            SCHEMA,
-            ENCODING,
-            b"little-endian, see daemon/matchingd/src/demo_store.rs",
-        )?;
-        let channel = writer.add_channel(schema, TOPIC, ENCODING, &BTreeMap::new())?;
+        let wall = std::time::SystemTime::now()
+            .duration_since(std::time::UNIX_EPOCH)
+            .map_or(0, |d| d.as_nanos() as u64);
         Ok(Self {
             partial,
             path,
             writer,
-            channel,
-            frames: 0,
+            channels: BTreeMap::new(),
+            schemas: BTreeMap::new(),
+            camera_poses: vec![None; matching_ipc_schema::MAX_CAMERAS],
+            wall_minus_monotonic: i128::from(wall) - i128::from(matching_client::monotonic_nanos()),
+            last_log: 0,
+            messages: 0,
         })
+    }
+
+    /// Writes `message` on `topic` (its channel and schema added on first use).
+    fn write<T: foxglove::Encode>(
+        &mut self,
+        topic: &str,
+        message: &T,
+        log_time: u64,
+    ) -> anyhow::Result<()> {
+        let channel = match self.channels.get(topic) {
+            Some(&channel) => channel,
+            None => {
+                let schema = match T::get_schema() {
+                    Some(s) => match self.schemas.get(&s.name) {
+                        Some(&id) => id,
+                        None => {
+                            let id = self.writer.add_schema(&s.name, &s.encoding, &s.data)?;
+                            self.schemas.insert(s.name, id);
+                            id
+                        }
+                    },
+                    None => 0,
+                };
+                let channel = self.writer.add_channel(
+                    schema,
+                    topic,
+                    &T::get_message_encoding(),
+                    &BTreeMap::new(),
+                )?;
+                self.channels.insert(topic.to_owned(), channel);
+                channel
+            }
+        };
+        let mut data = Vec::with_capacity(message.encoded_len().unwrap_or(4096));
+        message
+            .encode(&mut data)
+            .map_err(|e| anyhow::anyhow!("encoding {topic}: {e}"))?;
+        let header = mcap::records::MessageHeader {
+            channel_id: channel,
+            sequence: self.messages,
+            log_time,
+            publish_time: log_time,
+        };
+        self.writer
+            .write_to_known_channel(&header, &data)
+            .with_context(|| format!("writing {}", self.partial.display()))?;
+        self.messages += 1;
+        Ok(())
     }
 
     /// Appends a frame.
     pub fn append(&mut self, frame: &DemoFrame) -> anyhow::Result<()> {
-        let header = mcap::records::MessageHeader {
-            channel_id: self.channel,
-            sequence: self.frames,
-            log_time: frame.stamp_nanos,
-            publish_time: frame.stamp_nanos,
-        };
-        self.writer
-            .write_to_known_channel(&header, &encode(frame))
-            .with_context(|| format!("writing {}", self.partial.display()))?;
-        self.frames += 1;
-        Ok(())
+        let capture = (i128::from(frame.stamp_nanos) + self.wall_minus_monotonic)
+            .clamp(0, i128::from(u64::MAX)) as u64;
+        let log = capture.max(self.last_log);
+        self.last_log = log;
+        let m = frame_messages(
+            capture,
+            &frame.cameras,
+            &frame.points,
+            frame.anchor_points as usize,
+            (frame.world_from_gripper, frame.gripper_closed),
+            &mut self.camera_poses,
+        );
+        anyhow::ensure!(
+            m.cameras.len() == frame.cameras.len(),
+            "a demo frame's camera {} has fewer points than its image",
+            m.cameras.len()
+        );
+        for (c, (calibration, image, cloud)) in m.cameras.iter().enumerate() {
+            self.write(&camera_topic(c, "calibration"), calibration, log)?;
+            self.write(&camera_topic(c, "image"), image, log)?;
+            self.write(&camera_topic(c, "points"), cloud, log)?;
+        }
+        if let Some(moved) = &m.moved {
+            self.write(TF_TOPIC, moved, log)?;
+        }
+        self.write(ANCHORS_TOPIC, &m.anchors, log)?;
+        self.write(SCENE_FRAME_TOPIC, &m.frame, log)
     }
 
     /// Gives the demo up: closes and removes its partial file.
@@ -420,14 +508,26 @@ pub fn remove_partials(dir: &Path) -> usize {
         .count()
 }
 
-/// Reads a persisted demo.
+/// Reads a persisted demo (either format).
 pub fn read_demo(path: &Path) -> anyhow::Result<Vec<DemoFrame>> {
     let bytes = std::fs::read(path).with_context(|| format!("reading {}", path.display()))?;
+    demo_from_bytes(&bytes).with_context(|| format!("reading {}", path.display()))
+}
+
+/// The frames of a demo file's bytes (either format).
+pub fn demo_from_bytes(bytes: &[u8]) -> anyhow::Result<Vec<DemoFrame>> {
     let mut frames = Vec::new();
-    for message in matching_sim::dataset::mcap_read::BoundedMessages::new(&bytes) {
-        let message = message.with_context(|| format!("reading {}", path.display()))?;
+    let mut scene = FrameAssembler::default();
+    for message in matching_sim::dataset::mcap_read::BoundedMessages::new(bytes) {
+        let message = message?;
+        let what = || format!("{} (frame {})", message.topic, frames.len());
         if message.topic == TOPIC {
-            frames.push(decode(&message.data).with_context(|| format!("{}", path.display()))?);
+            frames.push(decode(&message.data).with_context(what)?);
+        } else if let Some(Event::Frame(frame)) = scene
+            .message(&message.topic, &message.data)
+            .with_context(what)?
+        {
+            frames.push(frame);
         }
     }
     Ok(frames)
@@ -500,7 +600,72 @@ mod tests {
         assert_eq!(back.len(), 2);
         assert_eq!(back[1].points, frame.points);
         assert_eq!(back[0].world_from_gripper, frame.world_from_gripper);
+        assert_eq!(back[0].cameras[0].k, frame.cameras[0].k);
+        assert_eq!(back[0].anchor_points, 1);
+        // It opens in Foxglove: its channels are Foxglove's well-known schemas (and JSON).
+        let bytes = std::fs::read(&path).unwrap();
+        let summary = mcap::Summary::read(&bytes).unwrap().unwrap();
+        let schemas: BTreeMap<String, String> = summary
+            .channels
+            .values()
+            .map(|c| {
+                let schema = c.schema.as_ref().map_or("", |s| s.name.as_str());
+                (c.topic.clone(), schema.to_owned())
+            })
+            .collect();
+        assert_eq!(schemas["/camera_0/points"], "foxglove.PointCloud");
+        assert_eq!(schemas["/camera_0/image"], "foxglove.RawImage");
+        assert_eq!(
+            schemas["/camera_0/calibration"],
+            "foxglove.CameraCalibration"
+        );
+        assert_eq!(schemas["/tf"], "foxglove.FrameTransforms");
+        assert!(!schemas.contains_key(TOPIC));
         assert!(decode(&encode(&frame)[..10]).is_err());
+    }
+
+    #[test]
+    fn a_demo_persisted_in_format_1_still_loads() {
+        let dir = tempfile::tempdir().unwrap();
+        let frame = DemoFrame {
+            stamp_nanos: 7,
+            world_from_gripper: [0.1, 0.2, 0.3, 0.0, 0.0, 0.0, 1.0],
+            gripper_closed: false,
+            cameras: vec![CameraInfo {
+                width: 1,
+                height: 2,
+                k: [1.0, 2.0, 3.0, 4.0],
+                world_from_camera: [0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0],
+                first_point: 0,
+            }],
+            points: vec![CloudPoint::default(); 2],
+            anchor_points: 0,
+        };
+        let path = demo_path(dir.path(), 3);
+        let mut writer = mcap::WriteOptions::new()
+            .create(BufWriter::new(File::create(&path).unwrap()))
+            .unwrap();
+        let schema = writer.add_schema(SCHEMA, ENCODING, b"").unwrap();
+        let channel = writer
+            .add_channel(schema, TOPIC, ENCODING, &BTreeMap::new())
+            .unwrap();
+        for sequence in 0..2 {
+            let header = mcap::records::MessageHeader {
+                channel_id: channel,
+                sequence,
+                log_time: 7,
+                publish_time: 7,
+            };
+            writer
+                .write_to_known_channel(&header, &encode(&frame))
+                .unwrap();
+        }
+        writer.finish().unwrap();
+        drop(writer);
+        let back = read_demo(&path).unwrap();
+        assert_eq!(back.len(), 2);
+        assert_eq!(back[1].stamp_nanos, 7);
+        assert_eq!(back[1].points, frame.points);
     }
 
     #[test]

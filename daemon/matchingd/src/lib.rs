@@ -24,6 +24,7 @@ pub mod recorder;
 pub mod replay;
 pub mod roles;
 pub mod scene;
+pub mod scene_messages;
 pub mod sim_stage;
 pub mod soak_cmd;
 pub mod status_cmd;

@@ -7,7 +7,7 @@
 //! episode, `episode-<id>`, its outcome as the simulator traced it (failure class, and the whole
 //! `matching_sim::outcome::EpisodeOutcome` as JSON), written as the recording closes after the
 //! roles have stopped. Channels: per camera an organized `PointCloud` (world frame, with the
-//! source's labels: [`LABELLED_POINT_STRIDE`]), a `RawImage` (rgb8) and a `CameraCalibration`;
+//! source's labels: [`crate::scene_messages`]), a `RawImage` (rgb8) and a `CameraCalibration`;
 //! `FrameTransforms` for the cameras and the gripper; the ground-truth anchors as a
 //! `PointCloud` (the same layout); each scene frame's gripper and camera count (`/scene_frame`,
 //! after its clouds); arm command targets as `PosesInFrame`; the current keypoint graph's
@@ -36,22 +36,25 @@ use std::{
 use anyhow::Context as _;
 use foxglove::{
     Channel, Context, McapWriterHandle,
-    messages::{
-        CameraCalibration, FrameTransform, FrameTransforms, PackedElementField, PointCloud, Pose,
-        PosesInFrame, Quaternion, RawImage, Timestamp, Vector3, packed_element_field::NumericType,
-    },
+    messages::{CameraCalibration, FrameTransforms, PointCloud, PosesInFrame, RawImage, Timestamp},
 };
 use iceoryx2::prelude::{CallbackProgression, SignalHandlingMode, WaitSetBuilder};
 use matching_client::services::{Services, Svc, ipc};
 use matching_ipc_schema::{
     ActionChunk, ArmCommand, CloudPoint, EpisodeControl, GRIPPER_NODES, KeypointFrame,
-    KeypointGraphHeader, MAX_JOINTS, NO_ANCHOR, RobotState, SCENE_NODES, SceneFrameHeader, episode,
+    KeypointGraphHeader, MAX_JOINTS, RobotState, SCENE_NODES, SceneFrameHeader, episode,
     services as names,
 };
 use matching_plot::PALETTE;
 use serde::{Deserialize, Serialize};
 
-use crate::config::Config;
+use crate::{
+    config::Config,
+    scene_messages::{
+        ANCHORS_TOPIC, CapturedFrame, SCENE_FRAME_TOPIC, TF_TOPIC, camera_topic, coloured_cloud,
+        frame_messages, pose, stamp, transform,
+    },
+};
 
 /// The recording's clock: capture stamps (monotonic) moved onto the wall clock, and log times
 /// (the wall clock when a message is logged) that never go backwards, per channel and overall.
@@ -96,129 +99,6 @@ fn unix_nanos() -> u64 {
         .map_or(0, |d| d.as_nanos() as u64)
 }
 
-fn stamp(nanos: u64) -> Timestamp {
-    Timestamp::new(
-        (nanos / 1_000_000_000) as u32,
-        (nanos % 1_000_000_000) as u32,
-    )
-}
-
-fn pose(p: &[f32; 7]) -> Pose {
-    Pose {
-        position: Some(Vector3 {
-            x: p[0].into(),
-            y: p[1].into(),
-            z: p[2].into(),
-        }),
-        orientation: Some(Quaternion {
-            x: p[3].into(),
-            y: p[4].into(),
-            z: p[5].into(),
-            w: p[6].into(),
-        }),
-    }
-}
-
-fn transform(time: Timestamp, child: &str, p: &[f32; 7]) -> FrameTransform {
-    let Pose {
-        position,
-        orientation,
-    } = pose(p);
-    FrameTransform {
-        timestamp: Some(time),
-        parent_frame_id: "world".into(),
-        child_frame_id: child.into(),
-        translation: position,
-        rotation: orientation,
-    }
-}
-
-fn field(name: &str, offset: u32, kind: NumericType) -> PackedElementField {
-    PackedElementField {
-        name: name.into(),
-        offset,
-        r#type: kind as i32,
-    }
-}
-
-/// The layout of the recording's camera and anchor clouds, 24 bytes a point: the world-frame
-/// position (`x`, `y`, `z`, f32; NaN where a pixel has no depth return, so a camera's cloud stays
-/// organized, row after row), the colour (`red`, `green`, `blue`, `alpha`, u8), the source's
-/// object and part labels (`object_id`, `part_id`, u8) and the ground-truth anchor (`anchor`,
-/// u32, [`NO_ANCHOR`] for none). [`crate::replay`] reads it back.
-pub const LABELLED_POINT_STRIDE: u32 = 24;
-
-/// `x`, `y`, `z` (f32) and `red`, `green`, `blue`, `alpha` (u8): a point's first 16 bytes in
-/// both layouts.
-fn xyz_rgba_fields() -> Vec<PackedElementField> {
-    vec![
-        field("x", 0, NumericType::Float32),
-        field("y", 4, NumericType::Float32),
-        field("z", 8, NumericType::Float32),
-        field("red", 12, NumericType::Uint8),
-        field("green", 13, NumericType::Uint8),
-        field("blue", 14, NumericType::Uint8),
-        field("alpha", 15, NumericType::Uint8),
-    ]
-}
-
-/// A world-frame cloud of `data`, points of `stride` bytes laid out as `fields`.
-fn world_cloud(
-    time: Timestamp,
-    stride: u32,
-    fields: Vec<PackedElementField>,
-    data: Vec<u8>,
-) -> PointCloud {
-    PointCloud {
-        timestamp: Some(time),
-        frame_id: "world".into(),
-        pose: Some(pose(&[0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0])),
-        point_stride: stride,
-        fields,
-        data: data.into(),
-    }
-}
-
-/// A world-frame cloud of `points` in the labelled layout ([`LABELLED_POINT_STRIDE`]).
-pub fn labelled_cloud<'p>(
-    time: Timestamp,
-    points: impl Iterator<Item = &'p CloudPoint>,
-) -> PointCloud {
-    let mut data = Vec::new();
-    for p in points {
-        for v in p.position_in_world {
-            let v = if p.valid == 1 { v } else { f32::NAN };
-            data.extend_from_slice(&v.to_le_bytes());
-        }
-        data.extend_from_slice(&p.rgb);
-        data.extend_from_slice(&[255, p.object_id, p.part_id, 0, 0]);
-        data.extend_from_slice(&p.anchor.to_le_bytes());
-    }
-    let mut fields = xyz_rgba_fields();
-    fields.extend([
-        field("object_id", 16, NumericType::Uint8),
-        field("part_id", 17, NumericType::Uint8),
-        field("anchor", 20, NumericType::Uint32),
-    ]);
-    world_cloud(time, LABELLED_POINT_STRIDE, fields, data)
-}
-
-/// A world-frame cloud of `points` (position, colour), xyz f32 and rgba u8 (16-byte stride).
-fn coloured_cloud(
-    time: Timestamp,
-    points: impl Iterator<Item = ([f32; 3], [u8; 3])>,
-) -> PointCloud {
-    let mut data = Vec::new();
-    for (position, rgb) in points {
-        for v in position {
-            data.extend_from_slice(&v.to_le_bytes());
-        }
-        data.extend_from_slice(&rgb);
-        data.push(255);
-    }
-    world_cloud(time, 16, xyz_rgba_fields(), data)
-}
-
 /// `/arm_command`: what the planner commands besides the pose (`/arm_command/target`).
 #[derive(Serialize, schemars::JsonSchema)]
 pub struct CommandedArm {
@@ -245,22 +125,6 @@ pub struct MeasuredArm {
     pub gripper_closed: bool,
     /// The joint positions (empty when the driver sends none), rad or m.
     pub joints: Vec<f32>,
-}
-
-/// `/scene_frame`: a scene frame besides its clouds, logged after them, so it closes the
-/// frame: its clouds (`/camera_N/points`, organized) and anchors (`/ground_truth/anchors`)
-/// carry its capture time as their timestamp; the cameras' intrinsics are in
-/// `/camera_N/calibration` and their poses in `/tf`.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
-pub struct CapturedFrame {
-    /// When it was captured, Unix nanoseconds.
-    pub capture_unix_nanos: u64,
-    /// Its cameras (`camera_0` …).
-    pub cameras: u32,
-    /// `world_from_gripper` at capture, `[x, y, z, qx, qy, qz, qw]`, metres.
-    pub world_from_gripper: [f32; 7],
-    /// The gripper was closed at capture.
-    pub gripper_closed: bool,
 }
 
 /// `/episode`: an episode command the matcher accepted (its episode state).
@@ -297,11 +161,7 @@ struct Channels {
 /// One channel per camera, `/camera_N/<what>`.
 fn per_camera<T: foxglove::Encode>(context: &Arc<Context>, what: &str) -> Vec<Channel<T>> {
     (0..matching_ipc_schema::MAX_CAMERAS)
-        .map(|c| {
-            context
-                .channel_builder(format!("/camera_{c}/{what}"))
-                .build()
-        })
+        .map(|c| context.channel_builder(camera_topic(c, what)).build())
         .collect()
 }
 
@@ -313,12 +173,12 @@ impl Channels {
             images: per_camera(context, "image"),
             calibrations: per_camera(context, "calibration"),
             camera_poses: RefCell::new(vec![None; matching_ipc_schema::MAX_CAMERAS]),
-            anchors: context.channel_builder("/ground_truth/anchors").build(),
-            tf: context.channel_builder("/tf").build(),
+            anchors: context.channel_builder(ANCHORS_TOPIC).build(),
+            tf: context.channel_builder(TF_TOPIC).build(),
             targets: context.channel_builder("/arm_command/target").build(),
             commanded: context.channel_builder("/arm_command").build(),
             measured: context.channel_builder("/robot_state").build(),
-            frames: context.channel_builder("/scene_frame").build(),
+            frames: context.channel_builder(SCENE_FRAME_TOPIC).build(),
             episodes: context.channel_builder("/episode").build(),
             graph: context.channel_builder("/keypoint_graph/nodes").build(),
             chunk: context.channel_builder("/action_chunk/poses").build(),
@@ -326,80 +186,28 @@ impl Channels {
     }
 
     fn frame(&self, h: &SceneFrameHeader, points: &[CloudPoint]) {
-        let capture = self.clock.unix(h.header.capture_stamp_nanos);
-        let t = stamp(capture);
-        let cameras = &h.cameras[..(h.camera_count as usize)
-            .min(h.cameras.len())
-            .min(self.clouds.len())];
-        let mut moved = Vec::new();
-        let mut logged = 0;
-        for (c, cam) in cameras.iter().enumerate() {
-            // Crafted sizes must not overflow: a camera whose points are not there is skipped.
-            let n = cam.width as usize * cam.height as usize;
-            let Some(view) = (cam.first_point as usize)
-                .checked_add(n)
-                .and_then(|end| points.get(cam.first_point as usize..end))
-            else {
-                break;
-            };
-            logged += 1;
-            let name = format!("camera_{c}");
-            let mut poses = self.camera_poses.borrow_mut();
-            if poses[c] != Some(cam.world_from_camera) {
-                poses[c] = Some(cam.world_from_camera);
-                moved.push(transform(t, &name, &cam.world_from_camera));
-            }
-            let [fx, fy, cx, cy] = cam.k.map(f64::from);
-            self.calibrations[c].log_with_time(
-                &CameraCalibration {
-                    timestamp: Some(t),
-                    frame_id: name.clone(),
-                    width: cam.width,
-                    height: cam.height,
-                    distortion_model: "plumb_bob".into(),
-                    d: vec![0.0; 5],
-                    k: vec![fx, 0.0, cx, 0.0, fy, cy, 0.0, 0.0, 1.0],
-                    r: vec![1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0],
-                    p: vec![fx, 0.0, cx, 0.0, 0.0, fy, cy, 0.0, 0.0, 0.0, 1.0, 0.0],
-                },
-                self.clock.log_time(),
-            );
-            self.images[c].log_with_time(
-                &RawImage {
-                    timestamp: Some(t),
-                    frame_id: name,
-                    width: cam.width,
-                    height: cam.height,
-                    encoding: "rgb8".into(),
-                    step: cam.width.saturating_mul(3),
-                    data: view.iter().flat_map(|p| p.rgb).collect::<Vec<u8>>().into(),
-                },
-                self.clock.log_time(),
-            );
-            self.clouds[c].log_with_time(&labelled_cloud(t, view.iter()), self.clock.log_time());
+        let count = (h.camera_count as usize).min(h.cameras.len());
+        let m = frame_messages(
+            self.clock.unix(h.header.capture_stamp_nanos),
+            &h.cameras[..count],
+            points,
+            h.anchor_points as usize,
+            (h.world_from_gripper, h.gripper_closed != 0),
+            &mut self.camera_poses.borrow_mut(),
+        );
+        for (c, (calibration, image, cloud)) in m.cameras.iter().enumerate() {
+            self.calibrations[c].log_with_time(calibration, self.clock.log_time());
+            self.images[c].log_with_time(image, self.clock.log_time());
+            self.clouds[c].log_with_time(cloud, self.clock.log_time());
         }
         // The cameras' poses before the frame's end (`/scene_frame`), for a reader to place
         // them.
-        if !moved.is_empty() {
-            self.tf.log_with_time(
-                &FrameTransforms { transforms: moved },
-                self.clock.log_time(),
-            );
+        if let Some(moved) = &m.moved {
+            self.tf.log_with_time(moved, self.clock.log_time());
         }
-        let anchors = points[points.len().saturating_sub(h.anchor_points as usize)..]
-            .iter()
-            .filter(|p| p.anchor != NO_ANCHOR);
         self.anchors
-            .log_with_time(&labelled_cloud(t, anchors), self.clock.log_time());
-        self.frames.log_with_time(
-            &CapturedFrame {
-                capture_unix_nanos: capture,
-                cameras: logged,
-                world_from_gripper: h.world_from_gripper,
-                gripper_closed: h.gripper_closed != 0,
-            },
-            self.clock.log_time(),
-        );
+            .log_with_time(&m.anchors, self.clock.log_time());
+        self.frames.log_with_time(&m.frame, self.clock.log_time());
     }
 
     /// An episode command the matcher accepted.

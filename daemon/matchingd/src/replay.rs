@@ -19,7 +19,10 @@ use matching_client::DemoFrame;
 use matching_ipc_schema::{CameraInfo, CloudPoint, MAX_CAMERAS, NO_ANCHOR};
 use matching_sim::dataset::mcap_read::BoundedMessages;
 
-use crate::recorder::{CapturedFrame, EpisodeEvent, MeasuredArm, part_path};
+use crate::{
+    recorder::{EpisodeEvent, MeasuredArm, part_path},
+    scene_messages::{ANCHORS_TOPIC, CapturedFrame, SCENE_FRAME_TOPIC, TF_TOPIC},
+};
 
 /// One thing the recording holds for a replay.
 #[derive(Debug, Clone)]
@@ -92,12 +95,22 @@ struct CameraTrack {
     cloud: Option<(u64, Vec<CloudPoint>)>,
 }
 
-/// Rebuilds frames from the recording's messages, in their order.
-#[derive(Debug, Default)]
-struct Assembler {
+/// Rebuilds scene frames, robot states and episode commands from a recording's (or a
+/// demo's) messages, taken in their order.
+#[derive(Debug)]
+pub struct FrameAssembler {
     cameras: Vec<CameraTrack>,
     /// The latest anchors cloud: capture time and points.
     anchors: Option<(u64, Vec<CloudPoint>)>,
+}
+
+impl Default for FrameAssembler {
+    fn default() -> Self {
+        Self {
+            cameras: vec![CameraTrack::default(); MAX_CAMERAS],
+            anchors: None,
+        }
+    }
 }
 
 /// Calls `on` with each event of the recording `file` (its later parts included) and its log
@@ -108,10 +121,7 @@ pub fn read_recording(
     file: &Path,
     mut on: impl FnMut(u64, Event) -> anyhow::Result<ControlFlow<()>>,
 ) -> anyhow::Result<()> {
-    let mut assembler = Assembler {
-        cameras: vec![CameraTrack::default(); MAX_CAMERAS],
-        anchors: None,
-    };
+    let mut assembler = FrameAssembler::default();
     for part in 0.. {
         let path = part_path(file, part);
         if part > 0 && !path.exists() {
@@ -146,9 +156,10 @@ pub fn read_recording(
     Ok(())
 }
 
-impl Assembler {
-    /// Takes in one message; the event it completes, if any.
-    fn message(&mut self, topic: &str, data: &[u8]) -> anyhow::Result<Option<Event>> {
+impl FrameAssembler {
+    /// Takes in one message (`topic`, its bytes); the event it completes, if any. A message of
+    /// a topic it does not read is ignored.
+    pub fn message(&mut self, topic: &str, data: &[u8]) -> anyhow::Result<Option<Event>> {
         if let Some((camera, what)) = camera_topic(topic) {
             let track = &mut self.cameras[camera];
             match what {
@@ -167,7 +178,7 @@ impl Assembler {
             return Ok(None);
         }
         match topic {
-            "/tf" => {
+            TF_TOPIC => {
                 for t in FrameTransforms::decode(data)?.transforms {
                     let Some(camera) = t
                         .child_frame_id
@@ -185,12 +196,12 @@ impl Assembler {
                 }
                 Ok(None)
             }
-            "/ground_truth/anchors" => {
+            ANCHORS_TOPIC => {
                 let cloud = PointCloud::decode(data)?;
                 self.anchors = Some((nanos(cloud.timestamp), decode_points(&cloud)?));
                 Ok(None)
             }
-            "/scene_frame" => Ok(Some(Event::Frame(
+            SCENE_FRAME_TOPIC => Ok(Some(Event::Frame(
                 self.frame(&serde_json::from_slice(data)?)?,
             ))),
             "/robot_state" => Ok(Some(Event::State(serde_json::from_slice(data)?))),
@@ -267,7 +278,7 @@ fn nanos(stamp: Option<Timestamp>) -> u64 {
 }
 
 /// The points of a cloud in the recorder's labelled layout
-/// ([`crate::recorder::LABELLED_POINT_STRIDE`]), read by its declared fields: `x`, `y`, `z`
+/// ([`crate::scene_messages::LABELLED_POINT_STRIDE`]), read by its declared fields: `x`, `y`, `z`
 /// (f32; a non-finite one marks a pixel without depth), `red`, `green`, `blue` (u8) and, where
 /// present, `object_id`, `part_id` (u8) and `anchor` (u32; absent: no anchor).
 pub fn decode_points(cloud: &PointCloud) -> anyhow::Result<Vec<CloudPoint>> {
@@ -336,7 +347,7 @@ mod tests {
     #![allow(clippy::unwrap_used)]
 
     use super::*;
-    use crate::recorder::labelled_cloud;
+    use crate::scene_messages::labelled_cloud;
 
     fn point(i: u8, valid: bool) -> CloudPoint {
         CloudPoint {
@@ -410,10 +421,7 @@ mod tests {
 
     #[test]
     fn a_frame_is_rebuilt_from_its_cameras_messages_and_refused_without_them() {
-        let mut assembler = Assembler {
-            cameras: vec![CameraTrack::default(); MAX_CAMERAS],
-            anchors: None,
-        };
+        let mut assembler = FrameAssembler::default();
         let at = 5_000_000_123u64;
         let record = CapturedFrame {
             capture_unix_nanos: at,
