@@ -35,17 +35,29 @@ pub enum Event {
     Episode(EpisodeEvent),
 }
 
-/// The replay's clock: where each recorded message falls on the replaying host's monotonic
-/// clock. At the recorded pace a message is due as long after the replay's start as it was
-/// logged after the recording's first message, and a recorded capture time maps the same way,
-/// so each frame and state is as old when it is published as it was when it was recorded; as
-/// fast as possible, everything is due at once and stamped when published.
+impl Event {
+    /// When it happened at its source, Unix nanoseconds: a frame's or state's capture, an
+    /// episode command's sending (not when the recorder logged it, which lags under load).
+    pub fn source_time(&self) -> u64 {
+        match self {
+            Event::Frame(frame) => frame.stamp_nanos,
+            Event::State(state) => state.capture_unix_nanos,
+            Event::Episode(episode) => episode.sent_unix_nanos,
+        }
+    }
+}
+
+/// The replay's clock: where each recorded event falls on the replaying host's monotonic
+/// clock. At the recorded pace an event is due as long after the replay's start as it happened
+/// after the recording's first event, at its source ([`Event::source_time`]), and is stamped
+/// with that time: a frame is published as its camera published it, its spacing kept to the
+/// nanosecond. As fast as possible, everything is due at once and stamped when published.
 #[derive(Debug, Clone, Copy)]
 pub struct ReplayClock {
     /// The replay's start, monotonic nanoseconds.
     started: u64,
-    /// The recording's first log time, Unix nanoseconds (set by the first [`Self::due`]).
-    first_log: Option<u64>,
+    /// The recording's first source time, Unix nanoseconds (set by the first [`Self::due`]).
+    first: Option<u64>,
     /// `capture.pace = "fastest"`.
     fastest: bool,
 }
@@ -55,26 +67,25 @@ impl ReplayClock {
     pub fn new(started: u64, fastest: bool) -> Self {
         Self {
             started,
-            first_log: None,
+            first: None,
             fastest,
         }
     }
 
-    /// When the message logged at `log_time` (Unix nanoseconds) is due, monotonic nanoseconds.
-    pub fn due(&mut self, log_time: u64) -> u64 {
-        let first = *self.first_log.get_or_insert(log_time);
+    /// When an event of source time `at` (Unix nanoseconds) is due, monotonic nanoseconds.
+    pub fn due(&mut self, at: u64) -> u64 {
+        let first = *self.first.get_or_insert(at);
         if self.fastest {
             0
         } else {
-            self.monotonic(log_time, first)
+            self.monotonic(at, first)
         }
     }
 
-    /// The stamp of a message captured at `capture` (Unix nanoseconds), published at `now`
-    /// (monotonic nanoseconds).
-    pub fn stamp(&self, capture: u64, now: u64) -> u64 {
-        match self.first_log {
-            Some(first) if !self.fastest => self.monotonic(capture, first),
+    /// The stamp of an event of source time `at`, published at `now` (monotonic nanoseconds).
+    pub fn stamp(&self, at: u64, now: u64) -> u64 {
+        match self.first {
+            Some(first) if !self.fastest => self.monotonic(at, first),
             _ => now,
         }
     }
@@ -113,13 +124,13 @@ impl Default for FrameAssembler {
     }
 }
 
-/// Calls `on` with each event of the recording `file` (its later parts included) and its log
-/// time (Unix nanoseconds), in order, until `on` breaks or the recording ends. A message that
+/// Calls `on` with each event of the recording `file` (its later parts included), in the order
+/// they were logged, until `on` breaks or the recording ends. A message that
 /// does not decode, or a frame whose parts are missing, ends the reading with an error naming
 /// the part, the topic and the log time.
 pub fn read_recording(
     file: &Path,
-    mut on: impl FnMut(u64, Event) -> anyhow::Result<ControlFlow<()>>,
+    mut on: impl FnMut(Event) -> anyhow::Result<ControlFlow<()>>,
 ) -> anyhow::Result<()> {
     let mut assembler = FrameAssembler::default();
     for part in 0.. {
@@ -147,7 +158,7 @@ pub fn read_recording(
                     )
                 })?;
             if let Some(event) = event
-                && on(message.log_time, event)?.is_break()
+                && on(event)?.is_break()
             {
                 return Ok(());
             }
@@ -366,17 +377,17 @@ mod tests {
     }
 
     #[test]
-    fn the_replay_keeps_the_recordings_spacing_and_ages_or_plays_at_once() {
+    fn the_replay_keeps_the_sources_spacing_or_plays_at_once() {
         let mut clock = ReplayClock::new(1_000, false);
-        // Recorded: logged at 5 000 and 5 400 (Unix), the second captured at 5 100.
+        // Events at 5 000 and 5 400 (Unix) at their source.
         assert_eq!(clock.due(5_000), 1_000);
         assert_eq!(clock.due(5_400), 1_400);
-        // 300 ns old when published at 1 400, as when it was logged.
-        assert_eq!(clock.stamp(5_100, 1_400), 1_100);
-        // Before the first message nothing maps yet: stamped when published.
+        // Stamped with their source time on this clock, however late they go out.
+        assert_eq!(clock.stamp(5_400, 1_900), 1_400);
+        // Before the first event nothing maps yet: stamped when published.
         let mut early = ReplayClock::new(10, false);
         assert_eq!(early.stamp(0, 99), 99);
-        // A capture further back than the replay's start goes to 0, not round.
+        // An event further back than the replay's start goes to 0, not round.
         early.due(5_000);
         assert_eq!(early.stamp(100, 99), 0);
         let mut fastest = ReplayClock::new(1_000, true);

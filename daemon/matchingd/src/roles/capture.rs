@@ -218,10 +218,9 @@ fn play_frames(
 /// How long the capture role waits for the matcher to answer a replayed episode command.
 const EPISODE_ANSWER_TIMEOUT: Duration = Duration::from_secs(2);
 
-/// Plays `capture.file`, a `matchingd run --record` file, back: each message as long after the
-/// recording's first as it was logged (`pace = "recorded"`), its capture stamp as old at that
-/// moment as it was then, so the pipeline sees the same ages; episode commands go to the
-/// matcher as a client's.
+/// Plays `capture.file`, a `matchingd run --record` file, back: each frame, state and episode
+/// command as long after the recording's first as it happened at its source (`pace =
+/// "recorded"`; [`ReplayClock`]); episode commands go to the matcher as a client's.
 fn replay_recording(config: &Config) -> anyhow::Result<()> {
     let path = capture_file(config)?;
     tracing::info!(file = %path.display(), "capture: playing a recording back");
@@ -256,8 +255,8 @@ fn replay_recording(config: &Config) -> anyhow::Result<()> {
     let (mut frames, mut episodes) = (0u64, 0u64);
     // Why the playing ended early: the role is stopping (`Ok`), or publishing failed.
     let mut ended: Option<anyhow::Result<()>> = None;
-    let mut play = |log_time: u64, event: Event| -> anyhow::Result<bool> {
-        if !pacer.wait_until(clock.due(log_time))? {
+    let mut play = |event: Event| -> anyhow::Result<bool> {
+        if !pacer.wait_until(clock.due(event.source_time()))? {
             return Ok(false);
         }
         let stamp = |capture: u64| clock.stamp(capture, monotonic_nanos());
@@ -296,8 +295,8 @@ fn replay_recording(config: &Config) -> anyhow::Result<()> {
         }
         Ok(true)
     };
-    let read = read_recording(path, |log_time, event| {
-        Ok(match play(log_time, event) {
+    let read = read_recording(path, |event| {
+        Ok(match play(event) {
             Ok(true) => ControlFlow::Continue(()),
             Ok(false) => {
                 ended = Some(Ok(()));
