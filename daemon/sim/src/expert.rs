@@ -20,7 +20,9 @@ const LIFT_M: f32 = 0.12;
 const PUSH_HEIGHT_M: f32 = 0.02;
 
 /// The frame a waypoint is expressed in.
-#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
+#[derive(
+    Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize, schemars::JsonSchema,
+)]
 #[serde(rename_all = "kebab-case")]
 pub enum WaypointAnchor {
     /// The world frame.

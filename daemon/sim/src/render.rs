@@ -57,7 +57,16 @@ pub fn default_cameras(width: u32, height: u32) -> Result<Vec<Camera>, SimError>
 }
 
 /// Depth noise and dropout, off by default.
-#[derive(Debug, Clone, Copy, PartialEq, Default, serde::Serialize, serde::Deserialize)]
+#[derive(
+    Debug,
+    Clone,
+    Copy,
+    PartialEq,
+    Default,
+    serde::Serialize,
+    serde::Deserialize,
+    schemars::JsonSchema,
+)]
 pub struct DepthNoise {
     /// Standard deviation of additive Gaussian depth noise, metres.
     pub std_m: f32,

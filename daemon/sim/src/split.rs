@@ -11,8 +11,17 @@ pub const HELD_OUT_CATEGORIES: [Category; 1] = [Category::Teapot];
 const HELD_OUT_INSTANCE_PERIOD: u64 = 10;
 
 /// A split of the procedural world.
-#[cfg_attr(feature = "schema", derive(schemars::JsonSchema))]
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, serde::Serialize, serde::Deserialize)]
+#[derive(
+    schemars::JsonSchema,
+    Debug,
+    Clone,
+    Copy,
+    PartialEq,
+    Eq,
+    Hash,
+    serde::Serialize,
+    serde::Deserialize,
+)]
 #[serde(rename_all = "kebab-case")]
 pub enum Split {
     /// Training: seen categories, seen instances.

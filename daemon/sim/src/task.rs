@@ -16,7 +16,17 @@ use crate::{
 };
 
 /// The task families of MatchingEngine.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, serde::Serialize, serde::Deserialize)]
+#[derive(
+    Debug,
+    Clone,
+    Copy,
+    PartialEq,
+    Eq,
+    Hash,
+    serde::Serialize,
+    serde::Deserialize,
+    schemars::JsonSchema,
+)]
 #[serde(rename_all = "kebab-case")]
 pub enum TaskFamily {
     /// Grasp an object and lift it.
@@ -161,7 +171,9 @@ pub mod thresholds {
 }
 
 /// Parameters a set draws once; every realisation of the set shares them.
-#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
+#[derive(
+    Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize, schemars::JsonSchema,
+)]
 pub struct TaskParams {
     /// Push and pull distance, metres.
     pub travel_m: f32,
@@ -169,6 +181,7 @@ pub struct TaskParams {
     pub place_yaw_rad: f32,
     /// How free-space segments (between objects) are interpolated.
     #[serde(with = "interpolation_name")]
+    #[schemars(with = "String")]
     pub free_space: Interpolation,
 }
 

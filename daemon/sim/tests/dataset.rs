@@ -244,3 +244,59 @@ fn any_turn_layouts_cover_both_layout_levels() {
     assert!(RealisationLayouts::NAMES.contains("any-turn"));
     assert_eq!(RealisationLayouts::named("any"), None);
 }
+
+#[test]
+fn the_json_records_carry_their_real_schemas() {
+    let dir = tempfile::tempdir().unwrap();
+    generate(
+        &DatasetConfig {
+            sets: 1,
+            ..small(5)
+        },
+        dir.path(),
+        1,
+        &|_, _| {},
+    )
+    .unwrap();
+    let bytes = std::fs::read(dir.path().join(set_file_name(0))).unwrap();
+    let summary = mcap::Summary::read(&bytes).unwrap().unwrap();
+    let schema_of = |topic: &str| -> serde_json::Value {
+        let channel = summary
+            .channels
+            .values()
+            .find(|c| c.topic == topic)
+            .unwrap();
+        let schema = channel.schema.as_ref().unwrap();
+        assert_eq!(schema.encoding, "jsonschema");
+        serde_json::from_slice(&schema.data).unwrap()
+    };
+    // Every field of each record is described, nested types included (no placeholder).
+    let set = schema_of(matching_sim::dataset::format::SET_TOPIC);
+    for field in [
+        "format_version",
+        "family",
+        "objects",
+        "cameras",
+        "depth_noise",
+        "split",
+    ] {
+        assert!(set["properties"][field].is_object(), "{field}: {set}");
+    }
+    assert!(
+        set.to_string().contains("hinged-box"),
+        "the categories are named"
+    );
+    let trajectory = schema_of(matching_sim::dataset::format::TRAJECTORY_TOPIC);
+    for field in [
+        "realisation",
+        "waypoints",
+        "steps",
+        "keyframes",
+        "success_at_end",
+    ] {
+        assert!(
+            trajectory["properties"][field].is_object(),
+            "{field}: {trajectory}"
+        );
+    }
+}

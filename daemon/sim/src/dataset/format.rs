@@ -36,7 +36,9 @@ pub const STEP_NANOS: u64 = 33_333_333;
 pub const REALISATION_NANOS: u64 = 100_000_000_000;
 
 /// One anchor's semantic identity and its point on this instance.
-#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
+#[derive(
+    Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize, schemars::JsonSchema,
+)]
 pub struct AnchorRecord {
     /// Part index.
     pub part: u16,
@@ -49,7 +51,7 @@ pub struct AnchorRecord {
 }
 
 /// An object's joint.
-#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize, schemars::JsonSchema)]
 pub struct JointRecord {
     /// `revolute` or `prismatic`.
     pub kind: String,
@@ -64,7 +66,7 @@ pub struct JointRecord {
 }
 
 /// One object of the set.
-#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize, schemars::JsonSchema)]
 pub struct ObjectRecord {
     /// Category.
     pub category: Category,
@@ -83,7 +85,7 @@ pub struct ObjectRecord {
 }
 
 /// One camera.
-#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize, schemars::JsonSchema)]
 pub struct CameraRecord {
     /// Name.
     pub name: String,
@@ -98,7 +100,7 @@ pub struct CameraRecord {
 }
 
 /// The task-set record: what the set is and how it was made.
-#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize, schemars::JsonSchema)]
 pub struct TaskSetRecord {
     /// [`FORMAT_VERSION`].
     pub format_version: u32,
@@ -130,7 +132,9 @@ pub struct TaskSetRecord {
 }
 
 /// One expert waypoint of a realisation.
-#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
+#[derive(
+    Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize, schemars::JsonSchema,
+)]
 pub struct WaypointRecord {
     /// The frame the pose is in.
     pub anchor: WaypointAnchor,
@@ -145,7 +149,7 @@ pub struct WaypointRecord {
 }
 
 /// The state of the world after one step.
-#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize, schemars::JsonSchema)]
 pub struct StepRecord {
     /// `world_from_gripper`.
     pub world_from_gripper: PoseArray,
@@ -158,7 +162,7 @@ pub struct StepRecord {
 }
 
 /// One realisation: its layout, waypoints, every step and which steps were rendered.
-#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize, schemars::JsonSchema)]
 pub struct TrajectoryRecord {
     /// Realisation index.
     pub realisation: u32,

@@ -289,6 +289,11 @@ pub fn world_at_step(spec: &TaskSpec, step: &StepRecord) -> Result<World, SimErr
     Ok(world)
 }
 
+/// The JSON schema of record type `T`, as written into each task-set file beside its channel.
+fn json_schema<T: schemars::JsonSchema>() -> Vec<u8> {
+    serde_json::to_vec(&schemars::schema_for!(T)).unwrap_or_default()
+}
+
 fn camera_record(c: &Camera) -> CameraRecord {
     let k = &c.intrinsics;
     CameraRecord {
@@ -377,19 +382,14 @@ impl SetWriter {
             .library("matching-sim");
         let mut writer = options.create(BufWriter::new(file)).map_err(mcap_err)?;
         let no_meta = BTreeMap::new();
-        let json_schema = |title: &str| {
-            format!(
-                "{{\"title\":\"{title}\",\"type\":\"object\",\"description\":\"see daemon/sim/README.md\"}}"
-            )
-        };
         let set_schema = writer
-            .add_schema(SET_SCHEMA, "jsonschema", json_schema(SET_SCHEMA).as_bytes())
+            .add_schema(SET_SCHEMA, "jsonschema", &json_schema::<TaskSetRecord>())
             .map_err(mcap_err)?;
         let trajectory_schema = writer
             .add_schema(
                 TRAJECTORY_SCHEMA,
                 "jsonschema",
-                json_schema(TRAJECTORY_SCHEMA).as_bytes(),
+                &json_schema::<TrajectoryRecord>(),
             )
             .map_err(mcap_err)?;
         let frame_schema = writer
