@@ -1706,6 +1706,14 @@ fn the_live_view_serves_every_recorded_channel_to_a_foxglove_client() {
                 .into(),
         ))
         .unwrap();
+    // An episode runs meanwhile, so the pipeline's channels have traffic too.
+    let (instance, config) = (s.config.instance.clone(), s.config.clone());
+    let episode = std::thread::spawn(move || {
+        let mut client = Client::connect(&instance)
+            .unwrap()
+            .with_timeout(Duration::from_secs(30));
+        run_episode(&mut client, &config, 11, Duration::from_secs(120)).unwrap()
+    });
     let expected = [
         "/camera_0/points",
         "/camera_0/image",
@@ -1713,12 +1721,23 @@ fn the_live_view_serves_every_recorded_channel_to_a_foxglove_client() {
         "/tf",
         "/ground_truth/anchors",
         "/scene_frame",
+        "/episode",
+        "/robot_state",
+        "/arm_command",
+        "/arm_command/target",
+        "/keypoint_graph/nodes",
+        "/action_chunk/poses",
     ];
+    assert_eq!(
+        topics.len(),
+        expected.len() + 3 * (matching_ipc_schema::MAX_CAMERAS - 1),
+        "every channel is one of these (per camera for the first three): {topics:?}"
+    );
     let mut received = std::collections::BTreeSet::new();
     let started = Instant::now();
     while !expected.iter().all(|t| received.contains(*t)) {
         assert!(
-            started.elapsed() < Duration::from_secs(60),
+            started.elapsed() < Duration::from_secs(120),
             "received only {received:?} of {expected:?}"
         );
         let Message::Binary(data) = socket.read().unwrap() else {
@@ -1737,6 +1756,7 @@ fn the_live_view_serves_every_recorded_channel_to_a_foxglove_client() {
         }
         received.insert(topic.clone());
     }
+    episode.join().unwrap();
     drop(s);
 }
 
