@@ -1,6 +1,8 @@
 //! The daemon's roles, each a process: a thin adapter from iceoryx2 services to a library.
 
 pub mod capture;
+pub mod capture_files;
+pub mod capture_recording;
 pub mod matcher;
 pub mod planner;
 pub mod planner_lockstep;
