@@ -295,7 +295,7 @@ pub fn run(config_path: Option<PathBuf>, out: PathBuf, timeout: Duration) -> any
         outcome.seconds
     );
     println!(
-        "demo (as pushed): {}",
+        "demo (as pushed, opens in Foxglove): {}",
         crate::demo_store::demo_path(&out.join("demos"), 1).display()
     );
     println!("recording (open in Foxglove): {}", recording.display());
