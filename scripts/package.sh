@@ -64,7 +64,9 @@ if [ "$profile" = dev ]; then
   cargo deb -p matchingd --profile dev --no-build --strip --fast -o "$out/" 2>&1 \
     | grep -v -e 'dev profile is not supported' -e 'To enable debug symbols' || true
 else
-  cargo deb -p matchingd --locked -o "$out/"
+  # The release profile keeps line tables for profiling; the packaged binary is stripped
+  # (lintian: unstripped-binary-or-object).
+  cargo deb -p matchingd --locked --strip -o "$out/"
 fi
 deb="$(ls "$out"/matchingd_*.deb)"
 
