@@ -30,7 +30,9 @@ use matching_ipc_schema::{CameraInfo, CloudPoint};
 
 use crate::{
     replay::{Event, FrameAssembler},
-    scene_messages::{ANCHORS_TOPIC, SCENE_FRAME_TOPIC, TF_TOPIC, camera_topic, frame_messages},
+    scene_messages::{
+        ANCHORS_TOPIC, SCENE_FRAME_TOPIC, TF_TOPIC, WallClock, camera_topic, frame_messages,
+    },
 };
 
 const TOPIC: &str = "/demo/frame";
@@ -153,8 +155,8 @@ pub struct DemoWriter {
     schemas: BTreeMap<String, u16>,
     /// Each camera's pose as last written to `/tf`.
     camera_poses: Vec<Option<[f32; 7]>>,
-    /// Unix minus monotonic time when the demo started, nanoseconds.
-    wall_minus_monotonic: i128,
+    /// The frames' monotonic stamps on the wall clock (its offset when the demo started).
+    wall: WallClock,
     /// The last log time written (log times never go backwards).
     last_log: u64,
     messages: u32,
@@ -184,9 +186,6 @@ impl DemoWriter {
             .profile("matchingd")
             .create(BufWriter::new(file))
             .with_context(|| format!("starting {}", partial.display()))?;
-        let wall = std::time::SystemTime::now()
-            .duration_since(std::time::UNIX_EPOCH)
-            .map_or(0, |d| d.as_nanos() as u64);
         Ok(Self {
             partial,
             path,
@@ -194,7 +193,7 @@ impl DemoWriter {
             channels: BTreeMap::new(),
             schemas: BTreeMap::new(),
             camera_poses: vec![None; matching_ipc_schema::MAX_CAMERAS],
-            wall_minus_monotonic: i128::from(wall) - i128::from(matching_client::monotonic_nanos()),
+            wall: WallClock::now(),
             last_log: 0,
             messages: 0,
         })
@@ -250,8 +249,7 @@ impl DemoWriter {
 
     /// Appends a frame.
     pub fn append(&mut self, frame: &DemoFrame) -> anyhow::Result<()> {
-        let capture = (i128::from(frame.stamp_nanos) + self.wall_minus_monotonic)
-            .clamp(0, i128::from(u64::MAX)) as u64;
+        let capture = self.wall.unix(frame.stamp_nanos);
         let log = capture.max(self.last_log);
         self.last_log = log;
         let m = frame_messages(

@@ -51,32 +51,31 @@ use serde::{Deserialize, Serialize};
 use crate::{
     config::Config,
     scene_messages::{
-        ANCHORS_TOPIC, CapturedFrame, SCENE_FRAME_TOPIC, TF_TOPIC, camera_topic, coloured_cloud,
-        frame_messages, pose, stamp, transform,
+        ANCHORS_TOPIC, CapturedFrame, SCENE_FRAME_TOPIC, TF_TOPIC, WallClock, camera_topic,
+        coloured_cloud, frame_messages, pose, stamp, transform, unix_nanos,
     },
 };
 
 /// The recording's clock: capture stamps (monotonic) moved onto the wall clock, and log times
 /// (the wall clock when a message is logged) that never go backwards, per channel and overall.
 struct Clock {
-    /// Unix time minus monotonic time when the recorder started, nanoseconds.
-    wall_minus_monotonic: i128,
+    /// Monotonic stamps on the wall clock.
+    wall: WallClock,
     /// The last log time handed out.
     last_log: Cell<u64>,
 }
 
 impl Clock {
     fn new() -> Self {
-        let wall = unix_nanos();
         Self {
-            wall_minus_monotonic: i128::from(wall) - i128::from(matching_client::monotonic_nanos()),
-            last_log: Cell::new(wall),
+            wall: WallClock::now(),
+            last_log: Cell::new(unix_nanos()),
         }
     }
 
     /// Monotonic `nanos` as Unix nanoseconds.
     fn unix(&self, nanos: u64) -> u64 {
-        (i128::from(nanos) + self.wall_minus_monotonic).clamp(0, i128::from(u64::MAX)) as u64
+        self.wall.unix(nanos)
     }
 
     /// Monotonic `nanos` as a Unix timestamp.
@@ -90,13 +89,6 @@ impl Clock {
         self.last_log.set(now);
         now
     }
-}
-
-/// The wall clock, Unix nanoseconds.
-fn unix_nanos() -> u64 {
-    std::time::SystemTime::now()
-        .duration_since(std::time::UNIX_EPOCH)
-        .map_or(0, |d| d.as_nanos() as u64)
 }
 
 /// `/arm_command`: what the planner commands besides the pose (`/arm_command/target`).

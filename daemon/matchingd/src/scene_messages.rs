@@ -25,6 +25,36 @@ pub fn camera_topic(c: usize, what: &str) -> String {
     format!("/camera_{c}/{what}")
 }
 
+/// The wall clock now, Unix nanoseconds.
+pub fn unix_nanos() -> u64 {
+    std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map_or(0, |d| d.as_nanos() as u64)
+}
+
+/// Monotonic stamps moved onto the wall clock by the offset between the two clocks when it was
+/// made: the capture times a recording and a persisted demo carry.
+#[derive(Debug, Clone, Copy)]
+pub struct WallClock {
+    /// Unix time minus monotonic time when it was made, nanoseconds.
+    wall_minus_monotonic: i128,
+}
+
+impl WallClock {
+    /// The offset between the two clocks now.
+    pub fn now() -> Self {
+        Self {
+            wall_minus_monotonic: i128::from(unix_nanos())
+                - i128::from(matching_client::monotonic_nanos()),
+        }
+    }
+
+    /// Monotonic `nanos` as Unix nanoseconds.
+    pub fn unix(&self, nanos: u64) -> u64 {
+        (i128::from(nanos) + self.wall_minus_monotonic).clamp(0, i128::from(u64::MAX)) as u64
+    }
+}
+
 /// Unix nanoseconds as a Foxglove timestamp.
 pub fn stamp(nanos: u64) -> Timestamp {
     Timestamp::new(

@@ -10,6 +10,7 @@ use matching_sim::dataset::TaskSetFile;
 use crate::{
     config::{CapturePace, Config},
     demo_store::read_demo,
+    replay::ReplayClock,
     roles::{CameraPublisher, capture::Pacer, waitset},
     scene::Snapshot,
 };
@@ -80,14 +81,9 @@ fn play_frames(
     let mut pacer = Pacer::new(&services, &waitset)?;
     let fastest = config.capture.pace == CapturePace::Fastest;
     loop {
-        let started = monotonic_nanos();
+        let mut clock = ReplayClock::new(monotonic_nanos(), fastest);
         for (i, &at) in stamps.iter().enumerate() {
-            let due = if fastest {
-                0
-            } else {
-                started.saturating_add(at.saturating_sub(stamps[0]))
-            };
-            if !pacer.wait_until(due)? {
+            if !pacer.wait_until(clock.due(at))? {
                 return Ok(());
             }
             publish(&mut camera, i, monotonic_nanos())?;
