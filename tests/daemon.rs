@@ -280,6 +280,29 @@ fn roles_stop_when_the_supervisor_is_killed_without_stopping_them() {
     assert!(left.is_empty(), "roles {left:?} outlived their supervisor");
 }
 
+#[test]
+fn roles_stopped_and_continued_go_on_without_a_restart() {
+    // A job-control stop, a debugger or a profiler attaching: each role stopped for less than
+    // the heartbeat timeout and continued. Its interrupted wait (EINTR) is no request to stop.
+    let s = start("stopcont");
+    let pid_of = |role: u32| {
+        beats_of(&s.client, role, Duration::from_millis(300))
+            .last()
+            .map(|b| b.pid)
+    };
+    let before: Vec<Option<u32>> = ROLES.iter().map(|r| pid_of(*r)).collect();
+    for pid in before.iter().flatten() {
+        let pid = rustix::process::Pid::from_raw(*pid as i32).unwrap();
+        rustix::process::kill_process(pid, rustix::process::Signal::STOP).unwrap();
+        std::thread::sleep(Duration::from_millis(300));
+        rustix::process::kill_process(pid, rustix::process::Signal::CONT).unwrap();
+    }
+    std::thread::sleep(Duration::from_millis(1500));
+    let after: Vec<Option<u32>> = ROLES.iter().map(|r| pid_of(*r)).collect();
+    assert!(before.iter().all(Option::is_some), "{before:?}");
+    assert_eq!(before, after, "a role stopped and continued was replaced");
+}
+
 fn beats_of(client: &Client, role: u32, wait: Duration) -> Vec<matching_ipc_schema::Heartbeat> {
     let started = Instant::now();
     let mut beats = Vec::new();

@@ -123,7 +123,8 @@ pub struct FaultOptions {
     #[arg(long, value_enum, value_delimiter = ',', default_value = "kill,stop")]
     pub signals: Vec<FaultSignal>,
     /// Episodes per target and signal, and without a fault (task seeds `first`, `first + 1`, …
-    /// of the seed range).
+    /// of the seed range). A faulted episode that succeeds before its fault comes is run
+    /// again with the fault earlier (up to three attempts), so each fault counts its episodes.
     #[arg(long, default_value_t = 20)]
     pub episodes: usize,
     /// The level.
@@ -163,6 +164,10 @@ pub struct FaultRun {
     pub episode: usize,
     /// The task seed.
     pub task_seed: u64,
+    /// The attempt at this fault and episode: 0, then 1, … where the episode succeeded
+    /// before the fault came and was run again with the fault earlier.
+    #[serde(default)]
+    pub attempt: usize,
     /// Seconds from the episode's start to the fault; `None` when the episode succeeded first
     /// (the run is then not counted as faulted).
     pub fault_after_s: Option<f64>,
@@ -190,6 +195,10 @@ pub struct FaultRun {
 /// starts on the daemon started again.
 const EPISODE_ID: u64 = 1;
 const EPISODE_AFTER_RESTART: u64 = 2;
+
+/// Attempts at a faulted run whose episode keeps succeeding before its fault comes; each
+/// attempt after the first draws its moment within the time the attempt before took.
+const MAX_ATTEMPTS: usize = 3;
 
 /// Runs the benchmark: the runs without a fault, then each target and signal; writes
 /// `faults.md` and `faults.json` and prints the table.
@@ -237,31 +246,43 @@ pub fn run(options: &FaultOptions) -> anyhow::Result<Vec<FaultRun>> {
                 .iter()
                 .find(|r: &&FaultRun| r.fault.is_none() && r.episode == episode && r.success)
                 .map(|r| r.seconds);
-            let (lo, hi) =
+            let mut window =
                 unfaulted.map_or((0.5, options.window_s.max(0.6)), |s| (0.1 * s, 0.9 * s));
-            let after = Duration::from_secs_f64(f64::from(moments.range(lo as f32, hi as f32)));
             bar.inc(1);
-            if let Some(done) = recorded
-                .iter()
-                .find(|r| r.fault == fault && r.episode == episode)
-            {
-                runs.push(done.clone());
-                continue;
+            for attempt in 0..MAX_ATTEMPTS {
+                let (lo, hi) = window;
+                let after = Duration::from_secs_f64(f64::from(moments.range(lo as f32, hi as f32)));
+                let run = match recorded
+                    .iter()
+                    .find(|r| r.fault == fault && r.episode == episode && r.attempt == attempt)
+                {
+                    Some(done) => done.clone(),
+                    None => {
+                        let mut config = episode_config(&base, &eval, episode);
+                        config.instance = format!("faults-{}-{}", std::process::id(), runs.len());
+                        config.data_dir =
+                            options.out.join("runs").join(format!("{:04}", runs.len()));
+                        config.validate()?;
+                        let mut run = run_one(&config, episode, fault, after, options.timeout_s)
+                            .with_context(|| format!("episode {episode} with fault {fault:?}"))?;
+                        run.attempt = attempt;
+                        bar.set_message(format!(
+                            "{}: {}",
+                            fault.map_or("no fault", |(t, _)| t.name()),
+                            if run.success { "success" } else { "failure" }
+                        ));
+                        use std::io::Write;
+                        writeln!(journal, "{}", serde_json::to_string(&run)?)?;
+                        run
+                    }
+                };
+                let again = fault.is_some() && run.fault_after_s.is_none();
+                window = (0.1 * run.seconds, 0.9 * run.seconds);
+                runs.push(run);
+                if !again {
+                    break;
+                }
             }
-            let mut config = episode_config(&base, &eval, episode);
-            config.instance = format!("faults-{}-{}", std::process::id(), runs.len());
-            config.data_dir = options.out.join("runs").join(format!("{:04}", runs.len()));
-            config.validate()?;
-            let run = run_one(&config, episode, fault, after, options.timeout_s)
-                .with_context(|| format!("episode {episode} with fault {fault:?}"))?;
-            bar.set_message(format!(
-                "{}: {}",
-                fault.map_or("no fault", |(t, _)| t.name()),
-                if run.success { "success" } else { "failure" }
-            ));
-            use std::io::Write;
-            writeln!(journal, "{}", serde_json::to_string(&run)?)?;
-            runs.push(run);
         }
     }
     bar.finish();
@@ -301,6 +322,7 @@ fn run_one(
         fault,
         episode,
         task_seed: config.sim.scenario.task_seed,
+        attempt: 0,
         fault_after_s: None,
         restart_s: None,
         success: false,
@@ -683,7 +705,8 @@ fn table(runs: &[FaultRun]) -> String {
         .count();
     if unfaulted > 0 {
         md.push_str(&format!(
-            "\n{unfaulted} run(s) succeeded before their fault came and are not counted.\n"
+            "\n{unfaulted} attempt(s) succeeded before their fault came and are not counted \
+             (each was run again with its fault earlier, up to {MAX_ATTEMPTS} attempts).\n"
         ));
     }
     md
@@ -772,6 +795,7 @@ mod tests {
             fault,
             episode: 0,
             task_seed: 1,
+            attempt: 0,
             fault_after_s: fault.map(|_| 2.0),
             restart_s,
             success,
@@ -798,7 +822,7 @@ mod tests {
         assert!(row.contains("| 50 % |"), "{row}");
         assert!(row.contains("0.40 / 0.60 / 0.60 (2 of 2)"), "{row}");
         assert!(
-            md.contains("1 run(s) succeeded before their fault came"),
+            md.contains("1 attempt(s) succeeded before their fault came"),
             "{md}"
         );
     }

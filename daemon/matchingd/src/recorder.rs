@@ -38,7 +38,10 @@ use foxglove::{
     Channel, Context, McapWriterHandle,
     messages::{CameraCalibration, FrameTransforms, PointCloud, PosesInFrame, RawImage, Timestamp},
 };
-use iceoryx2::prelude::{CallbackProgression, SignalHandlingMode, WaitSetBuilder};
+use iceoryx2::{
+    prelude::{CallbackProgression, SignalHandlingMode, WaitSetBuilder},
+    waitset::WaitSetRunResult,
+};
 use matching_client::services::{Services, Svc, ipc};
 use matching_ipc_schema::{
     ActionChunk, ArmCommand, CloudPoint, EpisodeControl, GRIPPER_NODES, KeypointFrame,
@@ -472,8 +475,12 @@ pub fn record(config: &Config, sinks: &Sinks, stop: Arc<AtomicBool>) -> anyhow::
         if let Some(e) = failure.take() {
             return Err(e);
         }
-        if crate::roles::should_stop(result)? {
-            break;
+        match result {
+            Ok(WaitSetRunResult::StopRequest) => break,
+            // SIGTERM and SIGINT reach the supervisor's `stop` flag (signal-hook), not this
+            // WaitSet: an interrupted wait goes round to that flag.
+            Ok(_) => {}
+            Err(e) => anyhow::bail!("recorder waitset: {e:?}"),
         }
     }
     if let Some(server) = server {

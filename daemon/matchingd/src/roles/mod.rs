@@ -331,14 +331,17 @@ impl<
     }
 }
 
-/// Whether a WaitSet run asks the role to stop (SIGINT or SIGTERM).
+/// Whether a WaitSet run asks the role to stop (SIGINT or SIGTERM). iceoryx2 reports every
+/// interrupted wait as [`WaitSetRunResult::Interrupt`], also one that no signal for the role
+/// interrupted: a process stopped and continued (SIGSTOP or a job-control stop, then SIGCONT;
+/// a debugger or profiler attaching) sees its `epoll_wait` fail with `EINTR`. Such a wait goes
+/// on; only SIGINT or SIGTERM stop the role.
 pub fn should_stop(result: Result<WaitSetRunResult, WaitSetRunError>) -> anyhow::Result<bool> {
     match result {
-        Ok(
-            WaitSetRunResult::Interrupt
-            | WaitSetRunResult::TerminationRequest
-            | WaitSetRunResult::StopRequest,
-        ) => Ok(true),
+        Ok(WaitSetRunResult::TerminationRequest | WaitSetRunResult::StopRequest) => Ok(true),
+        Ok(WaitSetRunResult::Interrupt) => {
+            Ok(iceoryx2_bb_posix::signal::SignalHandler::termination_requested())
+        }
         Ok(WaitSetRunResult::AllEventsHandled) => Ok(false),
         Err(e) => Err(anyhow::anyhow!("waitset: {e:?}")),
     }
