@@ -303,6 +303,58 @@ fn roles_stopped_and_continued_go_on_without_a_restart() {
     assert_eq!(before, after, "a role stopped and continued was replaced");
 }
 
+#[test]
+fn a_client_of_another_user_is_told_why_and_is_served_as_the_daemons_user() {
+    // Two users: the daemon runs as this test's (root), a client as `nobody` (runuser clears
+    // its groups). iceoryx2 0.10 makes every service owner-only, so the other user's client
+    // must be refused with the reason and the way out, and the same client run as the
+    // daemon's user is served (deploy/README.md, "Clients of another user").
+    let runuser = Path::new("/usr/sbin/runuser");
+    if !rustix::process::geteuid().is_root() || !runuser.exists() {
+        eprintln!("skipped: running a client as another user needs root and runuser");
+        return;
+    }
+    let s = start("twousers");
+    // The binary and the config where `nobody` can read them.
+    let shared = tempfile::tempdir().unwrap();
+    let readable = |path: &Path, mode: u32| {
+        use std::os::unix::fs::PermissionsExt;
+        std::fs::set_permissions(path, std::fs::Permissions::from_mode(mode)).unwrap();
+    };
+    readable(shared.path(), 0o755);
+    let bin = shared.path().join("matchingd");
+    std::fs::copy(matchingd_e2e::matchingd(), &bin).unwrap();
+    readable(&bin, 0o755);
+    let config = shared.path().join("matchingd.toml");
+    std::fs::write(&config, toml_of(&s.config).unwrap()).unwrap();
+    readable(&config, 0o644);
+    let status = |user: &str| {
+        std::process::Command::new(runuser)
+            .args(["-u", user, "--"])
+            .arg(&bin)
+            .arg("status")
+            .arg("--config")
+            .arg(&config)
+            .env("NO_COLOR", "1")
+            .output()
+            .unwrap()
+    };
+    let other = status("nobody");
+    let said = String::from_utf8_lossy(&other.stderr);
+    assert!(!other.status.success(), "served another user: {said}");
+    assert!(
+        said.contains("belongs to uid 0") && said.contains("Clients of another user"),
+        "{said}"
+    );
+    let own = status("root");
+    let table = String::from_utf8_lossy(&own.stdout);
+    assert!(
+        own.status.success() && table.contains("matcher"),
+        "{table}{}",
+        String::from_utf8_lossy(&own.stderr)
+    );
+}
+
 fn beats_of(client: &Client, role: u32, wait: Duration) -> Vec<matching_ipc_schema::Heartbeat> {
     let started = Instant::now();
     let mut beats = Vec::new();

@@ -32,6 +32,30 @@ fn ipc_error(what: String) -> impl FnOnce(&dyn Debug) -> ClientError {
     }
 }
 
+/// Why this process cannot create an iceoryx2 node where iceoryx2's directory says so: it
+/// belongs to another user and only its owner may use it (iceoryx2 0.10 creates its files
+/// and shared memory owner-only, with no group setting), so the daemon's services are that
+/// user's. `None` where the directory gives no such reason.
+fn another_users_services() -> Option<String> {
+    use std::os::unix::fs::MetadataExt;
+    let root = iceoryx2::config::Config::global_config()
+        .global
+        .root_path()
+        .to_string();
+    let meta = std::fs::metadata(&root).ok()?;
+    let me = rustix::process::geteuid().as_raw();
+    (me != 0 && meta.uid() != me && meta.mode() & 0o007 == 0).then(|| {
+        format!(
+            "{root} belongs to uid {} (mode {:o}) and this process runs as uid {me}: the \
+             daemon's services are its user's only; run this client as that user \
+             (`sudo -u <user> …`, or `User=` in the client's unit), see deploy/README.md, \
+             \"Clients of another user\"",
+            meta.uid(),
+            meta.mode() & 0o7777,
+        )
+    })
+}
+
 /// The quality of service of every publish-subscribe service.
 macro_rules! pubsub_qos {
     ($builder:expr, $buffer:expr) => {
@@ -93,7 +117,13 @@ impl Services {
             )
             .signal_handling_mode(mode)
             .create::<Svc>()
-            .map_err(|e| ipc_error("creating the iceoryx2 node".into())(&e))?;
+            .map_err(|e| {
+                let what = match another_users_services() {
+                    Some(why) => format!("creating the iceoryx2 node ({why})"),
+                    None => "creating the iceoryx2 node".into(),
+                };
+                ipc_error(what)(&e)
+            })?;
         Ok(Self {
             node,
             instance: instance.to_string(),
