@@ -181,8 +181,12 @@ impl DemoWriter {
     fn start(path: PathBuf, partial: PathBuf) -> anyhow::Result<Self> {
         let file =
             File::create(&partial).with_context(|| format!("creating {}", partial.display()))?;
+        // Single-threaded zstd: the multithreaded default (a worker per physical core) costs
+        // each upload ~50 MB of contexts and job buffers and new worker threads, whose freed
+        // memory stayed in the matcher's resident set (heaptrack: flat live heap, growing RSS).
         let writer = mcap::WriteOptions::new()
             .compression(Some(mcap::Compression::Zstd))
+            .compression_threads(0)
             .profile("matchingd")
             .create(BufWriter::new(file))
             .with_context(|| format!("starting {}", partial.display()))?;
