@@ -27,6 +27,25 @@ use crate::{
     scene::matcher_demo,
 };
 
+/// Hands the memory an upload freed back to the system: a demo's frames are held whole until it
+/// is persisted (~70 MB for 50 frames of three cameras), and glibc keeps most of such a peak
+/// in the process after it is freed (heaptrack of a soak: the live heap flat between uploads,
+/// the resident set growing by each one). `malloc_trim` releases the free pages of every arena.
+fn return_freed_memory() {
+    #[cfg(target_env = "gnu")]
+    {
+        let started = std::time::Instant::now();
+        // SAFETY: malloc_trim(3) only returns free heap memory; it takes no pointers.
+        #[allow(unsafe_code)]
+        let released = unsafe { libc::malloc_trim(0) } == 1;
+        tracing::debug!(
+            released,
+            ms = started.elapsed().as_secs_f64() * 1e3,
+            "matcher: freed memory handed back"
+        );
+    }
+}
+
 /// The matcher's session and the state of its uploads.
 pub struct MatcherStage {
     session: MatcherSession,
@@ -138,6 +157,7 @@ impl MatcherStage {
 
     /// Starts episode `episode_id` on `demo_ids`, reading first those no longer held.
     fn start(&mut self, episode_id: u64, demo_ids: &[u64]) -> Result<(), EpisodeError> {
+        let mut read = false;
         for &id in demo_ids {
             if self.session.has_demo(id) {
                 self.used(id);
@@ -147,6 +167,7 @@ impl MatcherStage {
             if !path.is_file() {
                 continue;
             }
+            read = true;
             match self.read(&path) {
                 Ok(demo) => {
                     tracing::info!(demo = id, "matcher: demo read from disk again");
@@ -154,6 +175,9 @@ impl MatcherStage {
                 }
                 Err(e) => tracing::error!("matcher: demo {}: {e:#}", path.display()),
             }
+        }
+        if read {
+            return_freed_memory();
         }
         self.session.start_episode(episode_id, demo_ids)
     }
@@ -223,22 +247,23 @@ impl MatcherStage {
                 return answer(status::STORAGE_FAILED, false);
             }
         };
-        match matcher_demo(&frames, self.session.wants_recordings()) {
+        let prepared = matcher_demo(&frames, self.session.wants_recordings());
+        let count = frames.len();
+        drop(frames);
+        let reply = match prepared {
             Ok(demo) => {
                 let persisted = answer(status::OK, true);
                 self.hold(demo_id, demo, &[]);
-                tracing::info!(
-                    demo = demo_id,
-                    frames = frames.len(),
-                    "matcher: demo persisted"
-                );
+                tracing::info!(demo = demo_id, frames = count, "matcher: demo persisted");
                 persisted
             }
             Err(e) => {
                 tracing::error!("matcher: demo {demo_id}: {e:#}");
                 answer(status::BAD_MESSAGE, false)
             }
-        }
+        };
+        return_freed_memory();
+        reply
     }
 
     /// Applies an episode command (`Err`: the codec refused it) and records the active episode
